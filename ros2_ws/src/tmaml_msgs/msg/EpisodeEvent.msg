@@ -1,0 +1,23 @@
+# Start and end of an episode, published by the simulator.
+
+uint8 OUTCOME_STARTED=0
+uint8 OUTCOME_PASSED=1
+uint8 OUTCOME_COLLISION=2
+uint8 OUTCOME_TIMEOUT=3
+
+std_msgs/Header header
+uint32 episode_id
+uint64 seed                # the seed that reproduces the episode
+uint8 outcome              # OUTCOME_*
+string layout
+uint8 num_vehicles         # environmental vehicles at reset
+string policy              # policy named by the commands applied (last one seen)
+
+# Metrics, final values when outcome != OUTCOME_STARTED, zero otherwise.
+uint32 steps               # decision steps taken
+float64 duration           # s of simulated time
+float64 episode_return     # sum of rewards
+float64 min_ttc            # s, smallest time-to-collision seen (inf if none)
+float64 max_abs_jerk       # m/s^3
+uint32 fallback_steps      # steps driven by a fallback (missing, late or invalid command)
+uint32 rejected_commands   # commands refused (non-finite, out of range, wrong step)
