@@ -1,0 +1,1 @@
+"""Unprotected-left-turn intersection simulator: a pure numpy core and a thin ROS 2 node."""

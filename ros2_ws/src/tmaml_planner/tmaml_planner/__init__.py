@@ -1,0 +1,1 @@
+"""Decision-making for the unprotected left turn: features, policies, planner and trainer."""

@@ -1,0 +1,145 @@
+"""The observation frame layout (one module owns it) and the k-frame buffer.
+
+A frame is a fixed-size float32 vector computed from one TrafficSnapshot:
+
+* ego block (``EGO_FEATURES``): progress along the path, speed, acceleration, distance
+  from the ego's front to its nearest conflict zone still ahead, distance to the goal;
+* ``MAX_SLOTS`` vehicle slots of ``SLOT_FEATURES`` each, padded with zeros (presence 0).
+
+Slots are sorted by the vehicle's time to reach its conflict zone with the ego path
+(distance of its front to the zone entry divided by ``max(speed, 0.5 m/s)``); vehicles
+without a conflict, or already past it, come after, ordered by distance to the ego.
+Every feature is divided by the fixed bound in ``BOUNDS`` and clipped to [-1, 1].
+Change anything here and bump ``FRAME_LAYOUT_VERSION``: checkpoints record it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+from intersection_sim.layout import Layout, get_layout
+from intersection_sim.state import TrafficSnapshot, VehicleSnap
+
+FRAME_LAYOUT_VERSION = 1
+MAX_SLOTS = 5
+
+EGO_FEATURES = ('ego_progress', 'ego_speed', 'ego_accel', 'ego_to_conflict', 'ego_to_goal')
+SLOT_FEATURES = ('present', 'rel_x', 'rel_y', 'rel_vx', 'rel_vy', 'cos_yaw', 'sin_yaw',
+                 'route_left', 'route_straight', 'route_right', 'has_conflict',
+                 'veh_to_zone', 'ego_to_zone', 'speed', 'time_to_zone')
+FRAME_SIZE = len(EGO_FEATURES) + MAX_SLOTS * len(SLOT_FEATURES)
+
+# Normalisation bounds (physical units of each feature).
+BOUNDS = {
+    'distance': 50.0,   # m: positions, distances to zones
+    'speed': 15.0,      # m/s
+    'accel': 6.0,       # m/s^2
+    'time': 10.0,       # s
+    'path': 100.0,      # m: progress and distance to goal
+}
+_NO_CONFLICT_TIME = 1e3     # s, sort key offset for vehicles without a pending conflict
+
+
+def _clip(x: float) -> float:
+    return max(-1.0, min(1.0, x))
+
+
+def _slot(snap: TrafficSnapshot, lay: Layout, o: VehicleSnap) -> tuple[float, list[float]]:
+    ego = snap.ego
+    b = BOUNDS
+    zone = lay.conflicts.get((o.lane, o.route))
+    front = o.path_s + 0.5 * o.length
+    rear = o.path_s - 0.5 * o.length
+    pending = zone is not None and rear < zone.other_out
+    if zone is not None and pending:
+        veh_to_zone = zone.other_in - front
+        ego_to_zone = zone.ego_in - (ego.path_s + 0.5 * ego.length)
+        ttz = max(veh_to_zone, 0.0) / max(o.speed, 0.5)
+        key = ttz
+    else:
+        veh_to_zone = ego_to_zone = b['distance']
+        ttz = b['time']
+        key = _NO_CONFLICT_TIME + math.hypot(o.x - ego.x, o.y - ego.y)
+    c, s = math.cos(o.yaw), math.sin(o.yaw)
+    ec, es = math.cos(ego.yaw), math.sin(ego.yaw)
+    feats = [
+        1.0,
+        _clip((o.x - ego.x) / b['distance']), _clip((o.y - ego.y) / b['distance']),
+        _clip((o.speed * c - ego.speed * ec) / b['speed']),
+        _clip((o.speed * s - ego.speed * es) / b['speed']),
+        c, s,
+        float(o.route == 0), float(o.route == 1), float(o.route == 2),
+        float(pending),
+        _clip(veh_to_zone / b['distance']), _clip(ego_to_zone / b['distance']),
+        _clip(o.speed / b['speed']), _clip(ttz / b['time']),
+    ]
+    return key, feats
+
+
+def make_frame(snap: TrafficSnapshot) -> np.ndarray:
+    """Compute the observation frame of one snapshot (float32, ``FRAME_SIZE``)."""
+    lay = get_layout(snap.layout)
+    ego = snap.ego
+    b = BOUNDS
+    slots = sorted((_slot(snap, lay, o) for o in snap.others), key=lambda kv: kv[0])
+    ego_front = ego.path_s + 0.5 * ego.length
+    ahead = [z.ego_in - ego_front for z in lay.conflicts.values()
+             if z is not None and ego.path_s - 0.5 * ego.length < z.ego_out]
+    to_conflict = min((d for d in ahead), default=b['distance'])
+    frame = [
+        _clip((ego.path_s - lay.ego_stop_line_s) / b['path']),
+        _clip(ego.speed / b['speed']),
+        _clip(ego.acceleration / b['accel']),
+        _clip(to_conflict / b['distance']),
+        _clip((lay.ego_goal_s - ego.path_s) / b['path']),
+    ]
+    for _, feats in slots[:MAX_SLOTS]:
+        frame.extend(feats)
+    frame.extend([0.0] * (FRAME_SIZE - len(frame)))
+    return np.asarray(frame, dtype=np.float32)
+
+
+class FrameBuffer:
+    """The last ``k`` frames of one episode, oldest first.
+
+    At episode start the buffer is padded by repeating the first frame, so a state is
+    always ``k * FRAME_SIZE`` long. ``push`` with a different episode id starts afresh.
+    """
+
+    def __init__(self, k: int) -> None:
+        """Create an empty buffer of ``k >= 1`` frames."""
+        if k < 1:
+            raise ValueError(f'k must be >= 1, got {k}')
+        self.k = k
+        self._frames: deque[np.ndarray] = deque(maxlen=k)
+        self.episode_id: int | None = None
+
+    def reset(self) -> None:
+        """Forget every frame."""
+        self._frames.clear()
+        self.episode_id = None
+
+    def push(self, frame: np.ndarray, episode_id: int) -> np.ndarray:
+        """Add a frame and return the stacked state (float32, ``k * FRAME_SIZE``)."""
+        if frame.shape != (FRAME_SIZE,):
+            raise ValueError(f'frame has shape {frame.shape}, expected ({FRAME_SIZE},)')
+        if episode_id != self.episode_id:
+            self.reset()
+            self.episode_id = episode_id
+        if not self._frames:
+            self._frames.extend([frame] * self.k)
+        else:
+            self._frames.append(frame)
+        return self.state()
+
+    def state(self) -> np.ndarray:
+        """The stacked state of the frames held."""
+        if not self._frames:
+            raise RuntimeError('the frame buffer is empty')
+        return np.concatenate(list(self._frames)).astype(np.float32, copy=False)
+
+    def __len__(self) -> int:
+        """Number of frames held (``k`` once anything was pushed)."""
+        return len(self._frames)

@@ -1,0 +1,118 @@
+"""Rule-based gap acceptance, after Autoware's intersection module (longitudinal only).
+
+Each environmental vehicle with a pending conflict gets a predicted occupancy window of
+its conflict zone from constant-speed extrapolation, widened by ``margin_before`` and
+``margin_after`` (Autoware: 3 s / 2 s when the ego is not prioritised). The ego's window
+assumes it accelerates to ``go_speed``. If no window overlaps for ``safe_duration``
+seconds in a row the ego goes; otherwise it stops before its first conflict zone. Past
+the pass-judge line (where stopping would need more than ``judge_decel``) it commits.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from intersection_sim.layout import get_layout
+from intersection_sim.reward import ACTION_MAX, ACTION_MIN
+from intersection_sim.state import TrafficSnapshot
+
+
+@dataclass(frozen=True)
+class GapAcceptanceConfig:
+    """Parameters of the gap-acceptance policy (SI units)."""
+
+    margin_before: float = 3.0    # s
+    margin_after: float = 2.0     # s
+    safe_duration: float = 0.5    # s of continuous safety before GO
+    go_speed: float = 6.0         # m/s, target speed through the intersection
+    go_accel: float = 2.0         # m/s^2
+    approach_speed: float = 4.0   # m/s, cruise towards the stop point while not cleared
+    stop_margin: float = 1.0      # m, front bumper before the conflict zone
+    judge_decel: float = 2.8      # m/s^2, pass-judge braking
+    min_speed: float = 0.5        # m/s, floor for arrival-time estimates
+    gain: float = 1.5             # 1/s, speed-tracking gain
+    dt: float = 0.1               # s, decision period
+
+
+def _time_to_cover(d: float, v: float, a: float, v_max: float) -> float:
+    """Time to travel ``d`` from speed ``v`` accelerating at ``a`` up to ``v_max``."""
+    if d <= 0.0:
+        return 0.0
+    v = max(v, 0.0)
+    t_acc = max(v_max - v, 0.0) / a
+    d_acc = v * t_acc + 0.5 * a * t_acc * t_acc
+    if d <= d_acc:
+        return (-v + math.sqrt(v * v + 2.0 * a * d)) / a
+    return t_acc + (d - d_acc) / v_max
+
+
+class GapAcceptancePolicy:
+    """Stateful rule-based policy; ``reset`` at every new episode."""
+
+    name = 'rule_based'
+
+    def __init__(self, config: GapAcceptanceConfig | None = None) -> None:
+        """Create the policy."""
+        self.config = config or GapAcceptanceConfig()
+        self._safe_time = 0.0
+        self._committed = False
+
+    def reset(self) -> None:
+        """Forget the safety timer and the commitment."""
+        self._safe_time = 0.0
+        self._committed = False
+
+    def _conflicting(self, snap: TrafficSnapshot) -> tuple[bool, float]:
+        """Whether any vehicle's window overlaps the ego's, and the nearest stop point."""
+        cfg = self.config
+        lay = get_layout(snap.layout)
+        ego = snap.ego
+        ego_front = ego.path_s + 0.5 * ego.length
+        ego_rear = ego.path_s - 0.5 * ego.length
+        unsafe = False
+        stop_at = math.inf
+        for o in snap.others:
+            zone = lay.conflicts.get((o.lane, o.route))
+            if zone is None:
+                continue
+            rear, front = o.path_s - 0.5 * o.length, o.path_s + 0.5 * o.length
+            if rear >= zone.other_out or ego_rear >= zone.ego_out:
+                continue                                   # one of the two has cleared
+            v = max(o.speed, cfg.min_speed)
+            t_in = max(zone.other_in - front, 0.0) / v
+            t_out = (zone.other_out - rear) / v
+            if o.speed < cfg.min_speed and front < zone.other_in:
+                t_in, t_out = math.inf, math.inf           # stopped short of the zone
+            e_in = _time_to_cover(zone.ego_in - ego_front, ego.speed, cfg.go_accel,
+                                  cfg.go_speed)
+            e_out = _time_to_cover(zone.ego_out - ego_rear, ego.speed, cfg.go_accel,
+                                   cfg.go_speed)
+            if e_in < t_out + cfg.margin_after and t_in - cfg.margin_before < e_out:
+                unsafe = True
+                stop_at = min(stop_at, zone.ego_in - cfg.stop_margin)
+        return unsafe, stop_at
+
+    def act(self, snap: TrafficSnapshot) -> float:
+        """Acceleration for this snapshot, m/s^2, in the action range."""
+        cfg = self.config
+        ego = snap.ego
+        unsafe, stop_at = self._conflicting(snap)
+        self._safe_time = 0.0 if unsafe else self._safe_time + cfg.dt
+        ego_front = ego.path_s + 0.5 * ego.length
+        if unsafe and not self._committed:
+            gap = stop_at - ego_front
+            if ego.speed > 1.0 and gap < ego.speed ** 2 / (2.0 * cfg.judge_decel):
+                self._committed = True                      # past the pass-judge line
+        if self._committed or self._safe_time >= cfg.safe_duration - 1e-9:
+            target = cfg.go_speed
+            accel = cfg.go_accel if ego.speed < target else cfg.gain * (target - ego.speed)
+        elif math.isfinite(stop_at):
+            gap = max(stop_at - ego_front, 0.0)
+            target = min(cfg.approach_speed, math.sqrt(2.0 * 1.5 * gap))
+            accel = cfg.gain * (target - ego.speed)
+            if gap < 3.0 * max(ego.speed, 0.1):
+                accel = min(accel, -ego.speed ** 2 / (2.0 * max(gap, 0.2)))
+        else:
+            accel = cfg.gain * (cfg.approach_speed - ego.speed)
+        return min(max(accel, ACTION_MIN), ACTION_MAX)
