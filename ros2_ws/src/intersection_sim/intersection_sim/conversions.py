@@ -1,0 +1,97 @@
+"""Conversion and validation between core snapshots and tmaml_msgs messages.
+
+Imports message classes only (never rclpy), so it is tested without a ROS context.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from .layout import NAMED_LAYOUTS
+from .reward import ACTION_MAX, ACTION_MIN
+from .state import TrafficSnapshot, VehicleSnap
+
+MAX_OTHERS = 64
+_FLOAT_FIELDS = ('x', 'y', 'yaw', 'speed', 'acceleration', 'length', 'width', 'path_s')
+
+
+class InvalidMessage(ValueError):
+    """A message that cannot be used; the text says which field and why."""
+
+
+def vehicle_to_msg(v: VehicleSnap, msg_cls: Any) -> Any:
+    """Fill a ``tmaml_msgs/VehicleState`` from a snapshot."""
+    m = msg_cls()
+    m.id = int(v.id)
+    for name in _FLOAT_FIELDS:
+        setattr(m, name, float(getattr(v, name)))
+    m.route = int(v.route)
+    m.lane = int(v.lane)
+    m.yielding = bool(v.yielding)
+    return m
+
+
+def snapshot_to_msg(snap: TrafficSnapshot, msg_cls: Any, vehicle_cls: Any,
+                    stamp: Any = None, frame_id: str = 'map') -> Any:
+    """Build a ``tmaml_msgs/TrafficState`` (``stamp`` a builtin_interfaces/Time)."""
+    m = msg_cls()
+    if stamp is not None:
+        m.header.stamp = stamp
+    m.header.frame_id = frame_id
+    m.step = int(snap.step)
+    m.episode_id = int(snap.episode_id)
+    m.layout = snap.layout
+    m.sim_time = float(snap.sim_time)
+    m.ego = vehicle_to_msg(snap.ego, vehicle_cls)
+    m.others = [vehicle_to_msg(o, vehicle_cls) for o in snap.others]
+    return m
+
+
+def _vehicle_from_msg(m: Any, where: str) -> VehicleSnap:
+    values = {}
+    for name in _FLOAT_FIELDS:
+        x = float(getattr(m, name))
+        if not math.isfinite(x):
+            raise InvalidMessage(f'{where}.{name} is {x} (must be finite)')
+        values[name] = x
+    if values['length'] <= 0.0 or values['width'] <= 0.0:
+        raise InvalidMessage(f'{where} has a non-positive size '
+                             f'({values["length"]} x {values["width"]} m)')
+    if values['speed'] < 0.0:
+        raise InvalidMessage(f'{where}.speed is negative ({values["speed"]} m/s)')
+    if int(m.route) > 2:
+        raise InvalidMessage(f'{where}.route is {m.route} (0 left, 1 straight, 2 right)')
+    return VehicleSnap(id=int(m.id), route=int(m.route), lane=int(m.lane),
+                       yielding=bool(m.yielding), **values)
+
+
+def snapshot_from_msg(m: Any) -> TrafficSnapshot:
+    """Validate and convert a ``tmaml_msgs/TrafficState``.
+
+    Raises:
+        InvalidMessage: a non-finite or impossible value, an unknown layout, too many
+            vehicles or duplicate vehicle ids.
+    """
+    if m.layout not in NAMED_LAYOUTS:
+        raise InvalidMessage(f'unknown layout {m.layout!r}; known: {sorted(NAMED_LAYOUTS)}')
+    if not math.isfinite(float(m.sim_time)):
+        raise InvalidMessage(f'sim_time is {m.sim_time} (must be finite)')
+    if len(m.others) > MAX_OTHERS:
+        raise InvalidMessage(f'{len(m.others)} vehicles (at most {MAX_OTHERS})')
+    ego = _vehicle_from_msg(m.ego, 'ego')
+    others = tuple(_vehicle_from_msg(o, f'others[{i}]') for i, o in enumerate(m.others))
+    ids = [ego.id] + [o.id for o in others]
+    if len(set(ids)) != len(ids):
+        raise InvalidMessage(f'duplicate vehicle ids {ids}')
+    return TrafficSnapshot(step=int(m.step), episode_id=int(m.episode_id), layout=m.layout,
+                           sim_time=float(m.sim_time), ego=ego, others=others)
+
+
+def check_acceleration(value: float) -> str:
+    """Why a commanded acceleration is refused, or ``''`` when it is usable."""
+    if not math.isfinite(value):
+        return f'non-finite acceleration {value}'
+    if not ACTION_MIN - 1e-6 <= value <= ACTION_MAX + 1e-6:
+        return f'acceleration {value:.3f} m/s^2 outside [{ACTION_MIN}, {ACTION_MAX}]'
+    return ''

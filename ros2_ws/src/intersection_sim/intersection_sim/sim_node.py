@@ -1,0 +1,231 @@
+"""ROS 2 node: publishes traffic_state and episode_event, applies accel_cmd."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import rclpy
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.task import Future
+from std_srvs.srv import Trigger
+from tmaml_msgs.msg import AccelCommand, EpisodeEvent, TrafficState, VehicleState
+
+from .conversions import snapshot_to_msg
+from .env import SimConfig
+from .layout import NAMED_LAYOUTS
+from .runner import EpisodeResult, SimRunner
+from .scenario import ScenarioConfig
+from .state import OUTCOME_NAMES, TrafficSnapshot
+
+RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                      history=HistoryPolicy.KEEP_LAST)
+EVENTS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                    history=HistoryPolicy.KEEP_LAST)
+
+
+def _desc(text: str, lo: float | None = None, hi: float | None = None,
+          integer: bool = False) -> ParameterDescriptor:
+    d = ParameterDescriptor(description=text)
+    if lo is not None and hi is not None:
+        if integer:
+            d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+        else:
+            d.floating_point_range = [FloatingPointRange(from_value=lo, to_value=hi)]
+    return d
+
+
+class SimNode(Node):
+    """Thin adapter around :class:`SimRunner`."""
+
+    def __init__(self) -> None:
+        """Declare parameters, build the runner, wire topics, timers and the service."""
+        super().__init__('sim_node')
+        p = self.declare_parameter
+        self.mode = p('mode', 'lockstep', _desc('lockstep or realtime')).value
+        self.rate = p('rate_hz', 10.0, _desc('decision rate in realtime mode, Hz',
+                                             0.1, 100.0)).value
+        layouts = p('layouts', 'A', _desc(f'comma-separated layouts drawn per episode, '
+                                          f'from {sorted(NAMED_LAYOUTS)}')).value
+        vmin = p('min_vehicles', 3, _desc('fewest oncoming vehicles', 1, 5, True)).value
+        vmax = p('max_vehicles', 5, _desc('most oncoming vehicles', 1, 5, True)).value
+        seed = p('seed', 0, _desc('seed of episode 0; episode i uses seed + i')).value
+        n = p('num_episodes', 0, _desc('episodes to run, 0 = forever', 0, 1_000_000,
+                                       True)).value
+        self.resend_s = p('lockstep_resend_s', 1.0, _desc(
+            'lockstep: republish the state when no command came for this long, s',
+            0.05, 60.0)).value
+        self.results_path = p('results_path', '', _desc(
+            'append one JSON line per finished episode to this file ("" = off)')).value
+        self.exit_on_finish = p('exit_on_finish', True, _desc(
+            'shut the node down after the last episode')).value
+        if self.mode not in ('lockstep', 'realtime'):
+            raise ValueError(f"parameter mode must be 'lockstep' or 'realtime', "
+                             f'got {self.mode!r}')
+        names = tuple(x.strip() for x in layouts.split(',') if x.strip())
+        unknown = [x for x in names if x not in NAMED_LAYOUTS]
+        if unknown or not names:
+            raise ValueError(f'parameter layouts: unknown {unknown}; known '
+                             f'{sorted(NAMED_LAYOUTS)}')
+        config = SimConfig(scenario=ScenarioConfig(layouts=names, min_vehicles=vmin,
+                                                   max_vehicles=vmax))
+        self.runner = SimRunner(config, seed=seed, num_episodes=n)
+        self.finished = Future()
+        self.missed = 0
+        self._pending: AccelCommand | None = None
+        self._last_pub = 0.0
+
+        self.state_pub = self.create_publisher(TrafficState, 'traffic_state', RELIABLE)
+        self.event_pub = self.create_publisher(EpisodeEvent, 'episode_event', EVENTS)
+        self.create_subscription(AccelCommand, 'accel_cmd', self._on_command, RELIABLE)
+        self.create_service(Trigger, '~/reset', self._on_reset)
+        if self.mode == 'realtime':
+            self.create_timer(1.0 / self.rate, self._on_tick)
+        else:
+            self.create_timer(0.1, self._on_resend_check)
+        self.get_logger().info(f'{self.mode} mode, layouts {names}, {vmin}-{vmax} vehicles, '
+                               f'seed {seed}, episodes {n or "unlimited"}')
+        self._start_episode()
+
+    # -- publishing ----------------------------------------------------------------------
+    def _publish_state(self, snap: TrafficSnapshot) -> None:
+        msg = snapshot_to_msg(snap, TrafficState, VehicleState,
+                              stamp=self.get_clock().now().to_msg())
+        self.state_pub.publish(msg)
+        self._last_pub = time.monotonic()
+
+    def _publish_event(self, res: EpisodeResult) -> None:
+        e = EpisodeEvent()
+        e.header.stamp = self.get_clock().now().to_msg()
+        e.header.frame_id = 'map'
+        e.episode_id = res.episode_id
+        e.seed = res.seed
+        e.outcome = res.outcome
+        e.layout = res.layout
+        e.num_vehicles = res.num_vehicles
+        e.policy = res.policy
+        e.steps = res.steps
+        e.duration = res.duration
+        e.episode_return = res.episode_return
+        e.min_ttc = res.min_ttc
+        e.max_abs_jerk = res.max_abs_jerk
+        e.fallback_steps = res.fallback_steps
+        e.rejected_commands = res.rejected_commands
+        self.event_pub.publish(e)
+
+    def _start_episode(self) -> None:
+        snap, res = self.runner.start_episode()
+        self._pending = None
+        self._publish_event(res)
+        self._publish_state(snap)
+
+    def _finish(self, res: EpisodeResult) -> None:
+        self._publish_event(res)
+        self.get_logger().info(
+            f'episode {res.episode_id} (seed {res.seed}): {OUTCOME_NAMES[res.outcome]} after '
+            f'{res.duration:.1f} s, return {res.episode_return:.1f}, '
+            f'{res.fallback_steps} fallback steps, {res.rejected_commands} rejected commands')
+        if self.results_path:
+            path = Path(self.results_path)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with path.open('a') as f:
+                f.write(json.dumps(res.as_dict()) + '\n')
+        if self.runner.finished:
+            self.get_logger().info('all episodes done')
+            if not self.finished.done():
+                self.finished.set_result(True)
+            return
+        self._start_episode()
+
+    def _advance(self, accel: float | None, policy: str = '',
+                 planner_fallback: bool = False) -> None:
+        snap, res = self.runner.advance(accel, policy)
+        if planner_fallback and self.runner.result is not None:
+            self.runner.result.fallback_steps += 1
+        if res is not None:
+            self._finish(res)
+        else:
+            self._publish_state(snap)
+
+    # -- callbacks -----------------------------------------------------------------------
+    def _on_command(self, msg: AccelCommand) -> None:
+        if self.finished.done():
+            return
+        why = self.runner.check_command(msg.episode_id, msg.step, msg.acceleration)
+        if why.startswith('answers') or why == 'no episode running':
+            self.get_logger().debug(f'ignored command: {why}')
+            return
+        if why:
+            self.runner.reject()
+            self.get_logger().warning(f'rejected command for step {msg.step}: {why}; '
+                                      f'applying a comfortable stop')
+            msg = None
+        if self.mode == 'lockstep':
+            if msg is None:
+                self._advance(None)
+            else:
+                self._advance(msg.acceleration, msg.policy,
+                              planner_fallback=msg.source == AccelCommand.SOURCE_FALLBACK)
+        else:
+            if msg is not None:
+                self._pending = msg
+
+    def _on_tick(self) -> None:
+        if self.finished.done():
+            return
+        cmd = self._pending
+        self._pending = None
+        if cmd is None:
+            self.missed += 1
+            self.get_logger().warning(
+                f'no command for step {self.runner.snapshot.step}: comfortable stop '
+                f'({self.missed} missed so far)', throttle_duration_sec=1.0)
+            self._advance(None)
+        else:
+            self._advance(cmd.acceleration, cmd.policy,
+                          planner_fallback=cmd.source == AccelCommand.SOURCE_FALLBACK)
+
+    def _on_resend_check(self) -> None:
+        if self.finished.done() or self.runner.snapshot is None:
+            return
+        if time.monotonic() - self._last_pub >= self.resend_s:
+            self.get_logger().info(f'no command for step {self.runner.snapshot.step} '
+                                   f'after {self.resend_s:.1f} s: publishing it again',
+                                   throttle_duration_sec=5.0)
+            self._publish_state(self.runner.snapshot)
+
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        snap, res = self.runner.restart_episode()
+        self._pending = None
+        self._publish_event(res)
+        self._publish_state(snap)
+        response.success = True
+        response.message = f'episode {res.episode_id} restarted (seed {res.seed})'
+        return response
+
+
+def main(args: list[str] | None = None) -> None:
+    """Entry point of ``ros2 run intersection_sim sim_node``."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = SimNode()
+        if node.exit_on_finish:
+            rclpy.spin_until_future_complete(node, node.finished)
+            time.sleep(0.2)   # let the last event leave before the participant goes
+        else:
+            rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

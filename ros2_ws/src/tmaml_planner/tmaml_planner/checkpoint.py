@@ -1,0 +1,108 @@
+"""Checkpoints: plain state_dicts plus plain metadata, written atomically, loaded safely.
+
+Loading uses ``torch.load(weights_only=True)`` (no pickle code execution) and checks the
+metadata against what the caller runs with before any weight is used.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from .features import FRAME_LAYOUT_VERSION, FRAME_SIZE
+
+CHECKPOINT_FORMAT = 'tmaml-checkpoint'
+CHECKPOINT_VERSION = 1
+ALGORITHMS = ('ddpg', 't_ddpg', 't_maml_ddpg')
+REQUIRED_METADATA = ('format', 'version', 'algorithm', 'k', 'frame_layout_version',
+                     'frame_size', 'hidden', 'activation')
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint cannot be used: unreadable, malformed or built for other inputs."""
+
+
+def file_sha256(path: str | os.PathLike[str]) -> str:
+    """SHA-256 of a file, hex."""
+    h = hashlib.sha256()
+    with open(path, 'rb') as f:
+        for block in iter(lambda: f.read(1 << 20), b''):
+            h.update(block)
+    return h.hexdigest()
+
+
+def make_metadata(algorithm: str, k: int, hidden: tuple[int, ...], activation: str,
+                  **extra: Any) -> dict[str, Any]:
+    """Metadata for a checkpoint of the current frame layout."""
+    if algorithm not in ALGORITHMS:
+        raise ValueError(f'unknown algorithm {algorithm!r}; expected one of {ALGORITHMS}')
+    return {'format': CHECKPOINT_FORMAT, 'version': CHECKPOINT_VERSION,
+            'algorithm': algorithm, 'k': int(k), 'frame_layout_version': FRAME_LAYOUT_VERSION,
+            'frame_size': FRAME_SIZE, 'hidden': [int(h) for h in hidden],
+            'activation': activation, **extra}
+
+
+def save_checkpoint(path: str | os.PathLike[str], metadata: dict[str, Any],
+                    tensors: dict[str, Any]) -> Path:
+    """Write ``{'metadata': ..., **tensors}`` atomically (temp file, fsync, rename)."""
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f'.{target.name}.', suffix='.tmp', dir=target.parent)
+    try:
+        with os.fdopen(fd, 'wb') as f:
+            torch.save({'metadata': metadata, **tensors}, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return target
+
+
+def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Load a checkpoint with ``weights_only=True`` and check its metadata.
+
+    Raises:
+        CheckpointError: missing file, unreadable content or incomplete metadata.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise CheckpointError(f'checkpoint {p} does not exist; pass an existing .pt file '
+                              f'(the shipped ones are in tmaml_planner/checkpoints/)')
+    try:
+        data = torch.load(p, map_location='cpu', weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any unpickling failure means unusable
+        raise CheckpointError(f'checkpoint {p} could not be read safely '
+                              f'(torch.load weights_only=True): {exc}') from exc
+    if not isinstance(data, dict) or not isinstance(data.get('metadata'), dict):
+        raise CheckpointError(f'checkpoint {p} has no metadata dict; it was not written by '
+                              f'tmaml_planner.checkpoint.save_checkpoint')
+    meta = data['metadata']
+    missing = [k for k in REQUIRED_METADATA if k not in meta]
+    if missing or meta.get('format') != CHECKPOINT_FORMAT:
+        raise CheckpointError(f'checkpoint {p} metadata is incomplete (missing {missing}, '
+                              f'format {meta.get("format")!r})')
+    if meta['version'] != CHECKPOINT_VERSION:
+        raise CheckpointError(f'checkpoint {p} has format version {meta["version"]}, this '
+                              f'code reads version {CHECKPOINT_VERSION}')
+    return dict(data)
+
+
+def check_compatible(meta: dict[str, Any], path: str | os.PathLike[str], *,
+                     k: int | None = None) -> None:
+    """Raise if the checkpoint's inputs differ from this code's frame layout (or ``k``)."""
+    mine = {'frame_layout_version': FRAME_LAYOUT_VERSION, 'frame_size': FRAME_SIZE}
+    if k is not None:
+        mine['k'] = k
+    theirs = {key: meta.get(key) for key in mine}
+    if theirs != mine:
+        raise CheckpointError(f'checkpoint {path} does not match this planner: checkpoint '
+                              f'has {theirs}, planner expects {mine}. Retrain the model or '
+                              f'use a planner built for that frame layout.')

@@ -1,0 +1,48 @@
+"""Benchmark baseline: answers each traffic_state with a fixed command, no policy."""
+
+from __future__ import annotations
+
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from tmaml_msgs.msg import AccelCommand, TrafficState
+
+from .planner_node import RELIABLE
+
+
+class EchoNode(Node):
+    """Decodes nothing but the header and step; publishes a zero acceleration."""
+
+    def __init__(self) -> None:
+        """Wire the echo."""
+        super().__init__('echo_node')
+        self.pub = self.create_publisher(AccelCommand, 'accel_cmd', RELIABLE)
+        self.create_subscription(TrafficState, 'traffic_state', self._on_state, RELIABLE)
+
+    def _on_state(self, msg: TrafficState) -> None:
+        out = AccelCommand()
+        out.header = msg.header
+        out.step = msg.step
+        out.episode_id = msg.episode_id
+        out.acceleration = 0.0
+        out.policy = 'echo'
+        self.pub.publish(out)
+
+
+def main(args: list[str] | None = None) -> None:
+    """Entry point of ``ros2 run tmaml_planner echo_node``."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = EchoNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,129 @@
+"""The planner's logic without ROS: input checks, frame buffer, policy, fallbacks.
+
+Defined behaviour for every input (DESIGN.md section 9):
+
+* valid state, new step: frame pushed, policy run, ``SOURCE_POLICY`` command;
+* new episode id, or step 0 of the current id (a restarted simulator): buffer and policy
+  reset first;
+* the same (episode, step) again: the command already sent is sent again, unchanged;
+* an older step of the current episode: dropped (no command), counted;
+* invalid input (malformed, non-finite, unknown layout), stale stamp or a non-finite
+  policy output: a comfortable stop marked ``SOURCE_FALLBACK`` with the reason; the next
+  good state is used normally.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from intersection_sim.state import TrafficSnapshot
+
+from .features import FrameBuffer, make_frame
+from .policies import Policy
+
+SOURCE_POLICY = 0
+SOURCE_FALLBACK = 1
+COMFORTABLE_STOP = -1.0   # m/s^2 (Autoware's comfortable stop)
+
+
+@dataclass(frozen=True)
+class Command:
+    """A command answering one state (mirrors tmaml_msgs/AccelCommand)."""
+
+    episode_id: int
+    step: int
+    acceleration: float
+    source: int
+    policy: str
+    reason: str = ''
+
+
+@dataclass
+class PlannerStats:
+    """Counters the node reports."""
+
+    states: int = 0
+    policy_commands: int = 0
+    fallbacks: int = 0
+    duplicates: int = 0
+    out_of_order: int = 0
+    resets: int = 0
+    reasons: dict[str, int] = field(default_factory=dict)
+
+
+class PlannerCore:
+    """Turns traffic states into commands; one instance per planner node."""
+
+    def __init__(self, policy: Policy, max_state_age: float = 0.5,
+                 fallback_accel: float = COMFORTABLE_STOP) -> None:
+        """Create the core around ``policy``.
+
+        Args:
+            policy: the decision policy.
+            max_state_age: s, a state whose stamp is older than this is stale.
+            fallback_accel: m/s^2, the comfortable-stop command.
+        """
+        self.policy = policy
+        self.max_state_age = max_state_age
+        self.fallback_accel = fallback_accel
+        self.buffer = FrameBuffer(policy.k)
+        self.stats = PlannerStats()
+        self._last: Command | None = None
+
+    def set_policy(self, policy: Policy) -> None:
+        """Swap the policy between two states; the next state starts a fresh buffer."""
+        self.policy = policy
+        self.buffer = FrameBuffer(policy.k)
+        self.policy.reset()
+
+    def _fallback(self, episode_id: int, step: int, reason: str) -> Command:
+        self.stats.fallbacks += 1
+        key = reason.split(':')[0]
+        self.stats.reasons[key] = self.stats.reasons.get(key, 0) + 1
+        cmd = Command(episode_id, step, self.fallback_accel, SOURCE_FALLBACK,
+                      self.policy.name, reason)
+        self._last = cmd
+        return cmd
+
+    def on_invalid(self, reason: str, episode_id: int | None = None,
+                   step: int | None = None) -> Command:
+        """A state that could not be used; answer it (or the step after the last one)."""
+        self.stats.states += 1
+        if episode_id is None or step is None:
+            last = self._last
+            episode_id = last.episode_id if last else 0
+            step = last.step + 1 if last else 0
+        return self._fallback(episode_id, step, reason)
+
+    def on_state(self, snap: TrafficSnapshot, age: float = 0.0) -> Command | None:
+        """Answer a decoded, validated state whose stamp is ``age`` seconds old."""
+        self.stats.states += 1
+        last = self._last
+        if last is not None and snap.episode_id == last.episode_id:
+            if snap.step == last.step:
+                self.stats.duplicates += 1
+                return last
+            if 0 < snap.step < last.step:
+                self.stats.out_of_order += 1
+                return None
+        new_episode = (self.buffer.episode_id != snap.episode_id or snap.step == 0
+                       or (last is not None and snap.step < last.step))
+        if new_episode:
+            self.buffer.reset()
+            self.policy.reset()
+            self.stats.resets += 1
+        if not math.isfinite(age) or age > self.max_state_age:
+            return self._fallback(snap.episode_id, snap.step,
+                                  f'stale: state is {age:.3f} s old '
+                                  f'(limit {self.max_state_age:.3f} s)')
+        state = self.buffer.push(make_frame(snap), snap.episode_id)
+        accel = self.policy.act(snap, state)
+        if not math.isfinite(accel):
+            return self._fallback(snap.episode_id, snap.step,
+                                  f'policy: non-finite output {accel!r}')
+        cmd = Command(snap.episode_id, snap.step, float(accel), SOURCE_POLICY,
+                      self.policy.name)
+        self.stats.policy_commands += 1
+        self._last = cmd
+        return cmd

@@ -1,0 +1,117 @@
+"""ROS 2 node: traffic_state in, accel_cmd out, through :class:`PlannerCore`."""
+
+from __future__ import annotations
+
+import sys
+
+import rclpy
+from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
+from rclpy.time import Time
+from tmaml_msgs.msg import AccelCommand, TrafficState
+
+from intersection_sim.conversions import InvalidMessage, snapshot_from_msg
+
+from .checkpoint import CheckpointError
+from .planner_core import Command, PlannerCore
+from .policies import DEFAULT_POLICY, make_policy
+
+RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                      history=HistoryPolicy.KEEP_LAST)
+
+
+class PlannerNode(Node):
+    """Thin adapter: decode, call the core, encode, publish."""
+
+    def __init__(self) -> None:
+        """Declare parameters, load the policy, wire the topics."""
+        super().__init__('planner_node')
+        p = self.declare_parameter
+        spec = p('policy', DEFAULT_POLICY, ParameterDescriptor(
+            description="'rule_based', a shipped checkpoint name, or a .pt path")).value
+        age = p('max_state_age_s', 0.5, ParameterDescriptor(
+            description='a state older than this (stamp vs clock) gets a fallback, s',
+            floating_point_range=[FloatingPointRange(from_value=0.01, to_value=60.0)])).value
+        self.threads = p('torch_threads', 1, ParameterDescriptor(
+            description='torch intra-op threads (1 avoids contention on small machines)')).value
+        self.core = PlannerCore(make_policy(spec, threads=self.threads), max_state_age=age)
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.pub = self.create_publisher(AccelCommand, 'accel_cmd', RELIABLE)
+        self.create_subscription(TrafficState, 'traffic_state', self._on_state, RELIABLE,
+                                 raw=True)
+        self.get_logger().info(f'policy {self.core.policy.name!r} (k={self.core.policy.k}), '
+                               f'max state age {age:.2f} s')
+
+    def _on_set_parameters(self, params: list) -> SetParametersResult:
+        for prm in params:
+            if prm.name == 'policy':
+                try:
+                    policy = make_policy(str(prm.value), threads=self.threads)
+                except CheckpointError as exc:
+                    return SetParametersResult(successful=False, reason=str(exc))
+                self.core.set_policy(policy)
+                self.get_logger().info(f'switched to policy {policy.name!r}')
+            elif prm.name == 'max_state_age_s':
+                self.core.max_state_age = float(prm.value)
+        return SetParametersResult(successful=True)
+
+    def _publish(self, cmd: Command, header: object | None) -> None:
+        out = AccelCommand()
+        if header is not None:
+            out.header = header
+        out.step = cmd.step
+        out.episode_id = cmd.episode_id
+        out.acceleration = cmd.acceleration
+        out.source = cmd.source
+        out.policy = cmd.policy
+        out.reason = cmd.reason
+        self.pub.publish(out)
+        if cmd.reason:
+            self.get_logger().warning(f'fallback for episode {cmd.episode_id} step '
+                                      f'{cmd.step}: {cmd.reason}', throttle_duration_sec=1.0)
+
+    def _on_state(self, raw: bytes) -> None:
+        try:
+            msg = deserialize_message(raw, TrafficState)
+        except Exception as exc:  # noqa: BLE001 - any decoding failure is a malformed input
+            self._publish(self.core.on_invalid(f'malformed: cannot deserialise '
+                                               f'{len(raw)} bytes ({exc})'), None)
+            return
+        try:
+            snap = snapshot_from_msg(msg)
+        except InvalidMessage as exc:
+            self._publish(self.core.on_invalid(f'invalid: {exc}', msg.episode_id, msg.step),
+                          msg.header)
+            return
+        age = (self.get_clock().now() - Time.from_msg(msg.header.stamp)).nanoseconds * 1e-9
+        cmd = self.core.on_state(snap, age)
+        if cmd is None:
+            self.get_logger().warning(f'dropped out-of-order state: episode {snap.episode_id} '
+                                      f'step {snap.step}', throttle_duration_sec=1.0)
+            return
+        self._publish(cmd, msg.header)
+
+
+def main(args: list[str] | None = None) -> None:
+    """Entry point of ``ros2 run tmaml_planner planner_node``."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = PlannerNode()
+        rclpy.spin(node)
+    except CheckpointError as exc:
+        print(f'planner_node: cannot start: {exc}', file=sys.stderr)
+        raise SystemExit(2) from None
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

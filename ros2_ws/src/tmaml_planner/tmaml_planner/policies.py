@@ -1,0 +1,111 @@
+"""Policies behind one interface: the rule-based baseline and a checkpointed actor."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from intersection_sim.state import TrafficSnapshot
+
+from .checkpoint import CheckpointError, check_compatible, load_checkpoint
+from .features import FRAME_SIZE
+from .networks import Actor
+from .rule_based import GapAcceptancePolicy
+
+CHECKPOINT_DIR = Path(__file__).resolve().parent / 'checkpoints'
+DEFAULT_POLICY = 'rule_based'
+
+
+class Policy(Protocol):
+    """What the planner needs of a policy."""
+
+    name: str
+    k: int   # frames in the state it expects
+
+    def reset(self) -> None:
+        """Start a new episode."""
+
+    def act(self, snap: TrafficSnapshot, state: np.ndarray) -> float:
+        """Acceleration (m/s^2) for the snapshot and its stacked ``k``-frame state."""
+
+
+class RuleBasedPolicy:
+    """Adapter of :class:`GapAcceptancePolicy` to the policy interface."""
+
+    name = 'rule_based'
+    k = 1
+
+    def __init__(self) -> None:
+        """Create the rule-based policy."""
+        self._impl = GapAcceptancePolicy()
+
+    def reset(self) -> None:
+        """Reset the gap-acceptance timers."""
+        self._impl.reset()
+
+    def act(self, snap: TrafficSnapshot, state: np.ndarray) -> float:
+        """Gap acceptance on the snapshot (the frame state is not used)."""
+        return self._impl.act(snap)
+
+
+class ActorPolicy:
+    """A trained deterministic actor loaded from a checkpoint."""
+
+    def __init__(self, path: str | os.PathLike[str], threads: int | None = None) -> None:
+        """Load and check the checkpoint at ``path``.
+
+        Raises:
+            CheckpointError: unreadable file, wrong frame layout or wrong weights.
+        """
+        data = load_checkpoint(path)
+        meta = data['metadata']
+        check_compatible(meta, path)
+        self.metadata = meta
+        self.k = int(meta['k'])
+        self.name = str(meta.get('name', meta['algorithm']))
+        self.actor = Actor(self.k * FRAME_SIZE, tuple(meta['hidden']), meta['activation'])
+        state_dict = data.get('actor')
+        if not isinstance(state_dict, dict):
+            raise CheckpointError(f'checkpoint {path} holds no actor state_dict')
+        try:
+            self.actor.load_state_dict(state_dict, strict=True)
+        except RuntimeError as exc:
+            raise CheckpointError(f'checkpoint {path}: actor weights do not fit the network '
+                                  f'its metadata describes ({meta["hidden"]}, '
+                                  f'{meta["activation"]}): {exc}') from exc
+        self.actor.eval()
+        if threads is not None:
+            torch.set_num_threads(threads)
+
+    def reset(self) -> None:
+        """Stateless: nothing to reset."""
+
+    @torch.no_grad()
+    def act(self, snap: TrafficSnapshot, state: np.ndarray) -> float:
+        """Deterministic action of the actor."""
+        x = torch.as_tensor(state, dtype=torch.float32).unsqueeze(0)
+        return float(self.actor(x)[0, 0])
+
+
+def resolve_checkpoint(spec: str) -> Path:
+    """A checkpoint path from a file path or the name of a shipped checkpoint."""
+    p = Path(spec)
+    if p.suffix == '.pt' and p.exists():
+        return p
+    shipped = CHECKPOINT_DIR / f'{spec}.pt'
+    if shipped.exists():
+        return shipped
+    known = sorted(x.stem for x in CHECKPOINT_DIR.glob('*.pt')) if CHECKPOINT_DIR.exists() else []
+    raise CheckpointError(f'no checkpoint {spec!r}: not an existing .pt file and not a shipped '
+                          f'checkpoint name (shipped: {known or "none"})')
+
+
+def make_policy(spec: str, threads: int | None = None) -> Policy:
+    """``'rule_based'``, a shipped checkpoint name, or a path to a .pt checkpoint."""
+    if spec == 'rule_based':
+        return RuleBasedPolicy()
+    return ActorPolicy(resolve_checkpoint(spec), threads=threads)
