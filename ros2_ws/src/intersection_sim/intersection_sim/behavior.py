@@ -38,7 +38,7 @@ def idm_acceleration(v: FloatArray, v0: FloatArray, gap: FloatArray, dv: FloatAr
 def yield_trigger(ego_front: float, ego_rear: float, ego_length: float, ego_in: float,
                   ego_out: float, veh_front: FloatArray, veh_in: FloatArray,
                   reaction_distance: FloatArray, fraction: float) -> FloatArray:
-    """The paper's rule: yield when most of the ego's body is inside the shared zone.
+    """Apply the paper's rule: yield when most of the ego's body is in the shared zone.
 
     A vehicle yields when the ego has put more than ``fraction`` of its length into the
     conflict zone and has not cleared it, while the vehicle has not reached the zone and

@@ -16,7 +16,7 @@ MAX_OTHERS = 64
 _FLOAT_FIELDS = ('x', 'y', 'yaw', 'speed', 'acceleration', 'length', 'width', 'path_s')
 
 
-class InvalidMessage(ValueError):
+class InvalidMessageError(ValueError):
     """A message that cannot be used; the text says which field and why."""
 
 
@@ -53,15 +53,15 @@ def _vehicle_from_msg(m: Any, where: str) -> VehicleSnap:
     for name in _FLOAT_FIELDS:
         x = float(getattr(m, name))
         if not math.isfinite(x):
-            raise InvalidMessage(f'{where}.{name} is {x} (must be finite)')
+            raise InvalidMessageError(f'{where}.{name} is {x} (must be finite)')
         values[name] = x
     if values['length'] <= 0.0 or values['width'] <= 0.0:
-        raise InvalidMessage(f'{where} has a non-positive size '
+        raise InvalidMessageError(f'{where} has a non-positive size '
                              f'({values["length"]} x {values["width"]} m)')
     if values['speed'] < 0.0:
-        raise InvalidMessage(f'{where}.speed is negative ({values["speed"]} m/s)')
+        raise InvalidMessageError(f'{where}.speed is negative ({values["speed"]} m/s)')
     if int(m.route) > 2:
-        raise InvalidMessage(f'{where}.route is {m.route} (0 left, 1 straight, 2 right)')
+        raise InvalidMessageError(f'{where}.route is {m.route} (0 left, 1 straight, 2 right)')
     return VehicleSnap(id=int(m.id), route=int(m.route), lane=int(m.lane),
                        yielding=bool(m.yielding), **values)
 
@@ -70,20 +70,20 @@ def snapshot_from_msg(m: Any) -> TrafficSnapshot:
     """Validate and convert a ``tmaml_msgs/TrafficState``.
 
     Raises:
-        InvalidMessage: a non-finite or impossible value, an unknown layout, too many
+        InvalidMessageError: a non-finite or impossible value, an unknown layout, too many
             vehicles or duplicate vehicle ids.
     """
     if m.layout not in NAMED_LAYOUTS:
-        raise InvalidMessage(f'unknown layout {m.layout!r}; known: {sorted(NAMED_LAYOUTS)}')
+        raise InvalidMessageError(f'unknown layout {m.layout!r}; known: {sorted(NAMED_LAYOUTS)}')
     if not math.isfinite(float(m.sim_time)):
-        raise InvalidMessage(f'sim_time is {m.sim_time} (must be finite)')
+        raise InvalidMessageError(f'sim_time is {m.sim_time} (must be finite)')
     if len(m.others) > MAX_OTHERS:
-        raise InvalidMessage(f'{len(m.others)} vehicles (at most {MAX_OTHERS})')
+        raise InvalidMessageError(f'{len(m.others)} vehicles (at most {MAX_OTHERS})')
     ego = _vehicle_from_msg(m.ego, 'ego')
     others = tuple(_vehicle_from_msg(o, f'others[{i}]') for i, o in enumerate(m.others))
     ids = [ego.id] + [o.id for o in others]
     if len(set(ids)) != len(ids):
-        raise InvalidMessage(f'duplicate vehicle ids {ids}')
+        raise InvalidMessageError(f'duplicate vehicle ids {ids}')
     return TrafficSnapshot(step=int(m.step), episode_id=int(m.episode_id), layout=m.layout,
                            sim_time=float(m.sim_time), ego=ego, others=others)
 

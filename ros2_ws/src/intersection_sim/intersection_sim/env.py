@@ -10,11 +10,16 @@ import numpy as np
 
 from .behavior import idm_acceleration, yield_trigger
 from .layout import Layout, get_layout
-from .reward import (ACTION_MAX, ACTION_MIN, EpisodeLimits, RewardConfig, outcome_of,
-                     reward_terms)
+from .reward import ACTION_MAX, ACTION_MIN, EpisodeLimits, RewardConfig, outcome_of, reward_terms
 from .scenario import ScenarioConfig, Task, sample_task
-from .state import (EGO_ID, OUTCOME_COLLISION, OUTCOME_PASSED, OUTCOME_TIMEOUT,
-                    TrafficSnapshot, VehicleSnap)
+from .state import (
+    EGO_ID,
+    OUTCOME_COLLISION,
+    OUTCOME_PASSED,
+    OUTCOME_TIMEOUT,
+    TrafficSnapshot,
+    VehicleSnap,
+)
 
 EGO_LENGTH = 4.5   # m
 EGO_WIDTH = 1.8    # m

@@ -10,8 +10,14 @@ from dataclasses import dataclass
 
 from .geometry import box_corners, boxes_overlap
 from .layout import get_layout
-from .state import (OUTCOME_COLLISION, OUTCOME_PASSED, OUTCOME_RUNNING, OUTCOME_TIMEOUT,
-                    TrafficSnapshot, VehicleSnap)
+from .state import (
+    OUTCOME_COLLISION,
+    OUTCOME_PASSED,
+    OUTCOME_RUNNING,
+    OUTCOME_TIMEOUT,
+    TrafficSnapshot,
+    VehicleSnap,
+)
 
 ACTION_MIN = -6.0   # m/s^2
 ACTION_MAX = 3.0    # m/s^2

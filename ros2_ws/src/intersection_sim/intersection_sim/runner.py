@@ -63,7 +63,7 @@ class SimRunner:
                 and self.env.done)
 
     def seed_of(self, index: int) -> int:
-        """The seed of episode ``index``."""
+        """Return the seed of episode ``index``."""
         return self.base_seed + index
 
     def start_episode(self) -> tuple[TrafficSnapshot, EpisodeResult]:

@@ -13,6 +13,7 @@ from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
 from std_srvs.srv import Trigger
+
 from tmaml_msgs.msg import AccelCommand, EpisodeEvent, TrafficState, VehicleState
 
 from .conversions import snapshot_to_msg

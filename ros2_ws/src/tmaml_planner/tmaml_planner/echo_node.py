@@ -5,6 +5,7 @@ from __future__ import annotations
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+
 from tmaml_msgs.msg import AccelCommand, TrafficState
 
 from .planner_node import RELIABLE

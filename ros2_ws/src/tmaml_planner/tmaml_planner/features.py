@@ -19,6 +19,7 @@ import math
 from collections import deque
 
 import numpy as np
+
 from intersection_sim.layout import Layout, get_layout
 from intersection_sim.state import TrafficSnapshot, VehicleSnap
 
@@ -135,11 +136,11 @@ class FrameBuffer:
         return self.state()
 
     def state(self) -> np.ndarray:
-        """The stacked state of the frames held."""
+        """Return the stacked state of the frames held."""
         if not self._frames:
             raise RuntimeError('the frame buffer is empty')
         return np.concatenate(list(self._frames)).astype(np.float32, copy=False)
 
     def __len__(self) -> int:
-        """Number of frames held (``k`` once anything was pushed)."""
+        """Return the number of frames held (``k`` once anything was pushed)."""
         return len(self._frames)

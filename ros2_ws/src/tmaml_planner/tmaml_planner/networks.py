@@ -11,7 +11,7 @@ ACTIVATIONS = {'relu': nn.ReLU, 'silu': nn.SiLU, 'tanh': nn.Tanh, 'elu': nn.ELU}
 
 
 def mlp(sizes: list[int], activation: str) -> nn.Sequential:
-    """A multilayer perceptron with ``activation`` between layers, none at the end."""
+    """Build an MLP with ``activation`` between layers and none at the end."""
     if activation not in ACTIVATIONS:
         raise ValueError(f'unknown activation {activation!r}; choose from {sorted(ACTIVATIONS)}')
     layers: list[nn.Module] = []
@@ -30,8 +30,8 @@ class Actor(nn.Module):
         """Create an actor for ``state_dim`` inputs."""
         super().__init__()
         self.net = mlp([state_dim, *hidden, 1], activation)
-        self.register_buffer('action_scale', torch.tensor((ACTION_MAX - ACTION_MIN) / 2.0))
-        self.register_buffer('action_bias', torch.tensor((ACTION_MAX + ACTION_MIN) / 2.0))
+        self.action_scale = (ACTION_MAX - ACTION_MIN) / 2.0
+        self.action_bias = (ACTION_MAX + ACTION_MIN) / 2.0
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         """Acceleration in m/s^2, shape (batch, 1)."""
@@ -46,8 +46,8 @@ class Critic(nn.Module):
         """Create a critic for ``state_dim`` inputs and a scalar action."""
         super().__init__()
         self.net = mlp([state_dim + 1, *hidden, 1], activation)
-        self.register_buffer('action_scale', torch.tensor((ACTION_MAX - ACTION_MIN) / 2.0))
-        self.register_buffer('action_bias', torch.tensor((ACTION_MAX + ACTION_MIN) / 2.0))
+        self.action_scale = (ACTION_MAX - ACTION_MIN) / 2.0
+        self.action_bias = (ACTION_MAX + ACTION_MIN) / 2.0
 
     def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Q value, shape (batch, 1)."""

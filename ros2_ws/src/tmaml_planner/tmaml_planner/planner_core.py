@@ -88,7 +88,7 @@ class PlannerCore:
 
     def on_invalid(self, reason: str, episode_id: int | None = None,
                    step: int | None = None) -> Command:
-        """A state that could not be used; answer it (or the step after the last one)."""
+        """Answer a state that could not be used (or the step after the last one)."""
         self.stats.states += 1
         if episode_id is None or step is None:
             last = self._last

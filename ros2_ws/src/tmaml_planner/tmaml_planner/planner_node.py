@@ -11,9 +11,9 @@ from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 from rclpy.time import Time
-from tmaml_msgs.msg import AccelCommand, TrafficState
 
-from intersection_sim.conversions import InvalidMessage, snapshot_from_msg
+from intersection_sim.conversions import InvalidMessageError, snapshot_from_msg
+from tmaml_msgs.msg import AccelCommand, TrafficState
 
 from .checkpoint import CheckpointError
 from .planner_core import Command, PlannerCore
@@ -82,7 +82,7 @@ class PlannerNode(Node):
             return
         try:
             snap = snapshot_from_msg(msg)
-        except InvalidMessage as exc:
+        except InvalidMessageError as exc:
             self._publish(self.core.on_invalid(f'invalid: {exc}', msg.episode_id, msg.step),
                           msg.header)
             return

@@ -92,7 +92,7 @@ class ActorPolicy:
 
 
 def resolve_checkpoint(spec: str) -> Path:
-    """A checkpoint path from a file path or the name of a shipped checkpoint."""
+    """Find a checkpoint from a file path or the name of a shipped checkpoint."""
     p = Path(spec)
     if p.suffix == '.pt' and p.exists():
         return p

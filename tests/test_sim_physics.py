@@ -1,0 +1,162 @@
+"""Simulator physics and rules with closed-form answers."""
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from intersection_sim.behavior import idm_acceleration, yield_trigger
+from intersection_sim.env import IntersectionEnv, SimConfig, integrate
+from intersection_sim.layout import NAMED_LAYOUTS, ROUTE_STRAIGHT, get_layout
+from intersection_sim.scenario import Driver, Task, VehicleSpec
+from intersection_sim.state import OUTCOME_COLLISION, OUTCOME_PASSED, OUTCOME_TIMEOUT
+
+DRIVER = Driver(desired_speed=10.0, speed_noise=0.0, headway=1.5, a_max=1.5, b_comf=2.0,
+                min_gap=2.0, yields=True, reaction_distance=30.0)
+
+
+def test_constant_speed_20_mps_for_2_s_is_40_m():
+    s, v = np.array([0.0]), np.array([20.0])
+    for _ in range(20):
+        s, v = integrate(s, v, np.array([0.0]), 0.1)
+    assert s[0] == pytest.approx(40.0)
+    assert v[0] == pytest.approx(20.0)
+
+
+def test_braking_stops_at_v_squared_over_2a():
+    s, v = np.array([0.0]), np.array([10.0])
+    for _ in range(50):
+        s, v = integrate(s, v, np.array([-4.0]), 0.1)
+    assert v[0] == 0.0
+    assert s[0] == pytest.approx(10.0 ** 2 / (2 * 4.0))
+
+
+def test_idm_free_road_and_equilibrium():
+    one = np.array([1.0])
+    a = idm_acceleration(np.array([0.0]), 10 * one, np.array([np.inf]), 0 * one, 1.5 * one,
+                         2 * one, 2 * one, 1.5 * one)
+    assert a[0] == pytest.approx(1.5)
+    a = idm_acceleration(np.array([10.0]), 10 * one, np.array([np.inf]), 0 * one,
+                         1.5 * one, 2 * one, 2 * one, 1.5 * one)
+    assert a[0] == pytest.approx(0.0)
+
+
+def test_idm_stops_behind_stopped_leader_at_minimum_gap():
+    s, v = np.array([0.0]), np.array([10.0])
+    leader_rear = 120.0
+    one = np.array([1.0])
+    for _ in range(3000):
+        gap = np.array([leader_rear - s[0]])
+        a = idm_acceleration(v, 10 * one, gap, v, 1.5 * one, 2 * one, 2 * one, 1.5 * one)
+        s, v = integrate(s, v, a, 0.05)
+    assert v[0] == pytest.approx(0.0, abs=1e-3)
+    assert leader_rear - s[0] == pytest.approx(2.0, abs=0.05)   # the minimum gap s0
+
+
+def test_yield_rule_triggers_only_when_most_of_the_ego_is_in_the_zone():
+    kw = dict(ego_length=4.0, ego_in=50.0, ego_out=58.0, veh_front=np.array([150.0]),
+              veh_in=np.array([157.0]), reaction_distance=np.array([20.0]), fraction=0.5)
+    # ego front 1 m into the zone: a quarter of its body -> no yield
+    assert not yield_trigger(ego_front=51.0, ego_rear=47.0, **kw)[0]
+    # front 3 m in: three quarters -> yield
+    assert yield_trigger(ego_front=53.0, ego_rear=49.0, **kw)[0]
+    # ego cleared the zone -> no yield
+    assert not yield_trigger(ego_front=63.0, ego_rear=59.0, **kw)[0]
+    # vehicle beyond its reaction distance -> no yield
+    far = dict(kw, veh_front=np.array([130.0]))
+    assert not yield_trigger(ego_front=53.0, ego_rear=49.0, **far)[0]
+    # vehicle already in the zone -> no yield
+    inside = dict(kw, veh_front=np.array([158.0]))
+    assert not yield_trigger(ego_front=53.0, ego_rear=49.0, **inside)[0]
+
+
+def _straight_task(yields: bool, veh_dist: float, ego_dist: float) -> Task:
+    lay = get_layout('A')
+    zone = lay.conflicts[(0, ROUTE_STRAIGHT)]
+    length = 4.6
+    veh = VehicleSpec(lane=0, route=ROUTE_STRAIGHT, path_s=zone.other_in - veh_dist - length / 2,
+                      speed=8.0, length=length, width=1.9,
+                      driver=replace(DRIVER, yields=yields))
+    return Task(layout='A', ego_s=zone.ego_in - ego_dist, ego_speed=6.0, vehicles=(veh,))
+
+
+def _run(task: Task, accel: float, steps: int = 300):
+    env = IntersectionEnv()
+    env.reset(seed=0, options={'task': task})
+    yielded = False
+    info = {}
+    for _ in range(steps):
+        snap, _, term, trunc, info = env.step(accel)
+        yielded |= any(o.yielding for o in snap.others)
+        if term or trunc:
+            break
+    return info['outcome'], yielded
+
+
+def test_yielding_driver_lets_a_committed_ego_pass():
+    # ego 1 m before the zone at 6 m/s; the vehicle 10 m before it: the ego is inside first
+    outcome, yielded = _run(_straight_task(True, 10.0, 1.0), accel=1.0)
+    assert yielded
+    assert outcome == OUTCOME_PASSED
+
+
+def test_non_yielding_driver_hits_the_same_ego():
+    outcome, yielded = _run(_straight_task(False, 10.0, 1.0), accel=1.0)
+    assert not yielded
+    assert outcome == OUTCOME_COLLISION
+
+
+def test_waiting_ego_times_out():
+    env = IntersectionEnv()
+    env.reset(seed=3)
+    info = {}
+    for _ in range(400):
+        _, _, term, trunc, info = env.step(-6.0)
+        if term or trunc:
+            break
+    assert trunc and not term
+    assert info['outcome'] == OUTCOME_TIMEOUT
+    assert info['metrics']['steps'] == 300
+
+
+def _rollout(seed: int, config: SimConfig | None = None):
+    env = IntersectionEnv(config)
+    snaps = [env.reset(seed=seed)[0]]
+    rewards = []
+    for t in range(400):
+        snap, r, term, trunc, _ = env.step(math.sin(0.1 * t) * 2.0)
+        snaps.append(snap)
+        rewards.append(r)
+        if term or trunc:
+            break
+    return snaps, rewards
+
+
+def test_same_seed_same_episode_bit_for_bit():
+    a, ra = _rollout(11)
+    b, rb = _rollout(11)
+    assert a == b           # dataclass equality compares every float exactly
+    assert ra == rb
+    c, _ = _rollout(12)
+    assert a[0] != c[0]
+
+
+@pytest.mark.parametrize('name', sorted(NAMED_LAYOUTS))
+def test_every_layout_has_a_crossing_conflict_and_runs(name):
+    lay = get_layout(name)
+    assert any(z is not None for z in lay.conflicts.values())
+    assert lay.ego_stop_line_s < lay.ego_exit_s < lay.ego_goal_s < lay.ego_path.length
+    cfg = SimConfig(scenario=replace(SimConfig().scenario, layouts=(name,)))
+    snaps, _ = _rollout(5, cfg)
+    assert snaps[0].layout == name
+    assert 3 <= len(snaps[0].others) <= 5
+
+
+def test_step_rejects_non_finite_action_and_finished_episode():
+    env = IntersectionEnv()
+    env.reset(seed=1)
+    with pytest.raises(ValueError, match='finite'):
+        env.step(float('nan'))
+    with pytest.raises(RuntimeError, match='reset'):
+        IntersectionEnv().step(0.0)
