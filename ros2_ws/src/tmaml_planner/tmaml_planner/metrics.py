@@ -1,0 +1,72 @@
+"""Evaluation metrics over episode results, with Wilson intervals for rates."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from typing import Any
+
+from intersection_sim.state import OUTCOME_COLLISION, OUTCOME_PASSED, OUTCOME_TIMEOUT
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (95 % by default)."""
+    if n <= 0:
+        return (0.0, 1.0)
+    p = successes / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def summarize(results: Iterable[Mapping[str, Any]], policy: str) -> dict[str, Any]:
+    """Rates, intervals and means over finished episodes.
+
+    Each result needs ``outcome`` (EpisodeEvent code) and ``duration`` (s); ``min_ttc``
+    (s or None), ``max_abs_jerk`` (m/s^3) and ``fallback_steps`` are used when present.
+    """
+    rs = list(results)
+    n = len(rs)
+    counts = {k: sum(1 for r in rs if r['outcome'] == k)
+              for k in (OUTCOME_PASSED, OUTCOME_COLLISION, OUTCOME_TIMEOUT)}
+    passed = [float(r['duration']) for r in rs if r['outcome'] == OUTCOME_PASSED]
+    ttcs = [float(r['min_ttc']) for r in rs if r.get('min_ttc') is not None
+            and math.isfinite(float(r['min_ttc']))]
+    jerks = [float(r['max_abs_jerk']) for r in rs if 'max_abs_jerk' in r]
+
+    def rate(k: int) -> float:
+        return counts[k] / n if n else 0.0
+
+    return {
+        'policy': policy,
+        'scenarios': n,
+        'pass_rate': rate(OUTCOME_PASSED),
+        'collision_rate': rate(OUTCOME_COLLISION),
+        'timeout_rate': rate(OUTCOME_TIMEOUT),
+        'pass_rate_ci95': list(wilson_interval(counts[OUTCOME_PASSED], n)),
+        'collision_rate_ci95': list(wilson_interval(counts[OUTCOME_COLLISION], n)),
+        'timeout_rate_ci95': list(wilson_interval(counts[OUTCOME_TIMEOUT], n)),
+        'mean_time_to_pass_s': sum(passed) / len(passed) if passed else None,
+        'mean_min_ttc_s': sum(ttcs) / len(ttcs) if ttcs else None,
+        'mean_max_abs_jerk': sum(jerks) / len(jerks) if jerks else None,
+        'fallback_steps': sum(int(r.get('fallback_steps', 0)) for r in rs),
+    }
+
+
+def format_table(rows: list[dict[str, Any]]) -> str:
+    """A fixed-width table of :func:`summarize` outputs, one row per policy."""
+    head = (f'{"policy":<22}{"scenarios":>10}{"pass":>16}{"collision":>16}{"timeout":>16}'
+            f'{"time to pass":>14}')
+    lines = [head, '-' * len(head)]
+
+    def pct(row: dict[str, Any], key: str) -> str:
+        lo, hi = row[f'{key}_ci95']
+        return f'{100 * row[key]:5.1f}% [{100 * lo:3.0f},{100 * hi:3.0f}]'
+
+    for r in rows:
+        t = r['mean_time_to_pass_s']
+        lines.append(f'{r["policy"]:<22}{r["scenarios"]:>10}{pct(r, "pass_rate"):>16}'
+                     f'{pct(r, "collision_rate"):>16}{pct(r, "timeout_rate"):>16}'
+                     f'{(f"{t:.2f} s" if t is not None else "-"):>14}')
+    return '\n'.join(lines)
