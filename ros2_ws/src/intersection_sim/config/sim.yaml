@@ -1,0 +1,15 @@
+# Parameters of sim_node with their defaults (tests/test_config.py keeps them in step with
+# the declarations in intersection_sim/sim_node.py). Use with
+#   ros2 run intersection_sim sim_node --ros-args --params-file sim.yaml
+sim_node:
+  ros__parameters:
+    mode: lockstep            # lockstep or realtime
+    rate_hz: 10.0             # Hz, decision rate in realtime mode
+    layouts: A                # comma-separated layouts drawn per episode (A, B, C, ...)
+    min_vehicles: 3           # fewest oncoming vehicles
+    max_vehicles: 5           # most oncoming vehicles
+    seed: 0                   # seed of episode 0; episode i uses seed + i
+    num_episodes: 0           # episodes to run, 0 = forever
+    lockstep_resend_s: 1.0    # s, lockstep: republish the state when no command came
+    results_path: ''          # append one JSON line per finished episode ('' = off)
+    exit_on_finish: true      # shut the node down after the last episode

@@ -1,0 +1,8 @@
+# Parameters of planner_node with their defaults (tests/test_config.py keeps them in step
+# with the declarations in tmaml_planner/planner_node.py). Use with
+#   ros2 run tmaml_planner planner_node --ros-args --params-file planner.yaml
+planner_node:
+  ros__parameters:
+    policy: rule_based        # 'rule_based', a shipped checkpoint name, or a .pt path
+    max_state_age_s: 0.5      # s, a state older than this (stamp vs clock) gets a fallback
+    torch_threads: 1          # torch intra-op threads (1 avoids contention on small machines)

@@ -1,0 +1,141 @@
+"""The shipped parameter files list every declared parameter with its default, and load.
+
+``config/sim.yaml`` and ``config/planner.yaml`` mirror the parameters that ``sim_node`` and
+``planner_node`` declare; these tests construct each node in-process and compare, so the
+files cannot drift from the code, then load the files through ``--ros-args --params-file``
+both in-process and with the real node processes in closed loop.
+"""
+
+from __future__ import annotations
+
+import importlib
+import random
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+yaml = pytest.importorskip('yaml')
+rclpy = pytest.importorskip('rclpy')
+pytest.importorskip('tmaml_msgs.msg', reason='needs the built colcon workspace')
+
+from rclpy.node import Node  # noqa: E402
+
+from tmaml_planner.closed_loop import (  # noqa: E402
+    isolated_env,
+    read_results,
+    ros2_executable,
+    stop_node,
+)
+
+pytestmark = pytest.mark.ros
+
+ROOT = Path(__file__).resolve().parents[1]
+SRC = ROOT / 'ros2_ws' / 'src'
+# node name -> (parameter file, module, node class)
+NODES = {
+    'sim_node': (SRC / 'intersection_sim' / 'config' / 'sim.yaml',
+                 'intersection_sim.sim_node', 'SimNode'),
+    'planner_node': (SRC / 'tmaml_planner' / 'config' / 'planner.yaml',
+                     'tmaml_planner.planner_node', 'PlannerNode'),
+}
+# Non-default values for every kind of parameter, to see that a file is really read.
+CHANGED = {
+    'sim_node': {'seed': 7, 'max_vehicles': 4, 'layouts': 'A,B', 'rate_hz': 20.0,
+                 'exit_on_finish': False},
+    'planner_node': {'max_state_age_s': 0.25, 'torch_threads': 2},
+}
+
+
+def _typed(params: dict[str, Any]) -> dict[str, tuple[str, Any]]:
+    """``{name: (type name, value)}``, so that 1 and 1.0 or 1 and True count as different."""
+    return {k: (type(v).__name__, v) for k, v in params.items()}
+
+
+def _read_yaml(node_name: str, path: Path) -> dict[str, Any]:
+    data = yaml.safe_load(path.read_text())
+    assert list(data) == [node_name], f'{path}: top-level key must be {node_name!r}'
+    assert list(data[node_name]) == ['ros__parameters'], f'{path}: expected ros__parameters'
+    return dict(data[node_name]['ros__parameters'])
+
+
+def _node_parameters(node_name: str, ros_args: list[str]) -> dict[str, Any]:
+    """Construct the node in-process and return its own parameters (not rclpy's built-ins)."""
+    _, module, cls_name = NODES[node_name]
+    node_cls = getattr(importlib.import_module(module), cls_name)
+    rclpy.init(args=['test_config', *ros_args], domain_id=random.randint(1, 100))
+    try:
+        probe = Node('test_config_probe')
+        builtin = set(probe.list_parameters([], 0).names)
+        probe.destroy_node()
+        node = node_cls()
+        try:
+            names = [n for n in node.list_parameters([], 0).names if n not in builtin]
+            return {p.name: p.value for p in node.get_parameters(names)}
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.shutdown()
+
+
+@pytest.mark.parametrize('node_name', sorted(NODES))
+def test_yaml_lists_every_declared_parameter_with_its_default(node_name: str) -> None:
+    path = NODES[node_name][0]
+    declared = _node_parameters(node_name, [])
+    in_file = _read_yaml(node_name, path)
+    assert sorted(in_file) == sorted(declared), (
+        f'{path.name} keys differ from the parameters {node_name} declares: '
+        f'only in file {sorted(set(in_file) - set(declared))}, '
+        f'only declared {sorted(set(declared) - set(in_file))}')
+    assert _typed(in_file) == _typed(declared)
+
+
+@pytest.mark.parametrize('node_name', sorted(NODES))
+def test_params_file_loads_in_process(node_name: str, tmp_path: Path) -> None:
+    path = NODES[node_name][0]
+    loaded = _node_parameters(node_name, ['--ros-args', '--params-file', str(path)])
+    assert _typed(loaded) == _typed(_read_yaml(node_name, path))
+    # A changed copy: the values come from the file, not from the defaults.
+    data = yaml.safe_load(path.read_text())
+    data[node_name]['ros__parameters'].update(CHANGED[node_name])
+    changed = tmp_path / path.name
+    changed.write_text(yaml.safe_dump(data))
+    loaded = _node_parameters(node_name, ['--ros-args', '--params-file', str(changed)])
+    assert _typed(loaded) == _typed(data[node_name]['ros__parameters'])
+
+
+def test_params_files_run_the_closed_loop(tmp_path: Path) -> None:
+    """Both node processes started with the shipped files finish one lockstep episode."""
+    env = isolated_env()
+    results = tmp_path / 'episodes.jsonl'
+    ros2 = ros2_executable()
+    sim_yaml, planner_yaml = NODES['sim_node'][0], NODES['planner_node'][0]
+    procs: list[subprocess.Popen[bytes]] = []
+    with (tmp_path / 'planner_node.log').open('wb') as plog, \
+            (tmp_path / 'sim_node.log').open('wb') as slog:
+        try:
+            procs.append(subprocess.Popen(
+                [ros2, 'run', 'tmaml_planner', 'planner_node', '--ros-args',
+                 '--params-file', str(planner_yaml)],
+                env=env, stdout=plog, stderr=subprocess.STDOUT, start_new_session=True))
+            procs.append(subprocess.Popen(
+                [ros2, 'run', 'intersection_sim', 'sim_node', '--ros-args',
+                 '--params-file', str(sim_yaml), '-p', 'num_episodes:=1',
+                 '-p', f'results_path:={results}'],
+                env=env, stdout=slog, stderr=subprocess.STDOUT, start_new_session=True))
+            sim = procs[1]
+            deadline = time.monotonic() + 90.0
+            while sim.poll() is None and time.monotonic() < deadline:
+                assert procs[0].poll() is None, (tmp_path / 'planner_node.log').read_text()
+                time.sleep(0.1)
+            log = (tmp_path / 'sim_node.log').read_text()
+            assert sim.returncode == 0, f'sim_node did not finish cleanly:\n{log}'
+        finally:
+            for proc in reversed(procs):
+                stop_node(proc)
+    episodes = read_results(results)
+    assert len(episodes) == 1
+    assert episodes[0]['seed'] == 0          # the file's seed
+    assert episodes[0]['policy'] == 'rule_based'
