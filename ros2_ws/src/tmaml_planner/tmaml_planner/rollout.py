@@ -1,0 +1,128 @@
+"""Run policies on banks of scenarios: the shared loop of training and evaluation.
+
+Episodes run side by side (one IntersectionEnv each, actions computed for all of them
+in one batch), each with its own frame buffer built by :mod:`tmaml_planner.features`,
+exactly as the planner node builds it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from intersection_sim.env import IntersectionEnv, SimConfig
+from intersection_sim.state import TrafficSnapshot
+
+from .features import FRAME_SIZE, FrameBuffer, make_frame
+
+# Seeds of the scenario banks; disjoint ranges, so no test scenario is ever trained on.
+DEMO_BANK_SEED = 10_000
+FINAL_BANK_100_SEED = 500_000
+FINAL_BANK_1000_SEED = 600_000
+TEST_BANK_SEED = 700_000
+
+
+def training_seed(run_seed: int, episode: int) -> int:
+    """Scenario seed of a training episode: ``1e6 * (run_seed + 1) + episode``."""
+    return 1_000_000 * (run_seed + 1) + episode
+
+
+# policy(states (B, D) float32, snapshots) -> accelerations (B,)
+BatchPolicy = Callable[[np.ndarray, Sequence[TrafficSnapshot]], np.ndarray]
+
+
+@dataclass
+class Episode:
+    """One finished episode and, when recorded, its transitions."""
+
+    seed: int
+    outcome: int
+    steps: int
+    duration: float
+    episode_return: float
+    min_ttc: float
+    max_abs_jerk: float
+    states: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
+    actions: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    rewards: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    next_states: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
+    terminals: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    num_vehicles: int = 0
+    layout: str = ''
+
+    def as_result(self) -> dict[str, object]:
+        """The metrics part, in the form :func:`tmaml_planner.metrics.summarize` reads."""
+        return {'seed': self.seed, 'outcome': self.outcome, 'steps': self.steps,
+                'duration': self.duration, 'episode_return': self.episode_return,
+                'min_ttc': self.min_ttc if np.isfinite(self.min_ttc) else None,
+                'max_abs_jerk': self.max_abs_jerk, 'num_vehicles': self.num_vehicles,
+                'layout': self.layout}
+
+
+def run_episodes(seeds: Sequence[int], policy: BatchPolicy, k: int, *,
+                 config: SimConfig | None = None, record: bool = False,
+                 reset_hook: Callable[[int], None] | None = None) -> list[Episode]:
+    """Run one episode per seed, all side by side, and return them in seed order.
+
+    Args:
+        seeds: scenario seeds.
+        policy: maps the batch of stacked states of the running episodes to actions.
+        k: frames per state.
+        config: simulator configuration.
+        record: keep the transitions (for training).
+        reset_hook: called with the index of each episode when it starts (stateful
+            policies reset there).
+    """
+    envs = [IntersectionEnv(config) for _ in seeds]
+    bufs = [FrameBuffer(k) for _ in seeds]
+    snaps: list[TrafficSnapshot] = []
+    nveh = []
+    for i, (env, seed) in enumerate(zip(envs, seeds, strict=True)):
+        snap, info = env.reset(seed=int(seed), options={'episode_id': i})
+        snaps.append(snap)
+        nveh.append(len(info['task'].vehicles))
+        if reset_hook is not None:
+            reset_hook(i)
+    states = [bufs[i].push(make_frame(s), i) for i, s in enumerate(snaps)]
+    traj: list[list[tuple[np.ndarray, float, float, np.ndarray, float]]] = [[] for _ in seeds]
+    out: list[Episode | None] = [None] * len(seeds)
+    running = list(range(len(seeds)))
+    while running:
+        batch = np.stack([states[i] for i in running])
+        actions = np.asarray(policy(batch, [snaps[i] for i in running]), dtype=np.float64)
+        still = []
+        for j, i in enumerate(running):
+            a = float(actions[j])
+            snap, r, term, trunc, info = envs[i].step(a)
+            nxt = bufs[i].push(make_frame(snap), i)
+            if record:
+                traj[i].append((states[i], a, r, nxt, float(term)))
+            snaps[i], states[i] = snap, nxt
+            if term or trunc:
+                m = info['metrics']
+                out[i] = _episode(int(seeds[i]), m, traj[i], nveh[i], snap.layout)
+            else:
+                still.append(i)
+        running = still
+    return [e for e in out if e is not None]
+
+
+def _episode(seed: int, m: dict, traj: list, nveh: int, layout: str) -> Episode:
+    ep = Episode(seed=seed, outcome=int(m['outcome']), steps=int(m['steps']),
+                 duration=float(m['duration']), episode_return=float(m['return']),
+                 min_ttc=float(m['min_ttc']), max_abs_jerk=float(m['max_abs_jerk']),
+                 num_vehicles=nveh, layout=layout)
+    if traj:
+        ep.states = np.stack([t[0] for t in traj]).astype(np.float32)
+        ep.actions = np.array([t[1] for t in traj], dtype=np.float32)
+        ep.rewards = np.array([t[2] for t in traj], dtype=np.float32)
+        ep.next_states = np.stack([t[3] for t in traj]).astype(np.float32)
+        ep.terminals = np.array([t[4] for t in traj], dtype=np.float32)
+    return ep
+
+
+def state_dim(k: int) -> int:
+    """Length of a k-frame state."""
+    return k * FRAME_SIZE

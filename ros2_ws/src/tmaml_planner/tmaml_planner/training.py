@@ -1,0 +1,385 @@
+"""Online training of DDPG, T-DDPG and T-MAML-DDPG in the simulator (no ROS).
+
+Budget and protocol (DESIGN.md section 5): ``episodes`` training episodes, MAML's support
+and query episodes included; every ``eval_every`` training episodes a deterministic test
+on the fixed held-out bank (seeds from ``TEST_BANK_SEED``), never learned from.
+Checkpoints hold the whole training state (networks, optimisers, replay, every random
+generator), so a resumed run continues exactly where the checkpoint was taken.
+"""
+
+from __future__ import annotations
+
+import csv
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from intersection_sim.env import SimConfig
+from intersection_sim.reward import ACTION_MAX, ACTION_MIN
+from intersection_sim.state import OUTCOME_PASSED
+
+from .agents import DDPG, DDPGConfig, MAMLConfig, MAMLDDPG, ReplayBuffer
+from .checkpoint import load_checkpoint, make_metadata, save_checkpoint
+from .rollout import TEST_BANK_SEED, Episode, run_episodes, state_dim, training_seed
+
+ALGORITHMS = ('ddpg', 't_ddpg', 't_maml_ddpg')
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run.
+
+    Attributes:
+        algorithm: ddpg, t_ddpg or t_maml_ddpg.
+        k: frames per state (0 = the algorithm's default: 1 for ddpg, 4 otherwise).
+        episodes: training budget in episodes (MAML's support and query count).
+        seed: run seed (networks, exploration, training scenarios).
+        warmup_steps: uniform-random actions for this many environment steps.
+        updates_per_step: gradient updates per collected environment step.
+        replay_size: replay capacity in transitions.
+        parallel_episodes: episodes collected side by side between updates.
+        eval_every: training episodes between deterministic tests.
+        test_bank_size: scenarios in the held-out test bank.
+        checkpoint_every: training episodes between resumable checkpoints.
+        torch_threads: torch intra-op threads.
+        ddpg: actor-critic settings.
+        maml: meta-learning settings (t_maml_ddpg only).
+    """
+
+    algorithm: str = 't_ddpg'
+    k: int = 0
+    episodes: int = 2000
+    seed: int = 0
+    warmup_steps: int = 2000
+    updates_per_step: float = 0.25
+    replay_size: int = 300_000
+    parallel_episodes: int = 4
+    eval_every: int = 20
+    test_bank_size: int = 10
+    checkpoint_every: int = 100
+    torch_threads: int = 1
+    ddpg: DDPGConfig = field(default_factory=DDPGConfig)
+    maml: MAMLConfig = field(default_factory=MAMLConfig)
+
+    def __post_init__(self) -> None:
+        """Check the values."""
+        if self.algorithm not in ALGORITHMS:
+            raise ValueError(f'algorithm must be one of {ALGORITHMS}, got {self.algorithm!r}')
+        if self.k < 0 or self.episodes < 1 or self.eval_every < 1:
+            raise ValueError('k >= 0, episodes >= 1 and eval_every >= 1 are required')
+
+    @property
+    def frames(self) -> int:
+        """Frames per state actually used."""
+        if self.k:
+            return self.k
+        return 1 if self.algorithm == 'ddpg' else 4
+
+
+def config_from_dict(d: dict[str, Any], base: TrainConfig | None = None) -> TrainConfig:
+    """Build a config from a (YAML) dict; unknown keys raise with the known ones."""
+    base = base or TrainConfig()
+    known = {f.name for f in fields(TrainConfig)}
+    unknown = set(d) - known
+    if unknown:
+        raise ValueError(f'unknown training config keys {sorted(unknown)}; '
+                         f'known: {sorted(known)}')
+    kw = dict(d)
+    for name, cls in (('ddpg', DDPGConfig), ('maml', MAMLConfig)):
+        if name in kw:
+            sub = dict(kw[name])
+            bad = set(sub) - {f.name for f in fields(cls)}
+            if bad:
+                raise ValueError(f'unknown {name} config keys {sorted(bad)}')
+            if 'hidden' in sub:
+                sub['hidden'] = tuple(sub['hidden'])
+            kw[name] = replace(getattr(base, name), **sub)
+    return replace(base, **kw)
+
+
+@dataclass
+class TrainState:
+    """Counters that go into every checkpoint."""
+
+    episodes: int = 0
+    env_steps: int = 0
+    tests: int = 0
+    wall_time: float = 0.0
+    recent_outcomes: list[int] = field(default_factory=list)
+
+
+class Trainer:
+    """Runs a :class:`TrainConfig` and writes logs and checkpoints into ``out_dir``."""
+
+    def __init__(self, config: TrainConfig, out_dir: Path,
+                 sim_config: SimConfig | None = None, tensorboard: bool = True) -> None:
+        """Build the agent, or resume it from ``out_dir/train_state.pt`` when present."""
+        self.cfg = config
+        self.out = Path(out_dir)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.sim_config = sim_config
+        torch.set_num_threads(config.torch_threads)
+        dim = state_dim(config.frames)
+        if config.algorithm == 't_maml_ddpg':
+            self.agent: DDPG = MAMLDDPG(dim, config.ddpg, config.maml, seed=config.seed)
+        else:
+            self.agent = DDPG(dim, config.ddpg, seed=config.seed)
+        self.replay = ReplayBuffer(dim, config.replay_size, seed=config.seed)
+        self.rng = np.random.default_rng(config.seed)
+        self.state = TrainState()
+        self.task_queue: deque[tuple[torch.Tensor, torch.Tensor]] = deque(
+            maxlen=4 * config.maml.tasks_per_meta_update)
+        self._writer: Any = None
+        self.resumed = self._maybe_resume()
+        if tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+            self._writer = SummaryWriter(str(self.out / 'tb'))
+
+    # -- persistence ---------------------------------------------------------------------
+    @property
+    def state_path(self) -> Path:
+        """The resumable checkpoint."""
+        return self.out / 'train_state.pt'
+
+    def _maybe_resume(self) -> bool:
+        if not self.state_path.exists():
+            for name in ('progress.csv', 'tests.csv'):
+                (self.out / name).unlink(missing_ok=True)
+            return False
+        data = load_checkpoint(self.state_path)
+        saved = data['metadata'].get('train_config')
+        if saved != _jsonable(asdict(self.cfg)):
+            raise ValueError(f'{self.state_path} was written by a run with another config; '
+                             f'use a new output folder or the same config to resume')
+        self.agent.load_state_dict(data['agent'])
+        self.replay.load_state_dict(data['replay'])
+        self.rng.bit_generator.state = data['rng']
+        torch.set_rng_state(data['torch_rng'])
+        self.task_queue.extend(tuple(t) for t in data.get('task_queue', []))
+        s = data['counters']
+        self.state = TrainState(**s)
+        # Logs may hold rows written after the checkpoint: cut them back to it.
+        for name, col in (('progress.csv', 'episode'), ('tests.csv', 'episode')):
+            _truncate_csv(self.out / name, col, self.state.episodes)
+        return True
+
+    def save_state(self) -> None:
+        """Write the resumable training state atomically."""
+        meta = make_metadata(self.cfg.algorithm, self.cfg.frames, self.cfg.ddpg.hidden,
+                             self.cfg.ddpg.activation, kind='train_state',
+                             train_config=_jsonable(asdict(self.cfg)))
+        save_checkpoint(self.state_path, meta, {
+            'agent': self.agent.state_dict(), 'replay': self.replay.state_dict(),
+            'rng': self.rng.bit_generator.state, 'torch_rng': torch.get_rng_state(),
+            'counters': asdict(self.state),
+            'task_queue': [list(t) for t in self.task_queue]})
+
+    def save_policy(self, path: Path, name: str | None = None) -> Path:
+        """Write the actor as a planner checkpoint."""
+        meta = make_metadata(self.cfg.algorithm, self.cfg.frames, self.cfg.ddpg.hidden,
+                             self.cfg.ddpg.activation, name=name or self.cfg.algorithm,
+                             episodes=self.state.episodes, env_steps=self.state.env_steps,
+                             seed=self.cfg.seed, train_config=_jsonable(asdict(self.cfg)))
+        return save_checkpoint(path, meta, {'actor': self.agent.actor.state_dict()})
+
+    # -- acting --------------------------------------------------------------------------
+    def _explore_policy(self, actor: torch.nn.Module | None = None) -> Callable:
+        def policy(states: np.ndarray, snaps: object) -> np.ndarray:
+            if self.state.env_steps < self.cfg.warmup_steps:
+                return self.rng.uniform(ACTION_MIN, ACTION_MAX, size=len(states))
+            if actor is None:
+                return self.agent.act(states, self.rng)
+            with torch.no_grad():
+                a = actor(torch.as_tensor(states)).numpy()[:, 0]
+            noise = self.rng.normal(0.0, self.cfg.ddpg.exploration_noise
+                                    * (ACTION_MAX - ACTION_MIN), size=a.shape)
+            return np.clip(a + noise, ACTION_MIN, ACTION_MAX)
+        return policy
+
+    def _greedy_policy(self) -> Callable:
+        def policy(states: np.ndarray, snaps: object) -> np.ndarray:
+            return self.agent.act(states)
+        return policy
+
+    def _collect(self, seeds: list[int], actor: torch.nn.Module | None = None) -> list[Episode]:
+        eps = run_episodes(seeds, self._explore_policy(actor), self.cfg.frames,
+                           config=self.sim_config, record=True)
+        for ep in eps:
+            self.replay.add(ep.states, ep.actions, ep.rewards, ep.next_states, ep.terminals)
+            self.state.env_steps += ep.steps
+        return eps
+
+    # -- learning ------------------------------------------------------------------------
+    def _updates_for(self, steps: int) -> int:
+        cfg = self.cfg
+        if self.state.env_steps < cfg.warmup_steps or self.replay.size < 2 * cfg.ddpg.batch_size:
+            return 0
+        return int(round(steps * self.cfg.updates_per_step))
+
+    def _td_updates(self, n: int, update_actor: bool) -> dict[str, float]:
+        metrics: dict[str, float] = {}
+        for _ in range(n):
+            metrics = self.agent.update(self.replay.sample(self.cfg.ddpg.batch_size),
+                                        update_actor=update_actor)
+        return metrics
+
+    def _task_states(self, ep: Episode) -> torch.Tensor:
+        n = self.cfg.maml.task_states
+        idx = self.rng.integers(0, len(ep.states), size=n)
+        return torch.from_numpy(ep.states[idx])
+
+    def _iteration(self) -> list[Episode]:
+        """Collect the next episodes and learn from them; return the episodes."""
+        cfg = self.cfg
+        left = cfg.episodes - self.state.episodes
+        if cfg.algorithm != 't_maml_ddpg':
+            n = min(cfg.parallel_episodes, left)
+            seeds = [training_seed(cfg.seed, self.state.episodes + i) for i in range(n)]
+            eps = self._collect(seeds)
+            self._td_updates(self._updates_for(sum(e.steps for e in eps)), True)
+            return eps
+        agent = self.agent
+        assert isinstance(agent, MAMLDDPG)
+        ntask = max(1, min(cfg.maml.tasks_per_meta_update, left // 2))
+        eps, tasks = [], []
+        base = self.state.episodes
+        for t in range(ntask):
+            # Support and query episode of one task: the same scenario seed.
+            seed = training_seed(cfg.seed, base + 2 * t)
+            support = self._collect([seed])[0]
+            s_states = self._task_states(support)
+            adapted = agent.adapted_actor(s_states) if self.replay.size else None
+            query = self._collect([seed], actor=adapted)[0]
+            eps += [support, query]
+            tasks.append((s_states, self._task_states(query)))
+        n_upd = self._updates_for(sum(e.steps for e in eps))
+        if n_upd:
+            self._td_updates(n_upd, update_actor=False)
+            agent.meta_update(tasks)
+            self.task_queue.extend(tasks)
+            if cfg.maml.matched_updates:
+                k = cfg.maml.tasks_per_meta_update
+                for _ in range(n_upd - 1):
+                    size = min(k, len(self.task_queue))
+                    pick = self.rng.choice(len(self.task_queue), size=size, replace=False)
+                    agent.meta_update([self.task_queue[int(i)] for i in pick])
+        return eps
+
+    def evaluate(self, seeds: list[int]) -> list[Episode]:
+        """Deterministic episodes of the current actor (nothing is learned)."""
+        return run_episodes(seeds, self._greedy_policy(), self.cfg.frames,
+                            config=self.sim_config)
+
+    # -- the loop ------------------------------------------------------------------------
+    def train(self, progress: bool = True, stop_after: int | None = None) -> TrainState:
+        """Train to the budget (or until ``stop_after`` episodes); log, test, checkpoint.
+
+        Returns:
+            the counters at the end.
+        """
+        cfg = self.cfg
+        test_seeds = [TEST_BANK_SEED + i for i in range(cfg.test_bank_size)]
+        bar = None
+        if progress:
+            from tqdm import tqdm
+            bar = tqdm(total=cfg.episodes, initial=self.state.episodes, unit='ep',
+                       desc=f'{cfg.algorithm} seed {cfg.seed}', dynamic_ncols=True)
+        prog = _CsvLog(self.out / 'progress.csv',
+                       ['episode', 'env_steps', 'wall_time_s', 'seed', 'outcome', 'steps',
+                        'return', 'critic_updates', 'actor_updates'])
+        tests = _CsvLog(self.out / 'tests.csv',
+                        ['test_index', 'episode', 'env_steps', 'wall_time_s', 'mean_return',
+                         'pass_rate', 'collision_rate', 'timeout_rate', 'mean_time_to_pass_s'])
+        if self.state.episodes == 0 and self.state.tests == 0:
+            self._test(tests, test_seeds)
+        t_start = time.monotonic() - self.state.wall_time
+        last_ckpt = self.state.episodes
+        while self.state.episodes < cfg.episodes:
+            if stop_after is not None and self.state.episodes >= stop_after:
+                break
+            eps = self._iteration()
+            for ep in eps:
+                self.state.episodes += 1
+                self.state.recent_outcomes = (self.state.recent_outcomes + [ep.outcome])[-50:]
+                self.state.wall_time = time.monotonic() - t_start
+                prog.write([self.state.episodes, self.state.env_steps,
+                            round(self.state.wall_time, 2), ep.seed, ep.outcome, ep.steps,
+                            round(ep.episode_return, 3), self.agent.updates,
+                            self.agent.actor_updates])
+                if self._writer is not None:
+                    self._writer.add_scalar('train/return', ep.episode_return,
+                                            self.state.episodes)
+                if self.state.episodes % cfg.eval_every == 0:
+                    self._test(tests, test_seeds)
+            if bar is not None:
+                recent = self.state.recent_outcomes
+                rate = sum(o == OUTCOME_PASSED for o in recent) / max(len(recent), 1)
+                bar.n = self.state.episodes
+                bar.set_postfix(pass_rate=f'{rate:.2f}', steps=self.state.env_steps)
+                bar.refresh()
+            if self.state.episodes - last_ckpt >= cfg.checkpoint_every:
+                self.save_state()
+                last_ckpt = self.state.episodes
+        self.save_state()
+        if bar is not None:
+            bar.close()
+        if self._writer is not None:
+            self._writer.flush()
+        return self.state
+
+    def _test(self, log: _CsvLog, seeds: list[int]) -> None:
+        eps = self.evaluate(seeds)
+        n = len(eps)
+        row = {
+            'mean_return': float(np.mean([e.episode_return for e in eps])),
+            'pass_rate': sum(e.outcome == 1 for e in eps) / n,
+            'collision_rate': sum(e.outcome == 2 for e in eps) / n,
+            'timeout_rate': sum(e.outcome == 3 for e in eps) / n,
+        }
+        passed = [e.duration for e in eps if e.outcome == 1]
+        row['mean_time_to_pass_s'] = float(np.mean(passed)) if passed else float('nan')
+        log.write([self.state.tests, self.state.episodes, self.state.env_steps,
+                   round(self.state.wall_time, 2)] + [round(v, 4) for v in row.values()])
+        if self._writer is not None:
+            for key, v in row.items():
+                self._writer.add_scalar(f'test/{key}', v, self.state.episodes)
+        self.state.tests += 1
+
+
+class _CsvLog:
+    def __init__(self, path: Path, header: list[str]) -> None:
+        self.path = path
+        if not path.exists():
+            with path.open('w', newline='') as f:
+                csv.writer(f).writerow(header)
+
+    def write(self, row: list[Any]) -> None:
+        with self.path.open('a', newline='') as f:
+            csv.writer(f).writerow(row)
+
+
+def _truncate_csv(path: Path, column: str, last: int) -> None:
+    if not path.exists():
+        return
+    with path.open(newline='') as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        return
+    col = rows[0].index(column)
+    kept = [rows[0]] + [r for r in rows[1:] if int(r[col]) <= last]
+    with path.open('w', newline='') as f:
+        csv.writer(f).writerows(kept)
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    return x
