@@ -276,7 +276,7 @@ class MAMLDDPG(DDPG):
                 for (k, p), g in zip(params.items(), grads, strict=True)}
 
     def adapted_actor(self, support: torch.Tensor) -> Actor:
-        """A copy of the actor after one inner step (used to collect the query episode)."""
+        """Copy the actor and take one inner step (the copy collects the query episode)."""
         params = {k: v.detach().requires_grad_(True) for k, v in self.actor.named_parameters()}
         new = self.adapt(params, support, self._frozen_critic(), create_graph=False)
         actor = Actor(self.state_dim, self.config.hidden, self.config.activation)
@@ -286,7 +286,7 @@ class MAMLDDPG(DDPG):
     def meta_loss(self, tasks: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
         """Sum over tasks of the query loss after adapting on that task's support."""
         critic = self._frozen_critic()
-        params = dict(self.actor.named_parameters())
+        params: Params = dict(self.actor.named_parameters())
         total = torch.zeros(())
         for support, query in tasks:
             adapted = self.adapt(params, support, critic,

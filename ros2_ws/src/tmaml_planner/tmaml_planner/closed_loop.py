@@ -33,7 +33,7 @@ def ros2_executable() -> str:
 
 
 def isolated_env(domain_id: int | None = None) -> dict[str, str]:
-    """The current environment with a private ROS domain on the loopback interface."""
+    """Copy the environment, with a private ROS domain on the loopback interface."""
     env = dict(os.environ)
     env['ROS_DOMAIN_ID'] = str(domain_id if domain_id is not None
                                else random.SystemRandom().randint(1, 100))

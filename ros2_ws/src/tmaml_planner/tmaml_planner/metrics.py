@@ -55,7 +55,7 @@ def summarize(results: Iterable[Mapping[str, Any]], policy: str) -> dict[str, An
 
 
 def format_table(rows: list[dict[str, Any]]) -> str:
-    """A fixed-width table of :func:`summarize` outputs, one row per policy."""
+    """Format :func:`summarize` outputs as a fixed-width table, one row per policy."""
     head = (f'{"policy":<22}{"scenarios":>10}{"pass":>16}{"collision":>16}{"timeout":>16}'
             f'{"time to pass":>14}')
     lines = [head, '-' * len(head)]

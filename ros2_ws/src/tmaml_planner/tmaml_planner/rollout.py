@@ -53,7 +53,7 @@ class Episode:
     layout: str = ''
 
     def as_result(self) -> dict[str, object]:
-        """The metrics part, in the form :func:`tmaml_planner.metrics.summarize` reads."""
+        """Return the metrics, in the form :func:`tmaml_planner.metrics.summarize` reads."""
         return {'seed': self.seed, 'outcome': self.outcome, 'steps': self.steps,
                 'duration': self.duration, 'episode_return': self.episode_return,
                 'min_ttc': self.min_ttc if np.isfinite(self.min_ttc) else None,

@@ -24,7 +24,7 @@ from intersection_sim.env import SimConfig
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN
 from intersection_sim.state import OUTCOME_PASSED
 
-from .agents import DDPG, DDPGConfig, MAMLConfig, MAMLDDPG, ReplayBuffer
+from .agents import DDPG, MAMLDDPG, DDPGConfig, MAMLConfig, ReplayBuffer
 from .checkpoint import load_checkpoint, make_metadata, save_checkpoint
 from .rollout import TEST_BANK_SEED, Episode, run_episodes, state_dim, training_seed
 
