@@ -6,6 +6,7 @@ rebuilt from a bag, so a reward can always be recomputed from recorded states.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from .geometry import box_corners, boxes_overlap
@@ -59,7 +60,8 @@ class EpisodeLimits:
 
 def collides(ego: VehicleSnap, other: VehicleSnap) -> bool:
     """Oriented bounding-box overlap of two vehicles."""
-    reach = 0.5 * (ego.length + other.length)
+    # A box reaches up to half its diagonal from its centre along any axis.
+    reach = 0.5 * (math.hypot(ego.length, ego.width) + math.hypot(other.length, other.width))
     if abs(ego.x - other.x) > reach or abs(ego.y - other.y) > reach:
         return False
     return boxes_overlap(box_corners(ego.x, ego.y, ego.yaw, ego.length, ego.width),

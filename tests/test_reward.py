@@ -1,0 +1,131 @@
+"""Reward and outcome: pure functions of consecutive snapshots."""
+
+import math
+from dataclasses import replace
+
+import pytest
+
+from intersection_sim.env import IntersectionEnv, SimConfig
+from intersection_sim.geometry import box_corners, boxes_overlap
+from intersection_sim.layout import ROUTE_STRAIGHT, get_layout
+from intersection_sim.reward import (
+    EpisodeLimits,
+    RewardConfig,
+    collides,
+    outcome_of,
+    reward,
+    reward_terms,
+)
+from intersection_sim.scenario import Driver, Task, VehicleSpec
+from intersection_sim.state import (
+    OUTCOME_COLLISION,
+    OUTCOME_PASSED,
+    OUTCOME_RUNNING,
+    OUTCOME_TIMEOUT,
+    VehicleSnap,
+)
+
+V_DES = 15.0 / 3.6
+
+
+def rollout(env: IntersectionEnv, seed: int, policy, task: Task | None = None):
+    """Return the snapshots, the rewards and the infos of one episode."""
+    snaps = [env.reset(seed=seed, options={'task': task} if task else None)[0]]
+    rewards, infos = [], []
+    for t in range(400):
+        snap, r, term, trunc, info = env.step(policy(t))
+        snaps.append(snap)
+        rewards.append(r)
+        infos.append(info)
+        if term or trunc:
+            return snaps, rewards, infos
+    raise AssertionError('episode did not end')
+
+
+def collision_task() -> Task:
+    """Build a task where a non-yielding straight driver meets an ego entering the zone."""
+    zone = get_layout('A').conflicts[(0, ROUTE_STRAIGHT)]
+    driver = Driver(desired_speed=10.0, speed_noise=0.0, headway=1.5, a_max=1.5, b_comf=2.0,
+                    min_gap=2.0, yields=False, reaction_distance=30.0)
+    veh = VehicleSpec(lane=0, route=ROUTE_STRAIGHT, path_s=zone.other_in - 12.3, speed=8.0,
+                      length=4.6, width=1.9, driver=driver)
+    return Task(layout='A', ego_s=zone.ego_in - 1.0, ego_speed=6.0, vehicles=(veh,))
+
+
+@pytest.mark.parametrize('seed', [0, 1, 2, 3])
+def test_reward_recomputed_from_successive_snapshots_is_exact(seed):
+    env = IntersectionEnv()
+    snaps, rewards, infos = rollout(env, seed, lambda t: 3.0 * math.sin(0.3 * t))
+    limits = env.config.limits
+    for prev, cur, r, info in zip(snaps, snaps[1:], rewards, infos, strict=False):
+        outcome = outcome_of(cur, limits)
+        assert outcome == info['outcome']
+        assert reward_terms(prev, cur, outcome) == info['reward_terms']
+        assert reward(prev, cur, outcome) == r
+    assert sum(rewards) == pytest.approx(infos[-1]['metrics']['return'])
+
+
+def test_collision_gives_minus_1000_terminal():
+    snaps, rewards, infos = rollout(IntersectionEnv(), 0, lambda t: 1.0, collision_task())
+    assert infos[-1]['outcome'] == OUTCOME_COLLISION
+    terms = infos[-1]['reward_terms']
+    assert terms['terminal'] == -1000.0
+    assert rewards[-1] == terms['speed'] + terms['comfort'] - 1000.0
+    assert all(i['reward_terms']['terminal'] == 0.0 for i in infos[:-1])
+    assert -1100.0 < sum(rewards) < -1000.0
+
+
+def test_timeout_gives_minus_200_terminal():
+    cfg = SimConfig(limits=EpisodeLimits(max_steps=25))
+    snaps, rewards, infos = rollout(IntersectionEnv(cfg), 3, lambda t: -6.0)
+    assert len(rewards) == 25
+    assert infos[-1]['outcome'] == OUTCOME_TIMEOUT
+    assert infos[-1]['reward_terms']['terminal'] == -200.0
+    assert outcome_of(snaps[-1]) == OUTCOME_RUNNING          # default limit: 300 steps
+    assert outcome_of(replace(snaps[-1], step=300)) == OUTCOME_TIMEOUT
+
+
+def test_pass_gives_zero_terminal():
+    snaps, rewards, infos = rollout(IntersectionEnv(), 0, lambda t: 3.0)
+    assert infos[-1]['outcome'] == OUTCOME_PASSED
+    assert infos[-1]['reward_terms']['terminal'] == 0.0
+    assert snaps[-1].ego.path_s >= get_layout(snaps[-1].layout).ego_goal_s
+
+
+def _pair(v_prev: float, a_prev: float, v: float, a: float):
+    snap = IntersectionEnv().reset(seed=0)[0]
+    prev = replace(snap, ego=replace(snap.ego, speed=v_prev, acceleration=a_prev))
+    cur = replace(snap, step=1, ego=replace(snap.ego, speed=v, acceleration=a))
+    return prev, cur
+
+
+def test_speed_term_is_zero_at_exactly_15_kmh_and_linear_around_it():
+    assert RewardConfig().desired_speed == V_DES
+    prev, cur = _pair(V_DES, 0.0, V_DES, 0.0)
+    assert reward_terms(prev, cur, OUTCOME_RUNNING) == {'speed': 0.0, 'comfort': 0.0,
+                                                        'terminal': 0.0}
+    for v, expected in ((0.0, -1.0), (2 * V_DES, -1.0), (0.5 * V_DES, -0.5)):
+        assert reward_terms(*_pair(V_DES, 0.0, v, 0.0), OUTCOME_RUNNING)['speed'] == \
+            pytest.approx(expected)
+
+
+def test_comfort_term_scales_with_the_change_of_acceleration():
+    terms = reward_terms(*_pair(V_DES, 3.0, V_DES, -6.0), OUTCOME_RUNNING)
+    assert terms['comfort'] == pytest.approx(-0.1)
+    assert reward_terms(*_pair(V_DES, 1.0, V_DES, 1.0), OUTCOME_RUNNING)['comfort'] == 0.0
+
+
+def test_collision_check_sees_overlaps_beyond_half_the_lengths():
+    # Two 4.5 x 1.8 m boxes yawed along their diagonal put their corners on the x axis:
+    # they overlap 0.15 m although their centres are 4.7 m (> 4.5 m) apart.
+    yaw = math.atan2(1.8, 4.5)
+    ego = VehicleSnap(0, 0.0, 0.0, yaw, 0.0, 0.0, 4.5, 1.8, 0, 0, 0.0)
+    for dx in (4.7, -4.7):
+        other = replace(ego, id=1, x=dx)
+        assert boxes_overlap(box_corners(0.0, 0.0, yaw, 4.5, 1.8),
+                             box_corners(dx, 0.0, yaw, 4.5, 1.8))
+        assert collides(ego, other)
+        assert collides(other, ego)
+    rotated = replace(ego, yaw=yaw + math.pi / 2)
+    assert collides(rotated, replace(rotated, id=1, y=4.7))
+    assert not collides(ego, replace(ego, id=1, x=4.9))
