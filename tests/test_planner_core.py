@@ -1,0 +1,175 @@
+"""PlannerCore: the defined behaviour for every kind of input (DESIGN.md section 9)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from intersection_sim.env import IntersectionEnv
+from tmaml_planner.features import FRAME_SIZE, make_frame
+from tmaml_planner.planner_core import (
+    COMFORTABLE_STOP,
+    SOURCE_FALLBACK,
+    SOURCE_POLICY,
+    PlannerCore,
+)
+
+K = 4
+
+
+class StubPolicy:
+    """Test double: records every call and answers ``value`` (or ``value(step)``)."""
+
+    name = 'stub'
+
+    def __init__(self, k=K, value=0.5):
+        self.k = k
+        self.value = value
+        self.calls = []
+        self.resets = 0
+
+    def reset(self):
+        self.resets += 1
+
+    def act(self, snap, state):
+        self.calls.append((snap.episode_id, snap.step, state.copy()))
+        return self.value(snap.step) if callable(self.value) else self.value
+
+
+def episode(seed: int, episode_id: int, steps: int = 8):
+    env = IntersectionEnv()
+    snaps = [env.reset(seed=seed, options={'episode_id': episode_id})[0]]
+    for _ in range(steps - 1):
+        snaps.append(env.step(1.0)[0])
+    return snaps
+
+
+@pytest.fixture(scope='module')
+def ep0():
+    return episode(seed=21, episode_id=0)
+
+
+@pytest.fixture(scope='module')
+def ep1():
+    return episode(seed=22, episode_id=1)
+
+
+def stacked(*snaps):
+    return np.concatenate([make_frame(s) for s in snaps])
+
+
+def test_policy_command_on_a_good_state(ep0):
+    pol = StubPolicy(value=1.25)
+    core = PlannerCore(pol)
+    cmd = core.on_state(ep0[0])
+    assert cmd is not None
+    assert (cmd.episode_id, cmd.step, cmd.acceleration) == (0, 0, 1.25)
+    assert cmd.source == SOURCE_POLICY
+    assert cmd.policy == 'stub' and cmd.reason == ''
+    (_, _, state), = pol.calls
+    assert state.shape == (K * FRAME_SIZE,)
+    np.testing.assert_array_equal(state, stacked(*[ep0[0]] * K))
+    core.on_state(ep0[1])
+    np.testing.assert_array_equal(pol.calls[-1][2], stacked(ep0[0], ep0[0], ep0[0], ep0[1]))
+    assert core.stats.policy_commands == 2
+
+
+def test_duplicate_step_returns_the_same_command_without_calling_the_policy(ep0):
+    pol = StubPolicy(value=lambda step: 0.1 * step)
+    core = PlannerCore(pol)
+    core.on_state(ep0[0])
+    first = core.on_state(ep0[1])
+    again = core.on_state(ep0[1])
+    assert again is first
+    assert again.acceleration == pytest.approx(0.1)
+    assert len(pol.calls) == 2
+    assert core.stats.duplicates == 1
+
+
+def test_older_step_is_dropped_and_counted(ep0):
+    pol = StubPolicy()
+    core = PlannerCore(pol)
+    for s in ep0[:4]:
+        core.on_state(s)
+    assert core.on_state(ep0[1]) is None
+    assert core.stats.out_of_order == 1
+    assert len(pol.calls) == 4
+    cmd = core.on_state(ep0[4])
+    assert cmd is not None and cmd.step == 4
+    # the late state was not pushed into the buffer
+    np.testing.assert_array_equal(pol.calls[-1][2], stacked(*ep0[1:5]))
+
+
+def test_step_zero_of_the_same_episode_id_resets_buffer_and_policy(ep0):
+    restarted = episode(seed=99, episode_id=0, steps=1)[0]      # a restarted simulator
+    assert restarted.episode_id == 0 and restarted.step == 0 and restarted != ep0[0]
+    pol = StubPolicy()
+    core = PlannerCore(pol)
+    for s in ep0[:4]:
+        core.on_state(s)
+    resets = pol.resets
+    cmd = core.on_state(restarted)
+    assert cmd is not None and cmd.source == SOURCE_POLICY and cmd.step == 0
+    assert pol.resets == resets + 1
+    np.testing.assert_array_equal(pol.calls[-1][2], stacked(*[restarted] * K))
+
+
+def test_new_episode_id_resets_buffer_and_policy(ep0, ep1):
+    pol = StubPolicy()
+    core = PlannerCore(pol)
+    for s in ep0[:3]:
+        core.on_state(s)
+    resets = pol.resets
+    cmd = core.on_state(ep1[3])                  # joined mid-episode: step 3 of a new id
+    assert cmd is not None and (cmd.episode_id, cmd.step) == (1, 3)
+    assert pol.resets == resets + 1
+    np.testing.assert_array_equal(pol.calls[-1][2], stacked(*[ep1[3]] * K))
+
+
+@pytest.mark.parametrize('age', [0.51, 5.0, math.inf, math.nan])
+def test_stale_state_gives_a_comfortable_stop_then_recovers(ep0, age):
+    pol = StubPolicy(value=2.0)
+    core = PlannerCore(pol, max_state_age=0.5)
+    core.on_state(ep0[0])
+    core.on_state(ep0[1])
+    stale = core.on_state(ep0[2], age=age)
+    assert stale is not None
+    assert stale.source == SOURCE_FALLBACK
+    assert stale.acceleration == COMFORTABLE_STOP == -1.0
+    assert 'stale' in stale.reason
+    assert (stale.episode_id, stale.step) == (0, 2)
+    assert len(pol.calls) == 2
+    assert core.stats.reasons == {'stale': 1}
+    good = core.on_state(ep0[3], age=0.1)
+    assert good is not None and good.source == SOURCE_POLICY and good.acceleration == 2.0
+
+
+@pytest.mark.parametrize('bad', [math.nan, math.inf, -math.inf])
+def test_non_finite_policy_output_gives_a_fallback(ep0, bad):
+    pol = StubPolicy(value=lambda step: bad if step == 1 else 0.5)
+    core = PlannerCore(pol)
+    core.on_state(ep0[0])
+    cmd = core.on_state(ep0[1])
+    assert cmd is not None
+    assert cmd.source == SOURCE_FALLBACK and cmd.acceleration == -1.0
+    assert math.isfinite(cmd.acceleration)
+    assert 'non-finite' in cmd.reason
+    nxt = core.on_state(ep0[2])
+    assert nxt is not None and nxt.source == SOURCE_POLICY and nxt.acceleration == 0.5
+
+
+def test_on_invalid_without_ids_answers_the_step_after_the_last_one(ep0):
+    core = PlannerCore(StubPolicy())
+    first = core.on_invalid('decode: garbage')
+    assert (first.episode_id, first.step) == (0, 0)
+    for s in ep0[:4]:
+        core.on_state(s)
+    cmd = core.on_invalid('invalid: others[0].speed is nan')
+    assert (cmd.episode_id, cmd.step) == (0, 4)
+    assert cmd.source == SOURCE_FALLBACK and cmd.acceleration == -1.0
+    assert cmd.reason == 'invalid: others[0].speed is nan'
+    assert core.on_invalid('invalid: again').step == 5
+    explicit = core.on_invalid('invalid: layout', episode_id=3, step=9)
+    assert (explicit.episode_id, explicit.step) == (3, 9)
+    assert core.stats.fallbacks == 4
+    assert core.stats.reasons == {'decode': 1, 'invalid': 3}
