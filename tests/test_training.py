@@ -1,0 +1,124 @@
+"""Training runs: determinism, kill-and-resume, config handling, the policy checkpoint."""
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from tmaml_planner.policies import ActorPolicy
+from tmaml_planner.train import main as train_main
+from tmaml_planner.training import TrainConfig, Trainer, config_from_dict
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = {'episodes': 12, 'warmup_steps': 300, 'eval_every': 6, 'test_bank_size': 2,
+        'checkpoint_every': 4, 'parallel_episodes': 2, 'replay_size': 20_000,
+        'updates_per_step': 0.05,
+        'ddpg': {'hidden': [32, 32], 'batch_size': 32},
+        'maml': {'tasks_per_meta_update': 2, 'task_states': 16}}
+
+
+def tiny(algorithm: str, **kw) -> TrainConfig:
+    return config_from_dict({**TINY, 'algorithm': algorithm, **kw})
+
+
+def actor_params(trainer: Trainer) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in trainer.agent.actor.parameters()]
+
+
+def rows(path: Path, drop: str = 'wall_time_s') -> list[list[str]]:
+    with path.open() as f:
+        r = list(csv.reader(f))
+    i = r[0].index(drop)
+    return [row[:i] + row[i + 1:] for row in r]
+
+
+@pytest.mark.parametrize('algorithm', ['t_ddpg', 't_maml_ddpg'])
+def test_fixed_seed_reproduces_a_short_training_run_exactly(tmp_path, algorithm):
+    runs = []
+    for name in ('a', 'b'):
+        tr = Trainer(tiny(algorithm), tmp_path / name, tensorboard=False)
+        tr.train(progress=False)
+        runs.append((actor_params(tr), rows(tmp_path / name / 'progress.csv'),
+                     rows(tmp_path / name / 'tests.csv')))
+    (pa, ca, ta), (pb, cb, tb) = runs
+    assert all(torch.equal(x, y) for x, y in zip(pa, pb, strict=True))
+    assert ca == cb and ta == tb
+    assert len(ca) == 1 + 12 and len(ta) == 1 + 3     # header, episodes; tests at 0, 6, 12
+    other = Trainer(tiny(algorithm, seed=1), tmp_path / 'c', tensorboard=False)
+    other.train(progress=False)
+    assert not all(torch.equal(x, y) for x, y in zip(pa, actor_params(other), strict=True))
+
+
+def test_maml_counts_support_and_query_episodes_and_matches_actor_updates(tmp_path):
+    tr = Trainer(tiny('t_maml_ddpg'), tmp_path, tensorboard=False)
+    state = tr.train(progress=False)
+    assert state.episodes == 12
+    assert tr.agent.updates > 0
+    assert tr.agent.actor_updates == tr.agent.updates     # matched-update variant
+    unmatched = Trainer(tiny('t_maml_ddpg', maml={**TINY['maml'], 'matched_updates': False}),
+                        tmp_path / 'u', tensorboard=False)
+    unmatched.train(progress=False)
+    assert 0 < unmatched.agent.actor_updates < unmatched.agent.updates
+
+
+def test_resume_after_stop_continues_the_same_run(tmp_path):
+    ref = Trainer(tiny('t_ddpg'), tmp_path / 'ref', tensorboard=False)
+    ref.train(progress=False)
+    part = Trainer(tiny('t_ddpg'), tmp_path / 'run', tensorboard=False)
+    part.train(progress=False, stop_after=6)        # checkpoint at 4, then stops at 6
+    resumed = Trainer(tiny('t_ddpg'), tmp_path / 'run', tensorboard=False)
+    assert resumed.resumed and resumed.state.episodes == 6
+    resumed.train(progress=False)
+    assert all(torch.equal(x, y) for x, y in zip(actor_params(ref), actor_params(resumed),
+                                                strict=True))
+    assert rows(tmp_path / 'ref' / 'progress.csv') == rows(tmp_path / 'run' / 'progress.csv')
+
+
+def test_killed_training_process_resumes_from_its_last_checkpoint(tmp_path):
+    out = tmp_path / 'killed'
+    cfg_file = tmp_path / 'cfg.yaml'
+    import yaml
+    cfg_file.write_text(yaml.safe_dump({**TINY, 'episodes': 40, 'checkpoint_every': 2}))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        [str(ROOT / 'ros2_ws' / 'src' / p) for p in ('intersection_sim', 'tmaml_planner')]))
+    cmd = [sys.executable, '-m', 'tmaml_planner.train', '--algorithm', 't_ddpg',
+           '--config', str(cfg_file), '--out', str(out), '--no-progress', '--no-tensorboard']
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if (out / 'train_state.pt').exists() and len(rows(out / 'progress.csv')) > 7:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, proc.stdout.read().decode()
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done_before = len(rows(out / 'progress.csv')) - 1
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert 'resuming' in res.stdout
+    at = int(res.stdout.split('at episode ')[1].split()[0])
+    assert at >= 2 and done_before - at < 2 + 2           # lost at most one interval (+1 batch)
+    progress = rows(out / 'progress.csv')
+    assert [int(r[0]) for r in progress[1:]] == list(range(1, 41))
+    policy = ActorPolicy(out / 'policy.pt')
+    assert policy.k == 4 and policy.metadata['episodes'] == 40
+
+
+def test_bad_config_is_reported_with_the_known_keys(capsys):
+    assert train_main(['--set', 'no_such_key=1']) == 2
+    err = capsys.readouterr().err
+    assert 'no_such_key' in err and 'episodes' in err
+    with pytest.raises(ValueError, match='algorithm'):
+        TrainConfig(algorithm='ppo')
+
+
+def test_resuming_with_another_config_is_refused(tmp_path):
+    tr = Trainer(tiny('t_ddpg'), tmp_path, tensorboard=False)
+    tr.train(progress=False, stop_after=4)
+    with pytest.raises(ValueError, match='another config'):
+        Trainer(tiny('t_ddpg', seed=3), tmp_path, tensorboard=False)
