@@ -5,8 +5,16 @@ import copy
 import numpy as np
 import pytest
 import torch
-from tmaml_planner.agents import (DDPG, Batch, DDPGConfig, MAMLConfig, MAMLDDPG, ReplayBuffer,
-                                  polyak_update)
+
+from tmaml_planner.agents import (
+    DDPG,
+    MAMLDDPG,
+    Batch,
+    DDPGConfig,
+    MAMLConfig,
+    ReplayBuffer,
+    polyak_update,
+)
 from tmaml_planner.networks import Actor
 
 DIM = 12

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import torch
+
 from tmaml_planner.policies import ActorPolicy
 from tmaml_planner.train import main as train_main
 from tmaml_planner.training import TrainConfig, Trainer, config_from_dict
