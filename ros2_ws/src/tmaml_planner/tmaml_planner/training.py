@@ -295,7 +295,8 @@ class Trainer:
                         'return', 'critic_updates', 'actor_updates'])
         tests = _CsvLog(self.out / 'tests.csv',
                         ['test_index', 'episode', 'env_steps', 'wall_time_s', 'mean_return',
-                         'pass_rate', 'collision_rate', 'timeout_rate', 'mean_time_to_pass_s'])
+                         'pass_rate', 'collision_rate', 'timeout_rate', 'mean_time_to_pass_s',
+                         'first_scenario_return'])
         if self.state.episodes == 0 and self.state.tests == 0:
             self._test(tests, test_seeds)
         t_start = time.monotonic() - self.state.wall_time
@@ -344,6 +345,8 @@ class Trainer:
         }
         passed = [e.duration for e in eps if e.outcome == 1]
         row['mean_time_to_pass_s'] = float(np.mean(passed)) if passed else float('nan')
+        # The paper tests on a single episode; its analogue is the bank's first scenario.
+        row['first_scenario_return'] = eps[0].episode_return
         log.write([self.state.tests, self.state.episodes, self.state.env_steps,
                    round(self.state.wall_time, 2)] + [round(v, 4) for v in row.values()])
         if self._writer is not None:

@@ -1,0 +1,331 @@
+"""Regenerate the results: train the grid, evaluate on the fixed banks, write table and plots.
+
+    python scripts/experiments.py all --preset full      # everything (hours on 2 cores)
+    python scripts/experiments.py train --preset full    # only the training runs
+    python scripts/experiments.py report --preset full   # evaluation, table, figures
+
+Training runs are resumable: run the same command again after an interrupt and finished
+runs are skipped, interrupted ones resume from their last checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tmaml_planner.evaluation import (
+    EARLY_TESTS,
+    bank,
+    convergence_test_index,
+    early_test_return,
+    evaluate,
+    relative_improvement,
+    summary,
+)
+from tmaml_planner.metrics import wilson_interval
+from tmaml_planner.rollout import FINAL_BANK_100_SEED, FINAL_BANK_1000_SEED
+
+ROOT = Path(__file__).resolve().parents[1]
+T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306,
+        9: 2.262}
+
+
+@dataclass(frozen=True)
+class Run:
+    """One training run of the grid."""
+
+    group: str                      # 'main' or an ablation name
+    label: str                      # legend label
+    algorithm: str
+    seed: int
+    sets: tuple[str, ...] = ()      # extra --set overrides
+
+    @property
+    def name(self) -> str:
+        """Folder name."""
+        extra = ''.join('-' + s.replace('=', '').replace('.', '_') for s in self.sets)
+        return f'{self.algorithm}{extra}-s{self.seed}'
+
+
+@dataclass(frozen=True)
+class Preset:
+    """Size of the experiment."""
+
+    episodes: int
+    seeds: tuple[int, ...]
+    ablation_seeds: tuple[int, ...]
+    bank_sizes: tuple[int, ...]
+    runs: list[Run] = field(default_factory=list)
+
+
+def make_preset(name: str) -> Preset:
+    """Build the ``full`` protocol (DESIGN.md section 5) or a ``quick`` smoke version."""
+    if name == 'full':
+        p = Preset(2000, (0, 1, 2, 3, 4), (0, 1, 2), (100, 1000))
+    elif name == 'quick':
+        p = Preset(200, (0, 1), (0,), (100,))
+    else:
+        raise SystemExit(f'unknown preset {name!r}: full or quick')
+    ep = f'episodes={p.episodes}'
+    for s in p.seeds:
+        p.runs.append(Run('main', 'DDPG', 'ddpg', s, (ep,)))
+        p.runs.append(Run('main', 'T-DDPG', 't_ddpg', s, (ep,)))
+        p.runs.append(Run('main', 'T-MAML-DDPG', 't_maml_ddpg', s, (ep,)))
+    for s in p.ablation_seeds:
+        for k in (2, 8):
+            p.runs.append(Run('k', f'T-DDPG k={k}', 't_ddpg', s, (ep, f'k={k}')))
+        p.runs.append(Run('order', 'T-MAML-DDPG first order', 't_maml_ddpg', s,
+                          (ep, 'maml.first_order=true')))
+        p.runs.append(Run('matched', 'T-MAML-DDPG unmatched updates', 't_maml_ddpg', s,
+                          (ep, 'maml.matched_updates=false')))
+    return p
+
+
+def run_dir(preset: str, run: Run) -> Path:
+    """Where a run writes its logs and checkpoints."""
+    return ROOT / 'runs' / 'experiments' / preset / run.name
+
+
+def train_one(preset: str, run: Run) -> tuple[Run, float, int]:
+    """Train (or resume, or skip) one run in a subprocess; return its wall time."""
+    out = run_dir(preset, run)
+    if (out / 'policy.pt').exists():
+        return run, 0.0, 0
+    cmd = [sys.executable, '-m', 'tmaml_planner.train', '--algorithm', run.algorithm,
+           '--seed', str(run.seed), '--out', str(out), '--no-progress']
+    for s in run.sets:
+        cmd += ['--set', s]
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.monotonic()
+    with (out / 'train.log').open('a') as log:
+        rc = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT)
+    return run, time.monotonic() - t0, rc
+
+
+def cmd_train(preset_name: str, jobs: int) -> None:
+    """Train every run of the preset, ``jobs`` at a time."""
+    preset = make_preset(preset_name)
+    t0 = time.monotonic()
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        for run, wall, rc in pool.map(lambda r: train_one(preset_name, r), preset.runs):
+            state = 'skipped (done)' if wall == 0 and rc == 0 else f'{wall:.0f} s'
+            print(f'[train] {run.name}: {state}' + (f' FAILED rc={rc}' if rc else ''),
+                  flush=True)
+            if rc:
+                raise SystemExit(f'training {run.name} failed; see '
+                                 f'{run_dir(preset_name, run) / "train.log"}')
+    print(f'[train] all runs done in {time.monotonic() - t0:.0f} s', flush=True)
+
+
+def read_tests(path: Path) -> dict[str, np.ndarray]:
+    """Columns of a run's tests.csv as float arrays."""
+    with path.open() as f:
+        rows = list(csv.DictReader(f))
+    return {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
+
+
+def mean_ci(x: list[float]) -> tuple[float, float, float]:
+    """Mean and 95 % t-interval across seeds."""
+    a = np.asarray(x, dtype=np.float64)
+    m = float(a.mean())
+    if len(a) < 2:
+        return m, m, m
+    h = T975.get(len(a) - 1, 1.96) * float(a.std(ddof=1)) / math.sqrt(len(a))
+    return m, m - h, m + h
+
+
+def cmd_report(preset_name: str) -> dict[str, Any]:
+    """Evaluate every run and the rule-based baseline; write the table, figures, JSON."""
+    import matplotlib
+    matplotlib.use('Agg')
+    preset = make_preset(preset_name)
+    out = ROOT / 'docs' / 'results' / preset_name
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.monotonic()
+    banks = {n: bank(FINAL_BANK_100_SEED if n == 100 else FINAL_BANK_1000_SEED, n)
+             for n in preset.bank_sizes}
+    evals: dict[str, dict[int, list[dict[str, Any]]]] = {}
+    curves: dict[str, list[dict[str, np.ndarray]]] = {}
+    for run in preset.runs:
+        d = run_dir(preset_name, run)
+        if not (d / 'policy.pt').exists():
+            raise SystemExit(f'{run.name} is not trained; run `experiments.py train '
+                             f'--preset {preset_name}` first')
+        curves.setdefault(run.label, []).append(read_tests(d / 'tests.csv'))
+        for n, seeds in banks.items():
+            s = summary(run.label, evaluate(str(d / 'policy.pt'), seeds))
+            evals.setdefault(run.label, {}).setdefault(n, []).append(s)
+        print(f'[report] evaluated {run.name}', flush=True)
+    for n, seeds in banks.items():
+        evals.setdefault('Rule-based', {})[n] = [summary('Rule-based',
+                                                        evaluate('rule_based', seeds))]
+    print(f'[report] evaluations done in {time.monotonic() - t0:.0f} s', flush=True)
+    table = build_table(evals, preset)
+    learning = learning_stats(curves)
+    figures = make_figures(curves, out, preset_name)
+    results = {'preset': preset_name, 'episodes': preset.episodes, 'table': table,
+               'learning': learning, 'figures': figures,
+               'early_tests': list(EARLY_TESTS),
+               'report_wall_time_s': round(time.monotonic() - t0, 1)}
+    (out / 'results.json').write_text(json.dumps(results, indent=2) + '\n')
+    (out / 'results.md').write_text(markdown(results))
+    print(markdown(results))
+    print(out / 'results.json')
+    return results
+
+
+def build_table(evals: dict[str, dict[int, list[dict[str, Any]]]],
+                preset: Preset) -> list[dict[str, Any]]:
+    """Tab. 1 rows: mean over seeds with t-intervals, and pooled Wilson intervals."""
+    rows = []
+    for label, by_bank in evals.items():
+        for n, summaries in sorted(by_bank.items()):
+            row: dict[str, Any] = {'policy': label, 'bank': n, 'seeds': len(summaries)}
+            for key in ('pass_rate', 'collision_rate', 'timeout_rate'):
+                row[key] = mean_ci([s[key] for s in summaries])
+                hits = sum(round(s[key] * s['scenarios']) for s in summaries)
+                row[key + '_pooled_wilson'] = wilson_interval(hits, n * len(summaries))
+            for key in ('mean_time_to_pass_s', 'mean_min_ttc_s', 'mean_max_abs_jerk'):
+                vals = [s[key] for s in summaries if s[key] is not None]
+                row[key] = mean_ci(vals) if vals else None
+            rows.append(row)
+    return rows
+
+
+def learning_stats(curves: dict[str, list[dict[str, np.ndarray]]]) -> dict[str, Any]:
+    """Early test return and convergence index per model, and MAML's relative gain."""
+    stats: dict[str, Any] = {}
+    for label, runs in curves.items():
+        early = [early_test_return(r['mean_return']) for r in runs]
+        conv = [convergence_test_index(r['mean_return']) for r in runs]
+        final = [float(np.mean(r['mean_return'][-10:])) for r in runs]
+        stats[label] = {'early_test_return': mean_ci(early),
+                        'convergence_test_index': [c for c in conv],
+                        'final_test_return': mean_ci(final)}
+    if 'T-DDPG' in stats and 'T-MAML-DDPG' in stats:
+        stats['maml_vs_tddpg_early'] = relative_improvement(
+            stats['T-MAML-DDPG']['early_test_return'][0],
+            stats['T-DDPG']['early_test_return'][0])
+    return stats
+
+
+def _plot_group(ax: Any, curves: dict[str, list[dict[str, np.ndarray]]], labels: list[str],
+                key: str = 'mean_return') -> None:
+    for label in labels:
+        runs = curves.get(label)
+        if not runs:
+            continue
+        n = min(len(r[key]) for r in runs)
+        y = np.stack([r[key][:n] for r in runs])
+        x = np.arange(n)
+        m = y.mean(axis=0)
+        ax.plot(x, m, label=f'{label} ({len(runs)} seeds)')
+        if len(runs) > 1:
+            h = T975.get(len(runs) - 1, 1.96) * y.std(axis=0, ddof=1) / math.sqrt(len(runs))
+            ax.fill_between(x, m - h, m + h, alpha=0.25)
+    ax.set_xlabel('test index (one deterministic test every 20 training episodes)')
+    ax.grid(alpha=0.3)
+    ax.legend()
+
+
+def make_figures(curves: dict[str, list[dict[str, np.ndarray]]], out: Path,
+                 preset: str) -> list[str]:
+    """Fig. 1, Fig. 6, the single-episode test and the ablations as PNG files."""
+    import matplotlib.pyplot as plt
+    specs = [
+        ('fig1_ddpg_vs_tddpg.png', 'Fig. 1: DDPG vs T-DDPG', ['DDPG', 'T-DDPG'], 'mean_return'),
+        ('fig6_tddpg_vs_tmaml.png', 'Fig. 6: T-DDPG vs T-MAML-DDPG',
+         ['T-DDPG', 'T-MAML-DDPG'], 'mean_return'),
+        ('single_episode_test.png', 'Single-episode test (first test scenario), as in the paper',
+         ['DDPG', 'T-DDPG', 'T-MAML-DDPG'], 'first_scenario_return'),
+        ('ablation_k.png', 'Ablation: frames k',
+         ['DDPG', 'T-DDPG k=2', 'T-DDPG', 'T-DDPG k=8'], 'mean_return'),
+        ('ablation_order.png', 'Ablation: MAML first vs second order, matched updates',
+         ['T-MAML-DDPG', 'T-MAML-DDPG first order', 'T-MAML-DDPG unmatched updates',
+          'T-DDPG'], 'mean_return'),
+        ('pass_rate_curves.png', 'Test pass rate', ['DDPG', 'T-DDPG', 'T-MAML-DDPG'],
+         'pass_rate'),
+    ]
+    names = []
+    for fname, title, labels, key in specs:
+        fig, ax = plt.subplots(figsize=(8, 4.5))
+        _plot_group(ax, curves, labels, key)
+        ax.set_title(f'{title} [{preset}]')
+        ax.set_ylabel('test return' if 'return' in key else 'pass rate')
+        fig.tight_layout()
+        fig.savefig(out / fname, dpi=110)
+        plt.close(fig)
+        names.append(fname)
+    return names
+
+
+def _fmt_ci(v: Any, pct: bool = False) -> str:
+    if v is None:
+        return '-'
+    m, lo, hi = v
+    if pct:
+        return f'{100 * m:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]'
+    return f'{m:.2f} [{lo:.2f}, {hi:.2f}]'
+
+
+def markdown(results: dict[str, Any]) -> str:
+    """Render the results as Markdown (table, learning statistics, figures)."""
+    lines = [f'Preset `{results["preset"]}`: {results["episodes"]} training episodes per run.',
+             '', '| policy | bank | seeds | pass % (seed mean, 95 % t-CI) | pass % pooled Wilson '
+             '| collision % | timeout % | time to pass (s) | min TTC (s) | max jerk (m/s^3) |',
+             '|---|---|---|---|---|---|---|---|---|---|']
+    for r in results['table']:
+        lo, hi = r['pass_rate_pooled_wilson']
+        lines.append(f'| {r["policy"]} | {r["bank"]} | {r["seeds"]} | '
+                     f'{_fmt_ci(r["pass_rate"], True)} | [{100 * lo:.1f}, {100 * hi:.1f}] | '
+                     f'{_fmt_ci(r["collision_rate"], True)} | {_fmt_ci(r["timeout_rate"], True)} '
+                     f'| {_fmt_ci(r["mean_time_to_pass_s"])} | {_fmt_ci(r["mean_min_ttc_s"])} | '
+                     f'{_fmt_ci(r["mean_max_abs_jerk"])} |')
+    lines += ['', '| model | early test return | convergence test index per seed | '
+              'final test return |', '|---|---|---|---|']
+    for label, s in results['learning'].items():
+        if label.startswith('maml_vs'):
+            continue
+        lines.append(f'| {label} | {_fmt_ci(s["early_test_return"])} | '
+                     f'{s["convergence_test_index"]} | {_fmt_ci(s["final_test_return"])} |')
+    gain = results['learning'].get('maml_vs_tddpg_early')
+    if gain:
+        lines += ['', f'T-MAML-DDPG vs T-DDPG early test return: '
+                  f'{100 * gain["vs_baseline"]:+.1f} % relative to T-DDPG, '
+                  f'{100 * gain["paper"]:.1f} % by the paper\'s formula.']
+    lines += [''] + [f'![{f}]({f})' for f in results['figures']]
+    return '\n'.join(lines) + '\n'
+
+
+def main() -> None:
+    """Parse the command line and run."""
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument('command', choices=('train', 'report', 'all'))
+    ap.add_argument('--preset', default='full', help='full (the protocol) or quick')
+    ap.add_argument('--jobs', type=int, default=max(1, (os.cpu_count() or 2)),
+                    help='training runs in parallel (one torch thread each)')
+    args = ap.parse_args()
+    t0 = time.monotonic()
+    if args.command in ('train', 'all'):
+        cmd_train(args.preset, args.jobs)
+    if args.command in ('report', 'all'):
+        cmd_report(args.preset)
+    print(f'[experiments] {args.command} --preset {args.preset}: '
+          f'{time.monotonic() - t0:.0f} s wall time')
+
+
+if __name__ == '__main__':
+    main()
