@@ -175,6 +175,9 @@ def cmd_report(preset_name: str) -> dict[str, Any]:
     table = build_table(evals, preset)
     learning = learning_stats(curves)
     figures = make_figures(curves, out, preset_name)
+    maml0 = next(r for r in preset.runs if r.label == 'T-MAML-DDPG')
+    figures += make_replays(str(run_dir(preset_name, maml0) / 'policy.pt'),
+                            banks[min(banks)], out)
     results = {'preset': preset_name, 'episodes': preset.episodes, 'table': table,
                'learning': learning, 'figures': figures,
                'early_tests': list(EARLY_TESTS),
@@ -268,6 +271,88 @@ def make_figures(curves: dict[str, list[dict[str, np.ndarray]]], out: Path,
         fig.savefig(out / fname, dpi=110)
         plt.close(fig)
         names.append(fname)
+    return names
+
+
+def replay(policy_path: str, seed: int) -> dict[str, Any]:
+    """Run one scenario with a checkpointed actor; record speeds and the ego's acceleration.
+
+    Returns a dict with time, ego speed and acceleration, per-vehicle speeds, the
+    outcome, and ``behaviour``: ``yield`` when a vehicle with a conflict crossed its zone
+    before the ego entered the ego's side of that zone, ``rush`` otherwise.
+    """
+    from intersection_sim.env import IntersectionEnv
+    from intersection_sim.layout import get_layout
+    from tmaml_planner.features import FrameBuffer, make_frame
+    from tmaml_planner.policies import ActorPolicy
+    policy = ActorPolicy(policy_path)
+    env = IntersectionEnv()
+    snap, info = env.reset(seed=seed)
+    lay = get_layout(snap.layout)
+    buf = FrameBuffer(policy.k)
+    rec: dict[str, Any] = {'t': [], 'ego_v': [], 'ego_a': [], 'others': {}, 'seed': seed,
+                           'num_vehicles': len(info['task'].vehicles)}
+    crossed_first = False
+    entered: dict[int, bool] = {}
+    while True:
+        state = buf.push(make_frame(snap), snap.episode_id)
+        a = policy.act(snap, state)
+        rec['t'].append(snap.sim_time)
+        rec['ego_v'].append(snap.ego.speed)
+        rec['ego_a'].append(a)
+        for o in snap.others:
+            rec['others'].setdefault(o.id, ([], []))
+            rec['others'][o.id][0].append(snap.sim_time)
+            rec['others'][o.id][1].append(o.speed)
+            zone = lay.conflicts.get((o.lane, o.route))
+            if zone is None:
+                continue
+            ego_in = snap.ego.path_s + 0.5 * snap.ego.length > zone.ego_in
+            entered[o.id] = entered.get(o.id, False) or ego_in
+            if not entered[o.id] and o.path_s - 0.5 * o.length > zone.other_out:
+                crossed_first = True
+        snap, _, term, trunc, step_info = env.step(a)
+        if term or trunc:
+            rec['outcome'] = step_info['outcome']
+            break
+    rec['behaviour'] = 'yield' if crossed_first else 'rush'
+    return rec
+
+
+def make_replays(policy_path: str, seeds: list[int], out: Path) -> list[str]:
+    """Figs. 2-5: passed scenarios with 3, 4, 5 (rush) and 5 (yield) vehicles."""
+    import matplotlib.pyplot as plt
+    wanted = [(3, None), (4, None), (5, 'rush'), (5, 'yield')]
+    chosen: list[dict[str, Any]] = []
+    for n, behaviour in wanted:
+        for seed in seeds:
+            if any(c['seed'] == seed for c in chosen):
+                continue
+            rec = replay(policy_path, seed)
+            if rec['num_vehicles'] == n and rec['outcome'] == 1 and (
+                    behaviour is None or rec['behaviour'] == behaviour):
+                chosen.append(rec)
+                break
+    names = []
+    for i, rec in enumerate(chosen):
+        fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+        ax1.plot(rec['t'], rec['ego_v'], 'k', lw=2, label='ego')
+        for vid, (tt, vv) in sorted(rec['others'].items()):
+            ax1.plot(tt, vv, label=f'vehicle {vid}')
+        ax1.set_ylabel('speed (m/s)')
+        ax1.legend(fontsize=8)
+        ax1.grid(alpha=0.3)
+        ax2.plot(rec['t'], rec['ego_a'], 'k')
+        ax2.set_ylabel('ego acceleration (m/s^2)')
+        ax2.set_xlabel('time (s)')
+        ax2.grid(alpha=0.3)
+        ax1.set_title(f'Fig. {i + 2}: {rec["num_vehicles"]} vehicles, ego {rec["behaviour"]}s '
+                      f'(scenario seed {rec["seed"]})')
+        fig.tight_layout()
+        name = f'fig{i + 2}_replay_{rec["num_vehicles"]}veh_{rec["behaviour"]}.png'
+        fig.savefig(out / name, dpi=110)
+        plt.close(fig)
+        names.append(name)
     return names
 
 
