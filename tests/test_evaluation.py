@@ -3,9 +3,14 @@
 import math
 
 import pytest
+
 from intersection_sim.env import IntersectionEnv
-from tmaml_planner.evaluation import (convergence_test_index, early_test_return, evaluate,
-                                      relative_improvement)
+from tmaml_planner.evaluation import (
+    convergence_test_index,
+    early_test_return,
+    evaluate,
+    relative_improvement,
+)
 from tmaml_planner.rule_based import GapAcceptancePolicy
 
 
