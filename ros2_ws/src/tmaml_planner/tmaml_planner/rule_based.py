@@ -72,6 +72,7 @@ class GapAcceptancePolicy:
         ego_rear = ego.path_s - 0.5 * ego.length
         unsafe = False
         stop_at = math.inf
+        first_zone_ahead = math.inf      # of the pending zones the ego has not entered
         for o in snap.others:
             zone = lay.conflicts.get((o.lane, o.route))
             if zone is None:
@@ -79,6 +80,8 @@ class GapAcceptancePolicy:
             rear, front = o.path_s - 0.5 * o.length, o.path_s + 0.5 * o.length
             if rear >= zone.other_out or ego_rear >= zone.ego_out:
                 continue                                   # one of the two has cleared
+            if ego_front < zone.ego_in:
+                first_zone_ahead = min(first_zone_ahead, zone.ego_in)
             v = max(o.speed, cfg.min_speed)
             t_in = max(zone.other_in - front, 0.0) / v
             t_out = (zone.other_out - rear) / v
@@ -91,6 +94,10 @@ class GapAcceptancePolicy:
             if e_in < t_out + cfg.margin_after and t_in - cfg.margin_before < e_out:
                 unsafe = True
                 stop_at = min(stop_at, zone.ego_in - cfg.stop_margin)
+        if unsafe:
+            # Wait before the first zone still ahead, never inside an earlier zone whose
+            # traffic would reach the waiting ego.
+            stop_at = min(stop_at, first_zone_ahead - cfg.stop_margin)
         return unsafe, stop_at
 
     def act(self, snap: TrafficSnapshot) -> float:
