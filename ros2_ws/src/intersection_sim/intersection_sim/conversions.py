@@ -55,9 +55,10 @@ def _vehicle_from_msg(m: Any, where: str) -> VehicleSnap:
         if not math.isfinite(x):
             raise InvalidMessageError(f'{where}.{name} is {x} (must be finite)')
         values[name] = x
-    if values['length'] <= 0.0 or values['width'] <= 0.0:
-        raise InvalidMessageError(f'{where} has a non-positive size '
-                             f'({values["length"]} x {values["width"]} m)')
+    for name in ('length', 'width'):
+        if values[name] <= 0.0:
+            raise InvalidMessageError(f'{where}.{name} is {values[name]} m: a non-positive '
+                                      f'size (must be > 0)')
     if values['speed'] < 0.0:
         raise InvalidMessageError(f'{where}.speed is negative ({values["speed"]} m/s)')
     if int(m.route) > 2:
@@ -83,7 +84,9 @@ def snapshot_from_msg(m: Any) -> TrafficSnapshot:
     others = tuple(_vehicle_from_msg(o, f'others[{i}]') for i, o in enumerate(m.others))
     ids = [ego.id] + [o.id for o in others]
     if len(set(ids)) != len(ids):
-        raise InvalidMessageError(f'duplicate vehicle ids {ids}')
+        i = next(i for i, o in enumerate(others) if o.id in ids[:i + 1])
+        raise InvalidMessageError(f'others[{i}].id {others[i].id} is a duplicate vehicle id '
+                                  f'(ids {ids})')
     return TrafficSnapshot(step=int(m.step), episode_id=int(m.episode_id), layout=m.layout,
                            sim_time=float(m.sim_time), ego=ego, others=others)
 

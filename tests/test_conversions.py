@@ -1,0 +1,129 @@
+"""Snapshot <-> tmaml_msgs conversion and validation (needs the built workspace)."""
+
+import math
+from dataclasses import replace
+
+import pytest
+from builtin_interfaces.msg import Time
+
+from intersection_sim.conversions import (
+    MAX_OTHERS,
+    InvalidMessageError,
+    snapshot_from_msg,
+    snapshot_to_msg,
+)
+from intersection_sim.env import IntersectionEnv
+from tmaml_msgs.msg import TrafficState, VehicleState
+
+pytestmark = pytest.mark.ros
+
+FLOAT_FIELDS = ('x', 'y', 'yaw', 'speed', 'acceleration', 'length', 'width', 'path_s')
+
+
+@pytest.fixture(scope='module')
+def snapshots():
+    env = IntersectionEnv()
+    snaps = [env.reset(seed=8, options={'episode_id': 5})[0]]
+    for _ in range(30):
+        snaps.append(env.step(1.5)[0])
+    # a yielding flag and an extra lane value survive too
+    last = snaps[-1]
+    snaps.append(replace(last, others=(replace(last.others[0], yielding=True, lane=1),)
+                         + last.others[1:]))
+    return snaps
+
+
+def to_msg(snap):
+    return snapshot_to_msg(snap, TrafficState, VehicleState, stamp=Time(sec=12, nanosec=5))
+
+
+def test_round_trip_is_exact(snapshots):
+    for snap in snapshots:
+        msg = to_msg(snap)
+        assert msg.header.frame_id == 'map'
+        assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (12, 5)
+        assert snapshot_from_msg(msg) == snap             # every float bit for bit
+    assert any(o.yielding for o in snapshots[-1].others)
+
+
+@pytest.mark.parametrize('value', [math.nan, math.inf, -math.inf])
+@pytest.mark.parametrize('field', FLOAT_FIELDS)
+@pytest.mark.parametrize('who', ['ego', 'others[1]'])
+def test_non_finite_float_is_refused_naming_the_field(snapshots, who, field, value):
+    msg = to_msg(snapshots[0])
+    vehicle = msg.ego if who == 'ego' else msg.others[1]
+    setattr(vehicle, field, value)
+    with pytest.raises(InvalidMessageError, match=rf'^{re_escape(who)}\.{field} is '):
+        snapshot_from_msg(msg)
+
+
+def re_escape(s: str) -> str:
+    return s.replace('[', r'\[').replace(']', r'\]')
+
+
+@pytest.mark.parametrize('value', [math.nan, math.inf])
+def test_non_finite_sim_time_is_refused(snapshots, value):
+    msg = to_msg(snapshots[0])
+    msg.sim_time = value
+    with pytest.raises(InvalidMessageError, match='sim_time'):
+        snapshot_from_msg(msg)
+
+
+def test_negative_speed(snapshots):
+    msg = to_msg(snapshots[0])
+    msg.others[0].speed = -0.1
+    with pytest.raises(InvalidMessageError, match=r'others\[0\]\.speed is negative'):
+        snapshot_from_msg(msg)
+    msg = to_msg(snapshots[0])
+    msg.ego.speed = -2.0
+    with pytest.raises(InvalidMessageError, match=r'^ego\.speed'):
+        snapshot_from_msg(msg)
+
+
+@pytest.mark.parametrize(('who', 'field', 'value'), [
+    ('ego', 'length', 0.0), ('ego', 'width', 0.0), ('others[2]', 'length', 0.0),
+    ('others[2]', 'width', -1.0),
+])
+def test_zero_or_negative_size(snapshots, who, field, value):
+    msg = to_msg(snapshots[0])
+    setattr(msg.ego if who == 'ego' else msg.others[2], field, value)
+    with pytest.raises(InvalidMessageError, match=rf'^{re_escape(who)}\.{field} '):
+        snapshot_from_msg(msg)
+
+
+def test_unknown_layout(snapshots):
+    msg = to_msg(snapshots[0])
+    msg.layout = 'Z'
+    with pytest.raises(InvalidMessageError, match=r"layout 'Z'.*\['A', 'B', 'C'\]"):
+        snapshot_from_msg(msg)
+
+
+def test_route_above_2(snapshots):
+    msg = to_msg(snapshots[0])
+    msg.others[1].route = 3
+    with pytest.raises(InvalidMessageError, match=r'others\[1\]\.route is 3'):
+        snapshot_from_msg(msg)
+    msg = to_msg(snapshots[0])
+    msg.ego.route = 255
+    with pytest.raises(InvalidMessageError, match=r'^ego\.route is 255'):
+        snapshot_from_msg(msg)
+
+
+def test_duplicate_ids(snapshots):
+    msg = to_msg(snapshots[0])
+    msg.others[2].id = msg.others[0].id
+    with pytest.raises(InvalidMessageError, match=r'others\[2\]\.id .*duplicate'):
+        snapshot_from_msg(msg)
+    msg = to_msg(snapshots[0])
+    msg.others[1].id = msg.ego.id                         # another vehicle claims the ego id
+    with pytest.raises(InvalidMessageError, match=r'others\[1\]\.id .*duplicate'):
+        snapshot_from_msg(msg)
+
+
+def test_too_many_vehicles(snapshots):
+    msg = to_msg(snapshots[0])
+    template = msg.others[0]
+    msg.others = [VehicleState(id=i + 1, x=template.x, y=template.y, speed=1.0, length=4.0,
+                               width=1.8) for i in range(MAX_OTHERS + 1)]
+    with pytest.raises(InvalidMessageError, match=f'{MAX_OTHERS + 1} vehicles'):
+        snapshot_from_msg(msg)
