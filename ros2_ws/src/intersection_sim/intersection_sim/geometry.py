@@ -50,6 +50,16 @@ class Path:
         Returns:
             x, y, yaw arrays of the broadcast shape of ``s``.
         """
+        x, y, yaw, _ = self.pose_index(s)
+        return x, y, yaw
+
+    def pose_index(self, s: FloatArray | float) -> tuple[FloatArray, FloatArray, FloatArray,
+                                                         NDArray[np.intp]]:
+        """Return :meth:`pose` and the index of the segment each ``s`` falls on.
+
+        ``yaw == self.yaw[index]``, so per-vertex tables (such as cos and sin of the
+        heading) can be looked up instead of recomputed.
+        """
         sq = np.clip(np.asarray(s, dtype=np.float64), 0.0, self.s[-1])
         idx = np.clip(np.searchsorted(self.s, sq, side='right') - 1, 0, len(self.s) - 2)
         s0 = self.s[idx]
@@ -59,7 +69,7 @@ class Path:
         p1 = self.points[idx + 1]
         x = p0[..., 0] + t * (p1[..., 0] - p0[..., 0])
         y = p0[..., 1] + t * (p1[..., 1] - p0[..., 1])
-        return x, y, self.yaw[idx]
+        return x, y, self.yaw[idx], idx
 
     def project(self, xy: FloatArray) -> float:
         """Arc length of the point of the path closest to ``xy``."""
