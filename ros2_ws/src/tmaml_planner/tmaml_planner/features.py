@@ -17,9 +17,13 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Sequence
+from functools import lru_cache
 
 import numpy as np
 
+from intersection_sim.batched import BatchedIntersectionEnv
+from intersection_sim.env import EGO_LENGTH
 from intersection_sim.layout import Layout, get_layout
 from intersection_sim.state import TrafficSnapshot, VehicleSnap
 
@@ -100,6 +104,84 @@ def make_frame(snap: TrafficSnapshot) -> np.ndarray:
         frame.extend(feats)
     frame.extend([0.0] * (FRAME_SIZE - len(frame)))
     return np.asarray(frame, dtype=np.float32)
+
+
+@lru_cache(maxsize=64)
+def _layout_table(names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                   np.ndarray]:
+    """Stop line, goal and conflict zones on the ego path of each layout, as arrays.
+
+    Returns:
+        ``stop (L,)``, ``goal (L,)``, ``zone_in (L, K)``, ``zone_out (L, K)``; missing
+        zones have ``zone_out = -inf`` (never ahead).
+    """
+    lays = [get_layout(n) for n in names]
+    zones = [[z for z in lay.conflicts.values() if z is not None] for lay in lays]
+    k = max(1, max(len(z) for z in zones))
+    zone_in = np.zeros((len(lays), k))
+    zone_out = np.full((len(lays), k), -np.inf)
+    for i, zs in enumerate(zones):
+        zone_in[i, :len(zs)] = [z.ego_in for z in zs]
+        zone_out[i, :len(zs)] = [z.ego_out for z in zs]
+    stop = np.array([lay.ego_stop_line_s for lay in lays])
+    goal = np.array([lay.ego_goal_s for lay in lays])
+    return stop, goal, zone_in, zone_out
+
+
+def make_frames(env: BatchedIntersectionEnv,
+                indices: Sequence[int] | np.ndarray | None = None) -> np.ndarray:
+    """Compute the frames of slots ``indices`` (all by default) of a batched env at once.
+
+    Row ``j`` equals ``make_frame(env.snapshot(indices[j]))``: the same features, slot
+    order and clipping, computed from the env's arrays.
+
+    Returns:
+        float32 array ``(len(indices), FRAME_SIZE)``.
+    """
+    rows = (np.arange(env.num_envs) if indices is None
+            else np.asarray(indices, dtype=np.intp).reshape(-1))
+    b = BOUNDS
+    stop, goal, zone_in, zone_out = _layout_table(tuple(env.layout_names))
+    li = env.layout_index[rows]
+    ego_s, ego_v = env.ego_s[rows], env.ego_v[rows]
+    ego_front = ego_s + 0.5 * EGO_LENGTH
+    ahead = (ego_s - 0.5 * EGO_LENGTH)[:, None] < zone_out[li]
+    to_conflict = np.where(ahead.any(axis=1),
+                           np.where(ahead, zone_in[li] - ego_front[:, None], np.inf).min(axis=1),
+                           b['distance'])
+    ego = np.stack([(ego_s - stop[li]) / b['path'], ego_v / b['speed'],
+                    env.ego_a[rows] / b['accel'], to_conflict / b['distance'],
+                    (goal[li] - ego_s) / b['path']], axis=1)
+    # Vehicle slots.
+    active = env.active[rows]
+    s, v, length = env.s[rows], env.v[rows], env.length[rows]
+    veh_in, veh_out = env.z_veh_in[rows], env.z_veh_out[rows]
+    pending = np.isfinite(veh_in) & (s - 0.5 * length < veh_out)
+    veh_to_zone = np.where(pending, veh_in - (s + 0.5 * length), b['distance'])
+    ego_to_zone = np.where(pending, env.z_ego_in[rows] - ego_front[:, None], b['distance'])
+    ttz = np.where(pending, np.maximum(veh_to_zone, 0.0) / np.maximum(v, 0.5), b['time'])
+    dx = env.x[rows] - env.ego_x[rows, None]
+    dy = env.y[rows] - env.ego_y[rows, None]
+    key = np.where(pending, ttz, _NO_CONFLICT_TIME + np.hypot(dx, dy))
+    order = np.argsort(np.where(active, key, np.inf), axis=1, kind='stable')[:, :MAX_SLOTS]
+    c, sn = env.cos_yaw[rows], env.sin_yaw[rows]
+    ev = ego_v[:, None]
+    route = env.route[rows]
+    ones = np.ones_like(s)
+    unit = np.clip(np.stack([
+        ones, dx / b['distance'], dy / b['distance'],
+        (v * c - ev * env.ego_cos[rows, None]) / b['speed'],
+        (v * sn - ev * env.ego_sin[rows, None]) / b['speed'],
+        c, sn, (route == 0) * ones, (route == 1) * ones, (route == 2) * ones, pending * ones,
+        veh_to_zone / b['distance'], ego_to_zone / b['distance'], v / b['speed'],
+        ttz / b['time']], axis=2), -1.0, 1.0)
+    slots = np.take_along_axis(unit, order[:, :, None], axis=1)
+    shown = np.take_along_axis(active, order, axis=1)
+    slots = np.where(shown[:, :, None], slots, 0.0).reshape(len(rows), -1)
+    frames = np.zeros((len(rows), FRAME_SIZE), dtype=np.float32)
+    frames[:, :len(EGO_FEATURES)] = np.clip(ego, -1.0, 1.0)
+    frames[:, len(EGO_FEATURES):len(EGO_FEATURES) + slots.shape[1]] = slots
+    return frames
 
 
 class FrameBuffer:
