@@ -171,6 +171,23 @@ def test_weights_that_do_not_fit_the_hidden_sizes(tmp_path):
         ActorPolicy(path)
 
 
+def test_missing_or_extra_weights_do_not_fit(tmp_path):
+    path = tmp_path / 'model.pt'
+    meta = make_metadata('t_ddpg', k=K, hidden=HIDDEN, activation='tanh')
+    missing = make_actor().state_dict()
+    del missing['net.0.bias']
+    save_checkpoint(path, meta, {'actor': missing})
+    with pytest.raises(CheckpointError, match='net.0.bias'):
+        ActorPolicy(path)
+    extra = dict(make_actor().state_dict(), **{'net.9.weight': torch.zeros(1)})
+    save_checkpoint(path, meta, {'actor': extra})
+    with pytest.raises(CheckpointError, match='net.9.weight'):
+        ActorPolicy(path)
+    save_checkpoint(path, meta, {'critic': make_actor().state_dict()})
+    with pytest.raises(CheckpointError, match='no actor'):
+        ActorPolicy(path)
+
+
 def test_weights_for_another_k_do_not_fit(tmp_path):
     path = tmp_path / 'model.pt'
     meta = make_metadata('t_ddpg', k=K, hidden=HIDDEN, activation='tanh')
