@@ -1,0 +1,329 @@
+"""BatchedIntersectionEnv and make_frames against IntersectionEnv and make_frame, per seed."""
+
+import math
+import os
+import subprocess
+import sys
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from intersection_sim.batched import BatchedIntersectionEnv
+from intersection_sim.env import IntersectionEnv, SimConfig
+from intersection_sim.reward import EpisodeLimits
+from intersection_sim.scenario import ScenarioConfig
+from intersection_sim.state import (
+    OUTCOME_COLLISION,
+    OUTCOME_PASSED,
+    OUTCOME_RUNNING,
+    OUTCOME_TIMEOUT,
+    TrafficSnapshot,
+    VehicleSnap,
+)
+from tmaml_planner.features import FRAME_SIZE, MAX_SLOTS, make_frame, make_frames
+from tmaml_planner.rollout import Episode, run_episodes
+from tmaml_planner.rule_based import GapAcceptancePolicy
+
+ROOT = Path(__file__).resolve().parents[1]
+SNAP_TOL = 1e-9
+REWARD_TOL = 1e-9
+FRAME_TOL = 1e-6
+
+
+# -- action sources: reproducible per (seed, step) -------------------------------------------
+class Sine:
+    """A fixed sinusoid per seed: mean, amplitude, frequency and phase drawn from the seed."""
+
+    def __init__(self, seed: int) -> None:
+        r = np.random.default_rng(seed + 12345)
+        self.mean, self.amp = r.uniform(-0.5, 2.5), r.uniform(1.0, 5.0)
+        self.freq, self.phase = r.uniform(0.05, 0.6), r.uniform(0.0, 2 * math.pi)
+
+    def __call__(self, t: int) -> float:
+        return self.mean + self.amp * math.sin(self.freq * t + self.phase)
+
+
+class Random:
+    """Uniform actions beyond the action range (clipping is exercised), seeded per seed."""
+
+    def __init__(self, seed: int) -> None:
+        self.rng = np.random.default_rng(seed + 999)
+
+    def __call__(self, t: int) -> float:
+        return float(self.rng.uniform(-4.0, 7.0))
+
+
+# -- comparisons -----------------------------------------------------------------------------
+def assert_vehicle_close(a: VehicleSnap, b: VehicleSnap) -> None:
+    for f in fields(VehicleSnap):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, float):
+            assert math.isclose(x, y, rel_tol=0.0, abs_tol=SNAP_TOL), (f.name, x, y)
+        else:
+            assert x == y, (f.name, x, y)
+
+
+def assert_snapshot_close(a: TrafficSnapshot, b: TrafficSnapshot) -> None:
+    assert (a.step, a.episode_id, a.layout) == (b.step, b.episode_id, b.layout)
+    assert math.isclose(a.sim_time, b.sim_time, abs_tol=SNAP_TOL)
+    assert_vehicle_close(a.ego, b.ego)
+    assert [o.id for o in a.others] == [o.id for o in b.others]
+    for x, y in zip(a.others, b.others, strict=True):
+        assert_vehicle_close(x, y)
+
+
+def reference(cfg: SimConfig, seed: int, actions, episode_id: int = 0) -> dict:
+    """Run one IntersectionEnv episode; record every snapshot, frame and reward."""
+    env = IntersectionEnv(cfg)
+    snap, _ = env.reset(seed=seed, options={'episode_id': episode_id})
+    snaps, frames, rewards, outcomes = [snap], [make_frame(snap)], [], []
+    t = 0
+    while True:
+        snap, r, term, trunc, info = env.step(actions(t))
+        t += 1
+        snaps.append(snap)
+        frames.append(make_frame(snap))
+        rewards.append(r)
+        outcomes.append(info['outcome'])
+        if term or trunc:
+            return {'snaps': snaps, 'frames': frames, 'rewards': rewards,
+                    'outcomes': outcomes, 'metrics': info['metrics'], 'terminated': term}
+
+
+def assert_metrics_close(a: dict, b: dict) -> None:
+    assert (a['steps'], a['outcome']) == (b['steps'], b['outcome'])
+    for key in ('return', 'min_ttc', 'max_abs_jerk', 'duration'):
+        assert a[key] == pytest.approx(b[key], rel=1e-12, abs=REWARD_TOL), key
+
+
+def run_batched_against_reference(cfg: SimConfig, seeds: list[int], action_cls,
+                                  num_envs: int, start_at: dict[int, int] | None = None) -> list:
+    """Run ``seeds`` through ``num_envs`` slots (finished slots take the next seed).
+
+    ``start_at[slot]`` delays a slot's first reset by that many steps, so slots reset at
+    different times. Every step of every episode is compared with its reference.
+    """
+    start_at = start_at or {}
+    env = BatchedIntersectionEnv(num_envs, cfg)
+    queue = list(seeds)
+    live: dict[int, dict] = {}          # slot -> episode bookkeeping
+    finished = []
+    episode_counter = 0
+
+    def start(slot: int) -> None:
+        nonlocal episode_counter
+        seed = queue.pop(0)
+        info = env.reset(slot, seed, episode_id=episode_counter)
+        acts = action_cls(seed)
+        ref = reference(cfg, seed, action_cls(seed), episode_id=episode_counter)
+        episode_counter += 1
+        assert info['seed'] == seed
+        assert len(info['task'].vehicles) == int(env.num_vehicles[slot])
+        live[slot] = {'seed': seed, 'acts': acts, 't': 0, 'ref': ref}
+        assert_snapshot_close(env.snapshot(slot), ref['snaps'][0])
+
+    clock = 0
+    while queue or live:
+        for slot in range(num_envs):
+            if slot not in live and queue and clock >= start_at.get(slot, 0):
+                start(slot)
+        if live:
+            frames = make_frames(env)
+            for slot, ep in live.items():
+                np.testing.assert_allclose(frames[slot], ep['ref']['frames'][ep['t']],
+                                           rtol=0.0, atol=FRAME_TOL)
+            actions = np.full(num_envs, np.nan)      # idle slots get NaN: ignored
+            for slot, ep in live.items():
+                actions[slot] = ep['acts'](ep['t'])
+            res = env.step(actions)
+            assert set(np.flatnonzero(res.stepped)) == set(live)
+            for slot in list(live):
+                ep = live[slot]
+                ref = ep['ref']
+                ep['t'] += 1
+                t = ep['t']
+                assert t <= len(ref['rewards']), 'batched episode runs longer'
+                assert res.outcome[slot] == ref['outcomes'][t - 1]
+                assert abs(res.reward[slot] - ref['rewards'][t - 1]) <= REWARD_TOL
+                assert_snapshot_close(env.snapshot(slot), ref['snaps'][t])
+                done = bool(res.terminated[slot] or res.truncated[slot])
+                assert done == (t == len(ref['rewards']))
+                if done:
+                    assert bool(res.terminated[slot]) == ref['terminated']
+                    np.testing.assert_allclose(make_frames(env, [slot])[0], ref['frames'][t],
+                                               rtol=0.0, atol=FRAME_TOL)
+                    assert_metrics_close(env.episode_metrics(slot), ref['metrics'])
+                    finished.append((ep['seed'], ref['metrics']['outcome'], t))
+                    del live[slot]
+        clock += 1
+    assert sorted(s for s, _, _ in finished) == sorted(seeds)
+    return finished
+
+
+LAYOUT_CONFIGS = {
+    'A': SimConfig(scenario=ScenarioConfig(layouts=('A',))),
+    'B': SimConfig(scenario=ScenarioConfig(layouts=('B',))),
+    'C': SimConfig(scenario=ScenarioConfig(layouts=('C',))),
+}
+
+
+@pytest.mark.parametrize('name', sorted(LAYOUT_CONFIGS))
+def test_sine_actions_match_single_env_per_layout(name):
+    seeds = list(range(100, 110))
+    done = run_batched_against_reference(LAYOUT_CONFIGS[name], seeds, Sine, len(seeds))
+    assert len({o for _, o, _ in done}) >= 2, 'the episodes should not all end alike'
+
+
+def test_random_actions_dense_traffic_mixed_layouts():
+    # More vehicles than frame slots, and a shorter time limit.
+    cfg = SimConfig(scenario=ScenarioConfig(layouts=('A', 'B', 'C'), min_vehicles=4,
+                                            max_vehicles=8),
+                    limits=EpisodeLimits(max_steps=120))
+    assert cfg.scenario.max_vehicles > MAX_SLOTS
+    seeds = list(range(200, 210))
+    done = run_batched_against_reference(cfg, seeds, Random, len(seeds))
+    assert {o for _, o, _ in done} == {OUTCOME_PASSED, OUTCOME_COLLISION, OUTCOME_TIMEOUT}
+
+
+def test_staggered_resets_with_new_seeds_stay_identical():
+    cfg = SimConfig(scenario=ScenarioConfig(layouts=('A', 'B', 'C')))
+    seeds = list(range(300, 312))
+    done = run_batched_against_reference(cfg, seeds, Sine, 3, start_at={1: 7, 2: 31})
+    assert {o for _, o, _ in done} == {OUTCOME_PASSED, OUTCOME_COLLISION, OUTCOME_TIMEOUT}
+
+
+def test_make_frames_subset_and_shape():
+    env = BatchedIntersectionEnv(4, SimConfig(scenario=ScenarioConfig(layouts=('B', 'C'))))
+    for i in range(4):
+        env.reset(i, 40 + i)
+    for _ in range(25):
+        env.step(np.full(4, 1.5))
+    frames = make_frames(env)
+    assert frames.shape == (4, FRAME_SIZE) and frames.dtype == np.float32
+    sub = make_frames(env, [3, 1])
+    np.testing.assert_array_equal(sub, frames[[3, 1]])
+    for i in range(4):
+        np.testing.assert_allclose(frames[i], make_frame(env.snapshot(i)), atol=FRAME_TOL)
+
+
+def test_step_checks_actions_and_ignores_idle_slots():
+    env = BatchedIntersectionEnv(3)
+    env.reset(0, 1)
+    env.reset(2, 2)
+    with pytest.raises(ValueError, match='shape'):
+        env.step(np.zeros(2))
+    with pytest.raises(ValueError, match='finite'):
+        env.step(np.array([0.0, 0.0, np.inf]))
+    res = env.step(np.array([0.0, np.nan, 0.0]))       # slot 1 was never reset
+    assert res.stepped.tolist() == [True, False, True]
+    assert res.outcome[1] == OUTCOME_RUNNING and res.reward[1] == 0.0
+    with pytest.raises(RuntimeError):
+        env.snapshot(1)
+    with pytest.raises(IndexError):
+        env.reset(3, 0)
+
+
+def test_reset_rejects_tasks_larger_than_the_batch():
+    big = IntersectionEnv(SimConfig(scenario=ScenarioConfig(min_vehicles=7, max_vehicles=7)))
+    task = big.reset(seed=0)[1]['task']
+    with pytest.raises(ValueError, match='max_vehicles'):
+        BatchedIntersectionEnv(1).reset(0, 0, task=task)
+
+
+def test_simulator_does_not_import_the_planner():
+    code = ('import sys; import intersection_sim.batched, intersection_sim.env; '
+            'assert not [m for m in sys.modules if m.startswith("tmaml_planner")]')
+    src = str(ROOT / 'ros2_ws' / 'src' / 'intersection_sim')
+    subprocess.run([sys.executable, '-c', code], check=True,
+                   env=dict(os.environ, PYTHONPATH=src))
+
+
+# -- run_episodes on the batched env vs the former loop over IntersectionEnvs ---------------
+def run_episodes_single(seeds, policy, k, config=None, reset_hook=None):
+    """Run the loop run_episodes had before the batched env (one IntersectionEnv per seed)."""
+    from tmaml_planner.features import FrameBuffer
+    from tmaml_planner.rollout import _episode
+    envs = [IntersectionEnv(config) for _ in seeds]
+    bufs = [FrameBuffer(k) for _ in seeds]
+    snaps, nveh = [], []
+    for i, (env, seed) in enumerate(zip(envs, seeds, strict=True)):
+        snap, info = env.reset(seed=int(seed), options={'episode_id': i})
+        snaps.append(snap)
+        nveh.append(len(info['task'].vehicles))
+        if reset_hook is not None:
+            reset_hook(i)
+    states = [bufs[i].push(make_frame(s), i) for i, s in enumerate(snaps)]
+    traj = [[] for _ in seeds]
+    out = [None] * len(seeds)
+    running = list(range(len(seeds)))
+    while running:
+        batch = np.stack([states[i] for i in running])
+        actions = np.asarray(policy(batch, [snaps[i] for i in running]), dtype=np.float64)
+        still = []
+        for j, i in enumerate(running):
+            a = float(actions[j])
+            snap, r, term, trunc, info = envs[i].step(a)
+            nxt = bufs[i].push(make_frame(snap), i)
+            traj[i].append((states[i], a, r, nxt, float(term)))
+            snaps[i], states[i] = snap, nxt
+            if term or trunc:
+                out[i] = _episode(int(seeds[i]), info['metrics'], traj[i], nveh[i],
+                                  snap.layout)
+            else:
+                still.append(i)
+        running = still
+    return out
+
+
+def assert_episodes_close(a: Episode, b: Episode) -> None:
+    assert (a.seed, a.outcome, a.steps, a.num_vehicles, a.layout) == \
+        (b.seed, b.outcome, b.steps, b.num_vehicles, b.layout)
+    for key in ('duration', 'episode_return', 'min_ttc', 'max_abs_jerk'):
+        assert getattr(a, key) == pytest.approx(getattr(b, key), rel=1e-12, abs=1e-9), key
+    for key in ('states', 'next_states'):
+        np.testing.assert_allclose(getattr(a, key), getattr(b, key), atol=FRAME_TOL)
+    for key in ('actions', 'rewards', 'terminals'):
+        np.testing.assert_allclose(getattr(a, key), getattr(b, key), rtol=1e-6, atol=1e-6)
+
+
+def test_run_episodes_matches_the_single_env_loop_for_a_state_policy():
+    k = 3
+    w = np.random.default_rng(0).normal(size=k * FRAME_SIZE)
+
+    def policy(states, snaps):
+        return 4.0 * np.tanh(states @ w)
+
+    cfg = SimConfig(scenario=ScenarioConfig(layouts=('A', 'B', 'C')))
+    seeds = list(range(500, 506))
+    new = run_episodes(seeds, policy, k, config=cfg, record=True)
+    old = run_episodes_single(seeds, policy, k, config=cfg)
+    assert [e.seed for e in new] == seeds
+    for a, b in zip(new, old, strict=True):
+        assert_episodes_close(a, b)
+
+
+def test_run_episodes_rule_based_policy_reads_snapshots():
+    seeds = list(range(600, 606))
+
+    def make():
+        pols = [GapAcceptancePolicy() for _ in seeds]
+        order: list[int] = []
+
+        def hook(i):
+            pols[i].reset()
+            order.append(i)
+
+        def policy(states, snaps):
+            # Running episodes are passed in index order; map them back by episode id.
+            return np.array([pols[s.episode_id].act(s) for s in snaps])
+        return policy, hook
+
+    p_new, h_new = make()
+    p_old, h_old = make()
+    new = run_episodes(seeds, p_new, 1, record=True, reset_hook=h_new)
+    old = run_episodes_single(seeds, p_old, 1, reset_hook=h_old)
+    for a, b in zip(new, old, strict=True):
+        assert_episodes_close(a, b)
+    assert any(e.outcome == OUTCOME_PASSED for e in new)
