@@ -1,21 +1,24 @@
 """Run policies on banks of scenarios: the shared loop of training and evaluation.
 
-Episodes run side by side (one IntersectionEnv each, actions computed for all of them
-in one batch), each with its own frame buffer built by :mod:`tmaml_planner.features`,
-exactly as the planner node builds it.
+Episodes run side by side in one :class:`BatchedIntersectionEnv` (each slot identical to
+an IntersectionEnv of the same seed), actions computed for all of them in one batch,
+each with its own frame buffer of frames from :mod:`tmaml_planner.features`, the same
+frames the planner node builds.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import overload
 
 import numpy as np
 
-from intersection_sim.env import IntersectionEnv, SimConfig
+from intersection_sim.batched import BatchedIntersectionEnv
+from intersection_sim.env import SimConfig
 from intersection_sim.state import TrafficSnapshot
 
-from .features import FRAME_SIZE, FrameBuffer, make_frame
+from .features import FRAME_SIZE, FrameBuffer, make_frames
 
 # Seeds of the scenario banks; disjoint ranges, so no test scenario is ever trained on.
 DEMO_BANK_SEED = 10_000
@@ -31,6 +34,36 @@ def training_seed(run_seed: int, episode: int) -> int:
 
 # policy(states (B, D) float32, snapshots) -> accelerations (B,)
 BatchPolicy = Callable[[np.ndarray, Sequence[TrafficSnapshot]], np.ndarray]
+
+
+class LazySnapshots(Sequence[TrafficSnapshot]):
+    """Snapshots of some slots of a batched env, built only when a policy reads them."""
+
+    def __init__(self, env: BatchedIntersectionEnv, slots: Sequence[int]) -> None:
+        """Wrap the slots ``slots`` of ``env`` (in that order)."""
+        self._env = env
+        self._slots = list(slots)
+        self._cache: dict[int, TrafficSnapshot] = {}
+
+    def __len__(self) -> int:
+        """Return the number of slots."""
+        return len(self._slots)
+
+    @overload
+    def __getitem__(self, j: int) -> TrafficSnapshot: ...
+
+    @overload
+    def __getitem__(self, j: slice) -> Sequence[TrafficSnapshot]: ...
+
+    def __getitem__(self, j: int | slice) -> TrafficSnapshot | Sequence[TrafficSnapshot]:
+        """Return the snapshot of the ``j``-th slot (built on first access)."""
+        if isinstance(j, slice):
+            return [self[i] for i in range(len(self._slots))[j]]
+        if j < 0:
+            j += len(self._slots)
+        if j not in self._cache:
+            self._cache[j] = self._env.snapshot(self._slots[j])
+        return self._cache[j]
 
 
 @dataclass
@@ -75,34 +108,39 @@ def run_episodes(seeds: Sequence[int], policy: BatchPolicy, k: int, *,
         reset_hook: called with the index of each episode when it starts (stateful
             policies reset there).
     """
-    envs = [IntersectionEnv(config) for _ in seeds]
+    if not seeds:
+        return []
+    env = BatchedIntersectionEnv(len(seeds), config)
     bufs = [FrameBuffer(k) for _ in seeds]
-    snaps: list[TrafficSnapshot] = []
     nveh = []
-    for i, (env, seed) in enumerate(zip(envs, seeds, strict=True)):
-        snap, info = env.reset(seed=int(seed), options={'episode_id': i})
-        snaps.append(snap)
+    for i, seed in enumerate(seeds):
+        info = env.reset(i, seed=int(seed), episode_id=i)
         nveh.append(len(info['task'].vehicles))
         if reset_hook is not None:
             reset_hook(i)
-    states = [bufs[i].push(make_frame(s), i) for i, s in enumerate(snaps)]
+    frames = make_frames(env, range(len(seeds)))
+    states = [bufs[i].push(frames[i], i) for i in range(len(seeds))]
     traj: list[list[tuple[np.ndarray, float, float, np.ndarray, float]]] = [[] for _ in seeds]
     out: list[Episode | None] = [None] * len(seeds)
     running = list(range(len(seeds)))
     while running:
         batch = np.stack([states[i] for i in running])
-        actions = np.asarray(policy(batch, [snaps[i] for i in running]), dtype=np.float64)
+        actions = np.asarray(policy(batch, LazySnapshots(env, running)), dtype=np.float64)
+        full = np.zeros(env.num_envs)
+        full[running] = actions.reshape(len(running))
+        res = env.step(full)
+        frames = make_frames(env, running)
         still = []
         for j, i in enumerate(running):
-            a = float(actions[j])
-            snap, r, term, trunc, info = envs[i].step(a)
-            nxt = bufs[i].push(make_frame(snap), i)
+            nxt = bufs[i].push(frames[j], i)
+            term = bool(res.terminated[i])
             if record:
-                traj[i].append((states[i], a, r, nxt, float(term)))
-            snaps[i], states[i] = snap, nxt
-            if term or trunc:
-                m = info['metrics']
-                out[i] = _episode(int(seeds[i]), m, traj[i], nveh[i], snap.layout)
+                traj[i].append((states[i], float(full[i]), float(res.reward[i]), nxt,
+                                float(term)))
+            states[i] = nxt
+            if term or res.truncated[i]:
+                out[i] = _episode(int(seeds[i]), env.episode_metrics(i), traj[i], nveh[i],
+                                  env.layout_names[int(env.layout_index[i])])
             else:
                 still.append(i)
         running = still
