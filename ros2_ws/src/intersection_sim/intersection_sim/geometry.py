@@ -60,8 +60,10 @@ class Path:
         ``yaw == self.yaw[index]``, so per-vertex tables (such as cos and sin of the
         heading) can be looked up instead of recomputed.
         """
-        sq = np.clip(np.asarray(s, dtype=np.float64), 0.0, self.s[-1])
-        idx = np.clip(np.searchsorted(self.s, sq, side='right') - 1, 0, len(self.s) - 2)
+        # np.minimum/np.maximum rather than np.clip: the same values, less call overhead.
+        sq = np.minimum(np.maximum(np.asarray(s, dtype=np.float64), 0.0), self.s[-1])
+        idx = np.minimum(np.maximum(np.searchsorted(self.s, sq, side='right') - 1, 0),
+                         len(self.s) - 2)
         s0 = self.s[idx]
         ds = self.s[idx + 1] - s0
         t = (sq - s0) / ds
