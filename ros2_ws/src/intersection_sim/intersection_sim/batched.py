@@ -281,42 +281,51 @@ class BatchedIntersectionEnv:
         return {'seed': seed, 'task': task}
 
     # -- dynamics ------------------------------------------------------------------------
+    @staticmethod
+    def _step_constants(st: dict[str, np.ndarray], active: np.ndarray) -> None:
+        """Add to ``st`` what stays fixed during the substeps of one step."""
+        length, lane = st['length'], st['lane']
+        # Pairs (i, j) that may be follower and leader: both active, same lane (i == j is
+        # excluded by s_j > s_i).
+        st['pair'] = (active[:, :, None] & active[:, None, :]
+                      & (lane[:, :, None] == lane[:, None, :]))
+        st['same_route'] = st['route'][:, :, None] == st['route'][:, None, :]
+        st['half_sum'] = 0.5 * (length[:, :, None] + length[:, None, :])
+        st['half_len'] = 0.5 * length
+        st['ego_gap_off'] = 0.5 * (length + EGO_LENGTH)
+        st['may_follow'] = (st['z_ego_out'] >= st['ego_end'][:, None]) & active
+        st['rows'] = np.arange(len(active))[:, None]
+
     def _others_acceleration(self, st: dict[str, np.ndarray], ego_s: np.ndarray,
                              ego_v: np.ndarray, s: np.ndarray, v: np.ndarray,
-                             v_des: np.ndarray, active: np.ndarray,
+                             v_des: np.ndarray,
                              yielding: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Return the IDM accelerations and the updated yield latch of the given slots."""
         cfg = self.config
-        length, lane, route = st['length'], st['lane'], st['route']
         # Leader on the same lane: the nearest vehicle ahead (first smallest j on ties).
         s_i, s_j = s[:, :, None], s[:, None, :]
-        cand = (active[:, :, None] & active[:, None, :]
-                & (lane[:, :, None] == lane[:, None, :]) & (s_j > s_i))
-        rear_j = s - 0.5 * length
-        cand &= ((route[:, :, None] == route[:, None, :])
-                 | ~(rear_j[:, None, :] > st['shared_until'][:, None, None]))
-        g = s_j - s_i - 0.5 * (length[:, :, None] + length[:, None, :])
-        g = np.where(cand, g, np.inf)
-        j = np.argmin(g, axis=2)
-        gap = np.take_along_axis(g, j[:, :, None], axis=2)[:, :, 0]
-        lead_v = np.where(cand.any(axis=2), np.take_along_axis(v, j, axis=1), 0.0)
+        rear_j = s - st['half_len']
+        cand = st['pair'] & (s_j > s_i) & (
+            st['same_route'] | ~(rear_j[:, None, :] > st['shared_until'][:, None, None]))
+        g = np.where(cand, s_j - s_i - st['half_sum'], np.inf)
+        gap = g.min(axis=2)
+        lead_v = np.where(gap < np.inf, v[st['rows'], np.argmin(g, axis=2)], 0.0)
         # The ego is a leader once it has merged onto a vehicle's path.
         z_ego_in, z_veh_in = st['z_ego_in'], st['z_veh_in']
-        ego_front = ego_s + 0.5 * EGO_LENGTH
-        ego_rear = ego_s - 0.5 * EGO_LENGTH
-        merged = (st['z_ego_out'] >= st['ego_end'][:, None]) & (ego_front[:, None] > z_ego_in)
+        ego_front = (ego_s + 0.5 * EGO_LENGTH)[:, None]
+        ego_rear = (ego_s - 0.5 * EGO_LENGTH)[:, None]
         ego_on_path = z_veh_in + (ego_s[:, None] - z_ego_in)
-        g_ego = ego_on_path - s - 0.5 * (length + EGO_LENGTH)
-        follow = merged & active & (ego_on_path > s) & (g_ego < gap)
+        g_ego = ego_on_path - s - st['ego_gap_off']
+        follow = st['may_follow'] & (ego_front > z_ego_in) & (ego_on_path > s) & (g_ego < gap)
         gap = np.where(follow, g_ego, gap)
         lead_v = np.where(follow, ego_v[:, None], lead_v)
         # Yield rule and its latch.
-        front = s + 0.5 * length
-        inside = (((ego_front[:, None] - z_ego_in) > cfg.yield_fraction * EGO_LENGTH)
-                  & (ego_rear[:, None] < st['z_trigger_out']))
-        trigger = inside & (front < z_veh_in) & ((z_veh_in - front) <= st['reaction'])
-        not_cleared = ego_rear[:, None] < st['z_ego_out']
-        yielding = (yielding | (trigger & st['yields'])) & not_cleared & (front < z_veh_in)
+        front = s + st['half_len']
+        ahead = front < z_veh_in
+        trigger = (((ego_front - z_ego_in) > cfg.yield_fraction * EGO_LENGTH)
+                   & (ego_rear < st['z_trigger_out']) & ahead
+                   & ((z_veh_in - front) <= st['reaction']))
+        yielding = (yielding | (trigger & st['yields'])) & (ego_rear < st['z_ego_out']) & ahead
         yield_gap = z_veh_in - cfg.yield_stop_margin - front
         use_yield = yielding & (yield_gap < gap)
         gap = np.where(use_yield, yield_gap, gap)
@@ -363,9 +372,9 @@ class BatchedIntersectionEnv:
         h = dt / cfg.substeps
         v_start = ego_v
         acc = self.a[sel]
+        self._step_constants(st, active)
         for _ in range(cfg.substeps):
-            acc, yielding = self._others_acceleration(st, ego_s, ego_v, s, v, v_des, active,
-                                                      yielding)
+            acc, yielding = self._others_acceleration(st, ego_s, ego_v, s, v, v_des, yielding)
             s_new, v_new = integrate(s, v, acc, h)
             s = np.where(active, s_new, s)
             v = np.where(active, v_new, v)
@@ -376,10 +385,10 @@ class BatchedIntersectionEnv:
         k = cfg.speed_noise_rate
         z = np.zeros_like(s)
         nveh = self.num_vehicles
-        for r, b in enumerate(rows.tolist()):
+        for j, b in enumerate(rows.tolist()):
             rng = self._rngs[b]
             assert rng is not None
-            z[r, :nveh[b]] = rng.standard_normal(int(nveh[b]))
+            z[j, :nveh[b]] = rng.standard_normal(int(nveh[b]))
         v_des = (v_des + k * (st['v_mean'] - v_des) * dt
                  + st['noise'] * math.sqrt(2.0 * k * dt) * z)
         v_des = np.maximum(v_des, 1.0)
@@ -400,9 +409,9 @@ class BatchedIntersectionEnv:
         rc = cfg.reward
         speed = -rc.w_speed * np.abs(ego_v - rc.desired_speed) / rc.desired_speed
         comfort = -rc.w_comfort * np.abs(ego_a - a_prev) / (ACTION_MAX - ACTION_MIN)
-        terminal = np.select([outcome == OUTCOME_COLLISION, outcome == OUTCOME_TIMEOUT,
-                              outcome == OUTCOME_PASSED], [rc.collision, rc.timeout, rc.passed],
-                             0.0)
+        terminal = np.where(collided, rc.collision,
+                            np.where(outcome == OUTCOME_PASSED, rc.passed,
+                                     np.where(outcome == OUTCOME_TIMEOUT, rc.timeout, 0.0)))
         r = 0.0 + speed + comfort + terminal
         self.episode_return[sel] += r
         self.min_ttc[sel] = np.minimum(self.min_ttc[sel], self._min_ttc(rows))
@@ -425,25 +434,26 @@ class BatchedIntersectionEnv:
         """Recompute positions and headings of the slots ``rows`` from the paths."""
         li = self.layout_index[rows]
         ego_s = self.ego_s[rows]
-        for lay in np.unique(li).tolist():
-            m = li == lay
+        layouts = set(li.tolist())
+        for lay in layouts:
+            m = li == lay if len(layouts) > 1 else slice(None)
             tab = self._ego_tables[lay]
             x, y, yaw, idx = tab.path.pose_index(ego_s[m])
             r = rows[m]
             self.ego_x[r], self.ego_y[r], self.ego_yaw[r] = x, y, yaw
             self.ego_cos[r], self.ego_sin[r] = tab.cos[idx], tab.sin[idx]
-        pid = self.pid[rows]
-        s = self.s[rows]
-        out = {name: getattr(self, name)[rows] for name in
-               ('x', 'y', 'yaw', 'cos_yaw', 'sin_yaw')}
-        for p in np.unique(pid[pid >= 0]).tolist():
+        # Active vehicles only (the others are never observed), grouped by path.
+        r_idx, v_idx = np.nonzero(self.active[rows])
+        r_idx = rows[r_idx]
+        pid = self.pid[r_idx, v_idx]
+        s = self.s[r_idx, v_idx]
+        for p in set(pid.tolist()):
             m = pid == p
             tab = self._paths[p]
             x, y, yaw, idx = tab.path.pose_index(s[m])
-            out['x'][m], out['y'][m], out['yaw'][m] = x, y, yaw
-            out['cos_yaw'][m], out['sin_yaw'][m] = tab.cos[idx], tab.sin[idx]
-        for name, value in out.items():
-            getattr(self, name)[rows] = value
+            r, i = r_idx[m], v_idx[m]
+            self.x[r, i], self.y[r, i], self.yaw[r, i] = x, y, yaw
+            self.cos_yaw[r, i], self.sin_yaw[r, i] = tab.cos[idx], tab.sin[idx]
 
     def _collisions(self, rows: np.ndarray) -> np.ndarray:
         """Whether the ego overlaps any active vehicle, per slot in ``rows``.
