@@ -106,6 +106,11 @@ def make_frame(snap: TrafficSnapshot) -> np.ndarray:
     return np.asarray(frame, dtype=np.float32)
 
 
+def _clip_unit(x: np.ndarray) -> np.ndarray:
+    """Clip to [-1, 1] elementwise, as ``_clip`` does (and faster than ``np.clip``)."""
+    return np.minimum(np.maximum(x, -1.0), 1.0)
+
+
 @lru_cache(maxsize=64)
 def _layout_table(names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray,
                                                    np.ndarray]:
@@ -168,18 +173,17 @@ def make_frames(env: BatchedIntersectionEnv,
     ev = ego_v[:, None]
     route = env.route[rows]
     ones = np.ones_like(s)
-    unit = np.clip(np.stack([
+    unit = _clip_unit(np.stack([
         ones, dx / b['distance'], dy / b['distance'],
         (v * c - ev * env.ego_cos[rows, None]) / b['speed'],
         (v * sn - ev * env.ego_sin[rows, None]) / b['speed'],
         c, sn, (route == 0) * ones, (route == 1) * ones, (route == 2) * ones, pending * ones,
         veh_to_zone / b['distance'], ego_to_zone / b['distance'], v / b['speed'],
-        ttz / b['time']], axis=2), -1.0, 1.0)
-    slots = np.take_along_axis(unit, order[:, :, None], axis=1)
-    shown = np.take_along_axis(active, order, axis=1)
-    slots = np.where(shown[:, :, None], slots, 0.0).reshape(len(rows), -1)
+        ttz / b['time']], axis=2))
+    r = np.arange(len(rows))[:, None]
+    slots = np.where(active[r, order][:, :, None], unit[r, order], 0.0).reshape(len(rows), -1)
     frames = np.zeros((len(rows), FRAME_SIZE), dtype=np.float32)
-    frames[:, :len(EGO_FEATURES)] = np.clip(ego, -1.0, 1.0)
+    frames[:, :len(EGO_FEATURES)] = _clip_unit(ego)
     frames[:, len(EGO_FEATURES):len(EGO_FEATURES) + slots.shape[1]] = slots
     return frames
 
