@@ -49,6 +49,11 @@ class LazySnapshots(Sequence[TrafficSnapshot]):
         """Return the number of slots."""
         return len(self._slots)
 
+    @property
+    def episode_indices(self) -> list[int]:
+        """Return, for each snapshot, the index in ``seeds`` of its episode."""
+        return list(self._slots)
+
     @overload
     def __getitem__(self, j: int) -> TrafficSnapshot: ...
 

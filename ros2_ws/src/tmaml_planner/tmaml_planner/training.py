@@ -189,14 +189,22 @@ class Trainer:
         return save_checkpoint(path, meta, {'actor': self.agent.actor.state_dict()})
 
     # -- acting --------------------------------------------------------------------------
-    def _explore_policy(self, actor: torch.nn.Module | None = None) -> Callable:
-        def policy(states: np.ndarray, snaps: object) -> np.ndarray:
+    def _explore_policy(self, actors: list[torch.nn.Module] | None = None) -> Callable:
+        """Exploring policy: uniform warm-up, then actor plus Gaussian noise.
+
+        ``actors`` (one per episode of the batch) replace the agent's actor, as for MAML's
+        query episodes collected with each task's adapted actor.
+        """
+        def policy(states: np.ndarray, snaps: Any) -> np.ndarray:
             if self.state.env_steps < self.cfg.warmup_steps:
                 return self.rng.uniform(ACTION_MIN, ACTION_MAX, size=len(states))
-            if actor is None:
+            if actors is None:
                 return self.agent.act(states, self.rng)
+            idx = snaps.episode_indices
+            a = np.empty(len(states))
             with torch.no_grad():
-                a = actor(torch.as_tensor(states)).numpy()[:, 0]
+                for j, i in enumerate(idx):
+                    a[j] = float(actors[i](torch.as_tensor(states[j:j + 1]))[0, 0])
             noise = self.rng.normal(0.0, self.cfg.ddpg.exploration_noise
                                     * (ACTION_MAX - ACTION_MIN), size=a.shape)
             return np.clip(a + noise, ACTION_MIN, ACTION_MAX)
@@ -207,8 +215,9 @@ class Trainer:
             return self.agent.act(states)
         return policy
 
-    def _collect(self, seeds: list[int], actor: torch.nn.Module | None = None) -> list[Episode]:
-        eps = run_episodes(seeds, self._explore_policy(actor), self.cfg.frames,
+    def _collect(self, seeds: list[int],
+                 actors: list[torch.nn.Module] | None = None) -> list[Episode]:
+        eps = run_episodes(seeds, self._explore_policy(actors), self.cfg.frames,
                            config=self.sim_config, record=True)
         for ep in eps:
             self.replay.add(ep.states, ep.actions, ep.rewards, ep.next_states, ep.terminals)
@@ -247,17 +256,16 @@ class Trainer:
         agent = self.agent
         assert isinstance(agent, MAMLDDPG)
         ntask = max(1, min(cfg.maml.tasks_per_meta_update, left // 2))
-        eps, tasks = [], []
         base = self.state.episodes
-        for t in range(ntask):
-            # Support and query episode of one task: the same scenario seed.
-            seed = training_seed(cfg.seed, base + 2 * t)
-            support = self._collect([seed])[0]
-            s_states = self._task_states(support)
-            adapted = agent.adapted_actor(s_states) if self.replay.size else None
-            query = self._collect([seed], actor=adapted)[0]
-            eps += [support, query]
-            tasks.append((s_states, self._task_states(query)))
+        # A task is a scenario: its support and its query episode share the seed.
+        seeds = [training_seed(cfg.seed, base + 2 * t) for t in range(ntask)]
+        supports = self._collect(seeds)
+        s_states = [self._task_states(ep) for ep in supports]
+        adapted = ([agent.adapted_actor(s) for s in s_states] if self.replay.size
+                   else [agent.actor] * ntask)
+        queries = self._collect(seeds, actors=adapted)
+        tasks = [(s, self._task_states(q)) for s, q in zip(s_states, queries, strict=True)]
+        eps = [e for pair in zip(supports, queries, strict=True) for e in pair]
         n_upd = self._updates_for(sum(e.steps for e in eps))
         if n_upd:
             self._td_updates(n_upd, update_actor=False)
