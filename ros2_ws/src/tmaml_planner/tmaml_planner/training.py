@@ -12,7 +12,7 @@ from __future__ import annotations
 import csv
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -189,7 +189,7 @@ class Trainer:
         return save_checkpoint(path, meta, {'actor': self.agent.actor.state_dict()})
 
     # -- acting --------------------------------------------------------------------------
-    def _explore_policy(self, actors: list[torch.nn.Module] | None = None) -> Callable:
+    def _explore_policy(self, actors: Sequence[torch.nn.Module] | None = None) -> Callable:
         """Exploring policy: uniform warm-up, then actor plus Gaussian noise.
 
         ``actors`` (one per episode of the batch) replace the agent's actor, as for MAML's
@@ -216,7 +216,7 @@ class Trainer:
         return policy
 
     def _collect(self, seeds: list[int],
-                 actors: list[torch.nn.Module] | None = None) -> list[Episode]:
+                 actors: Sequence[torch.nn.Module] | None = None) -> list[Episode]:
         eps = run_episodes(seeds, self._explore_policy(actors), self.cfg.frames,
                            config=self.sim_config, record=True)
         for ep in eps:
