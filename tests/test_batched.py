@@ -4,15 +4,15 @@ import math
 import os
 import subprocess
 import sys
-from dataclasses import fields
+from dataclasses import fields, replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from intersection_sim.batched import BatchedIntersectionEnv
-from intersection_sim.env import IntersectionEnv, SimConfig
-from intersection_sim.reward import EpisodeLimits
+from intersection_sim.env import EGO_LENGTH, EGO_WIDTH, IntersectionEnv, SimConfig
+from intersection_sim.reward import EpisodeLimits, collides
 from intersection_sim.scenario import ScenarioConfig
 from intersection_sim.state import (
     OUTCOME_COLLISION,
@@ -223,6 +223,32 @@ def test_step_checks_actions_and_ignores_idle_slots():
         env.snapshot(1)
     with pytest.raises(IndexError):
         env.reset(3, 0)
+
+
+def test_corner_overlap_beyond_the_half_lengths_is_a_collision_in_both_envs():
+    """Two boxes at yaw atan(W/L), L + 0.1 m apart along x: they overlap (closed form).
+
+    In the box frame the offset is (d cos t, d sin t) with d = L + 0.1, inside (L, W);
+    a prefilter on half lengths (d > L) would wrongly rule the pair out.
+    """
+    length, width = EGO_LENGTH, EGO_WIDTH
+    yaw = math.atan2(width, length)
+    d = length + 0.1
+    assert d * math.cos(yaw) < length and d * math.sin(yaw) < width
+    ego = VehicleSnap(id=0, x=0.0, y=0.0, yaw=yaw, speed=0.0, acceleration=0.0,
+                      length=length, width=width, route=0, lane=0, path_s=0.0,
+                      yielding=False)
+    other = replace(ego, id=1, x=d)
+    assert collides(ego, other)
+    assert not collides(ego, replace(other, x=length + width))   # clearly apart
+    env = BatchedIntersectionEnv(1)
+    env.reset(0, 0)
+    for x, expected in ((d, True), (length + width, False)):
+        env.ego_x[0], env.ego_y[0], env.ego_yaw[0] = 0.0, 0.0, yaw
+        env.x[0, 0], env.y[0, 0], env.yaw[0, 0] = x, 0.0, yaw
+        env.length[0, 0], env.width[0, 0] = length, width
+        env.active[0, 1:] = False
+        assert env._collisions(np.array([0])).tolist() == [expected]
 
 
 def test_reset_rejects_tasks_larger_than_the_batch():

@@ -21,7 +21,7 @@ import numpy as np
 
 from .behavior import idm_acceleration
 from .env import EGO_LENGTH, EGO_WIDTH, SimConfig, integrate
-from .geometry import FloatArray, Path, box_corners, boxes_overlap
+from .geometry import FloatArray, Path, bounding_reach, box_corners, boxes_overlap
 from .layout import Layout, get_layout
 from .reward import ACTION_MAX, ACTION_MIN
 from .scenario import Task, sample_task
@@ -463,8 +463,7 @@ class BatchedIntersectionEnv:
         """
         ex, ey = self.ego_x[rows], self.ego_y[rows]
         x, y = self.x[rows], self.y[rows]
-        length = self.length[rows]
-        reach = 0.5 * (EGO_LENGTH + length)
+        reach = bounding_reach(EGO_LENGTH, EGO_WIDTH, self.length[rows], self.width[rows])
         near = (self.active[rows] & ~(np.abs(ex[:, None] - x) > reach)
                 & ~(np.abs(ey[:, None] - y) > reach))
         collided = np.zeros(len(rows), dtype=bool)

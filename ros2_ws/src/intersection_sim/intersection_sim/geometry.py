@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -91,6 +92,15 @@ def box_corners(x: float, y: float, yaw: float, length: float, width: float) -> 
     local = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]])
     rot = np.array([[c, -s], [s, c]])
     return np.asarray(local @ rot.T + np.array([x, y]), dtype=np.float64)
+
+
+def bounding_reach(length_a: Any, width_a: Any, length_b: Any, width_b: Any) -> Any:
+    """Centre distance per axis beyond which two boxes cannot overlap, whatever their yaw.
+
+    A box reaches at most half its diagonal from its centre along any axis. Works on
+    floats and on numpy arrays (broadcast).
+    """
+    return 0.5 * (np.hypot(length_a, width_a) + np.hypot(length_b, width_b))
 
 
 def boxes_overlap(a: FloatArray, b: FloatArray) -> bool:

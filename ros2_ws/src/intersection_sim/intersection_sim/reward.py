@@ -6,10 +6,9 @@ rebuilt from a bag, so a reward can always be recomputed from recorded states.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
-from .geometry import box_corners, boxes_overlap
+from .geometry import bounding_reach, box_corners, boxes_overlap
 from .layout import get_layout
 from .state import (
     OUTCOME_COLLISION,
@@ -60,8 +59,7 @@ class EpisodeLimits:
 
 def collides(ego: VehicleSnap, other: VehicleSnap) -> bool:
     """Oriented bounding-box overlap of two vehicles."""
-    # A box reaches up to half its diagonal from its centre along any axis.
-    reach = 0.5 * (math.hypot(ego.length, ego.width) + math.hypot(other.length, other.width))
+    reach = bounding_reach(ego.length, ego.width, other.length, other.width)
     if abs(ego.x - other.x) > reach or abs(ego.y - other.y) > reach:
         return False
     return boxes_overlap(box_corners(ego.x, ego.y, ego.yaw, ego.length, ego.width),
