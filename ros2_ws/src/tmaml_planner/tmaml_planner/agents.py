@@ -241,7 +241,9 @@ class MAMLConfig:
     Attributes:
         inner_lr: SGD step size of the inner (adaptation) step.
         first_order: drop the second-order term (the ablation).
-        tasks_per_meta_update: tasks whose query losses are summed in one meta-update.
+        tasks_per_meta_update: tasks whose query losses are summed in one meta-update
+            (2 tasks of ``task_states`` = 64 query states: 128 states per actor update,
+            the size of T-DDPG's minibatch).
         matched_updates: also run meta-updates from a queue of recent tasks so the actor
             gets as many updates as T-DDPG's (one per critic update).
         task_states: states per task drawn for the support and for the query loss.
@@ -249,7 +251,7 @@ class MAMLConfig:
 
     inner_lr: float = 0.05
     first_order: bool = False
-    tasks_per_meta_update: int = 4
+    tasks_per_meta_update: int = 2
     matched_updates: bool = True
     task_states: int = 64
 
