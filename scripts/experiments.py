@@ -79,10 +79,10 @@ def make_preset(name: str) -> Preset:
     else:
         raise SystemExit(f'unknown preset {name!r}: full or quick')
     ep = f'episodes={p.episodes}'
-    for s in p.seeds:
-        p.runs.append(Run('main', 'DDPG', 'ddpg', s, (ep,)))
-        p.runs.append(Run('main', 'T-DDPG', 't_ddpg', s, (ep,)))
+    for s in p.seeds:   # the longest run of a seed first, so that two jobs finish together
         p.runs.append(Run('main', 'T-MAML-DDPG', 't_maml_ddpg', s, (ep,)))
+        p.runs.append(Run('main', 'T-DDPG', 't_ddpg', s, (ep,)))
+        p.runs.append(Run('main', 'DDPG', 'ddpg', s, (ep,)))
     for s in p.ablation_seeds:
         for k in (2, 8):
             p.runs.append(Run('k', f'T-DDPG k={k}', 't_ddpg', s, (ep, f'k={k}')))
@@ -146,8 +146,12 @@ def mean_ci(x: list[float]) -> tuple[float, float, float]:
     return m, m - h, m + h
 
 
-def cmd_report(preset_name: str) -> dict[str, Any]:
-    """Evaluate every run and the rule-based baseline; write the table, figures, JSON."""
+def cmd_report(preset_name: str, partial: bool = False) -> dict[str, Any]:
+    """Evaluate every run and the rule-based baseline; write the table, figures, JSON.
+
+    With ``partial``, runs not trained yet are left out (and counted in the output)
+    instead of stopping the report.
+    """
     import matplotlib
     matplotlib.use('Agg')
     preset = make_preset(preset_name)
@@ -158,11 +162,16 @@ def cmd_report(preset_name: str) -> dict[str, Any]:
              for n in preset.bank_sizes}
     evals: dict[str, dict[int, list[dict[str, Any]]]] = {}
     curves: dict[str, list[dict[str, np.ndarray]]] = {}
+    missing = []
     for run in preset.runs:
         d = run_dir(preset_name, run)
         if not (d / 'policy.pt').exists():
+            if partial:
+                missing.append(run.name)
+                print(f'[report] {run.name} is not trained: left out', flush=True)
+                continue
             raise SystemExit(f'{run.name} is not trained; run `experiments.py train '
-                             f'--preset {preset_name}` first')
+                             f'--preset {preset_name}` first (or report with --partial)')
         curves.setdefault(run.label, []).append(read_tests(d / 'tests.csv'))
         for n, seeds in banks.items():
             s = summary(run.label, evaluate(str(d / 'policy.pt'), seeds))
@@ -175,10 +184,14 @@ def cmd_report(preset_name: str) -> dict[str, Any]:
     table = build_table(evals, preset)
     learning = learning_stats(curves)
     figures = make_figures(curves, out, preset_name)
-    maml0 = next(r for r in preset.runs if r.label == 'T-MAML-DDPG')
-    figures += make_replays(str(run_dir(preset_name, maml0) / 'policy.pt'),
-                            banks[min(banks)], out)
+    trained = [r for r in preset.runs if r.name not in missing]
+    replayed = next((r for r in trained if r.label == 'T-MAML-DDPG'),
+                    next((r for r in trained if r.label == 'T-DDPG'), None))
+    if replayed is not None:
+        figures += make_replays(str(run_dir(preset_name, replayed) / 'policy.pt'),
+                                banks[min(banks)], out)
     results = {'preset': preset_name, 'episodes': preset.episodes, 'table': table,
+               'runs_trained': len(preset.runs) - len(missing), 'runs_missing': missing,
                'learning': learning, 'figures': figures,
                'early_tests': list(EARLY_TESTS),
                'report_wall_time_s': round(time.monotonic() - t0, 1)}
@@ -216,7 +229,10 @@ def learning_stats(curves: dict[str, list[dict[str, np.ndarray]]]) -> dict[str, 
         final = [float(np.mean(r['mean_return'][-10:])) for r in runs]
         stats[label] = {'early_test_return': mean_ci(early),
                         'convergence_test_index': [c for c in conv],
-                        'final_test_return': mean_ci(final)}
+                        'final_test_return': mean_ci(final),
+                        # The last test is taken at the end of the budget: whole-run figures.
+                        'train_wall_time_s': mean_ci([float(r['wall_time_s'][-1]) for r in runs]),
+                        'env_steps': mean_ci([float(r['env_steps'][-1]) for r in runs])}
     if 'T-DDPG' in stats and 'T-MAML-DDPG' in stats:
         stats['maml_vs_tddpg_early'] = relative_improvement(
             stats['T-MAML-DDPG']['early_test_return'][0],
@@ -367,7 +383,11 @@ def _fmt_ci(v: Any, pct: bool = False) -> str:
 
 def markdown(results: dict[str, Any]) -> str:
     """Render the results as Markdown (table, learning statistics, figures)."""
-    lines = [f'Preset `{results["preset"]}`: {results["episodes"]} training episodes per run.',
+    lines = [f'Preset `{results["preset"]}`: {results["episodes"]} training episodes per run, '
+             f'{results["runs_trained"]} runs'
+             + (f' ({len(results["runs_missing"])} not trained, left out: '
+                f'{", ".join(results["runs_missing"])})' if results['runs_missing'] else '')
+             + '.',
              '', '| policy | bank | seeds | pass % (seed mean, 95 % t-CI) | pass % pooled Wilson '
              '| collision % | timeout % | time to pass (s) | min TTC (s) | max jerk (m/s^3) |',
              '|---|---|---|---|---|---|---|---|---|---|']
@@ -379,12 +399,14 @@ def markdown(results: dict[str, Any]) -> str:
                      f'| {_fmt_ci(r["mean_time_to_pass_s"])} | {_fmt_ci(r["mean_min_ttc_s"])} | '
                      f'{_fmt_ci(r["mean_max_abs_jerk"])} |')
     lines += ['', '| model | early test return | convergence test index per seed | '
-              'final test return |', '|---|---|---|---|']
+              'final test return | training wall time (s) | environment steps |',
+              '|---|---|---|---|---|---|']
     for label, s in results['learning'].items():
         if label.startswith('maml_vs'):
             continue
         lines.append(f'| {label} | {_fmt_ci(s["early_test_return"])} | '
-                     f'{s["convergence_test_index"]} | {_fmt_ci(s["final_test_return"])} |')
+                     f'{s["convergence_test_index"]} | {_fmt_ci(s["final_test_return"])} | '
+                     f'{s["train_wall_time_s"][0]:.0f} | {s["env_steps"][0]:.0f} |')
     gain = results['learning'].get('maml_vs_tddpg_early')
     if gain:
         lines += ['', f'T-MAML-DDPG vs T-DDPG early test return: '
@@ -400,6 +422,8 @@ def main() -> None:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('command', choices=('train', 'report', 'all'))
     ap.add_argument('--preset', default='full', help='full (the protocol) or quick')
+    ap.add_argument('--partial', action='store_true',
+                    help='report: leave out runs that are not trained yet')
     ap.add_argument('--jobs', type=int, default=max(1, (os.cpu_count() or 2)),
                     help='training runs in parallel (one torch thread each)')
     args = ap.parse_args()
@@ -407,7 +431,7 @@ def main() -> None:
     if args.command in ('train', 'all'):
         cmd_train(args.preset, args.jobs)
     if args.command in ('report', 'all'):
-        cmd_report(args.preset)
+        cmd_report(args.preset, partial=args.partial)
     print(f'[experiments] {args.command} --preset {args.preset}: '
           f'{time.monotonic() - t0:.0f} s wall time')
 

@@ -143,3 +143,34 @@ def test_state_dict_round_trip(cls):
     x = torch.randn(5, DIM)
     assert torch.equal(a.actor(x), b.actor(x))
     assert b.updates == a.updates
+
+
+def test_saturation_penalty_is_zero_inside_the_margin_and_unsticks_a_saturated_actor():
+    agent = DDPG(DIM, SMALL, seed=0)
+    margin = SMALL.saturation_margin
+    inside = torch.linspace(-margin, margin, 9)[:, None]
+    assert float(agent.saturation_loss(inside)) == 0.0
+    z = torch.tensor([[margin + 1.0], [-margin - 2.0]])
+    assert float(agent.saturation_loss(z)) == pytest.approx(
+        SMALL.saturation_penalty * (1.0 + 4.0) / 2)
+    # Drive the actor deep into saturation: the critic's gradient vanishes through tanh,
+    # the penalty's does not, so an actor step moves the pre-tanh output back.
+    states = fixed_batch().state
+    with torch.no_grad():
+        agent.actor.net[-1].bias.fill_(25.0)
+    before = agent.actor.net(states).mean().item()
+    critic_only = -agent.critic(states, agent.actor(states)).mean()
+    grads = torch.autograd.grad(critic_only, agent.actor.net[-1].bias)
+    assert abs(float(grads[0])) < 1e-12
+    agent.update_actor(fixed_batch())
+    assert agent.actor.net(states).mean().item() < before
+
+
+def test_meta_loss_carries_the_saturation_term_of_the_unadapted_actor():
+    agent = MAMLDDPG(DIM, SMALL, MAMLConfig(first_order=True), seed=0)
+    tasks = [(fixed_batch(seed=1).state, fixed_batch(seed=2).state)]
+    base = agent.meta_loss(tasks).item()
+    with torch.no_grad():
+        agent.actor.net[-1].bias.add_(30.0)
+    # Saturated: the inner and query losses barely change, the penalty dominates.
+    assert agent.meta_loss(tasks).item() > base + 100.0

@@ -113,6 +113,12 @@ class DDPGConfig:
         batch_size: minibatch size.
         exploration_noise: std of the Gaussian exploration noise, fraction of the range.
         policy_frequency: actor (and target) update every this many critic updates.
+        saturation_penalty: weight of ``mean(relu(|z| - saturation_margin)^2)`` on the
+            actor's pre-tanh output ``z``, added to every actor loss. Zero while
+            ``|z| <= saturation_margin``; it only pulls a saturated actor back, where the
+            critic's gradient no longer passes the tanh (seen here: a T-MAML-DDPG actor
+            stuck at z of about 20, full acceleration in every state).
+        saturation_margin: ``|z|`` from which the penalty applies (tanh(2) = 0.96).
     """
 
     hidden: tuple[int, ...] = (128, 128)
@@ -124,6 +130,8 @@ class DDPGConfig:
     batch_size: int = 128
     exploration_noise: float = 0.1
     policy_frequency: int = 1
+    saturation_penalty: float = 1.0
+    saturation_margin: float = 2.0
 
 
 def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:
@@ -185,9 +193,17 @@ class DDPG:
         self.critic_opt.step()
         return float(loss.detach())
 
+    def saturation_loss(self, pre_tanh: torch.Tensor) -> torch.Tensor:
+        """Penalty on pre-tanh outputs beyond the margin (see :class:`DDPGConfig`)."""
+        cfg = self.config
+        excess = torch.relu(pre_tanh.abs() - cfg.saturation_margin)
+        return cfg.saturation_penalty * (excess ** 2).mean()
+
     def actor_loss(self, states: torch.Tensor) -> torch.Tensor:
-        """Deterministic policy-gradient loss ``-mean Q(s, pi(s))``."""
-        return -self.critic(states, self.actor(states)).mean()
+        """Deterministic policy-gradient loss ``-mean Q(s, pi(s))`` plus the saturation term."""
+        pre = self.actor.net(states)
+        action = torch.tanh(pre) * self.actor.action_scale + self.actor.action_bias
+        return -self.critic(states, action).mean() + self.saturation_loss(pre)
 
     def update_actor(self, batch: Batch) -> float:
         """One Adam step on the actor (the critic's gradients are discarded)."""
@@ -292,7 +308,10 @@ class MAMLDDPG(DDPG):
         return actor
 
     def meta_loss(self, tasks: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
-        """Sum over tasks of the query loss after adapting on that task's support."""
+        """Sum over tasks of the query loss after adapting on that task's support.
+
+        Plus the saturation term of the (deployed, unadapted) actor on the query states.
+        """
         critic = self._frozen_critic()
         params: Params = dict(self.actor.named_parameters())
         total = torch.zeros(())
@@ -300,6 +319,7 @@ class MAMLDDPG(DDPG):
             adapted = self.adapt(params, support, critic,
                                  create_graph=not self.maml.first_order)
             total = total + self.inner_loss(adapted, query, critic)
+            total = total + self.saturation_loss(self.actor.net(query))
         return total
 
     def meta_update(self, tasks: list[tuple[torch.Tensor, torch.Tensor]]) -> float:
