@@ -1,0 +1,34 @@
+# Training configuration: every key of tmaml_planner.training.TrainConfig with its default
+# (tests/test_train_config.py keeps this file equal to the code). Copy it, edit it, and run
+#   ros2 run tmaml_planner train --config my_train.yaml --algorithm t_maml_ddpg --seed 0
+# Flags override the file: --algorithm, --episodes, --seed, --k, --set key=value.
+algorithm: t_ddpg           # ddpg | t_ddpg | t_maml_ddpg
+k: 0                        # frames per state; 0 = the algorithm's default (ddpg 1, others 4)
+episodes: 2000              # training budget; MAML's support and query episodes count
+seed: 0                     # networks, exploration and training scenarios
+warmup_steps: 2000          # uniform-random actions for this many environment steps
+updates_per_step: 0.25      # gradient updates per collected environment step
+replay_size: 300000         # transitions
+parallel_episodes: 4        # episodes collected side by side between updates
+eval_every: 20              # training episodes between deterministic tests
+test_bank_size: 10          # scenarios of the held-out test bank
+checkpoint_every: 100       # training episodes between resumable checkpoints
+torch_threads: 1
+ddpg:
+  hidden: [128, 128]
+  activation: relu
+  actor_lr: 0.0003
+  critic_lr: 0.0003
+  gamma: 0.99
+  tau: 0.005
+  batch_size: 128
+  exploration_noise: 0.1    # Gaussian std, fraction of the action range
+  policy_frequency: 1
+  saturation_penalty: 1.0   # on the actor's pre-tanh output beyond the margin
+  saturation_margin: 2.0
+maml:
+  inner_lr: 0.05
+  first_order: false
+  tasks_per_meta_update: 2
+  matched_updates: true
+  task_states: 64
