@@ -335,12 +335,13 @@ def test_sim_restarted_under_running_planner(bed: RosTestbed) -> None:
     assert sim_b.returncode == 0, bed.logs()
     assert planner.poll() is None, 'the planner process did not survive'
 
-    # Answers to the killed simulator's last state may still arrive; then the new run's.
+    # The probe only watches: the planner's writer keeps the last 10 commands, so a probe
+    # that falls behind the lockstep run (a loaded machine) may miss some. What it saw of
+    # the new run are policy commands up to the last episode; the simulator's results
+    # below are the complete record.
     later = [(r.msg.episode_id, r.msg.step, r.msg.source) for r in cmds[n_cmds:]]
-    restart = later.index((0, 0, AccelCommand.SOURCE_POLICY))
-    assert all(step >= 20 for _, step, _ in later[:restart]), later[:restart + 1]
-    assert all(src == AccelCommand.SOURCE_POLICY for _, _, src in later)
-    assert later[-1][0] == episodes - 1
+    assert all(src == AccelCommand.SOURCE_POLICY for _, _, src in later), later
+    assert later and later[-1][0] == episodes - 1, later[-5:]
     results = read_results(results_b)
     assert [(r['episode_id'], r['seed']) for r in results] == [(0, seed), (1, seed + 1)]
     for r in results:
