@@ -362,7 +362,8 @@ def make_replays(policy_path: str, seeds: list[int], out: Path) -> list[str]:
         ax2.set_ylabel('ego acceleration (m/s^2)')
         ax2.set_xlabel('time (s)')
         ax2.grid(alpha=0.3)
-        ax1.set_title(f'Fig. {i + 2}: {rec["num_vehicles"]} vehicles, ego {rec["behaviour"]}s '
+        what = 'yields' if rec['behaviour'] == 'yield' else 'goes first'
+        ax1.set_title(f'Fig. {i + 2}: {rec["num_vehicles"]} vehicles, the ego {what} '
                       f'(scenario seed {rec["seed"]})')
         fig.tight_layout()
         name = f'fig{i + 2}_replay_{rec["num_vehicles"]}veh_{rec["behaviour"]}.png'
