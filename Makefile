@@ -25,6 +25,7 @@ demo: setup
 
 bench: setup
 	$(IN_ENV) python scripts/bench.py
+	$(IN_ENV) python scripts/bench_batched.py
 
 # Build outputs and caches; `distclean` also removes the virtual environment.
 clean:
