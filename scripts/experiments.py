@@ -90,6 +90,10 @@ def make_preset(name: str) -> Preset:
                           (ep, 'maml.first_order=true')))
         p.runs.append(Run('matched', 'T-MAML-DDPG unmatched updates', 't_maml_ddpg', s,
                           (ep, 'maml.matched_updates=false')))
+        # The inner step at lr 0.05 moves the actions by 0.2-1.8 m/s^2 (measured on the
+        # seed-0 run): the deployed initial actor is far from the adapted ones MAML optimises.
+        p.runs.append(Run('inner_lr', 'T-MAML-DDPG inner lr 0.01', 't_maml_ddpg', s,
+                          (ep, 'maml.inner_lr=0.01')))
     return p
 
 
@@ -274,6 +278,8 @@ def make_figures(curves: dict[str, list[dict[str, np.ndarray]]], out: Path,
         ('ablation_order.png', 'Ablation: MAML first vs second order, matched updates',
          ['T-MAML-DDPG', 'T-MAML-DDPG first order', 'T-MAML-DDPG unmatched updates',
           'T-DDPG'], 'mean_return'),
+        ('ablation_inner_lr.png', 'Ablation: MAML inner learning rate',
+         ['T-MAML-DDPG', 'T-MAML-DDPG inner lr 0.01', 'T-DDPG'], 'mean_return'),
         ('pass_rate_curves.png', 'Test pass rate', ['DDPG', 'T-DDPG', 'T-MAML-DDPG'],
          'pass_rate'),
     ]

@@ -13,3 +13,4 @@ sim_node:
     lockstep_resend_s: 1.0    # s, lockstep: republish the state when no command came
     results_path: ''          # append one JSON line per finished episode ('' = off)
     exit_on_finish: true      # shut the node down after the last episode
+    bag_path: ''              # record the run into this new rosbag2 MCAP bag directory ('' = off)

@@ -11,11 +11,13 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import serialize_message
 from rclpy.task import Future
 from std_srvs.srv import Trigger
 
 from tmaml_msgs.msg import AccelCommand, EpisodeEvent, TrafficState, VehicleState
 
+from .bags import BagError, BagWriter, OfferedQos
 from .conversions import snapshot_to_msg
 from .env import SimConfig
 from .layout import NAMED_LAYOUTS
@@ -64,6 +66,9 @@ class SimNode(Node):
             'append one JSON line per finished episode to this file ("" = off)')).value
         self.exit_on_finish = p('exit_on_finish', True, _desc(
             'shut the node down after the last episode')).value
+        self.bag_path = p('bag_path', '', _desc(
+            'record traffic_state, accel_cmd and episode_event into a new rosbag2 MCAP bag '
+            'directory at this path ("" = off)')).value
         if self.mode not in ('lockstep', 'realtime'):
             raise ValueError(f"parameter mode must be 'lockstep' or 'realtime', "
                              f'got {self.mode!r}')
@@ -82,7 +87,11 @@ class SimNode(Node):
 
         self.state_pub = self.create_publisher(TrafficState, 'traffic_state', RELIABLE)
         self.event_pub = self.create_publisher(EpisodeEvent, 'episode_event', EVENTS)
-        self.create_subscription(AccelCommand, 'accel_cmd', self._on_command, RELIABLE)
+        self.cmd_sub = self.create_subscription(AccelCommand, 'accel_cmd', self._on_command,
+                                                RELIABLE)
+        self.bag: BagWriter | None = None
+        if self.bag_path:
+            self.bag = self._open_bag(self.bag_path)
         self.create_service(Trigger, '~/reset', self._on_reset)
         if self.mode == 'realtime':
             self.create_timer(1.0 / self.rate, self._on_tick)
@@ -92,11 +101,42 @@ class SimNode(Node):
                                f'seed {seed}, episodes {n or "unlimited"}')
         self._start_episode()
 
+    # -- recording -----------------------------------------------------------------------
+    def _open_bag(self, path: str) -> BagWriter:
+        topics = {'traffic_state': self.state_pub.topic_name,
+                  'accel_cmd': self.cmd_sub.topic_name,
+                  'episode_event': self.event_pub.topic_name}
+        qos = {'traffic_state': OfferedQos(depth=RELIABLE.depth),
+               'accel_cmd': OfferedQos(depth=RELIABLE.depth),
+               'episode_event': OfferedQos(depth=EVENTS.depth)}
+        try:
+            bag = BagWriter(path, topics=topics, qos=qos, serialize=serialize_message).open()
+        except BagError as exc:
+            raise ValueError(f'parameter bag_path: {exc}') from exc
+        self.get_logger().info(f'recording {sorted(topics.values())} into {path}')
+        return bag
+
+    def _record(self, topic: str, msg: object) -> None:
+        if self.bag is not None and self.bag.is_open:
+            self.bag.write(topic, msg, self.get_clock().now().nanoseconds)
+
+    def close_bag(self) -> None:
+        """Finish the bag (MCAP summary and metadata.yaml); safe to call more than once."""
+        if self.bag is not None and self.bag.is_open:
+            self.bag.close()
+            self.get_logger().info(f'bag {self.bag_path} closed: {self.bag.counts}')
+
+    def destroy_node(self) -> None:
+        """Close the bag, then destroy the node."""
+        self.close_bag()
+        super().destroy_node()
+
     # -- publishing ----------------------------------------------------------------------
     def _publish_state(self, snap: TrafficSnapshot) -> None:
         msg = snapshot_to_msg(snap, TrafficState, VehicleState,
                               stamp=self.get_clock().now().to_msg())
         self.state_pub.publish(msg)
+        self._record('traffic_state', msg)
         self._last_pub = time.monotonic()
 
     def _publish_event(self, res: EpisodeResult) -> None:
@@ -117,6 +157,7 @@ class SimNode(Node):
         e.fallback_steps = res.fallback_steps
         e.rejected_commands = res.rejected_commands
         self.event_pub.publish(e)
+        self._record('episode_event', e)
 
     def _start_episode(self) -> None:
         snap, res = self.runner.start_episode()
@@ -126,6 +167,8 @@ class SimNode(Node):
 
     def _finish(self, res: EpisodeResult) -> None:
         self._publish_event(res)
+        if self.bag is not None:
+            self.bag.flush()     # a finished episode is on disk even if the node is killed
         self.get_logger().info(
             f'episode {res.episode_id} (seed {res.seed}): {OUTCOME_NAMES[res.outcome]} after '
             f'{res.duration:.1f} s, return {res.episode_return:.1f}, '
@@ -154,6 +197,7 @@ class SimNode(Node):
 
     # -- callbacks -----------------------------------------------------------------------
     def _on_command(self, msg: AccelCommand) -> None:
+        self._record('accel_cmd', msg)   # every command received, also those refused
         if self.finished.done():
             return
         why = self.runner.check_command(msg.episode_id, msg.step, msg.acceleration)
