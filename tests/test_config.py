@@ -138,4 +138,4 @@ def test_params_files_run_the_closed_loop(tmp_path: Path) -> None:
     episodes = read_results(results)
     assert len(episodes) == 1
     assert episodes[0]['seed'] == 0          # the file's seed
-    assert episodes[0]['policy'] == 'rule_based'
+    assert episodes[0]['policy'] == 't_maml_ddpg'   # the file's (default) policy

@@ -3,6 +3,6 @@
 #   ros2 run tmaml_planner planner_node --ros-args --params-file planner.yaml
 planner_node:
   ros__parameters:
-    policy: rule_based        # 'rule_based', a shipped checkpoint name, or a .pt path
+    policy: t_maml_ddpg       # 'rule_based', a shipped checkpoint name, or a .pt path
     max_state_age_s: 0.5      # s, a state older than this (stamp vs clock) gets a fallback
     torch_threads: 1          # torch intra-op threads (1 avoids contention on small machines)

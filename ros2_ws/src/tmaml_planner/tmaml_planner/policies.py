@@ -17,7 +17,7 @@ from .networks import Actor
 from .rule_based import GapAcceptancePolicy
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / 'checkpoints'
-DEFAULT_POLICY = 'rule_based'
+DEFAULT_POLICY = 't_maml_ddpg'   # the shipped T-MAML-DDPG checkpoint
 
 
 class Policy(Protocol):
