@@ -18,6 +18,14 @@ from tmaml_planner.policies import DEFAULT_POLICY
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _shown(path: Path) -> Path:
+    """``path`` relative to the working directory when it lies below it."""
+    try:
+        return path.resolve().relative_to(Path.cwd().resolve())
+    except ValueError:
+        return path
+
+
 def main() -> int:
     """Run the demo; return the exit code."""
     ap = argparse.ArgumentParser(description=__doc__)
@@ -49,10 +57,10 @@ def main() -> int:
     summary['seeds'] = [args.seed, args.seed + args.episodes - 1]
     summary['layouts'] = args.layouts
     print(format_table([summary]))
-    print(f'wall time {summary["wall_time_s"]:.1f} s; logs in {out}')
+    print(f'wall time {summary["wall_time_s"]:.1f} s; logs in {_shown(out)}')
     path = out / 'summary.json'
     path.write_text(json.dumps(summary, indent=2) + '\n')
-    print(path)
+    print(_shown(path))
     return 0
 
 

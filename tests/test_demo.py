@@ -1,0 +1,35 @@
+"""`make demo`'s script: a table, then the path of a JSON file with the same figures, last."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip('rclpy')
+pytest.importorskip('tmaml_msgs')
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = [pytest.mark.ros, pytest.mark.timeout(120)]
+
+
+@pytest.mark.parametrize('policy', ['rule_based', 't_maml_ddpg'])
+def test_demo_prints_the_table_and_the_json_path_last(tmp_path, policy):
+    env = dict(os.environ, ROS_DOMAIN_ID=str(60 + (policy == 'rule_based')))
+    res = subprocess.run([sys.executable, str(ROOT / 'scripts' / 'demo.py'), '--episodes', '3',
+                          '--policy', policy, '--out', str(tmp_path / 'demo')],
+                         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=100)
+    assert res.returncode == 0, res.stdout + res.stderr
+    lines = res.stdout.strip().splitlines()
+    path = tmp_path / lines[-1]
+    assert path == tmp_path / 'demo' / 'summary.json'
+    data = json.loads(path.read_text())
+    for key in ('policy', 'scenarios', 'pass_rate', 'collision_rate', 'timeout_rate',
+                'mean_time_to_pass_s'):
+        assert key in data, key
+    assert data['policy'] == policy and data['scenarios'] == 3
+    assert data['pass_rate'] + data['collision_rate'] + data['timeout_rate'] == pytest.approx(1)
+    table = next(line for line in lines if line.startswith(policy))
+    assert f'{100 * data["pass_rate"]:.1f}%' in table
