@@ -144,6 +144,22 @@ def test_stale_state_gives_a_comfortable_stop_then_recovers(ep0, age):
     assert good is not None and good.source == SOURCE_POLICY and good.acceleration == 2.0
 
 
+def test_a_fresh_copy_of_a_step_answered_stale_gets_a_policy_answer(ep0):
+    # A late-delivered old copy, then the simulator's resend of the same step.
+    pol = StubPolicy(value=2.0)
+    core = PlannerCore(pol, max_state_age=0.5)
+    stale = core.on_state(ep0[0], age=1.2)
+    assert stale.source == SOURCE_FALLBACK and not pol.calls
+    fresh = core.on_state(ep0[0], age=0.01)
+    assert fresh.source == SOURCE_POLICY and fresh.acceleration == 2.0
+    assert core.stats.duplicates == 0 and len(pol.calls) == 1
+    assert core.on_state(ep0[0]) is fresh          # a plain duplicate again
+    nxt = core.on_state(ep0[1])
+    # The buffer holds step 0 once, as if the stale copy had never come.
+    np.testing.assert_array_equal(pol.calls[-1][2], stacked(*[ep0[0]] * (K - 1), ep0[1]))
+    assert nxt.step == 1
+
+
 @pytest.mark.parametrize('bad', [math.nan, math.inf, -math.inf])
 def test_non_finite_policy_output_gives_a_fallback(ep0, bad):
     pol = StubPolicy(value=lambda step: bad if step == 1 else 0.5)

@@ -138,7 +138,7 @@ def test_sim_rejects_bad_commands_and_ignores_wrong_steps(bed: RosTestbed) -> No
     assert end.episode_id == 0 and end.seed == seed
     assert end.rejected_commands == 3
     assert end.fallback_steps == 3
-    assert end.steps == max_step() + 1
+    assert end.steps == max_step()       # the terminal state is published too
     assert end.policy == 'test_probe'
     assert sim.wait(10.0) == 0, bed.logs()
 
@@ -337,10 +337,14 @@ def test_sim_restarted_under_running_planner(bed: RosTestbed) -> None:
 
     # The probe only watches: the planner's writer keeps the last 10 commands, so a probe
     # that falls behind the lockstep run (a loaded machine) may miss some. What it saw of
-    # the new run are policy commands up to the last episode; the simulator's results
+    # the new run reaches the last episode; the simulator's results
     # below are the complete record.
     later = [(r.msg.episode_id, r.msg.step, r.msg.source) for r in cmds[n_cmds:]]
-    assert all(src == AccelCommand.SOURCE_POLICY for _, _, src in later), later
+    # Copies of the first state delivered late (discovery) are answered 'stale'; the
+    # simulator ignores fallbacks to superseded copies and steps on the fresh copy's answer.
+    odd = [(r.msg.episode_id, r.msg.step, r.msg.reason) for r in cmds[n_cmds:]
+           if r.msg.source != AccelCommand.SOURCE_POLICY]
+    assert all(reason.startswith('stale') and step == 0 for _, step, reason in odd), odd
     assert later and later[-1][0] == episodes - 1, later[-5:]
     results = read_results(results_b)
     assert [(r['episode_id'], r['seed']) for r in results] == [(0, seed), (1, seed + 1)]

@@ -84,6 +84,7 @@ class SimNode(Node):
         self.missed = 0
         self._pending: AccelCommand | None = None
         self._last_pub = 0.0
+        self._last_stamp: tuple[int, int] | None = None   # header stamp of the last state sent
 
         self.state_pub = self.create_publisher(TrafficState, 'traffic_state', RELIABLE)
         self.event_pub = self.create_publisher(EpisodeEvent, 'episode_event', EVENTS)
@@ -136,6 +137,7 @@ class SimNode(Node):
         msg = snapshot_to_msg(snap, TrafficState, VehicleState,
                               stamp=self.get_clock().now().to_msg())
         self.state_pub.publish(msg)
+        self._last_stamp = (msg.header.stamp.sec, msg.header.stamp.nanosec)
         self._record('traffic_state', msg)
         self._last_pub = time.monotonic()
 
@@ -190,10 +192,11 @@ class SimNode(Node):
         snap, res = self.runner.advance(accel, policy)
         if planner_fallback and self.runner.result is not None:
             self.runner.result.fallback_steps += 1
+        # The terminal state is published too (then the episode event), so the state stream
+        # of an episode is complete: a recording of it rebuilds every transition.
+        self._publish_state(snap)
         if res is not None:
             self._finish(res)
-        else:
-            self._publish_state(snap)
 
     # -- callbacks -----------------------------------------------------------------------
     def _on_command(self, msg: AccelCommand) -> None:
@@ -210,6 +213,14 @@ class SimNode(Node):
                                       f'applying a comfortable stop')
             msg = None
         if self.mode == 'lockstep':
+            stamp = None if msg is None else (msg.header.stamp.sec, msg.header.stamp.nanosec)
+            if (msg is not None and msg.source == AccelCommand.SOURCE_FALLBACK
+                    and stamp != self._last_stamp):
+                # A fallback answering an older copy of the state (e.g. found stale after a
+                # late delivery); the copy published since will get its own answer.
+                self.get_logger().debug(f'ignored a fallback for step {msg.step} answering '
+                                        f'a superseded copy of the state')
+                return
             if msg is None:
                 self._advance(None)
             else:

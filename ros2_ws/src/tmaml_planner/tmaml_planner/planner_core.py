@@ -101,7 +101,9 @@ class PlannerCore:
         self.stats.states += 1
         last = self._last
         if last is not None and snap.episode_id == last.episode_id:
-            if snap.step == last.step:
+            # The same step again gets the same answer, unless that answer was a stale
+            # fallback: a fresh copy (a simulator's resend) is then answered on its own.
+            if snap.step == last.step and not last.reason.startswith('stale'):
                 self.stats.duplicates += 1
                 return last
             if 0 < snap.step < last.step:

@@ -1,0 +1,89 @@
+"""Episodes and transitions from a sim_node bag equal the simulator's own record of them."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip('rclpy')
+pytest.importorskip('tmaml_msgs')
+
+from ros_helpers import RosTestbed, stale_build_note  # noqa: E402
+
+from intersection_sim.bags import BagWarning  # noqa: E402
+from tmaml_planner.bag_data import load_episodes, transitions_of  # noqa: E402
+from tmaml_planner.closed_loop import run_closed_loop  # noqa: E402
+from tmaml_planner.offline import (  # noqa: E402
+    RecordingError,
+    episode_return,
+    episode_transitions,  # noqa: E402
+)
+
+pytestmark = [pytest.mark.ros, pytest.mark.timeout(120)]
+SEED = 30_000
+
+
+@pytest.fixture(scope='module')
+def recorded(tmp_path_factory):
+    """Record 3 lockstep episodes of the rule-based planner; return (bag, results)."""
+    tmp = tmp_path_factory.mktemp('bag_data')
+    bed = RosTestbed(tmp)
+    try:
+        bag = tmp / 'bag'
+        results = run_closed_loop(tmp / 'run', policy='rule_based', episodes=3, seed=SEED,
+                                  timeout=60.0, env=bed.env,
+                                  extra_sim_params={'bag_path': str(bag)})
+    finally:
+        bed.close()
+    assert len(results) == 3, stale_build_note()
+    return bag, results
+
+
+def test_rebuilt_returns_and_outcomes_equal_the_simulators(recorded):
+    bag, results = recorded
+    data = load_episodes([bag])
+    assert not data.skipped and not data.truncated
+    assert [e.episode_id for e in data.episodes] == [0, 1, 2]
+    for ep, r in zip(data.episodes, results, strict=True):
+        tr = episode_transitions(ep, 4)
+        assert len(tr) == r['steps']
+        assert tr.outcome == r['outcome']
+        assert tr.fallback_steps == r['fallback_steps'] == 0
+        assert episode_return(tr) == pytest.approx(r['episode_return'], abs=1e-3)
+    all_tr = transitions_of(data, 4)
+    assert len(all_tr) == sum(r['steps'] for r in results)
+    assert np.isfinite(all_tr.states).all()
+
+
+def _truncate(bag: Path, fraction: float, dst: Path) -> Path:
+    dst.mkdir()
+    mcap = next(bag.glob('*.mcap'))
+    data = mcap.read_bytes()
+    (dst / mcap.name).write_bytes(data[:int(len(data) * fraction)])
+    return dst
+
+
+def test_a_truncated_bag_gives_its_complete_episodes_with_a_warning(recorded, tmp_path):
+    bag, results = recorded
+    cut = _truncate(bag, 0.7, tmp_path / 'cut')
+    with pytest.warns(BagWarning, match='truncated'):
+        data = load_episodes([cut])
+    assert data.truncated == [str(cut)]
+    full = load_episodes([bag])
+    # A prefix of the episodes, each identical to the full bag's; the cut one left out.
+    n = len(data.episodes)
+    assert n < 3
+    for a, b in zip(data.episodes, full.episodes[:n], strict=False):
+        assert a.states == b.states and a.commands == b.commands
+    # The episode the cut fell into is left out with its reason, unless the cut fell on
+    # an episode boundary (sim_node ends a chunk at every episode end).
+    assert all('no end in the bag' in s or 'mid-episode' in s for s in data.skipped)
+
+
+def test_a_bag_cut_before_any_complete_episode_says_so(recorded, tmp_path):
+    bag, _ = recorded
+    cut = _truncate(bag, 0.2, tmp_path / 'part')
+    with pytest.warns(BagWarning):
+        data = load_episodes([cut])
+    with pytest.raises(RecordingError, match='no complete episode'):
+        transitions_of(data, 4)
