@@ -6,7 +6,8 @@ threads, cores). All three parts run in one process, one after another:
 (a) steps per second of one IntersectionEnv (fixed seeds) under a constant action and under
     the rule-based policy (its decision time included), resets included;
 (b) PlannerCore.on_state per frame (features + frame buffer + policy) for the rule-based
-    policy and a randomly initialised 256-256 actor with k=4 loaded from a checkpoint;
+    policy, a randomly initialised 256-256 actor with k=4 loaded from a checkpoint (CleanRL's
+    size) and the shipped default checkpoint (T-MAML-DDPG, 128-128, k=4);
 (c) round trip over DDS from an in-process rclpy node: publish a TrafficState (from
     IntersectionEnv snapshots), wait for the AccelCommand of that step, against the bare
     echo node and planner_node, each in its own process on its own private ROS domain.
@@ -36,7 +37,13 @@ from tmaml_planner.checkpoint import make_metadata, save_checkpoint
 from tmaml_planner.features import FRAME_SIZE
 from tmaml_planner.networks import Actor
 from tmaml_planner.planner_core import PlannerCore
-from tmaml_planner.policies import ActorPolicy, Policy, RuleBasedPolicy
+from tmaml_planner.policies import (
+    DEFAULT_POLICY,
+    ActorPolicy,
+    Policy,
+    RuleBasedPolicy,
+    resolve_checkpoint,
+)
 from tmaml_planner.rule_based import GapAcceptancePolicy
 
 SEED = 1000            # seed of the first episode; episode i uses SEED + i
@@ -124,7 +131,9 @@ def bench_cores(policies: list[Policy], snaps: list[TrafficSnapshot],
                 raise RuntimeError(f'planner core gave {cmd} for step {snap.step}')
             if i >= warmup:
                 times[j].append(t1 - t0)
-    return [{'policy': p.name, 'k': p.k, **percentiles(t, 1e-3)}
+    return [{'policy': p.name, 'k': p.k,
+             'hidden': list(p.metadata['hidden']) if isinstance(p, ActorPolicy) else None,
+             **percentiles(t, 1e-3)}
             for p, t in zip(policies, times, strict=True)]
 
 
@@ -302,12 +311,15 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix='tmaml-bench-') as tmp:
         ckpt = random_actor_checkpoint(Path(tmp))
         actor = ActorPolicy(ckpt, threads=args.torch_threads)
-        cores = bench_cores([RuleBasedPolicy(), actor], snaps, warm_frames)
+        shipped = ActorPolicy(resolve_checkpoint(DEFAULT_POLICY), threads=args.torch_threads)
+        cores = bench_cores([RuleBasedPolicy(), actor, shipped], snaps, warm_frames)
         report['planner_core'] = cores
         print(f'\n(b) PlannerCore.on_state per frame (features + frame buffer + policy), '
               f'{args.frames} frames after {warm_frames} warm-up, microseconds')
         for r in cores:
-            label = r['policy'] + (f' (k={r["k"]}, 256-256 MLP)' if r['k'] > 1 else '')
+            hidden = r.get('hidden')
+            label = r['policy'] + (f' (k={r["k"]}, {"-".join(map(str, hidden))} MLP)'
+                                   if hidden else '')
             print(f'    {label:<40} p50 {r["p50"]:>8.1f}  p99 {r["p99"]:>8.1f}  '
                   f'mean {r["mean"]:>8.1f}')
 
@@ -318,7 +330,9 @@ def main() -> int:
             targets = [('echo_node', 'echo_node', {}),
                        ('planner_node rule_based', 'planner_node', {'policy': 'rule_based'}),
                        ('planner_node actor 256-256 k=4', 'planner_node',
-                        {'policy': str(ckpt), 'torch_threads': args.torch_threads})]
+                        {'policy': str(ckpt), 'torch_threads': args.torch_threads}),
+                       (f'planner_node default ({DEFAULT_POLICY})', 'planner_node',
+                        {'torch_threads': args.torch_threads})]
             print(f'\n(c) round trip over DDS (TrafficState out, AccelCommand of that step '
                   f'back), {args.round_trips} states after {warm_rt} warm-up, milliseconds;\n'
                   f'    each target its own process and private ROS domain, all running, '
@@ -329,7 +343,7 @@ def main() -> int:
                 print(f'    FAILED: {exc}', file=sys.stderr)
                 return 1
             for r in rts:
-                print(f'    {r["target"]:<32} p50 {r["p50"]:>6.3f}  p99 {r["p99"]:>6.3f}  '
+                print(f'    {r["target"]:<36} p50 {r["p50"]:>6.3f}  p99 {r["p99"]:>6.3f}  '
                       f'mean {r["mean"]:>6.3f}  max {r["max"]:>6.2f}   (fallbacks '
                       f'{r["fallbacks"]}, lost {r["lost"]}, up in {r["startup_s"]:.1f} s)')
             echo = rts[0]
@@ -339,7 +353,7 @@ def main() -> int:
             report['round_trip_ratio_vs_echo'] = ratios
             print('    ratio to echo_node:')
             for label, q in ratios.items():
-                print(f'      {label:<30} p50 x{q["p50"]:.2f}  p99 x{q["p99"]:.2f}')
+                print(f'      {label:<34} p50 x{q["p50"]:.2f}  p99 x{q["p99"]:.2f}')
 
     report['wall_s'] = time.monotonic() - t_all
     report['load_average_at_end'] = list(os.getloadavg())
