@@ -26,6 +26,7 @@ setup(
             'planner_node = tmaml_planner.planner_node:main',
             'echo_node = tmaml_planner.echo_node:main',
             'train = tmaml_planner.train:main',
+            'bag_eval = tmaml_planner.bag_eval:main',
         ],
     },
 )

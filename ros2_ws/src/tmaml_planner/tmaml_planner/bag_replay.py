@@ -1,0 +1,493 @@
+"""Bag-replay evaluation without ROS: closed loop on logged traffic, open-loop comparison.
+
+Closed loop (nuPlan's non-reactive closed loop): every recorded episode is run again with
+the environmental vehicles exactly as logged, step by step, while the ego starts from its
+logged step-0 state and is driven by a policy through a :class:`PlannerCore` (frame buffer,
+resets and fallbacks as in the planner node). The ego moves as in the simulator: the
+decision period split into ``SimConfig.substeps`` calls of :func:`intersection_sim.env.integrate`
+with the command clipped to the action range, its pose from the layout's ego path. Outcomes
+are :func:`intersection_sim.reward.outcome_of` of the composed snapshot (oriented boxes, goal,
+time limit); when the logged traffic runs out before the ego has finished, the outcome is
+:data:`OUTCOME_LOG_ENDED`, counted apart.
+
+The logged vehicles do not react to the replayed ego. When the replayed ego drives like the
+logged one (the same deterministic policy) the replay reproduces the log exactly, reactions
+included; when it drives otherwise, a vehicle that yielded to the logged ego, or followed it
+after a merge, would have driven differently in the simulator: :func:`traffic_reacted` flags
+such episodes and the summaries count them.
+
+Open loop: :func:`open_loop_plan` lists the recorded states to publish to a planner with
+their recorded timing and command; :func:`summarize_open_loop` compares the answers (from
+:mod:`tmaml_planner.open_loop_node`) with the recorded commands.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import warnings
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from intersection_sim.bags import BagContents, BagWarning, event_to_dict, read_bag
+from intersection_sim.env import SimConfig, integrate, time_to_collision
+from intersection_sim.layout import Layout, get_layout
+from intersection_sim.reward import ACTION_MAX, ACTION_MIN, outcome_of, reward_terms
+from intersection_sim.state import (
+    EGO_ID,
+    OUTCOME_NAMES,
+    OUTCOME_RUNNING,
+    OUTCOME_STARTED,
+    TrafficSnapshot,
+    VehicleSnap,
+)
+
+from .bag_data import episodes_from_contents
+from .metrics import summarize, wilson_interval
+from .offline import RecordedEpisode
+from .planner_core import SOURCE_FALLBACK, PlannerCore
+from .policies import Policy
+
+OUTCOME_LOG_ENDED = 4
+"""Replay outcome (not an EpisodeEvent value): the logged traffic ended first."""
+REPLAY_OUTCOME_NAMES = {**OUTCOME_NAMES, OUTCOME_LOG_ENDED: 'log_ended'}
+FOLLOW_RANGE_M = 50.0
+"""m, a logged vehicle this close behind the logged ego on a shared path may have followed it."""
+
+
+class ReplayError(ValueError):
+    """Bags that give nothing to replay; the text names the problem and the fix."""
+
+
+# -- loading -----------------------------------------------------------------------------------
+@dataclass
+class ReplayData:
+    """The complete episodes of some bags, with what a replay needs besides the states.
+
+    Attributes:
+        episodes: the recorded episodes (:func:`tmaml_planner.bag_data.episodes_from_contents`).
+        log_times: per episode, the log time (ns) of the first copy of each state.
+        logged: per episode, the recorded end-of-episode event (``event_to_dict``) or None.
+        bags: the bags read.
+        skipped: episodes left out, with the reason.
+        truncated: bags read only in part.
+        warnings: the texts of the bag warnings (also re-emitted as :class:`BagWarning`).
+    """
+
+    episodes: list[RecordedEpisode] = field(default_factory=list)
+    log_times: list[list[int]] = field(default_factory=list)
+    logged: list[dict[str, Any] | None] = field(default_factory=list)
+    bags: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    truncated: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+    def summary(self) -> str:
+        """One line for logs."""
+        steps = sum(len(e.states) - 1 for e in self.episodes)
+        line = (f'{len(self.bags)} bag(s): {len(self.episodes)} complete episode(s), '
+                f'{steps} steps')
+        if self.skipped:
+            line += f'; {len(self.skipped)} left out ({self.skipped[0]}'
+            line += ', ...)' if len(self.skipped) > 1 else ')'
+        if self.truncated:
+            line += f'; truncated: {", ".join(self.truncated)}'
+        return line
+
+
+def _state_times(contents: BagContents, episodes: Sequence[RecordedEpisode]) -> list[list[int]]:
+    """Log time of the first copy of every state of ``episodes`` (in bag order)."""
+    keys = [(int(m.msg.episode_id), int(m.msg.step), m.log_time_ns)
+            for m in contents['traffic_state']]
+    out: list[list[int]] = []
+    pos = 0
+    for ep in episodes:
+        times: list[int] = []
+        for snap in ep.states:
+            while pos < len(keys) and keys[pos][:2] != (ep.episode_id, snap.step):
+                pos += 1
+            if pos == len(keys):      # cannot happen for episodes cut from these messages
+                raise ReplayError(f'{contents.path}: state {snap.step} of episode '
+                                  f'{ep.episode_id} not found again in the bag')
+            times.append(keys[pos][2])
+        out.append(times)
+    return out
+
+
+def _final_events(contents: BagContents, episodes: Sequence[RecordedEpisode],
+                  times: Sequence[Sequence[int]]) -> list[dict[str, Any] | None]:
+    """Find the first end-of-episode event of each episode logged after its last state."""
+    events = [(m.log_time_ns, m.msg) for m in contents['episode_event']
+              if int(m.msg.outcome) != OUTCOME_STARTED]
+    out: list[dict[str, Any] | None] = []
+    for ep, ts in zip(episodes, times, strict=True):
+        found = next((e for t, e in events
+                      if t >= ts[-1] and int(e.episode_id) == ep.episode_id), None)
+        out.append(event_to_dict(found) if found is not None else None)
+    return out
+
+
+def load_replay(paths: Iterable[str | os.PathLike[str]]) -> ReplayData:
+    """Read bags and collect their complete episodes with log times and recorded results.
+
+    A truncated bag is used up to its last complete chunk; its :class:`BagWarning` is kept in
+    ``warnings`` and passed on.
+
+    Raises:
+        intersection_sim.bags.BagError: a missing, empty or foreign bag.
+        ReplayError: no bag given, or no complete episode in the bags.
+    """
+    data = ReplayData()
+    for p in paths:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter('always', BagWarning)
+            contents = read_bag(Path(p))
+        for w in caught:
+            if issubclass(w.category, BagWarning):
+                data.warnings.append(str(w.message))
+            warnings.warn(w.message, w.category, stacklevel=2)
+        part = episodes_from_contents(contents)
+        times = _state_times(contents, part.episodes)
+        data.episodes += part.episodes
+        data.log_times += times
+        data.logged += _final_events(contents, part.episodes, times)
+        data.bags += part.bags
+        data.skipped += part.skipped
+        data.truncated += part.truncated
+    if not data.bags:
+        raise ReplayError('no bag given: pass one or more bag directories (or .mcap files)')
+    if not data.episodes:
+        why = f' ({data.skipped[0]})' if data.skipped else ''
+        states = 'no traffic_state messages' if not data.skipped else 'no complete episode'
+        raise ReplayError(f'{states} in {", ".join(data.bags)}{why}: nothing to replay; '
+                          f'record whole episodes (sim_node with bag_path:=DIR) and retry')
+    return data
+
+
+# -- the ego, as the simulator moves it -----------------------------------------------------
+def ego_step(s: float, v: float, action: float,
+             config: SimConfig) -> tuple[float, float, float]:
+    """Advance the ego one decision period as :meth:`IntersectionEnv.step` does.
+
+    Args:
+        s: m, arc length of the ego's box centre on its path.
+        v: m/s, speed.
+        action: m/s^2, the command; clipped to the action range like the simulator does.
+        config: the simulator settings (decision period, sub-steps).
+
+    Returns:
+        the new arc length and speed, and the acceleration over the period (m/s^2).
+    """
+    a_cmd = min(max(float(action), ACTION_MIN), ACTION_MAX)
+    dt = config.limits.dt
+    h = dt / config.substeps
+    v_start = v
+    for _ in range(config.substeps):
+        es, ev = integrate(np.array([s]), np.array([v]), np.array([a_cmd]), h)
+        s, v = float(es[0]), float(ev[0])
+    return s, v, (v - v_start) / dt
+
+
+def ego_snapshot(layout: Layout, like: VehicleSnap, s: float, v: float, a: float) -> VehicleSnap:
+    """Build the ego at arc length ``s`` of the layout's ego path (size as ``like``)."""
+    x, y, yaw = layout.ego_path.pose(s)
+    return VehicleSnap(id=EGO_ID, x=float(x), y=float(y), yaw=float(yaw), speed=v,
+                       acceleration=a, length=like.length, width=like.width, route=0,
+                       lane=0, path_s=s)
+
+
+def traffic_reacted(ep: RecordedEpisode, follow_range: float = FOLLOW_RANGE_M) -> bool:
+    """Whether a logged vehicle may have reacted to the logged ego.
+
+    True when a vehicle was yielding at some step, or was on a path that merges into the
+    ego's exit with the ego ahead of it on the shared part, less than ``follow_range`` m.
+    """
+    for snap in ep.states:
+        lay = get_layout(snap.layout)
+        ego = snap.ego
+        ego_end = lay.ego_path.length - 0.5
+        for o in snap.others:
+            if o.yielding:
+                return True
+            zone = lay.conflicts.get((o.lane, o.route))
+            if zone is None or zone.ego_out < ego_end:
+                continue
+            if ego.path_s + 0.5 * ego.length <= zone.ego_in:
+                continue                                  # the ego has not merged yet
+            ahead = zone.other_in + (ego.path_s - zone.ego_in) - o.path_s
+            if 0.0 < ahead < follow_range:
+                return True
+    return False
+
+
+# -- closed loop ---------------------------------------------------------------------------
+@dataclass
+class ClosedLoopResult:
+    """One replayed episode: the fields of an EpisodeEvent result plus the comparison.
+
+    ``ego_s``, ``ego_v`` and ``ego_a`` are the replayed ego's states, one per step.
+    """
+
+    episode_id: int
+    source: str
+    seed: int | None
+    layout: str
+    num_vehicles: int
+    policy: str
+    outcome: int
+    steps: int
+    duration: float
+    episode_return: float
+    min_ttc: float
+    max_abs_jerk: float
+    fallback_steps: int
+    logged_outcome: int
+    logged_steps: int
+    traffic_reacted: bool
+    ego_s: list[float] = field(default_factory=list, repr=False)
+    ego_v: list[float] = field(default_factory=list, repr=False)
+    ego_a: list[float] = field(default_factory=list, repr=False)
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-friendly dict without the trajectories, with outcome names."""
+        d = asdict(self)
+        for k in ('ego_s', 'ego_v', 'ego_a'):
+            d.pop(k)
+        d['outcome_name'] = REPLAY_OUTCOME_NAMES[self.outcome]
+        d['logged_outcome_name'] = REPLAY_OUTCOME_NAMES.get(self.logged_outcome, 'unknown')
+        if math.isinf(self.min_ttc):
+            d['min_ttc'] = None
+        return d
+
+
+def _min_ttc(snap: TrafficSnapshot, margin: float) -> float:
+    return min((time_to_collision(snap.ego, o, margin) for o in snap.others), default=math.inf)
+
+
+def replay_episode(ep: RecordedEpisode, core: PlannerCore, config: SimConfig | None = None,
+                   seed: int | None = None) -> ClosedLoopResult:
+    """Run one recorded episode again with the logged traffic and ``core``'s policy driving.
+
+    Raises:
+        ReplayError: an episode with fewer than two states.
+    """
+    config = config or SimConfig()
+    states = ep.states
+    if len(states) < 2:
+        raise ReplayError(f'episode {ep.episode_id} of {ep.source}: {len(states)} state(s), '
+                          f'at least 2 are needed')
+    dt = config.limits.dt
+    margin = config.ttc_radius_margin
+    first = states[0]
+    lay = get_layout(first.layout)
+    snap = first
+    s, v = first.ego.path_s, first.ego.speed
+    res = ClosedLoopResult(
+        episode_id=ep.episode_id, source=ep.source, seed=seed, layout=first.layout,
+        num_vehicles=len(first.others), policy=core.policy.name, outcome=OUTCOME_RUNNING,
+        steps=0, duration=0.0, episode_return=0.0, min_ttc=_min_ttc(first, margin),
+        max_abs_jerk=0.0, fallback_steps=0, logged_outcome=outcome_of(states[-1], config.limits),
+        logged_steps=len(states) - 1, traffic_reacted=traffic_reacted(ep),
+        ego_s=[s], ego_v=[v], ego_a=[first.ego.acceleration])
+    last = len(states) - 1
+    outcome = OUTCOME_RUNNING
+    for t in range(last):
+        cmd = core.on_state(snap, 0.0)
+        if cmd is None:     # cannot happen: the steps of an episode only go up
+            raise ReplayError(f'episode {ep.episode_id}: the planner dropped step {t}')
+        res.fallback_steps += cmd.source == SOURCE_FALLBACK
+        s, v, a = ego_step(s, v, cmd.acceleration, config)
+        logged = states[t + 1]
+        cur = TrafficSnapshot(step=logged.step, episode_id=logged.episode_id,
+                              layout=logged.layout, sim_time=logged.sim_time,
+                              ego=ego_snapshot(lay, first.ego, s, v, a), others=logged.others)
+        outcome = outcome_of(cur, config.limits)
+        res.episode_return += sum(reward_terms(snap, cur, outcome, config.reward).values())
+        res.min_ttc = min(res.min_ttc, _min_ttc(cur, margin))
+        res.max_abs_jerk = max(res.max_abs_jerk,
+                               abs(cur.ego.acceleration - snap.ego.acceleration) / dt)
+        res.ego_s.append(s)
+        res.ego_v.append(v)
+        res.ego_a.append(a)
+        snap = cur
+        if outcome != OUTCOME_RUNNING:
+            break
+    res.steps = snap.step
+    res.duration = snap.step * dt
+    res.outcome = OUTCOME_LOG_ENDED if outcome == OUTCOME_RUNNING else outcome
+    return res
+
+
+def closed_loop(data: ReplayData, policy: Policy,
+                config: SimConfig | None = None) -> list[ClosedLoopResult]:
+    """Replay every episode of ``data`` with ``policy`` (one planner core for all, in order)."""
+    core = PlannerCore(policy)
+    seeds = [None if e is None else int(e['seed']) for e in data.logged]
+    return [replay_episode(ep, core, config, seed)
+            for ep, seed in zip(data.episodes, seeds, strict=True)]
+
+
+def logged_results(data: ReplayData, config: SimConfig | None = None) -> list[dict[str, Any]]:
+    """Describe the recorded episodes as results (outcome, duration, min TTC, jerk)."""
+    config = config or SimConfig()
+    out = []
+    for ep, event in zip(data.episodes, data.logged, strict=True):
+        final = ep.states[-1]
+        jerks = [abs(b.ego.acceleration - a.ego.acceleration) / config.limits.dt
+                 for a, b in zip(ep.states, ep.states[1:], strict=False)]
+        ttc = min(_min_ttc(s, config.ttc_radius_margin) for s in ep.states)
+        out.append({'episode_id': ep.episode_id, 'outcome': outcome_of(final, config.limits),
+                    'steps': final.step, 'duration': final.step * config.limits.dt,
+                    'min_ttc': None if math.isinf(ttc) else ttc,
+                    'max_abs_jerk': max(jerks, default=0.0),
+                    'policy': (event or {}).get('policy', '')})
+    return out
+
+
+def _rate_fields(results: Sequence[dict[str, Any]], outcome: int, key: str) -> dict[str, Any]:
+    n = len(results)
+    k = sum(1 for r in results if r['outcome'] == outcome)
+    return {key: k / n if n else 0.0, f'{key}_ci95': list(wilson_interval(k, n))}
+
+
+def summarize_closed_loop(results: Sequence[ClosedLoopResult | dict[str, Any]],
+                          policy: str) -> dict[str, Any]:
+    """Rates with Wilson intervals (log ended apart), mean time to pass, TTC, agreement."""
+    rows = [r.as_dict() if isinstance(r, ClosedLoopResult) else dict(r) for r in results]
+    out = summarize(rows, policy)
+    out.update(_rate_fields(rows, OUTCOME_LOG_ENDED, 'log_ended_rate'))
+    ttcs = [float(r['min_ttc']) for r in rows if r.get('min_ttc') is not None]
+    out['min_ttc_s'] = min(ttcs) if ttcs else None
+    if rows and 'logged_outcome' in rows[0]:
+        out['same_outcome_as_log'] = sum(r['outcome'] == r['logged_outcome'] for r in rows)
+        out['traffic_reacted_episodes'] = sum(bool(r['traffic_reacted']) for r in rows)
+    return out
+
+
+def _pct(row: dict[str, Any], key: str) -> str:
+    lo, hi = row[f'{key}_ci95']
+    return f'{100 * row[key]:5.1f}% [{100 * lo:3.0f},{100 * hi:3.0f}]'
+
+
+def format_closed_loop_table(rows: Sequence[dict[str, Any]]) -> str:
+    """Format :func:`summarize_closed_loop` outputs, one row per policy."""
+    head = (f'{"policy":<24}{"episodes":>9}{"pass":>16}{"collision":>16}{"timeout":>16}'
+            f'{"log ended":>16}{"time to pass":>14}{"min TTC":>9}')
+    lines = [head, '-' * len(head)]
+    for r in rows:
+        t, ttc = r['mean_time_to_pass_s'], r.get('min_ttc_s')
+        lines.append(f'{r["policy"]:<24}{r["scenarios"]:>9}{_pct(r, "pass_rate"):>16}'
+                     f'{_pct(r, "collision_rate"):>16}{_pct(r, "timeout_rate"):>16}'
+                     f'{_pct(r, "log_ended_rate"):>16}'
+                     f'{(f"{t:.2f} s" if t is not None else "-"):>14}'
+                     f'{(f"{ttc:.2f} s" if ttc is not None else "-"):>9}')
+    return '\n'.join(lines)
+
+
+# -- open loop -----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class OpenLoopRequest:
+    """One recorded state to publish to a planner.
+
+    Attributes:
+        episode: index of its episode in :attr:`ReplayData.episodes`.
+        snap: the recorded state.
+        offset_s: s after the first request at the recorded rate (from the log times).
+        recorded: the recorded command answering it (m/s^2), or None when the simulator got
+            none in time (missing or late).
+    """
+
+    episode: int
+    snap: TrafficSnapshot
+    offset_s: float
+    recorded: float | None
+
+
+@dataclass(frozen=True)
+class Answer:
+    """A planner's command answering one request, and how long it took (s)."""
+
+    episode_id: int
+    step: int
+    acceleration: float
+    source: int
+    latency_s: float
+    reason: str = ''
+
+
+def open_loop_plan(data: ReplayData) -> list[OpenLoopRequest]:
+    """Every state that the planner answered in the recording (terminal states excluded)."""
+    plan: list[OpenLoopRequest] = []
+    t0 = min((ts[0] for ts in data.log_times), default=0)
+    for i, (ep, times) in enumerate(zip(data.episodes, data.log_times, strict=True)):
+        for snap, t in zip(ep.states[:-1], times[:-1], strict=True):
+            rec = None if snap.step in ep.late else ep.commands.get(snap.step)
+            plan.append(OpenLoopRequest(i, snap, (t - t0) * 1e-9, rec))
+    return plan
+
+
+def summarize_open_loop(plan: Sequence[OpenLoopRequest], answers: Sequence[Answer | None],
+                        policy: str) -> dict[str, Any]:
+    """Command errors against the recorded commands, fallbacks and answer latencies.
+
+    Errors are over the states with both a recorded command and an answer; latencies over
+    the answered states (publication to reception).
+    """
+    if len(plan) != len(answers):
+        raise ValueError(f'{len(answers)} answers for {len(plan)} requests')
+    got = [a for a in answers if a is not None]
+    errs = np.array([a.acceleration - r.recorded for r, a in zip(plan, answers, strict=True)
+                     if a is not None and r.recorded is not None], dtype=np.float64)
+    lat = np.array([a.latency_s for a in got], dtype=np.float64) * 1e3
+    abs_e = np.abs(errs)
+
+    def stat(x: np.ndarray, f: Any) -> float | None:
+        return float(f(x)) if x.size else None
+
+    reasons: dict[str, int] = {}
+    for a in got:
+        if a.source == SOURCE_FALLBACK:
+            key = a.reason.split(':')[0] or 'unknown'
+            reasons[key] = reasons.get(key, 0) + 1
+    return {
+        'policy': policy,
+        'episodes': len({r.episode for r in plan}),
+        'states': len(plan),
+        'answered': len(got),
+        'unanswered': len(plan) - len(got),
+        'compared': int(errs.size),
+        'no_recorded_command': sum(r.recorded is None for r in plan),
+        'identical_commands': int(np.count_nonzero(errs == 0.0)),
+        'mean_abs_error': stat(abs_e, np.mean),
+        'max_abs_error': stat(abs_e, np.max),
+        'rmse': stat(errs, lambda x: math.sqrt(float(np.mean(x * x)))),
+        'mean_error': stat(errs, np.mean),
+        'fallbacks': sum(a.source == SOURCE_FALLBACK for a in got),
+        'fallback_reasons': reasons,
+        'latency_ms_p50': stat(lat, lambda x: np.percentile(x, 50)),
+        'latency_ms_p99': stat(lat, lambda x: np.percentile(x, 99)),
+        'latency_ms_mean': stat(lat, np.mean),
+        'latency_ms_max': stat(lat, np.max),
+    }
+
+
+def format_open_loop_table(rows: Sequence[dict[str, Any]]) -> str:
+    """Format :func:`summarize_open_loop` outputs, one row per policy."""
+    head = (f'{"policy":<24}{"states":>8}{"answered":>10}{"MAE":>10}{"max |err|":>11}'
+            f'{"RMSE":>10}{"fallbacks":>11}{"p50 ms":>9}{"p99 ms":>9}')
+    lines = [head, '-' * len(head)]
+
+    def num(x: float | None, fmt: str) -> str:
+        return '-' if x is None else format(x, fmt)
+
+    for r in rows:
+        lines.append(f'{r["policy"]:<24}{r["states"]:>8}{r["answered"]:>10}'
+                     f'{num(r["mean_abs_error"], ".4f"):>10}{num(r["max_abs_error"], ".4f"):>11}'
+                     f'{num(r["rmse"], ".4f"):>10}{r["fallbacks"]:>11}'
+                     f'{num(r["latency_ms_p50"], ".2f"):>9}{num(r["latency_ms_p99"], ".2f"):>9}')
+    return '\n'.join(lines)
+
