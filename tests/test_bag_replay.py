@@ -186,11 +186,12 @@ def test_open_loop_plan_and_figures() -> None:
     row = summarize_open_loop(plan, exact, 'rule_based')
     assert row['max_abs_error'] == 0.0 and row['rmse'] == 0.0 and row['fallbacks'] == 0
     assert row['compared'] == len(plan) - 1 == row['identical_commands']
-    assert row['latency_ms_p50'] == pytest.approx(2.0)
+    assert row['latency_ms_p50'] == pytest.approx(2.0) and row['late_at_recorded_rate'] == 0
     off = list(exact)
     off[0] = Answer(0, 0, ep.commands[0] + 0.3, SOURCE_POLICY, 1e-3)
     off[1] = Answer(0, 1, ep.commands[1] - 0.4, SOURCE_FALLBACK, 1e-3, 'stale: old')
     off[4] = None
+    off[6] = Answer(0, 6, ep.commands[6], SOURCE_POLICY, 0.25)    # after the next was due
     row = summarize_open_loop(plan, off, 'x')
     m = row['compared']
     assert m == len(plan) - 2 and row['unanswered'] == 1
@@ -198,5 +199,6 @@ def test_open_loop_plan_and_figures() -> None:
     assert row['mean_abs_error'] == pytest.approx(0.7 / m)
     assert row['rmse'] == pytest.approx(math.sqrt(0.25 / m))
     assert row['fallbacks'] == 1 and row['fallback_reasons'] == {'stale': 1}
+    assert row['late_at_recorded_rate'] == 1
     table = format_open_loop_table([row])
     assert 'RMSE' in table and f'{row["rmse"]:.4f}' in table

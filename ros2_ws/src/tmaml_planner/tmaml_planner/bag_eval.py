@@ -236,6 +236,11 @@ def _plot_open_loop(path: Path, plan: Sequence[Any], answers_by: dict[str, list[
     plt.close(fig)
 
 
+def _one_line(exc: BaseException) -> str:
+    """Put the exception's text on one line (torch's load errors span several)."""
+    return ' '.join(str(exc).split())
+
+
 def run(argv: Sequence[str] | None = None) -> int:
     """Parse ``argv``, run the command, print the results; return the exit code."""
     args = _parser().parse_args(argv)
@@ -250,7 +255,7 @@ def run(argv: Sequence[str] | None = None) -> int:
         else:
             report = _open_loop(args, data, specs)
     except BadInputError as exc:
-        print(f'{PROG}: error: {exc}', file=sys.stderr)
+        print(f'{PROG}: error: {_one_line(exc)}', file=sys.stderr)
         return EXIT_BAD_INPUT
     except RunFailedError as exc:
         print(f'{PROG}: error: {exc}', file=sys.stderr)

@@ -435,7 +435,9 @@ def summarize_open_loop(plan: Sequence[OpenLoopRequest], answers: Sequence[Answe
     """Command errors against the recorded commands, fallbacks and answer latencies.
 
     Errors are over the states with both a recorded command and an answer; latencies over
-    the answered states (publication to reception).
+    the answered states (publication to reception). ``late_at_recorded_rate`` counts the
+    answers that took longer than the recorded gap to the next state of their episode (a
+    real-time simulator at that rate would have applied its fallback instead).
     """
     if len(plan) != len(answers):
         raise ValueError(f'{len(answers)} answers for {len(plan)} requests')
@@ -448,6 +450,11 @@ def summarize_open_loop(plan: Sequence[OpenLoopRequest], answers: Sequence[Answe
     def stat(x: np.ndarray, f: Any) -> float | None:
         return float(f(x)) if x.size else None
 
+    late = 0
+    for j, (r, a) in enumerate(zip(plan, answers, strict=True)):
+        nxt = plan[j + 1] if j + 1 < len(plan) else None
+        if a is not None and nxt is not None and nxt.episode == r.episode:
+            late += a.latency_s > nxt.offset_s - r.offset_s
     reasons: dict[str, int] = {}
     for a in got:
         if a.source == SOURCE_FALLBACK:
@@ -466,6 +473,7 @@ def summarize_open_loop(plan: Sequence[OpenLoopRequest], answers: Sequence[Answe
         'max_abs_error': stat(abs_e, np.max),
         'rmse': stat(errs, lambda x: math.sqrt(float(np.mean(x * x)))),
         'mean_error': stat(errs, np.mean),
+        'late_at_recorded_rate': late,
         'fallbacks': sum(a.source == SOURCE_FALLBACK for a in got),
         'fallback_reasons': reasons,
         'latency_ms_p50': stat(lat, lambda x: np.percentile(x, 50)),

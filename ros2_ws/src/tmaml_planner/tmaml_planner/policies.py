@@ -67,10 +67,20 @@ class ActorPolicy:
         self.metadata = meta
         self.k = int(meta['k'])
         self.name = str(meta.get('name', meta['algorithm']))
-        self.actor = Actor(self.k * FRAME_SIZE, tuple(meta['hidden']), meta['activation'])
         state_dict = data.get('actor')
         if not isinstance(state_dict, dict):
             raise CheckpointError(f'checkpoint {path} holds no actor state_dict')
+        first = state_dict.get('net.0.weight')
+        if isinstance(first, torch.Tensor) and first.ndim == 2 and (
+                first.shape[1] != self.k * FRAME_SIZE):
+            n = int(first.shape[1])
+            theirs = f' (k={n // FRAME_SIZE})' if n % FRAME_SIZE == 0 else ''
+            raise CheckpointError(
+                f'checkpoint {path}: actor weights do not fit its metadata: k={self.k} '
+                f'means {self.k} x {FRAME_SIZE} = {self.k * FRAME_SIZE} inputs, the actor '
+                f'takes {n}{theirs}. Save the checkpoint again with the k it was trained '
+                f'with, or retrain')
+        self.actor = Actor(self.k * FRAME_SIZE, tuple(meta['hidden']), meta['activation'])
         try:
             self.actor.load_state_dict(state_dict, strict=True)
         except RuntimeError as exc:
