@@ -26,6 +26,7 @@ demo: setup
 bench: setup
 	$(IN_ENV) python scripts/bench.py
 	$(IN_ENV) python scripts/bench_batched.py
+	$(IN_ENV) python scripts/bench_bags.py
 
 # Build outputs and caches; `distclean` also removes the virtual environment.
 clean:
