@@ -73,7 +73,7 @@ class Preset:
 def make_preset(name: str) -> Preset:
     """Build the ``full`` protocol (DESIGN.md section 5) or a ``quick`` smoke version."""
     if name == 'full':
-        p = Preset(2000, (0, 1, 2, 3, 4), (0, 1, 2), (100, 1000))
+        p = Preset(2000, (0, 1, 2, 3, 4), (0, 1), (100, 1000))
     elif name == 'quick':
         p = Preset(200, (0, 1), (0,), (100,))
     else:
