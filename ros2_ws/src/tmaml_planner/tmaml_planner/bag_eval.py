@@ -249,26 +249,32 @@ def run(argv: Sequence[str] | None = None) -> int:
     try:
         if args.torch_threads < 1:
             raise BadInputError(f'--torch-threads must be >= 1, got {args.torch_threads}')
+        if args.command == 'open-loop' and not args.answer_timeout > 0:
+            raise BadInputError(f'--answer-timeout must be > 0 s, got {args.answer_timeout}')
         data = _load(args.bags)
         if args.command == 'closed-loop':
             report = _closed_loop(args, data, specs)
         else:
             report = _open_loop(args, data, specs)
+        report = {'command': args.command, 'bags': data.bags, 'truncated': data.truncated,
+                  'skipped': data.skipped, 'warnings': data.warnings,
+                  'wall_time_s': round(time.monotonic() - t0, 2), **report}
+        if args.plot is not None:
+            print(f'plot: {args.plot}')
+        if args.json is not None:
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps(report, indent=2) + '\n')
+            print(args.json)
+    except OSError as exc:
+        print(f'{PROG}: error: {_one_line(exc)} (check the path and its permissions)',
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
     except BadInputError as exc:
         print(f'{PROG}: error: {_one_line(exc)}', file=sys.stderr)
         return EXIT_BAD_INPUT
     except RunFailedError as exc:
         print(f'{PROG}: error: {exc}', file=sys.stderr)
         return 1
-    report = {'command': args.command, 'bags': data.bags, 'truncated': data.truncated,
-              'skipped': data.skipped, 'warnings': data.warnings,
-              'wall_time_s': round(time.monotonic() - t0, 2), **report}
-    if args.plot is not None:
-        print(f'plot: {args.plot}')
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(report, indent=2) + '\n')
-        print(args.json)
     return 0
 
 
