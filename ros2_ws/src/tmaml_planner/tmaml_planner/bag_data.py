@@ -81,7 +81,11 @@ def episodes_from_contents(contents: BagContents,
             segments.append((cur, []))
         cur.states.append(snap)
         segments[-1][1].append(m.log_time_ns)
-    cmds = sorted(contents['accel_cmd'], key=lambda c: c.log_time_ns)
+    # Commands by (episode id, step), each list in log-time order: one lookup per step.
+    by_step: dict[tuple[int, int], list[tuple[int, float]]] = {}
+    for c in sorted(contents['accel_cmd'], key=lambda c: c.log_time_ns):
+        key = (int(c.msg.episode_id), int(c.msg.step))
+        by_step.setdefault(key, []).append((c.log_time_ns, float(c.msg.acceleration)))
     for ep, times in segments:
         if not ep.states:
             continue
@@ -94,19 +98,16 @@ def episodes_from_contents(contents: BagContents,
                                f'(last step {ep.states[-1].step})')
             continue
         first, last = times[0], times[-1]
-        for c in cmds:
-            if c.log_time_ns < first or c.log_time_ns > last:
+        for step in range(len(ep.states) - 1):
+            # The first command of this run of the simulator (inside the segment's span).
+            got = next(((t, a) for t, a in by_step.get((ep.episode_id, step), ())
+                        if first <= t <= last), None)
+            if got is None:
                 continue
-            msg = c.msg
-            step = int(msg.step)
-            if int(msg.episode_id) != ep.episode_id or not 0 <= step < len(ep.states) - 1:
-                continue
-            if step in ep.commands or step in ep.late:
-                continue
-            if c.log_time_ns > times[step + 1]:
+            if got[0] > times[step + 1]:
                 ep.late.add(step)
             else:
-                ep.commands[step] = float(msg.acceleration)
+                ep.commands[step] = got[1]
         out.episodes.append(ep)
     return out
 
