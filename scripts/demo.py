@@ -1,6 +1,8 @@
 """`make demo`: the simulator and planner nodes in closed loop over DDS, lockstep.
 
 Prints a metrics table, writes the same figures as JSON and prints that file's path last.
+The simulator records the run into a bag (rosbag2, MCAP) next to it; the JSON names it
+(key ``bag``).
 """
 
 from __future__ import annotations
@@ -37,13 +39,15 @@ def main() -> int:
     ap.add_argument('--out', type=Path, default=None, help='output folder')
     args = ap.parse_args()
     out = args.out or ROOT / 'runs' / f'demo-{time.strftime("%Y%m%d-%H%M%S")}'
+    bag = out / 'bag'
     t0 = time.monotonic()
     print(f'demo: {args.episodes} scenarios (seeds {args.seed}..'
           f'{args.seed + args.episodes - 1}), layouts {args.layouts}, policy {args.policy}, '
           f'sim_node + planner_node over DDS in lockstep', flush=True)
     try:
         results = run_closed_loop(out, policy=args.policy, episodes=args.episodes,
-                                  seed=args.seed, layouts=args.layouts)
+                                  seed=args.seed, layouts=args.layouts,
+                                  extra_sim_params={'bag_path': str(bag)})
     except LaunchError as exc:
         print(f'demo failed: {exc}', file=sys.stderr)
         return 1
@@ -56,6 +60,7 @@ def main() -> int:
     summary['wall_time_s'] = round(time.monotonic() - t0, 2)
     summary['seeds'] = [args.seed, args.seed + args.episodes - 1]
     summary['layouts'] = args.layouts
+    summary['bag'] = str(_shown(bag))
     print(format_table([summary]))
     print(f'wall time {summary["wall_time_s"]:.1f} s; logs in {_shown(out)}')
     path = out / 'summary.json'

@@ -30,6 +30,11 @@ def test_demo_prints_the_table_and_the_json_path_last(tmp_path, policy):
                 'mean_time_to_pass_s'):
         assert key in data, key
     assert data['policy'] == policy and data['scenarios'] == 3
+    # The demo leaves its bag behind, named in the JSON, with every episode in it.
+    from intersection_sim.bags import read_bag
+    bag = read_bag(tmp_path / data['bag'])
+    ends = [e for e in bag.events() if e['outcome_name'] != 'started']
+    assert len(ends) == 3 and bag.complete
     assert data['pass_rate'] + data['collision_rate'] + data['timeout_rate'] == pytest.approx(1)
     table = next(line for line in lines if line.startswith(policy))
     assert f'{100 * data["pass_rate"]:.1f}%' in table
