@@ -25,6 +25,7 @@ setup(
         'console_scripts': [
             'planner_node = tmaml_planner.planner_node:main',
             'echo_node = tmaml_planner.echo_node:main',
+            'trainer_node = tmaml_planner.trainer_node:main',
             'train = tmaml_planner.train:main',
             'bag_eval = tmaml_planner.bag_eval:main',
         ],

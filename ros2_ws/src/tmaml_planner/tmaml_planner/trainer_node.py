@@ -1,0 +1,220 @@
+"""ROS 2 node: learns a policy from MCAP bags and writes checkpoints the planner loads.
+
+Bags come from the ``bags`` parameter and, with ``watch_dir``, from every new bag directory
+that appears there complete (:class:`~tmaml_planner.bag_training.BagWatcher`). Each round
+trains ``updates_per_bag`` updates per new bag, then writes the policy (``output``) and the
+resumable state next to it, both atomically. A restarted node with the same ``output``
+resumes from that state. Progress goes to ``~/progress`` (std_msgs/String, one JSON object
+per event) and to the log; a bag that cannot be used is logged with the reason and skipped.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import rclpy
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.task import Future
+from std_msgs.msg import String
+
+from intersection_sim.bags import BagWarning
+
+from .bag_training import (
+    BagTrainer,
+    BagWatcher,
+    TrainingSession,
+    load_train_config,
+    state_path_for,
+)
+from .checkpoint import CheckpointError
+
+PROGRESS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                      history=HistoryPolicy.KEEP_LAST)
+
+
+def _desc(text: str, lo: float | None = None, hi: float | None = None,
+          integer: bool = False) -> ParameterDescriptor:
+    d = ParameterDescriptor(description=text)
+    if lo is not None and hi is not None:
+        if integer:
+            d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+        else:
+            d.floating_point_range = [FloatingPointRange(from_value=lo, to_value=hi)]
+    return d
+
+
+class TrainerNode(Node):
+    """Thin adapter around :class:`TrainingSession`: timers, parameters, progress, logs."""
+
+    def __init__(self) -> None:
+        """Declare parameters, build (or resume) the trainer, start the timers."""
+        super().__init__('trainer_node')
+        p = self.declare_parameter
+        bags_param = p('bags', Parameter.Type.STRING_ARRAY, _desc(
+            'bag directories (or .mcap files) to train on'))
+        if bags_param.type_ == Parameter.Type.NOT_SET:
+            # An empty list has no type on the command line or in a file: make it a typed [].
+            self.set_parameters([Parameter('bags', Parameter.Type.STRING_ARRAY, [])])
+        bags = list(bags_param.value or [])
+        watch_dir = p('watch_dir', '', _desc(
+            'folder whose new bag directories are trained on once complete ("" = off)')).value
+        watch_period = p('watch_period_s', 1.0, _desc(
+            'seconds between two looks at watch_dir', 0.05, 3600.0)).value
+        algorithm = p('algorithm', 't_ddpg', _desc('ddpg, t_ddpg or t_maml_ddpg')).value
+        k = p('k', 0, _desc('frames per state; 0 = the algorithm default (ddpg 1, else 4)',
+                            0, 64, True)).value
+        seed = p('seed', 0, _desc('seed of networks and sampling')).value
+        train_config = p('train_config', '', _desc(
+            'YAML of TrainConfig keys (config/train.yaml) for ddpg and maml settings; '
+            'algorithm, k, seed and torch_threads here override it ("" = defaults)')).value
+        threads = p('torch_threads', 1, _desc('torch intra-op threads', 1, 256, True)).value
+        bc_alpha = p('bc_alpha', 0.0, _desc(
+            'TD3+BC actor-loss weight for ddpg / t_ddpg; 0 = the DDPG actor loss',
+            0.0, 1e6)).value
+        per_bag = p('updates_per_bag', 2000, _desc(
+            'gradient updates per new bag in a round', 1, 100_000_000, True)).value
+        total = p('total_updates', 0, _desc(
+            'stop training at this many updates in all (0 = no limit)',
+            0, 1_000_000_000, True)).value
+        self.chunk = p('updates_per_callback', 100, _desc(
+            'updates between two progress messages (the node stays responsive between)',
+            1, 100_000, True)).value
+        output = p('output', 'bag_policy.pt', _desc(
+            'policy checkpoint written after each round (the planner loads it)')).value
+        state_path = p('state_path', '', _desc(
+            'resumable state ("" = <output stem>.state.pt); resumed from when it exists')).value
+        init = p('init_checkpoint', '', _desc(
+            'start from this policy or state checkpoint when there is no state to resume '
+            '("" = from scratch)')).value
+        self.exit_when_done = p('exit_when_done', True, _desc(
+            'shut down once the listed bags are trained (without watch_dir) or '
+            'total_updates is reached')).value
+
+        self.finished = Future()
+        self.exit_code = 0
+        self.progress_pub = self.create_publisher(String, '~/progress', PROGRESS)
+        cfg = load_train_config(train_config or None, algorithm=algorithm, k=k, seed=seed,
+                                torch_threads=threads)
+        state = state_path or state_path_for(output)
+        start = str(state) if _exists(state) else (init or None)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter('always', BagWarning)
+            trainer = BagTrainer(cfg, bc_alpha=bc_alpha, init=start)
+        self.session = TrainingSession(trainer, output, updates_per_bag=per_bag,
+                                       total_updates=total, state_path=state)
+        self.get_logger().info(
+            f'{cfg.algorithm} (k={cfg.frames}, seed {cfg.seed}, bc_alpha {bc_alpha}), '
+            f'{per_bag} updates per bag, total {total or "unlimited"}; output {output}'
+            + (f'; started from {start} ({len(trainer.bags)} bags, {trainer.updates} '
+               f'updates)' if start else ''))
+        for w in caught:
+            self.get_logger().warning(str(w.message))
+        for report in trainer.resume_reports:
+            if report.error:
+                self.get_logger().error(f'resumed state lists bag {report.path}, now '
+                                        f'unusable: {report.error}')
+        self.session.queue(bags)
+        self.watcher = BagWatcher(watch_dir) if watch_dir else None
+        if self.watcher is not None:
+            self.get_logger().info(f'watching {watch_dir} for new bags every '
+                                   f'{watch_period:.2f} s')
+            self.create_timer(watch_period, self._on_watch)
+        self.create_timer(0.05, self._on_tick)
+
+    def _publish(self, event: dict[str, Any]) -> None:
+        self.progress_pub.publish(String(data=json.dumps(event, sort_keys=True)))
+        log = self.get_logger()
+        kind = event['event']
+        if kind == 'bag_added':
+            log.info(f'bag {event["path"]}: {event["episodes"]} episodes, '
+                     f'{event["transitions"]} transitions'
+                     + (f' ({len(event["skipped"])} episodes left out: '
+                        f'{event["skipped"][0]})' if event['skipped'] else ''))
+            for w in event['warnings']:
+                log.warning(f'bag {event["path"]}: {w}')
+        elif kind == 'bag_skipped':
+            if event['duplicate']:
+                log.info(f'bag {event["path"]} was trained on already; skipped')
+            else:
+                path, error = event['path'], event['error']
+                log.error(f'skipped bag {error if path in error else f"{path}: {error}"}')
+        elif kind == 'progress':
+            losses = ', '.join(f'{key} {event[key]:.3g}'
+                               for key in ('critic_loss', 'actor_loss', 'meta_loss')
+                               if key in event)
+            log.info(f'{event["updates"]} updates (round {event["round"]}, '
+                     f'{event["round_left"]} to go): {losses}', throttle_duration_sec=2.0)
+        elif kind == 'checkpoint':
+            log.info(f'checkpoint {event["path"]} ({event["name"]}: {event["bags_total"]} '
+                     f'bags, {event["episodes_total"]} episodes, {event["updates"]} updates)')
+        elif kind == 'budget_spent':
+            log.info(f'total_updates reached ({event["updates"]} updates)')
+
+    def _on_watch(self) -> None:
+        assert self.watcher is not None
+        new = self.watcher.poll()
+        if new:
+            self.get_logger().info(f'new bags in {self.watcher.folder}: '
+                                   f'{[p.name for p in new]}')
+            self.session.queue(new)
+
+    def _on_tick(self) -> None:
+        if self.finished.done():
+            return
+        with warnings.catch_warnings(record=True):
+            warnings.simplefilter('always', BagWarning)   # kept in the reports instead
+            events = self.session.step(self.chunk)
+        for e in events:
+            self._publish(e)
+        s = self.session
+        if not self.exit_when_done or not s.idle:
+            return
+        if s.budget_spent or self.watcher is None:
+            if not _exists(s.output):
+                self.exit_code = 1
+                self.get_logger().error(
+                    'no usable bag: nothing was trained and no checkpoint was written '
+                    '(see the skipped bags above)')
+            self._publish({'event': 'done', 'exit_code': self.exit_code,
+                           'updates': s.trainer.updates, 'checkpoints': s.checkpoints})
+            self.finished.set_result(True)
+
+
+def _exists(path: str | Path) -> bool:
+    return Path(path).is_file()
+
+
+def main(args: list[str] | None = None) -> None:
+    """Entry point of ``ros2 run tmaml_planner trainer_node``."""
+    rclpy.init(args=args)
+    node = None
+    code = 0
+    try:
+        node = TrainerNode()
+        rclpy.spin_until_future_complete(node, node.finished)
+        code = node.exit_code
+        time.sleep(0.2)   # let the last progress message leave before the participant goes
+    except (CheckpointError, ValueError, OSError) as exc:
+        print(f'trainer_node: cannot start: {exc}', file=sys.stderr)
+        code = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    if code:
+        raise SystemExit(code)
+
+
+if __name__ == '__main__':
+    main()
