@@ -72,9 +72,15 @@ class PlannerCore:
         self._last: Command | None = None
 
     def set_policy(self, policy: Policy) -> None:
-        """Swap the policy between two states; the next state starts a fresh buffer."""
+        """Swap the policy between two states.
+
+        With the same ``k`` the frame buffer is kept: the new policy's next state is the one
+        it would have seen had it run since the episode start. With another ``k`` the next
+        state starts a fresh buffer (padded by repeating that state's frame).
+        """
+        if policy.k != self.buffer.k:
+            self.buffer = FrameBuffer(policy.k)
         self.policy = policy
-        self.buffer = FrameBuffer(policy.k)
         self.policy.reset()
 
     def _fallback(self, episode_id: int, step: int, reason: str) -> Command:

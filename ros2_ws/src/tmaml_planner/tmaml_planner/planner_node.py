@@ -11,23 +11,29 @@ from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 from rclpy.time import Time
+from std_srvs.srv import Trigger
 
 from intersection_sim.conversions import InvalidMessageError, snapshot_from_msg
 from tmaml_msgs.msg import AccelCommand, TrafficState
 
 from .checkpoint import CheckpointError
 from .planner_core import Command, PlannerCore
-from .policies import DEFAULT_POLICY, make_policy
+from .policies import DEFAULT_POLICY, LoadedPolicy, load_policy, reload_policy
 
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                       history=HistoryPolicy.KEEP_LAST)
 
 
 class PlannerNode(Node):
-    """Thin adapter: decode, call the core, encode, publish."""
+    """Thin adapter: decode, call the core, encode, publish.
+
+    The policy changes between two states, with no gap in the commands, when the ``policy``
+    parameter is set or when ``~/reload`` (std_srvs/Trigger) finds that the current policy's
+    checkpoint file changed (a trainer wrote a new one to the same path).
+    """
 
     def __init__(self) -> None:
-        """Declare parameters, load the policy, wire the topics."""
+        """Declare parameters, load the policy, wire the topics and the reload service."""
         super().__init__('planner_node')
         p = self.declare_parameter
         spec = p('policy', DEFAULT_POLICY, ParameterDescriptor(
@@ -37,8 +43,10 @@ class PlannerNode(Node):
             floating_point_range=[FloatingPointRange(from_value=0.01, to_value=60.0)])).value
         self.threads = p('torch_threads', 1, ParameterDescriptor(
             description='torch intra-op threads (1 avoids contention on small machines)')).value
-        self.core = PlannerCore(make_policy(spec, threads=self.threads), max_state_age=age)
+        self.loaded = load_policy(spec, threads=self.threads)
+        self.core = PlannerCore(self.loaded.policy, max_state_age=age)
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.create_service(Trigger, '~/reload', self._on_reload)
         self.pub = self.create_publisher(AccelCommand, 'accel_cmd', RELIABLE)
         self.create_subscription(TrafficState, 'traffic_state', self._on_state, RELIABLE,
                                  raw=True)
@@ -49,14 +57,41 @@ class PlannerNode(Node):
         for prm in params:
             if prm.name == 'policy':
                 try:
-                    policy = make_policy(str(prm.value), threads=self.threads)
+                    loaded = load_policy(str(prm.value), threads=self.threads)
                 except CheckpointError as exc:
                     return SetParametersResult(successful=False, reason=str(exc))
-                self.core.set_policy(policy)
-                self.get_logger().info(f'switched to policy {policy.name!r}')
+                self._use(loaded)
             elif prm.name == 'max_state_age_s':
                 self.core.max_state_age = float(prm.value)
         return SetParametersResult(successful=True)
+
+    def _use(self, loaded: LoadedPolicy) -> None:
+        old = self.core.policy.name
+        self.loaded = loaded
+        self.core.set_policy(loaded.policy)
+        self.get_logger().info(f'switched from policy {old!r} to {loaded.policy.name!r} '
+                               f'(k={loaded.policy.k}, {loaded.path or loaded.spec})')
+
+    def _on_reload(self, request: Trigger.Request,
+                   response: Trigger.Response) -> Trigger.Response:
+        name = self.core.policy.name
+        try:
+            loaded = reload_policy(self.loaded, threads=self.threads)
+        except CheckpointError as exc:
+            response.success = False
+            response.message = f'kept policy {name!r}: {exc}'
+            self.get_logger().error(f'reload failed, {response.message}')
+            return response
+        response.success = True
+        if loaded is None:
+            response.message = (f'policy {name!r} unchanged '
+                                f'({self.loaded.path or "rule_based has no file"})')
+        else:
+            self._use(loaded)
+            response.message = (f'reloaded {loaded.path}: policy {name!r} -> '
+                                f'{loaded.policy.name!r}')
+        self.get_logger().info(response.message)
+        return response
 
     def _publish(self, cmd: Command, header: object | None) -> None:
         out = AccelCommand()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
@@ -11,7 +12,7 @@ import torch
 
 from intersection_sim.state import TrafficSnapshot
 
-from .checkpoint import CheckpointError, check_compatible, load_checkpoint
+from .checkpoint import CheckpointError, check_compatible, file_sha256, load_checkpoint
 from .features import FRAME_SIZE
 from .networks import Actor
 from .rule_based import GapAcceptancePolicy
@@ -119,3 +120,51 @@ def make_policy(spec: str, threads: int | None = None) -> Policy:
     if spec == 'rule_based':
         return RuleBasedPolicy()
     return ActorPolicy(resolve_checkpoint(spec), threads=threads)
+
+
+@dataclass(frozen=True)
+class LoadedPolicy:
+    """A policy with the spec it was made from and the file it was loaded from.
+
+    Attributes:
+        spec: what :func:`make_policy` was given.
+        policy: the policy.
+        path: the checkpoint file (``None`` for the rule-based policy).
+        digest: SHA-256 of that file when it was loaded ('' for the rule-based policy).
+    """
+
+    spec: str
+    policy: Policy
+    path: Path | None = None
+    digest: str = ''
+
+
+def load_policy(spec: str, threads: int | None = None) -> LoadedPolicy:
+    """:func:`make_policy`, remembering the file and its digest (see :func:`reload_policy`).
+
+    Raises:
+        CheckpointError: as :func:`make_policy`.
+    """
+    if spec == 'rule_based':
+        return LoadedPolicy(spec, RuleBasedPolicy())
+    path = resolve_checkpoint(spec)
+    digest = file_sha256(path)
+    return LoadedPolicy(spec, ActorPolicy(path, threads=threads), path, digest)
+
+
+def reload_policy(current: LoadedPolicy, threads: int | None = None) -> LoadedPolicy | None:
+    """Load ``current.spec`` again if its file changed; ``None`` when it did not.
+
+    The file is compared by content (SHA-256), so rewriting the same checkpoint, or
+    touching it, reloads nothing.
+
+    Raises:
+        CheckpointError: the file is now missing, unreadable or incompatible (the caller
+            keeps ``current``).
+    """
+    if current.path is None:
+        return None
+    path = resolve_checkpoint(current.spec)
+    if path == current.path and file_sha256(path) == current.digest:
+        return None
+    return load_policy(current.spec, threads=threads)
