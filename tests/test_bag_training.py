@@ -245,6 +245,18 @@ def test_init_from_a_policy_takes_its_actor(bags, tmp_path) -> None:
     assert same(weights(trainer.agent.critic), weights(fresh.agent.critic))
 
 
+def test_init_from_the_online_trainers_state(bags, tmp_path) -> None:
+    from tmaml_planner.training import Trainer
+
+    cfg = config(seed=4)
+    online = Trainer(cfg, tmp_path / 'online', tensorboard=False)
+    online.save_state()
+    trainer = BagTrainer(config(seed=0), init=online.state_path)
+    for name in ('actor', 'critic', 'actor_target', 'critic_target'):
+        assert same(weights(getattr(trainer.agent, name)), weights(getattr(online.agent, name)))
+    assert trainer.bags == [] and trainer.init_path == str(online.state_path)
+
+
 def test_checkpoints_of_another_k_frame_layout_or_network_are_refused(bags, tmp_path) -> None:
     # The shipped DDPG policy (k = 1, 128-128) given to a T-DDPG trainer (k = 4).
     with pytest.raises(CheckpointError) as err:
@@ -299,9 +311,12 @@ def test_session_rounds_checkpoints_and_budget(bags, tmp_path) -> None:
     events = session.step(100)
     assert [e['event'] for e in events] == ['progress', 'checkpoint', 'budget_spent']
     assert session.budget_spent and session.idle and trainer.updates == 50
-    session.queue([bags['b']])
-    session.step(100)
-    assert session.round_left == 0 and trainer.updates == 50
+    shutil.copytree(bags['b'], tmp_path / 'late')
+    session.queue([tmp_path / 'late'])
+    events = session.step(100)
+    assert [e['event'] for e in events] == ['bag_skipped']
+    assert 'total_updates (50) reached' in events[0]['error']
+    assert session.idle and trainer.updates == 50 and len(trainer.bags) == 2
 
 
 def test_watcher_picks_up_complete_bags_once(bags, tmp_path) -> None:

@@ -14,8 +14,11 @@ settings and ``k``):
   (Fujimoto and Gu, 2021): ``-lambda * mean Q(s, pi(s)) + mean((pi(s) - a)^2)`` with
   ``lambda = bc_alpha / mean|Q(s, pi(s))|`` and actions in units of the half range
   (:class:`OfflineDDPG`). It keeps the actor near the recorded actions, where the critic
-  has data; it suits bags of a good driver, not bags of random exploration (measured in
-  ``tests/test_flywheel.py``: plain DDPG is the default).
+  has data: right for bags of a good driver, wrong for bags of random exploration. Measured
+  on the flywheel data of ``tests/test_flywheel.py`` (300 Ornstein-Uhlenbeck exploration
+  episodes, pass rate 0.46; 5000 updates; 100 held-out scenarios, explorer 0.52): T-DDPG
+  passes 0.87 / 0.86 / 0.78 (seeds 0, 1, 2) with the plain DDPG loss and 0.44 with TD3+BC
+  at ``bc_alpha = 2.5``, so the plain loss is the default.
 * t_maml_ddpg: a critic TD step per update (``update_actor=False``) and meta-updates whose
   tasks are recorded episodes: support and query states are drawn from one episode each
   (disjoint halves of its steps). With ``maml.matched_updates`` one meta-update follows
@@ -161,7 +164,7 @@ class BagTrainer:
             self.agent = OfflineDDPG(dim, config.ddpg, seed=config.seed, bc_alpha=bc_alpha)
         self.replay = ReplayBuffer(dim, config.replay_size, seed=config.seed)
         self.rng = np.random.default_rng(config.seed)
-        self.bags: list[str] = []          # bags whose transitions were added, in order
+        self.bags: list[str] = []          # absolute paths of the bags used, in order
         self.episodes = 0
         self.transitions = 0
         self.train_time = 0.0              # s spent in updates
@@ -237,7 +240,7 @@ class BagTrainer:
             BagError: unreadable, empty, or without our topics (the message says which).
             RecordingError: no complete episode in the bag.
         """
-        key = str(path)
+        key = os.path.abspath(path)
         report = BagReport(path=key)
         if key in self.bags:
             report.duplicate = True
@@ -276,7 +279,7 @@ class BagTrainer:
             try:
                 reports.append(self.add_bag(p))
             except (BagError, RecordingError, OSError) as exc:
-                reports.append(BagReport(path=str(p), error=str(exc)))
+                reports.append(BagReport(path=os.path.abspath(p), error=str(exc)))
         return reports
 
     # -- learning ------------------------------------------------------------------------
@@ -492,13 +495,18 @@ class TrainingSession:
         if self.pending:
             paths, self.pending = self.pending, []
             added = 0
-            for report in self.trainer.add_bags(paths):
+            if self.budget_spent:
+                reports = [BagReport(path=p, error=f'total_updates ({self.total_updates}) '
+                                                   f'reached: not trained on') for p in paths]
+            else:
+                reports = self.trainer.add_bags(paths)
+            for report in reports:
                 if report.ok:
                     added += 1
                     events.append({'event': 'bag_added', **report.as_dict()})
                 else:
                     events.append({'event': 'bag_skipped', **report.as_dict()})
-            if added and not self.budget_spent:
+            if added:
                 if self.round_left == 0:
                     self.rounds += 1
                 self.round_left += added * self.updates_per_bag
