@@ -104,7 +104,7 @@ class BagReport:
     """What adding one bag gave.
 
     Attributes:
-        path: the bag as given.
+        path: the bag (absolute path).
         episodes: complete episodes used.
         transitions: transitions added to the replay buffer.
         skipped: episodes left out, with the reason of each.
