@@ -178,12 +178,13 @@ def cmd_report(preset_name: str, partial: bool = False) -> dict[str, Any]:
                              f'--preset {preset_name}` first (or report with --partial)')
         curves.setdefault(run.label, []).append(read_tests(d / 'tests.csv'))
         for n, seeds in banks.items():
-            s = summary(run.label, evaluate(str(d / 'policy.pt'), seeds))
+            s = cached_summary(run.label, str(d / 'policy.pt'), seeds, d / f'eval_{n}.json')
             evals.setdefault(run.label, {}).setdefault(n, []).append(s)
         print(f'[report] evaluated {run.name}', flush=True)
     for n, seeds in banks.items():
-        evals.setdefault('Rule-based', {})[n] = [summary('Rule-based',
-                                                        evaluate('rule_based', seeds))]
+        cache = ROOT / 'runs' / 'experiments' / preset_name / f'rule_based_{n}.json'
+        evals.setdefault('Rule-based', {})[n] = [cached_summary('Rule-based', 'rule_based',
+                                                               seeds, cache)]
     print(f'[report] evaluations done in {time.monotonic() - t0:.0f} s', flush=True)
     table = build_table(evals, preset)
     learning = learning_stats(curves)
@@ -204,6 +205,36 @@ def cmd_report(preset_name: str, partial: bool = False) -> dict[str, Any]:
     print(markdown(results))
     print(out / 'results.json')
     return results
+
+
+def code_fingerprint() -> str:
+    """SHA-256 of the simulator's and the planner's installed sources (for caches)."""
+    import hashlib
+
+    import intersection_sim
+    import tmaml_planner
+    h = hashlib.sha256()
+    for pkg in (intersection_sim, tmaml_planner):
+        for path in sorted(Path(pkg.__file__).parent.glob('*.py')):
+            h.update(path.name.encode() + path.read_bytes())
+    return h.hexdigest()
+
+
+def cached_summary(label: str, policy: str, seeds: list[int], cache: Path) -> dict[str, Any]:
+    """Evaluate ``policy`` on ``seeds``, or reuse the result cached for the same inputs.
+
+    The cache is valid for the same policy file (SHA-256), bank and code fingerprint.
+    """
+    from tmaml_planner.checkpoint import file_sha256
+    key = {'policy': file_sha256(policy) if policy.endswith('.pt') else policy,
+           'seeds': [seeds[0], len(seeds)], 'code': code_fingerprint()}
+    if cache.exists():
+        stored = json.loads(cache.read_text())
+        if stored.get('key') == key:
+            return dict(stored['summary'], policy=label)
+    s = summary(label, evaluate(policy, seeds))
+    cache.write_text(json.dumps({'key': key, 'summary': s}) + '\n')
+    return s
 
 
 def build_table(evals: dict[str, dict[int, list[dict[str, Any]]]],
