@@ -396,7 +396,7 @@ def make_replays(policy_path: str, seeds: list[int], out: Path) -> list[str]:
         ax1.legend(fontsize=8)
         ax1.grid(alpha=0.3)
         ax2.plot(rec['t'], rec['ego_a'], 'k')
-        ax2.set_ylabel('ego acceleration (m/s^2)')
+        ax2.set_ylabel('ego acceleration command (m/s^2)')
         ax2.set_xlabel('time (s)')
         ax2.grid(alpha=0.3)
         what = 'yields' if rec['behaviour'] == 'yield' else 'goes first'
