@@ -90,8 +90,9 @@ def make_preset(name: str) -> Preset:
                           (ep, 'maml.first_order=true')))
         p.runs.append(Run('matched', 'T-MAML-DDPG unmatched updates', 't_maml_ddpg', s,
                           (ep, 'maml.matched_updates=false')))
-        # The inner step at lr 0.05 moves the actions by 0.2-1.8 m/s^2 (measured on the
-        # seed-0 run): the deployed initial actor is far from the adapted ones MAML optimises.
+        # The inner step at lr 0.05 moves the actions by 0.35-2.35 m/s^2 (scripts/
+        # maml_inner_step.py on the seed-0 run): the deployed initial actor is far from the
+        # adapted ones MAML optimises.
         p.runs.append(Run('inner_lr', 'T-MAML-DDPG inner lr 0.01', 't_maml_ddpg', s,
                           (ep, 'maml.inner_lr=0.01')))
     return p
