@@ -286,10 +286,16 @@ def _plot_group(ax: Any, curves: dict[str, list[dict[str, np.ndarray]]], labels:
         y = np.stack([r[key][:n] for r in runs])
         x = np.arange(n)
         m = y.mean(axis=0)
-        ax.plot(x, m, label=f'{label} ({len(runs)} seeds)')
-        if len(runs) > 1:
+        if len(runs) >= 3:
+            # 95 % t-interval of the seed mean.
             h = T975.get(len(runs) - 1, 1.96) * y.std(axis=0, ddof=1) / math.sqrt(len(runs))
-            ax.fill_between(x, m - h, m + h, alpha=0.25)
+            lo, hi, band = m - h, m + h, '95 % CI'
+        else:
+            # With two seeds a t-interval is 12.7 standard errors wide: show the range.
+            lo, hi, band = y.min(axis=0), y.max(axis=0), 'range'
+        ax.plot(x, m, label=f'{label} ({len(runs)} seeds, band: {band})')
+        if len(runs) > 1:
+            ax.fill_between(x, lo, hi, alpha=0.25)
     ax.set_xlabel('test index (one deterministic test every 20 training episodes)')
     ax.grid(alpha=0.3)
     ax.legend()
