@@ -141,12 +141,14 @@ def test_trainer_node_learns_from_a_sim_node_bag_and_skips_bad_bags(bed: RosTest
     assert meta['bags'] == [str(bag)] and meta['episodes'] == 3
     assert meta['updates'] == 150 and meta['algorithm'] == 't_ddpg' and meta['k'] == 4
     assert (out.parent / 'policy.state.pt').is_file()
+    # The node can finish before the probe's discovery completes (an idle machine trains
+    # 150 updates in well under a second), so its progress is checked in its log here; the
+    # watched-folder test below, where the node lives on, checks the topic.
+    assert 'updates (round 1' in log
+    assert f'checkpoint {out} (t_ddpg_bags_u150: 1 bags, 3 episodes, 150 updates)' in log
     probe.spin_for(0.3)
     kinds = [e['event'] for e in progress_of(progress)]
-    # The probe subscribed before the node started; it may still miss the first messages
-    # while discovery completes, so only their order is checked.
-    assert kinds[-3:] == ['progress', 'checkpoint', 'done'], kinds
-    assert kinds.count('progress') >= 2
+    assert not kinds or kinds[-1] == 'done', kinds      # whatever arrived ends with 'done'
 
     # The planner drives the simulator with the new checkpoint.
     results = run_closed_loop(bed.tmp / 'closed_loop', policy=str(out), episodes=1,
