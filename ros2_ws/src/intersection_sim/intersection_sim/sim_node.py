@@ -7,7 +7,6 @@ import time
 from pathlib import Path
 
 import rclpy
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -21,6 +20,7 @@ from .bags import BagError, BagWriter, OfferedQos
 from .conversions import snapshot_to_msg
 from .env import SimConfig
 from .layout import NAMED_LAYOUTS
+from .ros_params import describe
 from .runner import EpisodeResult, SimRunner
 from .scenario import ScenarioConfig
 from .state import OUTCOME_NAMES, TrafficSnapshot
@@ -31,17 +31,6 @@ EVENTS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
                     history=HistoryPolicy.KEEP_LAST)
 
 
-def _desc(text: str, lo: float | None = None, hi: float | None = None,
-          integer: bool = False) -> ParameterDescriptor:
-    d = ParameterDescriptor(description=text)
-    if lo is not None and hi is not None:
-        if integer:
-            d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
-        else:
-            d.floating_point_range = [FloatingPointRange(from_value=lo, to_value=hi)]
-    return d
-
-
 class SimNode(Node):
     """Thin adapter around :class:`SimRunner`."""
 
@@ -49,24 +38,24 @@ class SimNode(Node):
         """Declare parameters, build the runner, wire topics, timers and the service."""
         super().__init__('sim_node')
         p = self.declare_parameter
-        self.mode = p('mode', 'lockstep', _desc('lockstep or realtime')).value
-        self.rate = p('rate_hz', 10.0, _desc('decision rate in realtime mode, Hz',
+        self.mode = p('mode', 'lockstep', describe('lockstep or realtime')).value
+        self.rate = p('rate_hz', 10.0, describe('decision rate in realtime mode, Hz',
                                              0.1, 100.0)).value
-        layouts = p('layouts', 'A', _desc(f'comma-separated layouts drawn per episode, '
+        layouts = p('layouts', 'A', describe(f'comma-separated layouts drawn per episode, '
                                           f'from {sorted(NAMED_LAYOUTS)}')).value
-        vmin = p('min_vehicles', 3, _desc('fewest oncoming vehicles', 1, 5, True)).value
-        vmax = p('max_vehicles', 5, _desc('most oncoming vehicles', 1, 5, True)).value
-        seed = p('seed', 0, _desc('seed of episode 0; episode i uses seed + i')).value
-        n = p('num_episodes', 0, _desc('episodes to run, 0 = forever', 0, 1_000_000,
+        vmin = p('min_vehicles', 3, describe('fewest oncoming vehicles', 1, 5, True)).value
+        vmax = p('max_vehicles', 5, describe('most oncoming vehicles', 1, 5, True)).value
+        seed = p('seed', 0, describe('seed of episode 0; episode i uses seed + i')).value
+        n = p('num_episodes', 0, describe('episodes to run, 0 = forever', 0, 1_000_000,
                                        True)).value
-        self.resend_s = p('lockstep_resend_s', 1.0, _desc(
+        self.resend_s = p('lockstep_resend_s', 1.0, describe(
             'lockstep: republish the state when no command came for this long, s',
             0.05, 60.0)).value
-        self.results_path = p('results_path', '', _desc(
+        self.results_path = p('results_path', '', describe(
             'append one JSON line per finished episode to this file ("" = off)')).value
-        self.exit_on_finish = p('exit_on_finish', True, _desc(
+        self.exit_on_finish = p('exit_on_finish', True, describe(
             'shut the node down after the last episode')).value
-        self.bag_path = p('bag_path', '', _desc(
+        self.bag_path = p('bag_path', '', describe(
             'record traffic_state, accel_cmd and episode_event into a new rosbag2 MCAP bag '
             'directory at this path ("" = off)')).value
         if self.mode not in ('lockstep', 'realtime'):

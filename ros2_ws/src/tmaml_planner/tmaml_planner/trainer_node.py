@@ -18,7 +18,6 @@ from pathlib import Path
 from typing import Any
 
 import rclpy
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -27,6 +26,7 @@ from rclpy.task import Future
 from std_msgs.msg import String
 
 from intersection_sim.bags import BagWarning
+from intersection_sim.ros_params import describe
 
 from .bag_training import (
     BagTrainer,
@@ -41,17 +41,6 @@ PROGRESS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
                       history=HistoryPolicy.KEEP_LAST)
 
 
-def _desc(text: str, lo: float | None = None, hi: float | None = None,
-          integer: bool = False) -> ParameterDescriptor:
-    d = ParameterDescriptor(description=text)
-    if lo is not None and hi is not None:
-        if integer:
-            d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
-        else:
-            d.floating_point_range = [FloatingPointRange(from_value=lo, to_value=hi)]
-    return d
-
-
 class TrainerNode(Node):
     """Thin adapter around :class:`TrainingSession`: timers, parameters, progress, logs."""
 
@@ -59,43 +48,43 @@ class TrainerNode(Node):
         """Declare parameters, build (or resume) the trainer, start the timers."""
         super().__init__('trainer_node')
         p = self.declare_parameter
-        bags_param = p('bags', Parameter.Type.STRING_ARRAY, _desc(
+        bags_param = p('bags', Parameter.Type.STRING_ARRAY, describe(
             'bag directories (or .mcap files) to train on'))
         if bags_param.type_ == Parameter.Type.NOT_SET:
             # An empty list has no type on the command line or in a file: make it a typed [].
             self.set_parameters([Parameter('bags', Parameter.Type.STRING_ARRAY, [])])
         bags = list(bags_param.value or [])
-        watch_dir = p('watch_dir', '', _desc(
+        watch_dir = p('watch_dir', '', describe(
             'folder whose new bag directories are trained on once complete ("" = off)')).value
-        watch_period = p('watch_period_s', 1.0, _desc(
+        watch_period = p('watch_period_s', 1.0, describe(
             'seconds between two looks at watch_dir', 0.05, 3600.0)).value
-        algorithm = p('algorithm', 't_ddpg', _desc('ddpg, t_ddpg or t_maml_ddpg')).value
-        k = p('k', 0, _desc('frames per state; 0 = the algorithm default (ddpg 1, else 4)',
+        algorithm = p('algorithm', 't_ddpg', describe('ddpg, t_ddpg or t_maml_ddpg')).value
+        k = p('k', 0, describe('frames per state; 0 = the algorithm default (ddpg 1, else 4)',
                             0, 64, True)).value
-        seed = p('seed', 0, _desc('seed of networks and sampling')).value
-        train_config = p('train_config', '', _desc(
+        seed = p('seed', 0, describe('seed of networks and sampling')).value
+        train_config = p('train_config', '', describe(
             'YAML of TrainConfig keys (config/train.yaml) for ddpg and maml settings; '
             'algorithm, k, seed and torch_threads here override it ("" = defaults)')).value
-        threads = p('torch_threads', 1, _desc('torch intra-op threads', 1, 256, True)).value
-        bc_alpha = p('bc_alpha', 0.0, _desc(
+        threads = p('torch_threads', 1, describe('torch intra-op threads', 1, 256, True)).value
+        bc_alpha = p('bc_alpha', 0.0, describe(
             'TD3+BC actor-loss weight for ddpg / t_ddpg; 0 = the DDPG actor loss',
             0.0, 1e6)).value
-        per_bag = p('updates_per_bag', 2000, _desc(
+        per_bag = p('updates_per_bag', 2000, describe(
             'gradient updates per new bag in a round', 1, 100_000_000, True)).value
-        total = p('total_updates', 0, _desc(
+        total = p('total_updates', 0, describe(
             'stop training at this many updates in all (0 = no limit)',
             0, 1_000_000_000, True)).value
-        self.chunk = p('updates_per_callback', 100, _desc(
+        self.chunk = p('updates_per_callback', 100, describe(
             'updates between two progress messages (the node stays responsive between)',
             1, 100_000, True)).value
-        output = p('output', 'bag_policy.pt', _desc(
+        output = p('output', 'bag_policy.pt', describe(
             'policy checkpoint written after each round (the planner loads it)')).value
-        state_path = p('state_path', '', _desc(
+        state_path = p('state_path', '', describe(
             'resumable state ("" = <output stem>.state.pt); resumed from when it exists')).value
-        init = p('init_checkpoint', '', _desc(
+        init = p('init_checkpoint', '', describe(
             'start from this policy or state checkpoint when there is no state to resume '
             '("" = from scratch)')).value
-        self.exit_when_done = p('exit_when_done', True, _desc(
+        self.exit_when_done = p('exit_when_done', True, describe(
             'shut down once the listed bags are trained (without watch_dir) or '
             'total_updates is reached')).value
 
