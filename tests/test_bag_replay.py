@@ -68,8 +68,9 @@ def runs() -> dict[str, list[tuple[RecordedEpisode, dict]]]:
 
 
 def data_of(episodes: list[RecordedEpisode]) -> ReplayData:
-    times = [[int(1e8) * s.step for s in ep.states] for ep in episodes]
-    return ReplayData(episodes=list(episodes), log_times=times, logged=[None] * len(episodes),
+    for ep in episodes:
+        ep.log_times = [int(1e8) * s.step for s in ep.states]
+    return ReplayData(episodes=list(episodes), logged=[None] * len(episodes),
                       bags=['in-process'])
 
 

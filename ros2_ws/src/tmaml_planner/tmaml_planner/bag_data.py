@@ -61,7 +61,7 @@ def episodes_from_contents(contents: BagContents,
     limits = limits or EpisodeLimits()
     src = str(contents.path)
     out = BagEpisodes(bags=[src], truncated=[] if contents.complete else [src])
-    segments: list[tuple[RecordedEpisode, list[int]]] = []   # episode, state log times
+    segments: list[RecordedEpisode] = []
     for m in contents['traffic_state']:
         try:
             snap = state_to_snapshot(m.msg)
@@ -69,24 +69,25 @@ def episodes_from_contents(contents: BagContents,
             out.skipped.append(f'{src}: a state at log time {m.log_time_ns} is invalid '
                                f'({exc}); its episode is left out')
             if segments:
-                segments[-1][0].states.clear()
+                segments[-1].states.clear()
+                segments[-1].log_times.clear()
             continue
-        cur = segments[-1][0] if segments else None
+        cur = segments[-1] if segments else None
         if cur is not None and cur.states and snap.episode_id == cur.episode_id and (
                 snap.step == cur.states[-1].step):
             continue     # the simulator republished a state that got no command
         if cur is None or snap.episode_id != cur.episode_id or snap.step == 0 or (
                 cur.states and snap.step != cur.states[-1].step + 1):
             cur = RecordedEpisode(episode_id=snap.episode_id, states=[], source=src)
-            segments.append((cur, []))
+            segments.append(cur)
         cur.states.append(snap)
-        segments[-1][1].append(m.log_time_ns)
+        cur.log_times.append(m.log_time_ns)
     # Commands by (episode id, step), each list in log-time order: one lookup per step.
     by_step: dict[tuple[int, int], list[tuple[int, float]]] = {}
     for c in sorted(contents['accel_cmd'], key=lambda c: c.log_time_ns):
         key = (int(c.msg.episode_id), int(c.msg.step))
         by_step.setdefault(key, []).append((c.log_time_ns, float(c.msg.acceleration)))
-    for ep, times in segments:
+    for ep in segments:
         if not ep.states:
             continue
         if ep.states[0].step != 0:
@@ -97,6 +98,7 @@ def episodes_from_contents(contents: BagContents,
             out.skipped.append(f'{src}: episode {ep.episode_id} has no end in the bag '
                                f'(last step {ep.states[-1].step})')
             continue
+        times = ep.log_times
         first, last = times[0], times[-1]
         for step in range(len(ep.states) - 1):
             # The first command of this run of the simulator (inside the segment's span).

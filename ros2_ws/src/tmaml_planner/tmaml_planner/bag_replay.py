@@ -46,7 +46,7 @@ from intersection_sim.state import (
     VehicleSnap,
 )
 
-from .bag_data import episodes_from_contents
+from .bag_data import BagEpisodes, episodes_from_contents
 from .metrics import summarize, wilson_interval
 from .offline import RecordedEpisode
 from .planner_core import SOURCE_FALLBACK, PlannerCore
@@ -65,68 +65,28 @@ class ReplayError(ValueError):
 
 # -- loading -----------------------------------------------------------------------------------
 @dataclass
-class ReplayData:
+class ReplayData(BagEpisodes):
     """The complete episodes of some bags, with what a replay needs besides the states.
 
-    Attributes:
-        episodes: the recorded episodes (:func:`tmaml_planner.bag_data.episodes_from_contents`).
-        log_times: per episode, the log time (ns) of the first copy of each state.
+    Attributes (besides those of :class:`tmaml_planner.bag_data.BagEpisodes`; each
+    episode's ``log_times`` are the log times of its states):
         logged: per episode, the recorded end-of-episode event (``event_to_dict``) or None.
-        bags: the bags read.
-        skipped: episodes left out, with the reason.
-        truncated: bags read only in part.
         warnings: the texts of the bag warnings (also re-emitted as :class:`BagWarning`).
     """
 
-    episodes: list[RecordedEpisode] = field(default_factory=list)
-    log_times: list[list[int]] = field(default_factory=list)
     logged: list[dict[str, Any] | None] = field(default_factory=list)
-    bags: list[str] = field(default_factory=list)
-    skipped: list[str] = field(default_factory=list)
-    truncated: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
 
-    def summary(self) -> str:
-        """One line for logs."""
-        steps = sum(len(e.states) - 1 for e in self.episodes)
-        line = (f'{len(self.bags)} bag(s): {len(self.episodes)} complete episode(s), '
-                f'{steps} steps')
-        if self.skipped:
-            line += f'; {len(self.skipped)} left out ({self.skipped[0]}'
-            line += ', ...)' if len(self.skipped) > 1 else ')'
-        if self.truncated:
-            line += f'; truncated: {", ".join(self.truncated)}'
-        return line
 
-
-def _state_times(contents: BagContents, episodes: Sequence[RecordedEpisode]) -> list[list[int]]:
-    """Log time of the first copy of every state of ``episodes`` (in bag order)."""
-    keys = [(int(m.msg.episode_id), int(m.msg.step), m.log_time_ns)
-            for m in contents['traffic_state']]
-    out: list[list[int]] = []
-    pos = 0
-    for ep in episodes:
-        times: list[int] = []
-        for snap in ep.states:
-            while pos < len(keys) and keys[pos][:2] != (ep.episode_id, snap.step):
-                pos += 1
-            if pos == len(keys):      # cannot happen for episodes cut from these messages
-                raise ReplayError(f'{contents.path}: state {snap.step} of episode '
-                                  f'{ep.episode_id} not found again in the bag')
-            times.append(keys[pos][2])
-        out.append(times)
-    return out
-
-
-def _final_events(contents: BagContents, episodes: Sequence[RecordedEpisode],
-                  times: Sequence[Sequence[int]]) -> list[dict[str, Any] | None]:
+def _final_events(contents: BagContents,
+                  episodes: Sequence[RecordedEpisode]) -> list[dict[str, Any] | None]:
     """Find the first end-of-episode event of each episode logged after its last state."""
     events = [(m.log_time_ns, m.msg) for m in contents['episode_event']
               if int(m.msg.outcome) != OUTCOME_STARTED]
     out: list[dict[str, Any] | None] = []
-    for ep, ts in zip(episodes, times, strict=True):
+    for ep in episodes:
         found = next((e for t, e in events
-                      if t >= ts[-1] and int(e.episode_id) == ep.episode_id), None)
+                      if t >= ep.log_times[-1] and int(e.episode_id) == ep.episode_id), None)
         out.append(event_to_dict(found) if found is not None else None)
     return out
 
@@ -151,10 +111,8 @@ def load_replay(paths: Iterable[str | os.PathLike[str]]) -> ReplayData:
                 data.warnings.append(str(w.message))
             warnings.warn(w.message, w.category, stacklevel=2)
         part = episodes_from_contents(contents)
-        times = _state_times(contents, part.episodes)
         data.episodes += part.episodes
-        data.log_times += times
-        data.logged += _final_events(contents, part.episodes, times)
+        data.logged += _final_events(contents, part.episodes)
         data.bags += part.bags
         data.skipped += part.skipped
         data.truncated += part.truncated
@@ -422,8 +380,9 @@ class Answer:
 def open_loop_plan(data: ReplayData) -> list[OpenLoopRequest]:
     """Every state that the planner answered in the recording (terminal states excluded)."""
     plan: list[OpenLoopRequest] = []
-    t0 = min((ts[0] for ts in data.log_times), default=0)
-    for i, (ep, times) in enumerate(zip(data.episodes, data.log_times, strict=True)):
+    t0 = min((ep.log_times[0] for ep in data.episodes), default=0)
+    for i, ep in enumerate(data.episodes):
+        times = ep.log_times
         for snap, t in zip(ep.states[:-1], times[:-1], strict=True):
             rec = None if snap.step in ep.late else ep.commands.get(snap.step)
             plan.append(OpenLoopRequest(i, snap, (t - t0) * 1e-9, rec))

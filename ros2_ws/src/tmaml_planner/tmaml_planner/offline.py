@@ -45,6 +45,7 @@ class RecordedEpisode:
         late: steps whose command arrived after the next state was published (real-time
             mode); the simulator applied the comfortable stop instead.
         source: where the episode came from (a bag path), for messages.
+        log_times: ns, the log time of each state (its first copy) when read from a bag.
     """
 
     episode_id: int
@@ -52,6 +53,7 @@ class RecordedEpisode:
     commands: dict[int, float] = field(default_factory=dict)
     late: set[int] = field(default_factory=set)
     source: str = ''
+    log_times: list[int] = field(default_factory=list)
 
 
 @dataclass
