@@ -440,16 +440,6 @@ def test_flush_puts_everything_on_disk(tmp_path: Path) -> None:
 
 
 # -- sim_node recording ----------------------------------------------------------------------
-@pytest.fixture
-def bed(tmp_path: Path):
-    """Yield a private ROS domain; tear its processes down afterwards."""
-    testbed = RosTestbed(tmp_path)
-    try:
-        yield testbed
-    finally:
-        testbed.close()
-
-
 @pytest.mark.timeout(90)
 def test_sim_node_records_the_closed_loop(bed: RosTestbed) -> None:
     """Lockstep, 2 episodes, rule-based planner: the bag agrees with the simulator's results."""

@@ -7,7 +7,6 @@ to inject faults. Every test runs on its own ROS domain and waits with bounded t
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import pytest
 
@@ -36,16 +35,6 @@ pytestmark = [pytest.mark.ros, pytest.mark.timeout(60)]
 
 COMFORTABLE_STOP = -1.0   # m/s^2, what both nodes fall back to
 DT = 0.1                  # s, decision period of the simulator
-
-
-@pytest.fixture
-def bed(tmp_path: Path):
-    """Yield a private ROS domain with the test's node processes; tear it down afterwards."""
-    testbed = RosTestbed(tmp_path)
-    try:
-        yield testbed
-    finally:
-        testbed.close()
 
 
 def test_parity_in_process_vs_nodes_lockstep(bed: RosTestbed) -> None:

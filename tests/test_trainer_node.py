@@ -43,16 +43,6 @@ TRAINER_YAML = ROOT / 'ros2_ws' / 'src' / 'tmaml_planner' / 'config' / 'trainer.
 SEED = 40_000
 
 
-@pytest.fixture
-def bed(tmp_path: Path):
-    """Yield a private ROS domain with the test's node processes; tear it down afterwards."""
-    testbed = RosTestbed(tmp_path)
-    try:
-        yield testbed
-    finally:
-        testbed.close()
-
-
 def _declared() -> dict[str, Any]:
     from tmaml_planner.trainer_node import TrainerNode
 
