@@ -1,9 +1,10 @@
 """The shipped parameter files list every declared parameter with its default, and load.
 
-``config/sim.yaml`` and ``config/planner.yaml`` mirror the parameters that ``sim_node`` and
-``planner_node`` declare; these tests construct each node in-process and compare, so the
-files cannot drift from the code, then load the files through ``--ros-args --params-file``
-both in-process and with the real node processes in closed loop.
+``config/sim.yaml``, ``config/planner.yaml`` and ``config/trainer.yaml`` mirror the parameters
+that ``sim_node``, ``planner_node`` and ``trainer_node`` declare; these tests construct each
+node in-process and compare, so the files cannot drift from the code, then load the files
+through ``--ros-args --params-file`` in-process (and sim_node's and planner_node's with the
+real node processes in closed loop).
 """
 
 from __future__ import annotations
@@ -40,12 +41,16 @@ NODES = {
                  'intersection_sim.sim_node', 'SimNode'),
     'planner_node': (SRC / 'tmaml_planner' / 'config' / 'planner.yaml',
                      'tmaml_planner.planner_node', 'PlannerNode'),
+    'trainer_node': (SRC / 'tmaml_planner' / 'config' / 'trainer.yaml',
+                     'tmaml_planner.trainer_node', 'TrainerNode'),
 }
 # Non-default values for every kind of parameter, to see that a file is really read.
 CHANGED = {
     'sim_node': {'seed': 7, 'max_vehicles': 4, 'layouts': 'A,B', 'rate_hz': 20.0,
                  'exit_on_finish': False},
     'planner_node': {'max_state_age_s': 0.25, 'torch_threads': 2},
+    'trainer_node': {'seed': 3, 'updates_per_bag': 500, 'bc_alpha': 2.5,
+                     'algorithm': 'ddpg', 'exit_when_done': False},
 }
 
 

@@ -9,10 +9,8 @@ test feeds a watched folder and restarts the trainer to resume.
 from __future__ import annotations
 
 import json
-import random
 import shutil
 from pathlib import Path
-from typing import Any
 
 import pytest
 
@@ -26,7 +24,6 @@ from exploration_bags import (  # noqa: E402
     foreign_bag,
     record_exploration_bag,
 )
-from rclpy.node import Node  # noqa: E402
 from ros_helpers import RosTestbed, stale_build_note  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 
@@ -38,35 +35,7 @@ from tmaml_planner.policies import make_policy  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(120)]
 
-ROOT = Path(__file__).resolve().parents[1]
-TRAINER_YAML = ROOT / 'ros2_ws' / 'src' / 'tmaml_planner' / 'config' / 'trainer.yaml'
 SEED = 40_000
-
-
-def _declared() -> dict[str, Any]:
-    from tmaml_planner.trainer_node import TrainerNode
-
-    rclpy.init(args=['test_trainer_config'], domain_id=random.randint(1, 100))
-    try:
-        probe = Node('test_trainer_config_probe')
-        builtin = set(probe.list_parameters([], 0).names)
-        probe.destroy_node()
-        node = TrainerNode()
-        try:
-            names = [n for n in node.list_parameters([], 0).names if n not in builtin]
-            return {p.name: p.value for p in node.get_parameters(names)}
-        finally:
-            node.destroy_node()
-    finally:
-        rclpy.shutdown()
-
-
-def test_yaml_lists_every_declared_parameter_with_its_default() -> None:
-    in_file = yaml.safe_load(TRAINER_YAML.read_text())['trainer_node']['ros__parameters']
-    declared = _declared()
-    assert sorted(in_file) == sorted(declared)
-    assert {k: (type(v).__name__, v) for k, v in in_file.items()} == \
-        {k: (type(v).__name__, v) for k, v in declared.items()}
 
 
 def record_with_sim_node(bed: RosTestbed, bag: Path, episodes: int) -> list[dict]:
