@@ -5,7 +5,7 @@ SHELL := /bin/bash
 IN_ENV := scripts/in_env.sh
 # Pure-core modules checked by mypy; the ROS node modules are left out.
 MYPY_PATHS := ros2_ws/src/intersection_sim/intersection_sim ros2_ws/src/tmaml_planner/tmaml_planner
-MYPY_ARGS := --exclude '_node\.py$$'
+MYPY_ARGS := --exclude '/nodes/'
 DEMO_ARGS ?=
 
 .PHONY: setup test lint demo bench clean distclean

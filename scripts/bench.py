@@ -35,7 +35,7 @@ from intersection_sim.env import IntersectionEnv, SimConfig
 from intersection_sim.state import TrafficSnapshot
 from tmaml_planner.checkpoint import make_metadata, save_checkpoint
 from tmaml_planner.features import FRAME_SIZE
-from tmaml_planner.networks import Actor
+from tmaml_planner.learning.networks import Actor
 from tmaml_planner.planner_core import PlannerCore
 from tmaml_planner.policies import (
     DEFAULT_POLICY,
@@ -150,7 +150,7 @@ class _Client:
         from rclpy.executors import SingleThreadedExecutor
 
         from tmaml_msgs.msg import AccelCommand, TrafficState
-        from tmaml_planner.planner_node import RELIABLE
+        from tmaml_planner.nodes.planner_node import RELIABLE
 
         self.label = label
         self.context = rclpy.Context()
@@ -209,7 +209,7 @@ def bench_round_trips(targets: list[tuple[str, str, dict[str, Any]]],
     """
     from intersection_sim.conversions import snapshot_to_msg
     from tmaml_msgs.msg import TrafficState, VehicleState
-    from tmaml_planner.closed_loop import isolated_env, start_node, stop_node
+    from tmaml_planner.cli.launcher import isolated_env, start_node, stop_node
 
     domains = random.SystemRandom().sample(range(1, 101), len(targets))
     procs = []

@@ -38,9 +38,9 @@ from intersection_sim.conversions import snapshot_to_msg
 from intersection_sim.env import IntersectionEnv, SimConfig
 from intersection_sim.state import OUTCOME_STARTED
 from tmaml_msgs.msg import AccelCommand, EpisodeEvent, TrafficState, VehicleState
-from tmaml_planner.agents import ReplayBuffer
-from tmaml_planner.bag_data import episodes_from_contents, transitions_of
 from tmaml_planner.features import FRAME_SIZE
+from tmaml_planner.learning.agents import ReplayBuffer
+from tmaml_planner.recorded.episodes import episodes_from_contents, transitions_of
 from tmaml_planner.rule_based import GapAcceptancePolicy
 
 SEED = 2000

@@ -13,7 +13,7 @@ import sys
 import time
 from pathlib import Path
 
-from tmaml_planner.closed_loop import LaunchError, run_closed_loop
+from tmaml_planner.cli.launcher import LaunchError, run_closed_loop
 from tmaml_planner.metrics import format_table, summarize
 from tmaml_planner.policies import DEFAULT_POLICY
 

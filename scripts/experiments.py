@@ -108,7 +108,7 @@ def train_one(preset: str, run: Run) -> tuple[Run, float, int]:
     out = run_dir(preset, run)
     if (out / 'policy.pt').exists():
         return run, 0.0, 0
-    cmd = [sys.executable, '-m', 'tmaml_planner.train', '--algorithm', run.algorithm,
+    cmd = [sys.executable, '-m', 'tmaml_planner.cli.train', '--algorithm', run.algorithm,
            '--seed', str(run.seed), '--out', str(out), '--no-progress']
     for s in run.sets:
         cmd += ['--set', s]

@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from tmaml_planner.agents import MAMLDDPG, MAMLConfig, ReplayBuffer
 from tmaml_planner.checkpoint import load_checkpoint
+from tmaml_planner.learning.agents import MAMLDDPG, MAMLConfig, ReplayBuffer
+from tmaml_planner.learning.sim_training import TrainConfig, config_from_dict
 from tmaml_planner.rollout import state_dim
-from tmaml_planner.training import TrainConfig, config_from_dict
 
 
 def main() -> None:

@@ -28,7 +28,7 @@ from intersection_sim.conversions import snapshot_from_msg, snapshot_to_msg
 from intersection_sim.env import IntersectionEnv, SimConfig
 from intersection_sim.scenario import ScenarioConfig
 from tmaml_msgs.msg import TrafficState, VehicleState
-from tmaml_planner.closed_loop import isolated_env, start_node, stop_node
+from tmaml_planner.cli.launcher import isolated_env, start_node, stop_node
 from tmaml_planner.planner_core import SOURCE_POLICY, PlannerCore
 from tmaml_planner.policies import RuleBasedPolicy
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from tmaml_planner.agents import (
+from tmaml_planner.learning.agents import (
     DDPG,
     MAMLDDPG,
     Batch,
@@ -15,7 +15,7 @@ from tmaml_planner.agents import (
     ReplayBuffer,
     polyak_update,
 )
-from tmaml_planner.networks import Actor
+from tmaml_planner.learning.networks import Actor
 
 DIM = 12
 SMALL = DDPGConfig(hidden=(32, 32), batch_size=64, activation='silu')

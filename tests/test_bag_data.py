@@ -11,9 +11,9 @@ pytest.importorskip('tmaml_msgs')
 from ros_helpers import RosTestbed, stale_build_note  # noqa: E402
 
 from intersection_sim.bags import BagWarning  # noqa: E402
-from tmaml_planner.bag_data import load_episodes, transitions_of  # noqa: E402
-from tmaml_planner.closed_loop import run_closed_loop  # noqa: E402
-from tmaml_planner.offline import (  # noqa: E402
+from tmaml_planner.cli.launcher import run_closed_loop  # noqa: E402
+from tmaml_planner.recorded.episodes import load_episodes, transitions_of  # noqa: E402
+from tmaml_planner.recorded.transitions import (  # noqa: E402
     RecordingError,
     episode_return,
     episode_transitions,  # noqa: E402

@@ -18,12 +18,12 @@ from rosbags.rosbag2.enums import StoragePlugin  # noqa: E402
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
 
 from intersection_sim.bags import BagWriter  # noqa: E402
-from tmaml_planner.bag_replay import closed_loop, load_replay  # noqa: E402
 from tmaml_planner.checkpoint import make_metadata, save_checkpoint  # noqa: E402
-from tmaml_planner.closed_loop import isolated_env, ros2_executable, run_closed_loop  # noqa: E402
+from tmaml_planner.cli.launcher import isolated_env, ros2_executable, run_closed_loop  # noqa: E402
 from tmaml_planner.features import FRAME_SIZE  # noqa: E402
-from tmaml_planner.networks import Actor  # noqa: E402
+from tmaml_planner.learning.networks import Actor  # noqa: E402
 from tmaml_planner.policies import make_policy  # noqa: E402
+from tmaml_planner.recorded.replay import closed_loop, load_replay  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(180)]
 SEED = 31_000

@@ -20,7 +20,9 @@ from intersection_sim.state import (
     OUTCOME_PASSED,
     OUTCOME_TIMEOUT,
 )
-from tmaml_planner.bag_replay import (
+from tmaml_planner.planner_core import SOURCE_FALLBACK, SOURCE_POLICY, PlannerCore
+from tmaml_planner.policies import make_policy
+from tmaml_planner.recorded.replay import (
     OUTCOME_LOG_ENDED,
     Answer,
     ReplayData,
@@ -35,9 +37,7 @@ from tmaml_planner.bag_replay import (
     summarize_open_loop,
     traffic_reacted,
 )
-from tmaml_planner.offline import RecordedEpisode
-from tmaml_planner.planner_core import SOURCE_FALLBACK, SOURCE_POLICY, PlannerCore
-from tmaml_planner.policies import make_policy
+from tmaml_planner.recorded.transitions import RecordedEpisode
 
 SEEDS = range(20)
 # Seeds whose simulator run with the shipped T-MAML-DDPG has vehicles yielding to or
@@ -208,7 +208,7 @@ def test_open_loop_plan_and_figures() -> None:
 
 
 def test_the_replay_core_and_the_cli_module_do_not_import_rclpy() -> None:
-    code = ('import sys, tmaml_planner.bag_replay, tmaml_planner.bag_eval; '
+    code = ('import sys, tmaml_planner.recorded.replay, tmaml_planner.cli.bag_eval; '
             'assert "rclpy" not in sys.modules, "rclpy imported"')
     res = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
                          timeout=60)

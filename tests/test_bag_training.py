@@ -28,9 +28,14 @@ from exploration_bags import (  # noqa: E402
 )
 
 from intersection_sim.bags import BagError  # noqa: E402
-from tmaml_planner.agents import DDPGConfig, MAMLConfig  # noqa: E402
-from tmaml_planner.bag_data import load_episodes, transitions_of  # noqa: E402
-from tmaml_planner.bag_training import (  # noqa: E402
+from tmaml_planner.checkpoint import (  # noqa: E402
+    CheckpointError,
+    load_checkpoint,
+    save_checkpoint,
+)
+from tmaml_planner.features import FRAME_LAYOUT_VERSION  # noqa: E402
+from tmaml_planner.learning.agents import DDPGConfig, MAMLConfig  # noqa: E402
+from tmaml_planner.learning.bag_training import (  # noqa: E402
     BAG_STATE_KIND,
     BagTrainer,
     BagWatcher,
@@ -38,15 +43,10 @@ from tmaml_planner.bag_training import (  # noqa: E402
     load_train_config,
     state_path_for,
 )
-from tmaml_planner.checkpoint import (  # noqa: E402
-    CheckpointError,
-    load_checkpoint,
-    save_checkpoint,
-)
-from tmaml_planner.features import FRAME_LAYOUT_VERSION  # noqa: E402
-from tmaml_planner.offline import RecordingError  # noqa: E402
+from tmaml_planner.learning.sim_training import TrainConfig  # noqa: E402
 from tmaml_planner.policies import CHECKPOINT_DIR, ActorPolicy, make_policy  # noqa: E402
-from tmaml_planner.training import TrainConfig  # noqa: E402
+from tmaml_planner.recorded.episodes import load_episodes, transitions_of  # noqa: E402
+from tmaml_planner.recorded.transitions import RecordingError  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(120)]
 
@@ -248,7 +248,7 @@ def test_init_from_a_policy_takes_its_actor(bags, tmp_path) -> None:
 
 
 def test_init_from_the_online_trainers_state(bags, tmp_path) -> None:
-    from tmaml_planner.training import Trainer
+    from tmaml_planner.learning.sim_training import Trainer
 
     cfg = config(seed=4)
     online = Trainer(cfg, tmp_path / 'online', tensorboard=False)
@@ -354,7 +354,7 @@ def test_train_config_file_and_overrides(tmp_path) -> None:
 
 
 def test_the_trainer_core_does_not_import_rclpy() -> None:
-    code = ('import sys, tmaml_planner.bag_training; '
+    code = ('import sys, tmaml_planner.learning.bag_training; '
             'assert "rclpy" not in sys.modules, "rclpy imported"')
     res = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
                          timeout=60)

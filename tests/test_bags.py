@@ -54,7 +54,7 @@ from tmaml_msgs.msg import (  # noqa: E402
     TrafficState,
     VehicleState,
 )
-from tmaml_planner.closed_loop import read_results, run_closed_loop  # noqa: E402
+from tmaml_planner.cli.launcher import read_results, run_closed_loop  # noqa: E402
 
 pytestmark = pytest.mark.ros
 # The CDR bytes written for each message (by id): rclpy leaves alignment padding bytes

@@ -17,7 +17,7 @@ from tmaml_planner.checkpoint import (
     save_checkpoint,
 )
 from tmaml_planner.features import FRAME_LAYOUT_VERSION, FRAME_SIZE
-from tmaml_planner.networks import Actor
+from tmaml_planner.learning.networks import Actor
 from tmaml_planner.policies import ActorPolicy, resolve_checkpoint
 
 K = 4

@@ -24,7 +24,7 @@ pytest.importorskip('tmaml_msgs.msg', reason='needs the built colcon workspace')
 
 from rclpy.node import Node  # noqa: E402
 
-from tmaml_planner.closed_loop import (  # noqa: E402
+from tmaml_planner.cli.launcher import (  # noqa: E402
     isolated_env,
     read_results,
     ros2_executable,
@@ -38,11 +38,11 @@ SRC = ROOT / 'ros2_ws' / 'src'
 # node name -> (parameter file, module, node class)
 NODES = {
     'sim_node': (SRC / 'intersection_sim' / 'config' / 'sim.yaml',
-                 'intersection_sim.sim_node', 'SimNode'),
+                 'intersection_sim.nodes.sim_node', 'SimNode'),
     'planner_node': (SRC / 'tmaml_planner' / 'config' / 'planner.yaml',
-                     'tmaml_planner.planner_node', 'PlannerNode'),
+                     'tmaml_planner.nodes.planner_node', 'PlannerNode'),
     'trainer_node': (SRC / 'tmaml_planner' / 'config' / 'trainer.yaml',
-                     'tmaml_planner.trainer_node', 'TrainerNode'),
+                     'tmaml_planner.nodes.trainer_node', 'TrainerNode'),
 }
 # Non-default values for every kind of parameter, to see that a file is really read.
 CHANGED = {

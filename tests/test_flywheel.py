@@ -20,10 +20,10 @@ pytest.importorskip('tmaml_msgs')
 from exploration_bags import OUExplorer, evaluate_explorer, record_exploration_bag  # noqa: E402
 
 from intersection_sim.state import OUTCOME_PASSED  # noqa: E402
-from tmaml_planner.bag_training import BagTrainer  # noqa: E402
 from tmaml_planner.evaluation import bank, evaluate  # noqa: E402
+from tmaml_planner.learning.bag_training import BagTrainer  # noqa: E402
+from tmaml_planner.learning.sim_training import TrainConfig  # noqa: E402
 from tmaml_planner.policies import make_policy  # noqa: E402
-from tmaml_planner.training import TrainConfig  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(240)]
 

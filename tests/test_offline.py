@@ -7,7 +7,7 @@ import pytest
 
 from intersection_sim.env import IntersectionEnv
 from intersection_sim.runner import COMFORTABLE_STOP
-from tmaml_planner.offline import (
+from tmaml_planner.recorded.transitions import (
     RecordedEpisode,
     RecordingError,
     concatenate,

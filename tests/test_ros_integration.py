@@ -29,7 +29,7 @@ from tmaml_msgs.msg import (  # noqa: E402
     TrafficState,
     VehicleState,
 )
-from tmaml_planner.closed_loop import read_results, run_closed_loop  # noqa: E402
+from tmaml_planner.cli.launcher import read_results, run_closed_loop  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(60)]
 

@@ -6,8 +6,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from tmaml_planner.train import build_config, main
-from tmaml_planner.training import TrainConfig, config_from_dict
+from tmaml_planner.cli.train import build_config, main
+from tmaml_planner.learning.sim_training import TrainConfig, config_from_dict
 
 FILE = Path(__file__).resolve().parents[1] / 'ros2_ws/src/tmaml_planner/config/train.yaml'
 

@@ -28,10 +28,10 @@ from ros_helpers import RosTestbed, stale_build_note  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 
 from tmaml_msgs.msg import AccelCommand, EpisodeEvent, TrafficState  # noqa: E402
-from tmaml_planner.bag_data import load_episodes  # noqa: E402
 from tmaml_planner.checkpoint import load_checkpoint  # noqa: E402
-from tmaml_planner.closed_loop import run_closed_loop  # noqa: E402
+from tmaml_planner.cli.launcher import run_closed_loop  # noqa: E402
 from tmaml_planner.policies import make_policy  # noqa: E402
+from tmaml_planner.recorded.episodes import load_episodes  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(120)]
 

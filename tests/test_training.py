@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 import torch
 
+from tmaml_planner.cli.train import main as train_main
+from tmaml_planner.learning.sim_training import TrainConfig, Trainer, config_from_dict
 from tmaml_planner.policies import ActorPolicy
-from tmaml_planner.train import main as train_main
-from tmaml_planner.training import TrainConfig, Trainer, config_from_dict
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = {'episodes': 12, 'warmup_steps': 300, 'eval_every': 6, 'test_bank_size': 2,
@@ -87,7 +87,7 @@ def test_killed_training_process_resumes_from_its_last_checkpoint(tmp_path):
     cfg_file.write_text(yaml.safe_dump({**TINY, 'episodes': 40, 'checkpoint_every': 2}))
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(
         [str(ROOT / 'ros2_ws' / 'src' / p) for p in ('intersection_sim', 'tmaml_planner')]))
-    cmd = [sys.executable, '-m', 'tmaml_planner.train', '--algorithm', 't_ddpg',
+    cmd = [sys.executable, '-m', 'tmaml_planner.cli.train', '--algorithm', 't_ddpg',
            '--config', str(cfg_file), '--out', str(out), '--no-progress', '--no-tensorboard']
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     deadline = time.monotonic() + 120

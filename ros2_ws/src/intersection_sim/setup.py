@@ -22,7 +22,7 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
-            'sim_node = intersection_sim.sim_node:main',
+            'sim_node = intersection_sim.nodes.sim_node:main',
         ],
     },
 )

@@ -23,11 +23,11 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
-            'planner_node = tmaml_planner.planner_node:main',
-            'echo_node = tmaml_planner.echo_node:main',
-            'trainer_node = tmaml_planner.trainer_node:main',
-            'train = tmaml_planner.train:main',
-            'bag_eval = tmaml_planner.bag_eval:main',
+            'planner_node = tmaml_planner.nodes.planner_node:main',
+            'echo_node = tmaml_planner.nodes.echo_node:main',
+            'trainer_node = tmaml_planner.nodes.trainer_node:main',
+            'train = tmaml_planner.cli.train:main',
+            'bag_eval = tmaml_planner.cli.bag_eval:main',
         ],
     },
 )

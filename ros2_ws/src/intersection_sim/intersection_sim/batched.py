@@ -19,13 +19,13 @@ from typing import Any
 
 import numpy as np
 
-from .behavior import idm_acceleration
-from .env import EGO_LENGTH, EGO_WIDTH, SimConfig, integrate
-from .geometry import FloatArray, Path, bounding_reach, box_corners, boxes_overlap
-from .layout import Layout, get_layout
-from .reward import ACTION_MAX, ACTION_MIN
-from .scenario import Task, sample_task
-from .state import (
+from intersection_sim.behavior import idm_acceleration
+from intersection_sim.env import EGO_LENGTH, EGO_WIDTH, SimConfig, integrate
+from intersection_sim.geometry import FloatArray, Path, bounding_reach, box_corners, boxes_overlap
+from intersection_sim.layout import Layout, get_layout
+from intersection_sim.reward import ACTION_MAX, ACTION_MIN
+from intersection_sim.scenario import Task, sample_task
+from intersection_sim.state import (
     EGO_ID,
     OUTCOME_COLLISION,
     OUTCOME_PASSED,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import FloatArray
+from intersection_sim.geometry import FloatArray
 
 MAX_BRAKE = 8.0    # m/s^2, physical braking limit of environmental vehicles
 

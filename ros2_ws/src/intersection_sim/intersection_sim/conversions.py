@@ -8,9 +8,9 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from .layout import NAMED_LAYOUTS
-from .reward import ACTION_MAX, ACTION_MIN
-from .state import TrafficSnapshot, VehicleSnap
+from intersection_sim.layout import NAMED_LAYOUTS
+from intersection_sim.reward import ACTION_MAX, ACTION_MIN
+from intersection_sim.state import TrafficSnapshot, VehicleSnap
 
 MAX_OTHERS = 64
 _FLOAT_FIELDS = ('x', 'y', 'yaw', 'speed', 'acceleration', 'length', 'width', 'path_s')

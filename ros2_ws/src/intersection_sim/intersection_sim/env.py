@@ -8,11 +8,18 @@ from typing import Any
 
 import numpy as np
 
-from .behavior import idm_acceleration, yield_trigger
-from .layout import Layout, get_layout
-from .reward import ACTION_MAX, ACTION_MIN, EpisodeLimits, RewardConfig, outcome_of, reward_terms
-from .scenario import ScenarioConfig, Task, sample_task
-from .state import (
+from intersection_sim.behavior import idm_acceleration, yield_trigger
+from intersection_sim.layout import Layout, get_layout
+from intersection_sim.reward import (
+    ACTION_MAX,
+    ACTION_MIN,
+    EpisodeLimits,
+    RewardConfig,
+    outcome_of,
+    reward_terms,
+)
+from intersection_sim.scenario import ScenarioConfig, Task, sample_task
+from intersection_sim.state import (
     EGO_ID,
     OUTCOME_COLLISION,
     OUTCOME_PASSED,

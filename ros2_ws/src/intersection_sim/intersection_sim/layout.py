@@ -14,7 +14,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from .geometry import FloatArray, Path, cubic_bezier
+from intersection_sim.geometry import FloatArray, Path, cubic_bezier
 
 ROUTE_LEFT = 0
 ROUTE_STRAIGHT = 1

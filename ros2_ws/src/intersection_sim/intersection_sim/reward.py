@@ -8,9 +8,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .geometry import bounding_reach, box_corners, boxes_overlap
-from .layout import get_layout
-from .state import (
+from intersection_sim.geometry import bounding_reach, box_corners, boxes_overlap
+from intersection_sim.layout import get_layout
+from intersection_sim.state import (
     OUTCOME_COLLISION,
     OUTCOME_PASSED,
     OUTCOME_RUNNING,

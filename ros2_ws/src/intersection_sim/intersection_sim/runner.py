@@ -10,9 +10,9 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 
-from .conversions import check_acceleration
-from .env import IntersectionEnv, SimConfig
-from .state import OUTCOME_NAMES, TrafficSnapshot
+from intersection_sim.conversions import check_acceleration
+from intersection_sim.env import IntersectionEnv, SimConfig
+from intersection_sim.state import OUTCOME_NAMES, TrafficSnapshot
 
 COMFORTABLE_STOP = -1.0   # m/s^2, applied when no usable command is there
 

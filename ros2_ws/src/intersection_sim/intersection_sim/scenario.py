@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .layout import Layout, get_layout
+from intersection_sim.layout import Layout, get_layout
 
 
 @dataclass(frozen=True)

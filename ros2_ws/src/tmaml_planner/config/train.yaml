@@ -1,4 +1,4 @@
-# Training configuration: every key of tmaml_planner.training.TrainConfig with its default
+# Training configuration: every key of tmaml_planner.learning.sim_training.TrainConfig with its default
 # (tests/test_train_config.py keeps this file equal to the code). Copy it, edit it, and run
 #   ros2 run tmaml_planner train --config my_train.yaml --algorithm t_maml_ddpg --seed 0
 # Flags override the file: --algorithm, --episodes, --seed, --k, --set key=value.

@@ -1,6 +1,6 @@
 """``ros2 launch tmaml_planner closed_loop.launch.py``: simulator and planner, closed loop.
 
-The same run as ``tmaml_planner.closed_loop.run_closed_loop`` (the pip-only launcher):
+The same run as ``tmaml_planner.cli.launcher.run_closed_loop`` (the pip-only launcher):
 both nodes with their shipped parameter files, then the launch arguments on top. The
 launch ends when the simulator has run its episodes.
 

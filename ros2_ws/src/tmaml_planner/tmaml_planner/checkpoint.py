@@ -14,7 +14,7 @@ from typing import Any
 
 import torch
 
-from .features import FRAME_LAYOUT_VERSION, FRAME_SIZE
+from tmaml_planner.features import FRAME_LAYOUT_VERSION, FRAME_SIZE
 
 CHECKPOINT_FORMAT = 'tmaml-checkpoint'
 CHECKPOINT_VERSION = 1

@@ -10,10 +10,9 @@ import numpy as np
 import torch
 
 from intersection_sim.env import SimConfig
-
-from .metrics import summarize
-from .policies import ActorPolicy, RuleBasedPolicy, make_policy
-from .rollout import Episode, run_episodes
+from tmaml_planner.metrics import summarize
+from tmaml_planner.policies import ActorPolicy, RuleBasedPolicy, make_policy
+from tmaml_planner.rollout import Episode, run_episodes
 
 EARLY_TESTS = (1, 5)          # inclusive test indices of the "early test return"
 CONVERGENCE_WINDOW = 5        # tests in the moving average

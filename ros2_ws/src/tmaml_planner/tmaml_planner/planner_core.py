@@ -18,9 +18,8 @@ import math
 from dataclasses import dataclass, field
 
 from intersection_sim.state import TrafficSnapshot
-
-from .features import FrameBuffer, make_frame
-from .policies import Policy
+from tmaml_planner.features import FrameBuffer, make_frame
+from tmaml_planner.policies import Policy
 
 SOURCE_POLICY = 0
 SOURCE_FALLBACK = 1

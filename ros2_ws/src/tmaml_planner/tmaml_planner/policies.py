@@ -11,11 +11,15 @@ import numpy as np
 import torch
 
 from intersection_sim.state import TrafficSnapshot
-
-from .checkpoint import CheckpointError, check_compatible, file_sha256, load_checkpoint
-from .features import FRAME_SIZE
-from .networks import Actor
-from .rule_based import GapAcceptancePolicy
+from tmaml_planner.checkpoint import (
+    CheckpointError,
+    check_compatible,
+    file_sha256,
+    load_checkpoint,
+)
+from tmaml_planner.features import FRAME_SIZE
+from tmaml_planner.learning.networks import Actor
+from tmaml_planner.rule_based import GapAcceptancePolicy
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / 'checkpoints'
 DEFAULT_POLICY = 't_maml_ddpg'   # the shipped T-MAML-DDPG checkpoint

@@ -17,8 +17,7 @@ import numpy as np
 from intersection_sim.batched import BatchedIntersectionEnv
 from intersection_sim.env import SimConfig
 from intersection_sim.state import TrafficSnapshot
-
-from .features import FRAME_SIZE, FrameBuffer, make_frames
+from tmaml_planner.features import FRAME_SIZE, FrameBuffer, make_frames
 
 # Seeds of the scenario banks; disjoint ranges, so no test scenario is ever trained on.
 DEMO_BANK_SEED = 10_000

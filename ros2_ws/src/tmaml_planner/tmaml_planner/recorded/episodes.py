@@ -7,8 +7,9 @@ step goes back to 0 (a restarted simulator); a state published again (a lockstep
 resend) counts once. The command of step t is the first
 ``accel_cmd`` for that (episode, step) logged before the state of step t + 1, as the
 simulator applies it; a later one was too late and the simulator applied its comfortable
-stop (:func:`tmaml_planner.offline.applied_action`). Episodes that did not end inside the
-bag (recording started or stopped mid-episode, a truncated bag) are left out and counted.
+stop (:func:`~tmaml_planner.recorded.transitions.applied_action`). Episodes that did not
+end inside the bag (recording started or stopped mid-episode, a truncated bag) are left
+out and counted.
 """
 
 from __future__ import annotations
@@ -23,8 +24,7 @@ from intersection_sim.bags import BagContents, BagWarning, read_bag, state_to_sn
 from intersection_sim.conversions import InvalidMessageError
 from intersection_sim.reward import EpisodeLimits, outcome_of
 from intersection_sim.state import OUTCOME_RUNNING
-
-from .offline import (
+from tmaml_planner.recorded.transitions import (
     RecordedEpisode,
     RecordingError,
     Transitions,

@@ -1,7 +1,7 @@
 """Open-loop replay through a real planner_node process: recorded states out, commands back.
 
 :func:`run_open_loop` starts ``planner_node`` on a private ROS domain, publishes the states
-of an :func:`tmaml_planner.bag_replay.open_loop_plan` from an in-process rclpy node (each
+of an :func:`tmaml_planner.recorded.replay.open_loop_plan` from an in-process rclpy node (each
 stamped with the current time, so the planner's staleness check sees a live stream), and
 collects the AccelCommand answering each one, matched by the echoed header stamp.
 Two paces: ``recorded`` publishes each state at its recorded offset from the first whatever
@@ -22,10 +22,9 @@ from rclpy.signals import SignalHandlerOptions
 
 from intersection_sim.conversions import snapshot_to_msg
 from tmaml_msgs.msg import AccelCommand, TrafficState, VehicleState
-
-from .bag_replay import Answer, OpenLoopRequest
-from .closed_loop import LaunchError, isolated_env, start_node, stop_node
-from .planner_node import RELIABLE
+from tmaml_planner.cli.launcher import LaunchError, isolated_env, start_node, stop_node
+from tmaml_planner.nodes.planner_node import RELIABLE
+from tmaml_planner.recorded.replay import Answer, OpenLoopRequest
 
 PACES = ('recorded', 'answer')
 

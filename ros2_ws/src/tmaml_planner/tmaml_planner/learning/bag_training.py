@@ -1,9 +1,10 @@
 """Learning DDPG, T-DDPG and T-MAML-DDPG from recorded bags (no ROS, no simulator).
 
-The data: every complete episode of the bags (:func:`tmaml_planner.bag_data.load_episodes`),
+The data: every complete episode of the bags
+(:func:`~tmaml_planner.recorded.episodes.load_episodes`),
 turned into k-frame transitions with the online trainer's frames, outcomes and rewards
-(:func:`tmaml_planner.offline.episode_transitions`), goes into a
-:class:`~tmaml_planner.agents.ReplayBuffer`. Bags can be added at any time; later updates
+(:func:`tmaml_planner.recorded.transitions.episode_transitions`), goes into a
+:class:`~tmaml_planner.learning.agents.ReplayBuffer`. Bags can be added at any time; later updates
 sample the old and the new transitions alike.
 
 The updates, per algorithm (``TrainConfig.algorithm``, with its ``ddpg`` and ``maml``
@@ -56,14 +57,23 @@ import torch
 import yaml
 
 from intersection_sim.bags import BagError, BagWarning
-
-from .agents import DDPG, MAMLDDPG, Batch, DDPGConfig, ReplayBuffer
-from .bag_data import load_episodes
-from .checkpoint import CheckpointError, load_checkpoint, make_metadata, save_checkpoint
-from .features import FRAME_LAYOUT_VERSION, FRAME_SIZE
-from .offline import RecordingError, Transitions, concatenate, episode_transitions
-from .rollout import state_dim
-from .training import TrainConfig, _jsonable, config_from_dict
+from tmaml_planner.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    make_metadata,
+    save_checkpoint,
+)
+from tmaml_planner.features import FRAME_LAYOUT_VERSION, FRAME_SIZE
+from tmaml_planner.learning.agents import DDPG, MAMLDDPG, Batch, DDPGConfig, ReplayBuffer
+from tmaml_planner.learning.sim_training import TrainConfig, _jsonable, config_from_dict
+from tmaml_planner.recorded.episodes import load_episodes
+from tmaml_planner.recorded.transitions import (
+    RecordingError,
+    Transitions,
+    concatenate,
+    episode_transitions,
+)
+from tmaml_planner.rollout import state_dim
 
 BAG_STATE_KIND = 'bag_train_state'
 """``metadata['kind']`` of :meth:`BagTrainer.save_state` files."""

@@ -26,8 +26,7 @@ from intersection_sim.state import (
     OUTCOME_RUNNING,
     TrafficSnapshot,
 )
-
-from .features import FRAME_SIZE, FrameBuffer, make_frame
+from tmaml_planner.features import FRAME_SIZE, FrameBuffer, make_frame
 
 
 class RecordingError(ValueError):
@@ -58,7 +57,7 @@ class RecordedEpisode:
 
 @dataclass
 class Transitions:
-    """Arrays of transitions, in the layout of :class:`tmaml_planner.agents.ReplayBuffer`."""
+    """Arrays of transitions, in the layout of the agents' ``ReplayBuffer``."""
 
     states: np.ndarray
     actions: np.ndarray

@@ -23,10 +23,9 @@ import torch
 from intersection_sim.env import SimConfig
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN
 from intersection_sim.state import OUTCOME_PASSED
-
-from .agents import DDPG, MAMLDDPG, DDPGConfig, MAMLConfig, ReplayBuffer
-from .checkpoint import load_checkpoint, make_metadata, save_checkpoint
-from .rollout import TEST_BANK_SEED, Episode, run_episodes, state_dim, training_seed
+from tmaml_planner.checkpoint import load_checkpoint, make_metadata, save_checkpoint
+from tmaml_planner.learning.agents import DDPG, MAMLDDPG, DDPGConfig, MAMLConfig, ReplayBuffer
+from tmaml_planner.rollout import TEST_BANK_SEED, Episode, run_episodes, state_dim, training_seed
 
 ALGORITHMS = ('ddpg', 't_ddpg', 't_maml_ddpg')
 

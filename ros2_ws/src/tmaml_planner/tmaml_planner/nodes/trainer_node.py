@@ -1,7 +1,7 @@
 """ROS 2 node: learns a policy from MCAP bags and writes checkpoints the planner loads.
 
 Bags come from the ``bags`` parameter and, with ``watch_dir``, from every new bag directory
-that appears there complete (:class:`~tmaml_planner.bag_training.BagWatcher`). Each round
+that appears there complete (:class:`~tmaml_planner.learning.bag_training.BagWatcher`). Each round
 trains ``updates_per_bag`` updates per new bag, then writes the policy (``output``) and the
 resumable state next to it, both atomically. A restarted node with the same ``output``
 resumes from that state. Progress goes to ``~/progress`` (std_msgs/String, one JSON object
@@ -26,16 +26,15 @@ from rclpy.task import Future
 from std_msgs.msg import String
 
 from intersection_sim.bags import BagWarning
-from intersection_sim.ros_params import describe
-
-from .bag_training import (
+from intersection_sim.nodes.ros_params import describe
+from tmaml_planner.checkpoint import CheckpointError
+from tmaml_planner.learning.bag_training import (
     BagTrainer,
     BagWatcher,
     TrainingSession,
     load_train_config,
     state_path_for,
 )
-from .checkpoint import CheckpointError
 
 PROGRESS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
                       history=HistoryPolicy.KEEP_LAST)

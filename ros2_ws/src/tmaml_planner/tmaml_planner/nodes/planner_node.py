@@ -15,10 +15,9 @@ from std_srvs.srv import Trigger
 
 from intersection_sim.conversions import InvalidMessageError, snapshot_from_msg
 from tmaml_msgs.msg import AccelCommand, TrafficState
-
-from .checkpoint import CheckpointError
-from .planner_core import Command, PlannerCore
-from .policies import DEFAULT_POLICY, LoadedPolicy, load_policy, reload_policy
+from tmaml_planner.checkpoint import CheckpointError
+from tmaml_planner.planner_core import Command, PlannerCore
+from tmaml_planner.policies import DEFAULT_POLICY, LoadedPolicy, load_policy, reload_policy
 
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                       history=HistoryPolicy.KEEP_LAST)

@@ -49,8 +49,8 @@ from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
-from .conversions import snapshot_from_msg
-from .state import OUTCOME_NAMES, TrafficSnapshot
+from intersection_sim.conversions import snapshot_from_msg
+from intersection_sim.state import OUTCOME_NAMES, TrafficSnapshot
 
 TOPIC_TYPES: dict[str, str] = {
     'traffic_state': 'tmaml_msgs/msg/TrafficState',

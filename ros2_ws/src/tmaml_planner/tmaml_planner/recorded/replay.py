@@ -18,7 +18,7 @@ such episodes and the summaries count them.
 
 Open loop: :func:`open_loop_plan` lists the recorded states to publish to a planner with
 their recorded timing and command; :func:`summarize_open_loop` compares the answers (from
-:mod:`tmaml_planner.open_loop_node`) with the recorded commands.
+:mod:`tmaml_planner.nodes.open_loop_client`) with the recorded commands.
 """
 
 from __future__ import annotations
@@ -45,12 +45,11 @@ from intersection_sim.state import (
     TrafficSnapshot,
     VehicleSnap,
 )
-
-from .bag_data import BagEpisodes, episodes_from_contents
-from .metrics import summarize, wilson_interval
-from .offline import RecordedEpisode
-from .planner_core import SOURCE_FALLBACK, PlannerCore
-from .policies import Policy
+from tmaml_planner.metrics import summarize, wilson_interval
+from tmaml_planner.planner_core import SOURCE_FALLBACK, PlannerCore
+from tmaml_planner.policies import Policy
+from tmaml_planner.recorded.episodes import BagEpisodes, episodes_from_contents
+from tmaml_planner.recorded.transitions import RecordedEpisode
 
 OUTCOME_LOG_ENDED = 4
 """Replay outcome (not an EpisodeEvent value): the logged traffic ended first."""
@@ -68,7 +67,7 @@ class ReplayError(ValueError):
 class ReplayData(BagEpisodes):
     """The complete episodes of some bags, with what a replay needs besides the states.
 
-    Attributes (besides those of :class:`tmaml_planner.bag_data.BagEpisodes`; each
+    Attributes (besides those of :class:`tmaml_planner.recorded.episodes.BagEpisodes`; each
     episode's ``log_times`` are the log times of its states):
         logged: per episode, the recorded end-of-episode event (``event_to_dict``) or None.
         warnings: the texts of the bag warnings (also re-emitted as :class:`BagWarning`).

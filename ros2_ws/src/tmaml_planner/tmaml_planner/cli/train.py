@@ -16,7 +16,7 @@ from typing import Any
 
 import yaml
 
-from .training import ALGORITHMS, TrainConfig, Trainer, config_from_dict
+from tmaml_planner.learning.sim_training import ALGORITHMS, TrainConfig, Trainer, config_from_dict
 
 
 def build_config(args: argparse.Namespace) -> TrainConfig:

@@ -1,9 +1,9 @@
 """``ros2 run tmaml_planner bag_eval``: evaluate policies on recorded bags (DESIGN.md 6).
 
 ``closed-loop``: the recorded traffic replayed non-reactively, the ego driven by each
-``--policy`` in-process (:mod:`tmaml_planner.bag_replay`); a row for the log itself first.
+``--policy`` in-process (:mod:`tmaml_planner.recorded.replay`); a row for the log itself first.
 ``open-loop``: the recorded states published to a real ``planner_node`` process per policy,
-its commands compared with the recorded ones (:mod:`tmaml_planner.open_loop_node`).
+its commands compared with the recorded ones (:mod:`tmaml_planner.nodes.open_loop_client`).
 
 Both print a metrics table; ``--json PATH`` writes the figures (and prints PATH last),
 ``--plot PATH`` writes a figure. Bad input (a missing, empty, foreign or unreadable bag, no
@@ -25,8 +25,9 @@ from pathlib import Path
 from typing import Any
 
 from intersection_sim.bags import BagError, BagWarning
-
-from .bag_replay import (
+from tmaml_planner.checkpoint import CheckpointError
+from tmaml_planner.policies import DEFAULT_POLICY, Policy, make_policy
+from tmaml_planner.recorded.replay import (
     ClosedLoopResult,
     ReplayData,
     ReplayError,
@@ -39,9 +40,7 @@ from .bag_replay import (
     summarize_closed_loop,
     summarize_open_loop,
 )
-from .checkpoint import CheckpointError
-from .offline import RecordingError
-from .policies import DEFAULT_POLICY, Policy, make_policy
+from tmaml_planner.recorded.transitions import RecordingError
 
 PROG = 'bag_eval'
 EXIT_BAD_INPUT = 2
@@ -152,8 +151,8 @@ def _closed_loop(args: argparse.Namespace, data: ReplayData,
 def _open_loop(args: argparse.Namespace, data: ReplayData,
                specs: Sequence[str]) -> dict[str, Any]:
     _policies(specs, args.torch_threads)          # a bad checkpoint fails here, clearly
-    from .closed_loop import LaunchError
-    from .open_loop_node import run_open_loop
+    from tmaml_planner.cli.launcher import LaunchError
+    from tmaml_planner.nodes.open_loop_client import run_open_loop
 
     plan = open_loop_plan(data)
     rows, answers_by = [], {}

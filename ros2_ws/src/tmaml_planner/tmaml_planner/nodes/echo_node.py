@@ -7,8 +7,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
 from tmaml_msgs.msg import AccelCommand, TrafficState
-
-from .planner_node import RELIABLE
+from tmaml_planner.nodes.planner_node import RELIABLE
 
 
 class EchoNode(Node):

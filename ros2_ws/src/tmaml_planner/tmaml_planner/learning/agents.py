@@ -20,7 +20,7 @@ import torch
 from torch import nn
 from torch.func import functional_call
 
-from .networks import Actor, Critic
+from tmaml_planner.learning.networks import Actor, Critic
 
 Params = dict[str, torch.Tensor]
 

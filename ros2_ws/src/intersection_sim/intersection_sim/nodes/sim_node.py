@@ -14,16 +14,15 @@ from rclpy.serialization import serialize_message
 from rclpy.task import Future
 from std_srvs.srv import Trigger
 
+from intersection_sim.bags import BagError, BagWriter, OfferedQos
+from intersection_sim.conversions import snapshot_to_msg
+from intersection_sim.env import SimConfig
+from intersection_sim.layout import NAMED_LAYOUTS
+from intersection_sim.nodes.ros_params import describe
+from intersection_sim.runner import EpisodeResult, SimRunner
+from intersection_sim.scenario import ScenarioConfig
+from intersection_sim.state import OUTCOME_NAMES, TrafficSnapshot
 from tmaml_msgs.msg import AccelCommand, EpisodeEvent, TrafficState, VehicleState
-
-from .bags import BagError, BagWriter, OfferedQos
-from .conversions import snapshot_to_msg
-from .env import SimConfig
-from .layout import NAMED_LAYOUTS
-from .ros_params import describe
-from .runner import EpisodeResult, SimRunner
-from .scenario import ScenarioConfig
-from .state import OUTCOME_NAMES, TrafficSnapshot
 
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                       history=HistoryPolicy.KEEP_LAST)

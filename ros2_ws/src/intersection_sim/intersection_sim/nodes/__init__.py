@@ -1,0 +1,1 @@
+"""ROS 2 nodes of the simulator: the only modules of the package that import rclpy."""

@@ -1,0 +1,1 @@
+"""Command-line tools: train, bag_eval and the process launcher."""

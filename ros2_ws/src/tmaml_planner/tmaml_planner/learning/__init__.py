@@ -1,0 +1,1 @@
+"""Learning: networks, the three agents, training in the simulator and from bags."""

@@ -1,0 +1,1 @@
+"""Recorded data: episodes read from bags, transitions rebuilt from them, bag replay."""
