@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from tmaml_planner.checkpoint import load_checkpoint
-from tmaml_planner.learning.agents import MAMLDDPG, MAMLConfig, ReplayBuffer
+from tmaml_planner.learning.agents import MAMLDDPG, MAMLConfig, ReplayBuffer, make_agent
 from tmaml_planner.learning.sim_training import TrainConfig, config_from_dict
 from tmaml_planner.rollout import state_dim
 
@@ -33,7 +33,9 @@ def main() -> None:
     saved = dict(data['metadata']['train_config'])
     cfg: TrainConfig = config_from_dict(saved)
     dim = state_dim(cfg.frames)
-    agent = MAMLDDPG(dim, cfg.ddpg, cfg.maml)
+    # The inner step of T-MAML-DDPG, applied to the run's actor (whatever its algorithm).
+    agent = make_agent('t_maml_ddpg', dim, ddpg=cfg.ddpg, maml=cfg.maml)
+    assert isinstance(agent, MAMLDDPG)
     agent.load_state_dict(data['agent'])
     replay = ReplayBuffer(dim, cfg.replay_size, args.seed)
     replay.load_state_dict(data['replay'])

@@ -15,10 +15,10 @@ from typing import Any
 import torch
 
 from tmaml_planner.features import FRAME_LAYOUT_VERSION, FRAME_SIZE
+from tmaml_planner.learning.agents import ALGORITHMS
 
 CHECKPOINT_FORMAT = 'tmaml-checkpoint'
 CHECKPOINT_VERSION = 1
-ALGORITHMS = ('ddpg', 't_ddpg', 't_maml_ddpg')
 REQUIRED_METADATA = ('format', 'version', 'algorithm', 'k', 'frame_layout_version',
                      'frame_size', 'hidden', 'activation')
 

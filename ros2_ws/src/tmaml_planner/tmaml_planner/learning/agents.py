@@ -1,17 +1,36 @@
-"""DDPG, T-DDPG and T-MAML-DDPG, readable top to bottom.
+"""DDPG, T-DDPG and T-MAML-DDPG, each a visible delta on the one before (CleanRL style).
 
-* DDPG: actor-critic with target networks, Gaussian exploration, TD target and polyak
-  update written out below; the actor is updated every step (no TD3 delay).
-* T-DDPG: the same agent on a state of ``k`` stacked frames (``k = 1`` is DDPG); the
-  frame stacking lives in :mod:`tmaml_planner.features`, so the delta here is nil.
-* T-MAML-DDPG: T-DDPG whose actor update is a MAML meta-update over scenario tasks:
-  an inner SGD step on the deterministic policy-gradient loss ``-Q(s, pi(s)) / mean|Q|``
-  with the critic frozen, then the outer loss on the query states through that step
-  (second order unless ``first_order``). The critic learns by TD as in DDPG.
+Read top to bottom; the sections are marked with ``# ====`` comments.
+
+* DDPG (:class:`DDPG`): actor-critic with target networks and Gaussian exploration.
+  :meth:`DDPG.update` is the whole algorithm on one screen: the TD target
+  ``r + gamma * (1 - done) * Q'(s', pi'(s'))``, the critic's mean squared TD error, the
+  actor's deterministic policy-gradient loss ``-mean Q(s, pi(s))`` (plus a saturation
+  penalty) and the polyak update of both targets. The actor is updated every step (no TD3
+  delay unless ``policy_frequency > 1``).
+* TD3+BC's actor loss (:class:`DDPGBC`, for learning from bags): DDPG with one method
+  replaced, :meth:`DDPGBC.actor_loss`; the batch's recorded actions come in with the batch.
+* T-DDPG: DDPG on a state of ``k`` stacked frames. No line of this module changes: the
+  frames are stacked by :class:`tmaml_planner.features.FrameBuffer` (and
+  :func:`~tmaml_planner.features.make_frames` in the simulator), the state has
+  :func:`tmaml_planner.rollout.state_dim` ``(k)`` features, and :func:`make_agent` builds
+  the same :class:`DDPG` for ``ddpg`` (``k = 1``) and ``t_ddpg``.
+* T-MAML-DDPG, the section "T-MAML-DDPG: the delta on DDPG": T-DDPG whose actor update is
+  a MAML meta-update over scenario tasks. Three pieces, in learn2learn's vocabulary:
+  the inner step (:meth:`MAMLDDPG.adapt`: one SGD step of size ``inner_lr`` on the support
+  states' loss ``-Q(s, pi(s)) / mean|Q|`` with the critic frozen), the meta-update
+  (:meth:`MAMLDDPG.meta_update`: the outer Adam step of the actor on the query states'
+  loss through that step, second order unless ``first_order``) and the meta-iteration
+  schedule (:class:`MetaIteration`: which tasks, how many critic TD steps, how many
+  meta-updates, the queue of recent tasks). The critic learns by TD as in DDPG.
+
+:func:`make_agent` is the one place where an algorithm name becomes an agent.
 """
 
 from __future__ import annotations
 
+from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -25,6 +44,7 @@ from tmaml_planner.learning.networks import Actor, Critic
 Params = dict[str, torch.Tensor]
 
 
+# ==== Data: the minibatch and the replay buffer ============================================
 class Batch(NamedTuple):
     """A minibatch of transitions (float32 tensors; ``done`` is 1 for terminal)."""
 
@@ -92,6 +112,7 @@ class ReplayBuffer:
         self.rng.bit_generator.state = d['rng']
 
 
+# ==== DDPG ================================================================================
 @dataclass(frozen=True)
 class DDPGConfig:
     """DDPG hyper-parameters (CleanRL-like, DESIGN.md section 4, with smaller networks).
@@ -173,7 +194,27 @@ class DDPG:
             a = np.clip(a, lo, hi)
         return a.astype(np.float32)
 
-    # -- learning ------------------------------------------------------------------------
+    # -- learning: one update, top to bottom ---------------------------------------------
+    def update(self, batch: Batch, update_actor: bool = True) -> dict[str, float]:
+        """One DDPG update on ``batch``: critic step, actor step, polyak update.
+
+        1. critic: Adam step on ``mean (Q(s, a) - y)^2`` with the TD target
+           ``y = r + gamma * (1 - done) * Q'(s', pi'(s'))`` (:meth:`td_target`);
+        2. actor (every ``policy_frequency`` critic steps, unless ``update_actor`` is
+           false, as in T-MAML-DDPG whose actor learns by meta-updates): Adam step on
+           :meth:`actor_loss` of the batch, ``-mean Q(s, pi(s))`` plus the saturation term;
+        3. targets: ``theta' <- tau * theta + (1 - tau) * theta'`` for actor and critic.
+
+        Returns:
+            ``critic_loss`` and, when the actor stepped, ``actor_loss``.
+        """
+        metrics = {'critic_loss': self.update_critic(batch)}
+        self.updates += 1
+        if update_actor and self.updates % self.config.policy_frequency == 0:
+            metrics['actor_loss'] = self.update_actor(batch)
+        self.soft_update_targets()
+        return metrics
+
     def td_target(self, batch: Batch) -> torch.Tensor:
         """``r + gamma * (1 - done) * Q'(s', pi'(s'))``."""
         with torch.no_grad():
@@ -199,15 +240,15 @@ class DDPG:
         excess = torch.relu(pre_tanh.abs() - cfg.saturation_margin)
         return cfg.saturation_penalty * (excess ** 2).mean()
 
-    def actor_loss(self, states: torch.Tensor) -> torch.Tensor:
+    def actor_loss(self, batch: Batch) -> torch.Tensor:
         """Deterministic policy-gradient loss ``-mean Q(s, pi(s))`` plus the saturation term."""
-        pre = self.actor.net(states)
+        pre = self.actor.net(batch.state)
         action = torch.tanh(pre) * self.actor.action_scale + self.actor.action_bias
-        return -self.critic(states, action).mean() + self.saturation_loss(pre)
+        return -self.critic(batch.state, action).mean() + self.saturation_loss(pre)
 
     def update_actor(self, batch: Batch) -> float:
         """One Adam step on the actor (the critic's gradients are discarded)."""
-        loss = self.actor_loss(batch.state)
+        loss = self.actor_loss(batch)
         self.actor_opt.zero_grad()
         loss.backward()
         self.actor_opt.step()
@@ -218,15 +259,6 @@ class DDPG:
         """Polyak-average both target networks."""
         polyak_update(self.actor_target, self.actor, self.config.tau)
         polyak_update(self.critic_target, self.critic, self.config.tau)
-
-    def update(self, batch: Batch, update_actor: bool = True) -> dict[str, float]:
-        """Critic step, actor step (every ``policy_frequency``), then the target update."""
-        metrics = {'critic_loss': self.update_critic(batch)}
-        self.updates += 1
-        if update_actor and self.updates % self.config.policy_frequency == 0:
-            metrics['actor_loss'] = self.update_actor(batch)
-        self.soft_update_targets()
-        return metrics
 
     # -- persistence ---------------------------------------------------------------------
     def state_dict(self) -> dict[str, object]:
@@ -250,6 +282,38 @@ class DDPG:
         self.actor_updates = int(d['actor_updates'])
 
 
+# ==== TD3+BC's actor loss: the delta on DDPG for learning from bags ========================
+class DDPGBC(DDPG):
+    """DDPG with TD3+BC's actor loss (Fujimoto and Gu, 2021); the delta is :meth:`actor_loss`.
+
+    ``-lambda * mean Q(s, pi(s)) + mean((pi(s) - a)^2)`` with
+    ``lambda = bc_alpha / mean|Q(s, pi(s))|`` and actions in units of the half range: it
+    keeps the actor near the recorded actions ``a`` of the batch, where the critic has data.
+    """
+
+    def __init__(self, state_dim: int, config: DDPGConfig | None = None, seed: int = 0,
+                 bc_alpha: float = 2.5) -> None:
+        """Build the DDPG agent with the behaviour-cloning weight ``bc_alpha`` (> 0)."""
+        if bc_alpha <= 0:
+            raise ValueError(f'DDPGBC needs bc_alpha > 0, got {bc_alpha}; use DDPG for '
+                             f"DDPG's actor loss")
+        super().__init__(state_dim, config, seed)
+        self.bc_alpha = float(bc_alpha)
+
+    def actor_loss(self, batch: Batch) -> torch.Tensor:
+        """``-lambda * mean Q(s, pi(s)) + mean((pi(s) - a)^2)`` plus the saturation term."""
+        pre = self.actor.net(batch.state)
+        action = torch.tanh(pre) * self.actor.action_scale + self.actor.action_bias
+        q = self.critic(batch.state, action)
+        lam = self.bc_alpha / (q.abs().mean().detach() + 1e-6)
+        bc = (((action - batch.action) / self.actor.action_scale) ** 2).mean()
+        return -lam * q.mean() + bc + self.saturation_loss(pre)
+
+
+# ==== T-DDPG: DDPG on k stacked frames; nothing to add here (see the module docstring) ======
+
+
+# ==== T-MAML-DDPG: the delta on DDPG ========================================================
 @dataclass(frozen=True)
 class MAMLConfig:
     """Meta-learning settings of T-MAML-DDPG.
@@ -272,8 +336,16 @@ class MAMLConfig:
     task_states: int = 64
 
 
+Task = tuple[torch.Tensor, torch.Tensor]
+"""One task: its support states (the inner step) and its query states (the outer loss)."""
+
+
 class MAMLDDPG(DDPG):
-    """T-DDPG with the actor meta-trained by MAML (the delta on DDPG is below)."""
+    """T-DDPG with the actor meta-trained by MAML: the inner step and the meta-update.
+
+    The critic and the targets learn as in DDPG (``update(batch, update_actor=False)``);
+    the actor learns only by :meth:`meta_update`. :class:`MetaIteration` schedules both.
+    """
 
     def __init__(self, state_dim: int, config: DDPGConfig | None = None,
                  maml: MAMLConfig | None = None, seed: int = 0) -> None:
@@ -307,7 +379,7 @@ class MAMLDDPG(DDPG):
         actor.load_state_dict({k: v.detach() for k, v in new.items()}, strict=False)
         return actor
 
-    def meta_loss(self, tasks: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+    def meta_loss(self, tasks: list[Task]) -> torch.Tensor:
         """Sum over tasks of the query loss after adapting on that task's support.
 
         Plus the saturation term of the (deployed, unadapted) actor on the query states.
@@ -322,7 +394,7 @@ class MAMLDDPG(DDPG):
             total = total + self.saturation_loss(self.actor.net(query))
         return total
 
-    def meta_update(self, tasks: list[tuple[torch.Tensor, torch.Tensor]]) -> float:
+    def meta_update(self, tasks: list[Task]) -> float:
         """One outer Adam step of the actor through the inner steps."""
         loss = self.meta_loss(tasks)
         self.actor_opt.zero_grad()
@@ -340,3 +412,150 @@ class MAMLDDPG(DDPG):
         """Restore from :meth:`state_dict`."""
         super().load_state_dict(d)
         self.meta_updates = int(d.get('meta_updates', 0))
+
+
+class MetaIteration:
+    """The meta-iteration schedule of T-MAML-DDPG: tasks in, TD steps and meta-updates out.
+
+    One meta-iteration (:meth:`learn`) gets the new tasks and the number ``n`` of critic
+    updates their data bought. It runs the ``n`` TD steps of the critic (actor frozen),
+    one meta-update on the new tasks, and with ``matched_updates`` ``n - 1`` more, each on
+    ``tasks_per_meta_update`` tasks drawn without replacement from a queue of the
+    ``4 * tasks_per_meta_update`` most recent ones: as many actor updates as T-DDPG's.
+
+    The trainers only supply the tasks; both draw a task's states with :meth:`draw_states`:
+
+    * online (:class:`~tmaml_planner.learning.sim_training.Trainer`): a task is a
+      scenario. Its support episode runs with the actor; :meth:`draw_states` of it is the
+      support; :meth:`adapted_actors` takes the inner step on it; the query episode of the
+      same scenario runs with the adapted actor and :meth:`draw_states` of it is the query.
+      ``n`` is what the steps of the iteration's episodes buy at ``updates_per_step``.
+    * from bags (:class:`~tmaml_planner.learning.bag_training.BagTrainer`): a task is a
+      recorded episode, support and query drawn from disjoint halves of its steps; tasks
+      can be drawn at will, so :meth:`learn_at_will` runs a meta-iteration on fresh tasks
+      every :meth:`critic_updates_per_iteration` critic updates (1 with
+      ``matched_updates``: then the queue is never drawn from).
+
+    ``rng`` is the trainer's generator (shared with its exploration), so a trainer's
+    checkpoint of that generator and of :attr:`queue` resumes the schedule exactly.
+    """
+
+    def __init__(self, agent: MAMLDDPG, rng: np.random.Generator) -> None:
+        """Schedule ``agent``'s updates; draw states and queued tasks from ``rng``."""
+        self.agent = agent
+        self.rng = rng
+        self.queue: deque[Task] = deque(maxlen=4 * agent.maml.tasks_per_meta_update)
+
+    def draw_states(self, states: np.ndarray) -> torch.Tensor:
+        """``task_states`` rows of ``states`` drawn uniformly with replacement."""
+        idx = self.rng.integers(0, len(states), size=self.agent.maml.task_states)
+        return torch.from_numpy(states[idx])
+
+    def adapted_actors(self, supports: list[torch.Tensor]) -> list[Actor]:
+        """One adapted copy of the actor per task's support (they collect the queries)."""
+        return [self.agent.adapted_actor(s) for s in supports]
+
+    def learn(self, tasks: list[Task], critic_updates: int,
+              sample: Callable[[], Batch]) -> dict[str, list[float]]:
+        """One meta-iteration: ``critic_updates`` TD steps, then the meta-updates.
+
+        Args:
+            tasks: the iteration's new tasks (none: TD steps only, no meta-update).
+            critic_updates: TD steps of the critic the iteration's data bought; with none
+                (the warm-up) nothing is learned and the tasks are not queued.
+            sample: draws a minibatch of the replay buffer.
+
+        Returns:
+            the losses in order, under ``critic_loss`` and ``meta_loss``.
+        """
+        agent, maml = self.agent, self.agent.maml
+        losses: dict[str, list[float]] = {'critic_loss': [], 'meta_loss': []}
+        if critic_updates < 1:
+            return losses
+        for _ in range(critic_updates):
+            losses['critic_loss'].append(agent.update(sample(), update_actor=False)
+                                         ['critic_loss'])
+        if not tasks:
+            return losses
+        losses['meta_loss'].append(agent.meta_update(tasks))
+        self.queue.extend(tasks)
+        if maml.matched_updates:
+            for _ in range(critic_updates - 1):
+                size = min(maml.tasks_per_meta_update, len(self.queue))
+                pick = self.rng.choice(len(self.queue), size=size, replace=False)
+                losses['meta_loss'].append(agent.meta_update([self.queue[int(i)]
+                                                              for i in pick]))
+        return losses
+
+    def critic_updates_per_iteration(self, mean_episode_steps: float,
+                                     updates_per_step: float) -> int:
+        """Critic updates between meta-iterations when tasks can be drawn at will.
+
+        1 with ``matched_updates`` (one meta-update per critic update, as online);
+        otherwise what an online meta-iteration buys: ``2 * tasks_per_meta_update``
+        episodes of ``mean_episode_steps`` steps at ``updates_per_step``.
+        """
+        maml = self.agent.maml
+        if maml.matched_updates:
+            return 1
+        return max(1, round(2 * maml.tasks_per_meta_update * mean_episode_steps
+                            * updates_per_step))
+
+    def learn_at_will(self, updates: int, sample: Callable[[], Batch],
+                      draw_task: Callable[[], Task], period: int) -> dict[str, list[float]]:
+        """Run ``updates`` critic updates, a meta-iteration closing every ``period`` of them.
+
+        The rhythm counts the agent's critic updates (``agent.updates``), so training in
+        several calls, or resumed from a checkpoint, meta-updates at the same updates as
+        one call. Each meta-iteration gets ``tasks_per_meta_update`` fresh tasks from
+        ``draw_task``.
+
+        Returns:
+            the losses in order, under ``critic_loss`` and ``meta_loss``.
+        """
+        losses: dict[str, list[float]] = {'critic_loss': [], 'meta_loss': []}
+        left = updates
+        while left > 0:
+            n = min(left, period - self.agent.updates % period)
+            due = (self.agent.updates + n) % period == 0
+            tasks = [draw_task() for _ in range(self.agent.maml.tasks_per_meta_update)] \
+                if due else []
+            for key, values in self.learn(tasks, n, sample).items():
+                losses[key] += values
+            left -= n
+        return losses
+
+
+# ==== The algorithm names ===================================================================
+ALGORITHMS = ('ddpg', 't_ddpg', 't_maml_ddpg')
+"""The learned models: DDPG (k = 1), T-DDPG (k stacked frames) and T-MAML-DDPG."""
+
+
+def make_agent(algorithm: str, state_dim: int, *, ddpg: DDPGConfig | None = None,
+               maml: MAMLConfig | None = None, seed: int = 0,
+               bc_alpha: float = 0.0) -> DDPG:
+    """Build the agent of ``algorithm`` on a ``state_dim`` state, deterministically.
+
+    Args:
+        algorithm: one of :data:`ALGORITHMS`; ddpg and t_ddpg are the same agent (the
+            state of t_ddpg has more frames).
+        state_dim: state features (:func:`tmaml_planner.rollout.state_dim` of ``k``).
+        ddpg: actor-critic settings (default :class:`DDPGConfig`).
+        maml: meta-learning settings (t_maml_ddpg only; default :class:`MAMLConfig`).
+        seed: seed of the networks' initialisation.
+        bc_alpha: TD3+BC weight (ddpg and t_ddpg only): > 0 gives :class:`DDPGBC`.
+
+    Raises:
+        ValueError: an unknown algorithm (the message lists the known ones), or
+            ``bc_alpha`` negative or with t_maml_ddpg.
+    """
+    if algorithm not in ALGORITHMS:
+        raise ValueError(f'unknown algorithm {algorithm!r}; expected one of {ALGORITHMS}')
+    if bc_alpha < 0 or (bc_alpha > 0 and algorithm == 't_maml_ddpg'):
+        raise ValueError(f'bc_alpha must be >= 0 and applies to ddpg and t_ddpg only, '
+                         f'got {bc_alpha} with {algorithm}')
+    if algorithm == 't_maml_ddpg':
+        return MAMLDDPG(state_dim, ddpg, maml, seed=seed)
+    if bc_alpha > 0:
+        return DDPGBC(state_dim, ddpg, seed=seed, bc_alpha=bc_alpha)
+    return DDPG(state_dim, ddpg, seed=seed)

@@ -11,19 +11,20 @@ The updates, per algorithm (``TrainConfig.algorithm``, with its ``ddpg`` and ``m
 settings and ``k``):
 
 * ddpg / t_ddpg: ``DDPG.update`` on a uniform minibatch (critic TD step, actor step, target
-  update), exactly as online. With ``bc_alpha > 0`` the actor loss is TD3+BC's
-  (Fujimoto and Gu, 2021): ``-lambda * mean Q(s, pi(s)) + mean((pi(s) - a)^2)`` with
-  ``lambda = bc_alpha / mean|Q(s, pi(s))|`` and actions in units of the half range
-  (:class:`OfflineDDPG`). It keeps the actor near the recorded actions, where the critic
-  has data: right for bags of a good driver, wrong for bags of random exploration. Measured
-  on the flywheel data of ``tests/test_flywheel.py`` (300 Ornstein-Uhlenbeck exploration
-  episodes, pass rate 0.46; 5000 updates; 100 held-out scenarios, explorer 0.52): T-DDPG
-  passes 0.87 / 0.86 / 0.78 (seeds 0, 1, 2) with the plain DDPG loss and 0.44 with TD3+BC
-  at ``bc_alpha = 2.5``, so the plain loss is the default.
-* t_maml_ddpg: a critic TD step per update (``update_actor=False``) and meta-updates whose
-  tasks are recorded episodes: support and query states are drawn from one episode each
-  (disjoint halves of its steps). With ``maml.matched_updates`` one meta-update follows
-  every critic update (as many actor updates as T-DDPG); without, one follows every
+  update), exactly as online. With ``bc_alpha > 0`` the actor loss is TD3+BC's (Fujimoto and
+  Gu, 2021): ``-lambda * mean Q(s, pi(s)) + mean((pi(s) - a)^2)`` with ``lambda = bc_alpha /
+  mean|Q(s, pi(s))|`` and actions in units of the half range
+  (:class:`~tmaml_planner.learning.agents.DDPGBC`). It keeps the actor near the recorded
+  actions, where the critic has data: right for bags of a good driver, wrong for bags of
+  random exploration. Measured on the flywheel data of ``tests/test_flywheel.py`` (300
+  Ornstein-Uhlenbeck exploration episodes, pass rate 0.46; 5000 updates; 100 held-out
+  scenarios, explorer 0.52): T-DDPG passes 0.87 / 0.86 / 0.78 (seeds 0, 1, 2) with the plain
+  DDPG loss and 0.44 with TD3+BC at ``bc_alpha = 2.5``, so the plain loss is the default.
+* t_maml_ddpg: the online trainer's meta-iteration
+  (:class:`~tmaml_planner.learning.agents.MetaIteration`) on tasks that are recorded
+  episodes: support and query states are drawn from one episode each (disjoint halves of
+  its steps). With ``maml.matched_updates`` one meta-update follows every critic update
+  (as many actor updates as T-DDPG); without, one follows every
   ``2 * tasks_per_meta_update * mean episode steps * updates_per_step`` critic updates,
   the ratio of an online meta-iteration.
 
@@ -64,7 +65,13 @@ from tmaml_planner.checkpoint import (
     save_checkpoint,
 )
 from tmaml_planner.features import FRAME_LAYOUT_VERSION, FRAME_SIZE
-from tmaml_planner.learning.agents import DDPG, MAMLDDPG, Batch, DDPGConfig, ReplayBuffer
+from tmaml_planner.learning.agents import (
+    MAMLDDPG,
+    MetaIteration,
+    ReplayBuffer,
+    Task,
+    make_agent,
+)
 from tmaml_planner.learning.sim_training import TrainConfig, _jsonable, config_from_dict
 from tmaml_planner.recorded.episodes import load_episodes
 from tmaml_planner.recorded.transitions import (
@@ -77,36 +84,6 @@ from tmaml_planner.rollout import state_dim
 
 BAG_STATE_KIND = 'bag_train_state'
 """``metadata['kind']`` of :meth:`BagTrainer.save_state` files."""
-
-
-class OfflineDDPG(DDPG):
-    """DDPG whose actor loss can be TD3+BC's (the delta is :meth:`actor_loss`)."""
-
-    def __init__(self, state_dim: int, config: DDPGConfig | None = None, seed: int = 0,
-                 bc_alpha: float = 0.0) -> None:
-        """Build the DDPG agent; ``bc_alpha = 0`` keeps DDPG's actor loss."""
-        super().__init__(state_dim, config, seed)
-        self.bc_alpha = float(bc_alpha)
-        self._batch_action: torch.Tensor | None = None
-
-    def update_actor(self, batch: Batch) -> float:
-        """One actor step; the batch's recorded actions feed the BC term."""
-        self._batch_action = batch.action
-        try:
-            return super().update_actor(batch)
-        finally:
-            self._batch_action = None
-
-    def actor_loss(self, states: torch.Tensor) -> torch.Tensor:
-        """DDPG's loss, or ``-lambda * mean Q + mean((pi(s) - a)^2)`` (TD3+BC)."""
-        if self.bc_alpha <= 0.0 or self._batch_action is None:
-            return super().actor_loss(states)
-        pre = self.actor.net(states)
-        action = torch.tanh(pre) * self.actor.action_scale + self.actor.action_bias
-        q = self.critic(states, action)
-        lam = self.bc_alpha / (q.abs().mean().detach() + 1e-6)
-        bc = (((action - self._batch_action) / self.actor.action_scale) ** 2).mean()
-        return -lam * q.mean() + bc + self.saturation_loss(pre)
 
 
 @dataclass
@@ -162,18 +139,16 @@ class BagTrainer:
         """
         self.cfg = config
         self.k = config.frames
-        if bc_alpha < 0 or (bc_alpha > 0 and config.algorithm == 't_maml_ddpg'):
-            raise ValueError(f'bc_alpha must be >= 0 and applies to ddpg and t_ddpg only, '
-                             f'got {bc_alpha} with {config.algorithm}')
         self.bc_alpha = float(bc_alpha)
         torch.set_num_threads(config.torch_threads)
         dim = state_dim(self.k)
-        if config.algorithm == 't_maml_ddpg':
-            self.agent: DDPG = MAMLDDPG(dim, config.ddpg, config.maml, seed=config.seed)
-        else:
-            self.agent = OfflineDDPG(dim, config.ddpg, seed=config.seed, bc_alpha=bc_alpha)
+        self.agent = make_agent(config.algorithm, dim, ddpg=config.ddpg, maml=config.maml,
+                                seed=config.seed, bc_alpha=bc_alpha)
         self.replay = ReplayBuffer(dim, config.replay_size, seed=config.seed)
         self.rng = np.random.default_rng(config.seed)
+        # T-MAML-DDPG's schedule (the online trainer's); it draws from this generator.
+        self.meta = (MetaIteration(self.agent, self.rng) if isinstance(self.agent, MAMLDDPG)
+                     else None)
         self.bags: list[str] = []          # absolute paths of the bags used, in order
         self.episodes = 0
         self.transitions = 0
@@ -274,7 +249,7 @@ class BagTrainer:
                                  f'episodes (sim_node bag_path) and retry')
         tr = concatenate(parts)
         self.replay.add(tr.states, tr.actions, tr.rewards, tr.next_states, tr.terminals)
-        if isinstance(self.agent, MAMLDDPG):
+        if self.meta is not None:
             self._task_episodes += [p.states for p in parts]
         self.bags.append(key)
         self.episodes += len(parts)
@@ -298,25 +273,22 @@ class BagTrainer:
         """Gradient updates so far (critic updates; the counter goes into checkpoints)."""
         return self.agent.updates
 
-    def _task(self) -> tuple[torch.Tensor, torch.Tensor]:
+    def _task(self) -> Task:
         """Support and query states of one recorded episode (disjoint halves of it)."""
+        assert self.meta is not None
         states = self._task_episodes[int(self.rng.integers(len(self._task_episodes)))]
         n = len(states)
         order = self.rng.permutation(n)
         half = max(n // 2, 1)
         support_pool, query_pool = order[:half], order[half:] if n > 1 else order
-        m = self.cfg.maml.task_states
-        support = states[self.rng.choice(support_pool, size=m)]
-        query = states[self.rng.choice(query_pool, size=m)]
-        return torch.from_numpy(support), torch.from_numpy(query)
+        return (self.meta.draw_states(states[support_pool]),
+                self.meta.draw_states(states[query_pool]))
 
     def _meta_period(self) -> int:
-        maml = self.cfg.maml
-        if maml.matched_updates:
-            return 1
-        mean_steps = self.transitions / max(self.episodes, 1)
-        return max(1, round(2 * maml.tasks_per_meta_update * mean_steps
-                            * self.cfg.updates_per_step))
+        """Critic updates per meta-iteration, from the recorded episodes' mean length."""
+        assert self.meta is not None
+        return self.meta.critic_updates_per_iteration(
+            self.transitions / max(self.episodes, 1), self.cfg.updates_per_step)
 
     def train(self, updates: int) -> dict[str, float]:
         """Run ``updates`` gradient updates; return the mean losses over them.
@@ -339,18 +311,15 @@ class BagTrainer:
                 sums[key] = sums.get(key, 0.0) + v
                 counts[key] = counts.get(key, 0) + 1
 
-        agent = self.agent
-        if isinstance(agent, MAMLDDPG):
-            period = self._meta_period()
-            tasks = self.cfg.maml.tasks_per_meta_update
-            for _ in range(updates):
-                note(agent.update(self.replay.sample(batch_size), update_actor=False))
-                if agent.updates % period == 0:
-                    note({'meta_loss': agent.meta_update([self._task()
-                                                          for _ in range(tasks)])})
+        if self.meta is not None:
+            losses = self.meta.learn_at_will(updates, lambda: self.replay.sample(batch_size),
+                                             self._task, self._meta_period())
+            for key, values in losses.items():
+                for v in values:
+                    note({key: v})
         else:
             for _ in range(updates):
-                note(agent.update(self.replay.sample(batch_size)))
+                note(self.agent.update(self.replay.sample(batch_size)))
         self.train_time += time.monotonic() - t0
         return {key: sums[key] / counts[key] for key in sums}
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import csv
 import time
-from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -24,10 +23,16 @@ from intersection_sim.env import SimConfig
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN
 from intersection_sim.state import OUTCOME_PASSED
 from tmaml_planner.checkpoint import load_checkpoint, make_metadata, save_checkpoint
-from tmaml_planner.learning.agents import DDPG, MAMLDDPG, DDPGConfig, MAMLConfig, ReplayBuffer
+from tmaml_planner.learning.agents import (
+    ALGORITHMS,
+    MAMLDDPG,
+    DDPGConfig,
+    MAMLConfig,
+    MetaIteration,
+    ReplayBuffer,
+    make_agent,
+)
 from tmaml_planner.rollout import TEST_BANK_SEED, Episode, run_episodes, state_dim, training_seed
-
-ALGORITHMS = ('ddpg', 't_ddpg', 't_maml_ddpg')
 
 
 @dataclass(frozen=True)
@@ -125,15 +130,14 @@ class Trainer:
         self.sim_config = sim_config
         torch.set_num_threads(config.torch_threads)
         dim = state_dim(config.frames)
-        if config.algorithm == 't_maml_ddpg':
-            self.agent: DDPG = MAMLDDPG(dim, config.ddpg, config.maml, seed=config.seed)
-        else:
-            self.agent = DDPG(dim, config.ddpg, seed=config.seed)
+        self.agent = make_agent(config.algorithm, dim, ddpg=config.ddpg, maml=config.maml,
+                                seed=config.seed)
         self.replay = ReplayBuffer(dim, config.replay_size, seed=config.seed)
         self.rng = np.random.default_rng(config.seed)
+        # T-MAML-DDPG's schedule; it draws from the trainer's generator.
+        self.meta = (MetaIteration(self.agent, self.rng) if isinstance(self.agent, MAMLDDPG)
+                     else None)
         self.state = TrainState()
-        self.task_queue: deque[tuple[torch.Tensor, torch.Tensor]] = deque(
-            maxlen=4 * config.maml.tasks_per_meta_update)
         self._writer: Any = None
         self.resumed = self._maybe_resume()
         if tensorboard:
@@ -160,7 +164,8 @@ class Trainer:
         self.replay.load_state_dict(data['replay'])
         self.rng.bit_generator.state = data['rng']
         torch.set_rng_state(data['torch_rng'])
-        self.task_queue.extend(tuple(t) for t in data.get('task_queue', []))
+        if self.meta is not None:
+            self.meta.queue.extend((s, q) for s, q in data.get('task_queue', []))
         s = data['counters']
         self.state = TrainState(**s)
         # Logs may hold rows written after the checkpoint: cut them back to it.
@@ -177,7 +182,7 @@ class Trainer:
             'agent': self.agent.state_dict(), 'replay': self.replay.state_dict(),
             'rng': self.rng.bit_generator.state, 'torch_rng': torch.get_rng_state(),
             'counters': asdict(self.state),
-            'task_queue': [list(t) for t in self.task_queue]})
+            'task_queue': [list(t) for t in self.meta.queue] if self.meta else []})
 
     def save_policy(self, path: Path, name: str | None = None) -> Path:
         """Write the actor as a planner checkpoint."""
@@ -237,45 +242,31 @@ class Trainer:
                                         update_actor=update_actor)
         return metrics
 
-    def _task_states(self, ep: Episode) -> torch.Tensor:
-        n = self.cfg.maml.task_states
-        idx = self.rng.integers(0, len(ep.states), size=n)
-        return torch.from_numpy(ep.states[idx])
-
     def _iteration(self) -> list[Episode]:
         """Collect the next episodes and learn from them; return the episodes."""
         cfg = self.cfg
         left = cfg.episodes - self.state.episodes
-        if cfg.algorithm != 't_maml_ddpg':
+        if self.meta is None:
             n = min(cfg.parallel_episodes, left)
             seeds = [training_seed(cfg.seed, self.state.episodes + i) for i in range(n)]
             eps = self._collect(seeds)
             self._td_updates(self._updates_for(sum(e.steps for e in eps)), True)
             return eps
-        agent = self.agent
-        assert isinstance(agent, MAMLDDPG)
+        # T-MAML-DDPG: the data of one meta-iteration (the schedule is MetaIteration's).
+        meta = self.meta
         ntask = max(1, min(cfg.maml.tasks_per_meta_update, left // 2))
         base = self.state.episodes
         # A task is a scenario: its support and its query episode share the seed.
         seeds = [training_seed(cfg.seed, base + 2 * t) for t in range(ntask)]
         supports = self._collect(seeds)
-        s_states = [self._task_states(ep) for ep in supports]
-        adapted = ([agent.adapted_actor(s) for s in s_states] if self.replay.size
-                   else [agent.actor] * ntask)
+        s_states = [meta.draw_states(ep.states) for ep in supports]
+        adapted = (meta.adapted_actors(s_states) if self.replay.size
+                   else [self.agent.actor] * ntask)
         queries = self._collect(seeds, actors=adapted)
-        tasks = [(s, self._task_states(q)) for s, q in zip(s_states, queries, strict=True)]
+        tasks = [(s, meta.draw_states(q.states)) for s, q in zip(s_states, queries, strict=True)]
         eps = [e for pair in zip(supports, queries, strict=True) for e in pair]
-        n_upd = self._updates_for(sum(e.steps for e in eps))
-        if n_upd:
-            self._td_updates(n_upd, update_actor=False)
-            agent.meta_update(tasks)
-            self.task_queue.extend(tasks)
-            if cfg.maml.matched_updates:
-                k = cfg.maml.tasks_per_meta_update
-                for _ in range(n_upd - 1):
-                    size = min(k, len(self.task_queue))
-                    pick = self.rng.choice(len(self.task_queue), size=size, replace=False)
-                    agent.meta_update([self.task_queue[int(i)] for i in pick])
+        meta.learn(tasks, self._updates_for(sum(e.steps for e in eps)),
+                   lambda: self.replay.sample(cfg.ddpg.batch_size))
         return eps
 
     def evaluate(self, seeds: list[int]) -> list[Episode]:
