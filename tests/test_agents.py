@@ -1,18 +1,23 @@
 """Algorithm tests of DDPG, T-DDPG and T-MAML-DDPG: what must hold, checked directly."""
 
 import copy
+from collections import deque
 
 import numpy as np
 import pytest
 import torch
 
 from tmaml_planner.learning.agents import (
+    ALGORITHMS,
     DDPG,
+    DDPGBC,
     MAMLDDPG,
     Batch,
     DDPGConfig,
     MAMLConfig,
+    MetaIteration,
     ReplayBuffer,
+    make_agent,
     polyak_update,
 )
 from tmaml_planner.learning.networks import Actor
@@ -134,7 +139,7 @@ def test_exploration_noise_is_seeded_and_clipped():
     assert not np.array_equal(a1, agent.act(s))
 
 
-@pytest.mark.parametrize('cls', [DDPG, MAMLDDPG])
+@pytest.mark.parametrize('cls', [DDPG, MAMLDDPG, DDPGBC])
 def test_state_dict_round_trip(cls):
     a = cls(DIM, SMALL, seed=0)
     a.update(fixed_batch())
@@ -174,3 +179,137 @@ def test_meta_loss_carries_the_saturation_term_of_the_unadapted_actor():
         agent.actor.net[-1].bias.add_(30.0)
     # Saturated: the inner and query losses barely change, the penalty dominates.
     assert agent.meta_loss(tasks).item() > base + 100.0
+
+
+def test_td3_bc_actor_loss_takes_the_recorded_actions_from_the_batch():
+    agent = DDPGBC(DIM, SMALL, seed=0, bc_alpha=2.5)
+    batch = fixed_batch()
+    pre = agent.actor.net(batch.state)
+    action = torch.tanh(pre) * agent.actor.action_scale + agent.actor.action_bias
+    q = agent.critic(batch.state, action)
+    lam = 2.5 / (q.abs().mean().detach() + 1e-6)
+    bc = (((action - batch.action) / agent.actor.action_scale) ** 2).mean()
+    expected = -lam * q.mean() + bc + agent.saturation_loss(pre)
+    assert torch.equal(agent.actor_loss(batch), expected)
+    # The recorded actions count: other actions in the batch, another loss.
+    moved = batch._replace(action=batch.action + 1.0)
+    assert not torch.equal(agent.actor_loss(moved), expected)
+    # DDPG's loss is the same expression without lambda and the BC term.
+    plain = DDPG(DIM, SMALL, seed=0)
+    assert torch.equal(plain.actor_loss(batch), -q.mean() + agent.saturation_loss(pre))
+    with pytest.raises(ValueError, match='bc_alpha > 0'):
+        DDPGBC(DIM, SMALL, bc_alpha=0.0)
+
+
+# -- make_agent ----------------------------------------------------------------------------
+@pytest.mark.parametrize(('algorithm', 'bc_alpha', 'cls'), [
+    ('ddpg', 0.0, DDPG), ('t_ddpg', 0.0, DDPG), ('t_maml_ddpg', 0.0, MAMLDDPG),
+    ('ddpg', 1.0, DDPGBC), ('t_ddpg', 1.0, DDPGBC)])
+def test_make_agent_builds_each_algorithm_as_its_constructor_does(algorithm, bc_alpha, cls):
+    maml = MAMLConfig(inner_lr=0.2)
+    agent = make_agent(algorithm, DIM, ddpg=SMALL, maml=maml, seed=3, bc_alpha=bc_alpha)
+    assert type(agent) is cls and agent.state_dim == DIM and agent.config == SMALL
+    if cls is MAMLDDPG:
+        assert isinstance(agent, MAMLDDPG) and agent.maml == maml
+        direct: DDPG = MAMLDDPG(DIM, SMALL, maml, seed=3)
+    elif cls is DDPGBC:
+        assert isinstance(agent, DDPGBC) and agent.bc_alpha == bc_alpha
+        direct = DDPGBC(DIM, SMALL, seed=3, bc_alpha=bc_alpha)
+    else:
+        direct = DDPG(DIM, SMALL, seed=3)
+    for a, b in zip(agent.actor.parameters(), direct.actor.parameters(), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_make_agent_refuses_an_unknown_algorithm_naming_the_known_ones():
+    with pytest.raises(ValueError, match='ppo') as err:
+        make_agent('ppo', DIM)
+    assert all(name in str(err.value) for name in ALGORITHMS)
+    with pytest.raises(ValueError, match='ddpg and t_ddpg only'):
+        make_agent('t_maml_ddpg', DIM, bc_alpha=1.0)
+    with pytest.raises(ValueError, match='>= 0'):
+        make_agent('t_ddpg', DIM, bc_alpha=-1.0)
+
+
+# -- the meta-iteration --------------------------------------------------------------------
+def _filled_replay(seed=0) -> ReplayBuffer:
+    rb = ReplayBuffer(DIM, 500, seed=seed)
+    b = fixed_batch(n=200, seed=seed)
+    rb.add(b.state.numpy(), b.action.numpy(), b.reward.numpy(), b.next_state.numpy(),
+           b.done.numpy())
+    return rb
+
+
+def _maml_agent(**maml) -> MAMLDDPG:
+    return MAMLDDPG(DIM, SMALL, MAMLConfig(inner_lr=0.1, task_states=16, **maml), seed=5)
+
+
+def _same_networks(a: DDPG, b: DDPG) -> bool:
+    return all(torch.equal(x, y) for net in ('actor', 'critic', 'actor_target', 'critic_target')
+               for x, y in zip(getattr(a, net).state_dict().values(),
+                               getattr(b, net).state_dict().values(), strict=True))
+
+
+@pytest.mark.parametrize('matched', [True, False])
+def test_meta_iteration_is_the_hand_written_schedule(matched):
+    # The schedule written out: n TD steps of the critic (actor frozen), one meta-update on
+    # the new tasks, then (matched) n - 1 on tasks drawn from the queue of recent tasks.
+    tasks = [_tasks(2, seed=s) for s in range(3)]
+    n_updates = [0, 3, 1, 4]           # the first iteration is still in the warm-up
+    meta = MetaIteration(_maml_agent(matched_updates=matched), np.random.default_rng(1))
+    replay = _filled_replay()
+    for new, n in zip(tasks + [_tasks(2, seed=9)], n_updates, strict=True):
+        losses = meta.learn(new, n, lambda: replay.sample(32))
+        assert len(losses['critic_loss']) == n
+        assert len(losses['meta_loss']) == (0 if n == 0 else n if matched else 1)
+
+    agent, rng, queue = _maml_agent(matched_updates=matched), np.random.default_rng(1), deque(
+        maxlen=4 * 2)
+    replay = _filled_replay()
+    for new, n in zip(tasks + [_tasks(2, seed=9)], n_updates, strict=True):
+        if n == 0:
+            continue
+        for _ in range(n):
+            agent.update(replay.sample(32), update_actor=False)
+        agent.meta_update(new)
+        queue.extend(new)
+        for _ in range(n - 1 if matched else 0):
+            pick = rng.choice(len(queue), size=min(2, len(queue)), replace=False)
+            agent.meta_update([queue[int(i)] for i in pick])
+    assert _same_networks(meta.agent, agent)
+    assert meta.agent.meta_updates == agent.meta_updates == (8 if matched else 3)
+    assert len(meta.queue) == len(queue) and all(
+        torch.equal(a, b)
+        for x, y in zip(meta.queue, queue, strict=True) for a, b in zip(x, y, strict=True))
+
+
+def test_tasks_drawn_at_will_get_the_same_meta_iteration_on_the_agents_update_count():
+    # From bags (tasks at will, a meta-iteration every `period` critic updates) and online
+    # (tasks per iteration) are one schedule: learn_at_will is learn on fresh tasks, and
+    # the rhythm follows agent.updates, so split calls equal one call.
+    fresh = iter([t for s in range(10) for t in _tasks(2, seed=s)])
+    period = 3
+    at_will = MetaIteration(_maml_agent(matched_updates=False), np.random.default_rng(2))
+    replay = _filled_replay()
+    for updates in (2, 5, 4):              # 11 critic updates: meta-updates after 3, 6, 9
+        at_will.learn_at_will(updates, lambda: replay.sample(32), lambda: next(fresh), period)
+    assert at_will.agent.updates == 11 and at_will.agent.meta_updates == 3
+
+    fresh = iter([t for s in range(10) for t in _tasks(2, seed=s)])
+    per_iteration = MetaIteration(_maml_agent(matched_updates=False), np.random.default_rng(2))
+    replay = _filled_replay()
+    for _ in range(3):
+        per_iteration.learn([next(fresh), next(fresh)], period, lambda: replay.sample(32))
+    per_iteration.learn([], 2, lambda: replay.sample(32))
+    assert _same_networks(at_will.agent, per_iteration.agent)
+    assert at_will.critic_updates_per_iteration(50.0, 0.25) == round(2 * 2 * 50 * 0.25)
+    matched = MetaIteration(_maml_agent(), np.random.default_rng(0))
+    assert matched.critic_updates_per_iteration(50.0, 0.25) == 1
+
+
+def test_draw_states_takes_task_states_rows_from_the_generator():
+    meta = MetaIteration(_maml_agent(), np.random.default_rng(4))
+    states = np.arange(40 * DIM, dtype=np.float32).reshape(40, DIM)
+    drawn = meta.draw_states(states)
+    idx = np.random.default_rng(4).integers(0, 40, size=16)
+    assert torch.equal(drawn, torch.from_numpy(states[idx]))

@@ -34,7 +34,7 @@ from tmaml_planner.checkpoint import (  # noqa: E402
     save_checkpoint,
 )
 from tmaml_planner.features import FRAME_LAYOUT_VERSION  # noqa: E402
-from tmaml_planner.learning.agents import DDPGConfig, MAMLConfig  # noqa: E402
+from tmaml_planner.learning.agents import DDPGConfig, MAMLConfig, MetaIteration  # noqa: E402
 from tmaml_planner.learning.bag_training import (  # noqa: E402
     BAG_STATE_KIND,
     BagTrainer,
@@ -171,6 +171,40 @@ def test_maml_meta_updates_are_drawn_from_recorded_episodes(bags) -> None:
     assert period == round(2 * 2 * mean_steps * 0.25) > 1
     unmatched.train(2 * period + 1)
     assert unmatched.agent.meta_updates == 2
+
+
+@pytest.mark.parametrize('matched', [True, False])
+def test_bag_meta_iteration_is_the_hand_written_schedule(bags, matched) -> None:
+    # The bag trainer drives the online trainer's MetaIteration; the reference is its
+    # schedule written out: a critic step per update, a meta-update on fresh tasks of
+    # recorded episodes whenever the critic updates reach a multiple of the period.
+    maml = MAMLConfig(matched_updates=matched, task_states=16)
+    cfg = config('t_maml_ddpg', maml=maml, updates_per_step=0.02)
+    trainer, ref = BagTrainer(cfg), BagTrainer(cfg)
+    assert isinstance(trainer.meta, MetaIteration) and trainer.meta.rng is trainer.rng
+    for t in (trainer, ref):
+        t.add_bags([bags['a'], bags['b']])
+    period = trainer._meta_period()
+    assert period == (1 if matched else round(2 * 2 * ref.transitions / ref.episodes * 0.02))
+
+    def task() -> tuple[torch.Tensor, torch.Tensor]:
+        states = ref._task_episodes[int(ref.rng.integers(len(ref._task_episodes)))]
+        n = len(states)
+        order = ref.rng.permutation(n)
+        support_pool, query_pool = order[:max(n // 2, 1)], order[max(n // 2, 1):]
+        return (torch.from_numpy(states[ref.rng.choice(support_pool, size=16)]),
+                torch.from_numpy(states[ref.rng.choice(query_pool, size=16)]))
+
+    for updates in (5, 13):
+        trainer.train(updates)
+        for _ in range(updates):
+            ref.agent.update(ref.replay.sample(32), update_actor=False)
+            if ref.agent.updates % period == 0:
+                ref.agent.meta_update([task(), task()])
+    assert trainer.agent.meta_updates == ref.agent.meta_updates == 18 // period
+    assert same(weights(trainer.agent.actor), weights(ref.agent.actor))
+    assert same(weights(trainer.agent.critic), weights(ref.agent.critic))
+    assert BagTrainer(config('t_ddpg')).meta is None
 
 
 def _episode_steps(bag: Path) -> list[int]:

@@ -6,14 +6,17 @@ import signal
 import subprocess
 import sys
 import time
+from collections import deque
 from pathlib import Path
 
 import pytest
 import torch
 
 from tmaml_planner.cli.train import main as train_main
+from tmaml_planner.learning.agents import MetaIteration
 from tmaml_planner.learning.sim_training import TrainConfig, Trainer, config_from_dict
 from tmaml_planner.policies import ActorPolicy
+from tmaml_planner.rollout import training_seed
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = {'episodes': 12, 'warmup_steps': 300, 'eval_every': 6, 'test_bank_size': 2,
@@ -65,6 +68,48 @@ def test_maml_counts_support_and_query_episodes_and_matches_actor_updates(tmp_pa
                         tmp_path / 'u', tensorboard=False)
     unmatched.train(progress=False)
     assert 0 < unmatched.agent.actor_updates < unmatched.agent.updates
+
+
+def _hand_written_meta_iteration(tr: Trainer, queue: deque) -> None:
+    """Run the online T-MAML-DDPG iteration with its schedule written out (the reference)."""
+    cfg, agent, rng = tr.cfg, tr.agent, tr.rng
+
+    def draw(states):
+        return torch.from_numpy(states[rng.integers(0, len(states), size=cfg.maml.task_states)])
+
+    seeds = [training_seed(cfg.seed, tr.state.episodes + 2 * t) for t in range(2)]
+    supports = tr._collect(seeds)
+    s_states = [draw(ep.states) for ep in supports]
+    adapted = [agent.adapted_actor(s) for s in s_states]
+    queries = tr._collect(seeds, actors=adapted)
+    tasks = [(s, draw(q.states)) for s, q in zip(s_states, queries, strict=True)]
+    n = tr._updates_for(sum(e.steps for e in supports + queries))
+    if n:
+        for _ in range(n):
+            agent.update(tr.replay.sample(cfg.ddpg.batch_size), update_actor=False)
+        agent.meta_update(tasks)
+        queue.extend(tasks)
+        for _ in range(n - 1):
+            pick = rng.choice(len(queue), size=min(2, len(queue)), replace=False)
+            agent.meta_update([queue[int(i)] for i in pick])
+    tr.state.episodes += 4
+
+
+def test_online_meta_iteration_is_the_hand_written_schedule(tmp_path):
+    cfg = tiny('t_maml_ddpg', episodes=16)
+    tr = Trainer(cfg, tmp_path / 'meta', tensorboard=False)
+    assert isinstance(tr.meta, MetaIteration) and tr.meta.rng is tr.rng
+    ref = Trainer(cfg, tmp_path / 'ref', tensorboard=False)
+    queue: deque = deque(maxlen=4 * cfg.maml.tasks_per_meta_update)
+    for _ in range(4):
+        tr.state.episodes += len(tr._iteration())
+        _hand_written_meta_iteration(ref, queue)
+    assert tr.agent.meta_updates == ref.agent.meta_updates > 0
+    for net in ('actor', 'critic', 'actor_target', 'critic_target'):
+        for a, b in zip(getattr(tr.agent, net).parameters(), getattr(ref.agent, net).parameters(),
+                        strict=True):
+            assert torch.equal(a, b), net
+    assert Trainer(tiny('t_ddpg'), tmp_path / 'td', tensorboard=False).meta is None
 
 
 def test_resume_after_stop_continues_the_same_run(tmp_path):
