@@ -2,6 +2,7 @@
 
 import copy
 from collections import deque
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -313,3 +314,26 @@ def test_draw_states_takes_task_states_rows_from_the_generator():
     drawn = meta.draw_states(states)
     idx = np.random.default_rng(4).integers(0, 40, size=16)
     assert torch.equal(drawn, torch.from_numpy(states[idx]))
+
+
+def test_support_and_query_runs_each_query_with_the_actor_adapted_on_its_support():
+    meta = MetaIteration(_maml_agent(), np.random.default_rng(3))
+    calls = []
+
+    def collect(seeds, actors):
+        calls.append((list(seeds), actors))
+        g = np.random.default_rng(len(calls))
+        return [SimpleNamespace(states=g.normal(size=(30, DIM)).astype(np.float32))
+                for _ in seeds]
+
+    tasks, eps = meta.support_and_query([7, 8], collect)
+    assert [seeds for seeds, _ in calls] == [[7, 8], [7, 8]] and calls[0][1] is None
+    supports, queries, actors = eps[0::2], eps[1::2], calls[1][1]
+    rng = np.random.default_rng(3)      # all supports are drawn before the queries run
+    drawn = [ep.states[rng.integers(0, 30, size=16)] for ep in supports + queries]
+    x = torch.from_numpy(supports[0].states)
+    for i, (support, query) in enumerate(tasks):
+        assert torch.equal(support, torch.from_numpy(drawn[i]))
+        assert torch.equal(query, torch.from_numpy(drawn[2 + i]))
+        assert torch.equal(actors[i](x), meta.agent.adapted_actor(support)(x))
+        assert not torch.equal(actors[i](x), meta.agent.actor(x))

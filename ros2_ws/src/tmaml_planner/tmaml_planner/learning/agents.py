@@ -11,10 +11,11 @@ Read top to bottom; the sections are marked with ``# ====`` comments.
 * TD3+BC's actor loss (:class:`DDPGBC`, for learning from bags): DDPG with one method
   replaced, :meth:`DDPGBC.actor_loss`; the batch's recorded actions come in with the batch.
 * T-DDPG: DDPG on a state of ``k`` stacked frames. No line of this module changes: the
-  frames are stacked by :class:`tmaml_planner.features.FrameBuffer` (and
-  :func:`~tmaml_planner.features.make_frames` in the simulator), the state has
-  :func:`tmaml_planner.rollout.state_dim` ``(k)`` features, and :func:`make_agent` builds
-  the same :class:`DDPG` for ``ddpg`` (``k = 1``) and ``t_ddpg``.
+  last ``k`` frames are stacked by :class:`tmaml_planner.features.FrameBuffer` (in the
+  simulator rollouts, the planner node and the bag transitions alike), the state has
+  :func:`tmaml_planner.rollout.state_dim` ``(k)`` features, ``TrainConfig.frames`` picks
+  ``k`` (1 for ddpg, 4 for the others unless set), and :func:`make_agent` builds the same
+  :class:`DDPG` for ``ddpg`` and ``t_ddpg``.
 * T-MAML-DDPG, the section "T-MAML-DDPG: the delta on DDPG": T-DDPG whose actor update is
   a MAML meta-update over scenario tasks. Three pieces, in learn2learn's vocabulary:
   the inner step (:meth:`MAMLDDPG.adapt`: one SGD step of size ``inner_lr`` on the support
@@ -32,7 +33,7 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import NamedTuple, Protocol, TypeVar
 
 import numpy as np
 import torch
@@ -345,6 +346,10 @@ class MAMLDDPG(DDPG):
 
     The critic and the targets learn as in DDPG (``update(batch, update_actor=False)``);
     the actor learns only by :meth:`meta_update`. :class:`MetaIteration` schedules both.
+    As in learn2learn's MAML: :meth:`adapt` is the inner step, plain SGD at
+    ``maml.inner_lr`` on a functional copy of the parameters (no module surgery); the
+    outer optimiser is the actor's Adam at ``config.actor_lr``; ``maml.first_order`` drops
+    the second-order term (the inner gradient is then not differentiated).
     """
 
     def __init__(self, state_dim: int, config: DDPGConfig | None = None,
@@ -414,6 +419,15 @@ class MAMLDDPG(DDPG):
         self.meta_updates = int(d.get('meta_updates', 0))
 
 
+class EpisodeData(Protocol):
+    """What the meta-iteration reads of an episode: its states, one row per step."""
+
+    states: np.ndarray
+
+
+EpisodeT = TypeVar('EpisodeT', bound=EpisodeData)
+
+
 class MetaIteration:
     """The meta-iteration schedule of T-MAML-DDPG: tasks in, TD steps and meta-updates out.
 
@@ -426,10 +440,9 @@ class MetaIteration:
     The trainers only supply the tasks; both draw a task's states with :meth:`draw_states`:
 
     * online (:class:`~tmaml_planner.learning.sim_training.Trainer`): a task is a
-      scenario. Its support episode runs with the actor; :meth:`draw_states` of it is the
-      support; :meth:`adapted_actors` takes the inner step on it; the query episode of the
-      same scenario runs with the adapted actor and :meth:`draw_states` of it is the query.
-      ``n`` is what the steps of the iteration's episodes buy at ``updates_per_step``.
+      scenario; :meth:`support_and_query` runs its support and query episodes through
+      the trainer's episode runner; ``n`` is what the steps of the iteration's episodes
+      buy at ``updates_per_step``.
     * from bags (:class:`~tmaml_planner.learning.bag_training.BagTrainer`): a task is a
       recorded episode, support and query drawn from disjoint halves of its steps; tasks
       can be drawn at will, so :meth:`learn_at_will` runs a meta-iteration on fresh tasks
@@ -454,6 +467,26 @@ class MetaIteration:
     def adapted_actors(self, supports: list[torch.Tensor]) -> list[Actor]:
         """One adapted copy of the actor per task's support (they collect the queries)."""
         return [self.agent.adapted_actor(s) for s in supports]
+
+    def support_and_query(self, seeds: list[int],
+                          collect: Callable[[list[int], list[Actor] | None], list[EpisodeT]]
+                          ) -> tuple[list[Task], list[EpisodeT]]:
+        """Run the support and the query episode of each task (scenario ``seeds``).
+
+        The support episodes run with the actor (``collect(seeds, None)``); each task's
+        support is :meth:`draw_states` of its support episode; the inner step on it gives
+        an adapted actor per task, and the query episode of the same scenario runs with it
+        (``collect(seeds, actors)``); the task's query is :meth:`draw_states` of that.
+
+        Returns:
+            the tasks, and the episodes: support and query of each task in turn.
+        """
+        supports = collect(seeds, None)
+        support_states = [self.draw_states(ep.states) for ep in supports]
+        queries = collect(seeds, self.adapted_actors(support_states))
+        tasks = [(s, self.draw_states(q.states))
+                 for s, q in zip(support_states, queries, strict=True)]
+        return tasks, [e for pair in zip(supports, queries, strict=True) for e in pair]
 
     def learn(self, tasks: list[Task], critic_updates: int,
               sample: Callable[[], Batch]) -> dict[str, list[float]]:

@@ -4,7 +4,13 @@ Budget and protocol (DESIGN.md section 5): ``episodes`` training episodes, MAML'
 and query episodes included; every ``eval_every`` training episodes a deterministic test
 on the fixed held-out bank (seeds from ``TEST_BANK_SEED``), never learned from.
 Checkpoints hold the whole training state (networks, optimisers, replay, every random
-generator), so a resumed run continues exactly where the checkpoint was taken.
+generator, T-MAML-DDPG's task queue), so a resumed run continues exactly where the
+checkpoint was taken.
+
+The trainer supplies data; the learning is the agents': DDPG and T-DDPG take
+``updates_per_step`` updates per collected step, T-MAML-DDPG runs support and query
+episodes of ``tasks_per_meta_update`` scenarios per iteration and hands them to its
+:class:`~tmaml_planner.learning.agents.MetaIteration` (the schedule the bag trainer uses).
 """
 
 from __future__ import annotations
@@ -252,21 +258,13 @@ class Trainer:
             eps = self._collect(seeds)
             self._td_updates(self._updates_for(sum(e.steps for e in eps)), True)
             return eps
-        # T-MAML-DDPG: the data of one meta-iteration (the schedule is MetaIteration's).
-        meta = self.meta
+        # T-MAML-DDPG: a meta-iteration on ntask scenarios (the schedule is MetaIteration's).
         ntask = max(1, min(cfg.maml.tasks_per_meta_update, left // 2))
-        base = self.state.episodes
         # A task is a scenario: its support and its query episode share the seed.
-        seeds = [training_seed(cfg.seed, base + 2 * t) for t in range(ntask)]
-        supports = self._collect(seeds)
-        s_states = [meta.draw_states(ep.states) for ep in supports]
-        adapted = (meta.adapted_actors(s_states) if self.replay.size
-                   else [self.agent.actor] * ntask)
-        queries = self._collect(seeds, actors=adapted)
-        tasks = [(s, meta.draw_states(q.states)) for s, q in zip(s_states, queries, strict=True)]
-        eps = [e for pair in zip(supports, queries, strict=True) for e in pair]
-        meta.learn(tasks, self._updates_for(sum(e.steps for e in eps)),
-                   lambda: self.replay.sample(cfg.ddpg.batch_size))
+        seeds = [training_seed(cfg.seed, self.state.episodes + 2 * t) for t in range(ntask)]
+        tasks, eps = self.meta.support_and_query(seeds, self._collect)
+        self.meta.learn(tasks, self._updates_for(sum(e.steps for e in eps)),
+                        lambda: self.replay.sample(cfg.ddpg.batch_size))
         return eps
 
     def evaluate(self, seeds: list[int]) -> list[Episode]:
