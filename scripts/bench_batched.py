@@ -29,8 +29,8 @@ import numpy as np
 _SRC = Path(__file__).resolve().parents[1] / 'ros2_ws' / 'src'
 sys.path[:0] = [str(_SRC / 'intersection_sim'), str(_SRC / 'tmaml_planner')]
 
-from intersection_sim.batched import BatchedIntersectionEnv  # noqa: E402
-from intersection_sim.env import IntersectionEnv, SimConfig  # noqa: E402
+from intersection_sim.engine import BatchedIntersectionEnv, SimConfig  # noqa: E402
+from intersection_sim.env import IntersectionEnv  # noqa: E402
 from tmaml_planner.features import make_frame, make_frames  # noqa: E402
 
 SEED = 1000

@@ -21,8 +21,8 @@ from builtin_interfaces.msg import Time
 from rclpy.serialization import serialize_message
 
 from intersection_sim.bags import BagWriter
-from intersection_sim.batched import BatchedIntersectionEnv
 from intersection_sim.conversions import snapshot_to_msg
+from intersection_sim.engine import BatchedIntersectionEnv
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN
 from intersection_sim.state import TrafficSnapshot
 from tmaml_msgs.msg import AccelCommand, EpisodeEvent, TrafficState, VehicleState

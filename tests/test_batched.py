@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from intersection_sim.batched import BatchedIntersectionEnv
+from intersection_sim.engine import BatchedIntersectionEnv
 from intersection_sim.env import EGO_LENGTH, EGO_WIDTH, IntersectionEnv, SimConfig
 from intersection_sim.reward import EpisodeLimits, collides
 from intersection_sim.scenario import ScenarioConfig

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from intersection_sim.geometry import FloatArray
@@ -35,19 +37,29 @@ def idm_acceleration(v: FloatArray, v0: FloatArray, gap: FloatArray, dv: FloatAr
     return np.asarray(np.maximum(a_max * (free - inter), -MAX_BRAKE), dtype=np.float64)
 
 
-def yield_trigger(ego_front: float, ego_rear: float, ego_length: float, ego_in: float,
-                  ego_out: float, veh_front: FloatArray, veh_in: FloatArray,
+def yield_trigger(ego_front: Any, ego_rear: Any, ego_length: float, ego_in: Any,
+                  ego_out: Any, veh_front: FloatArray, veh_in: FloatArray,
                   reaction_distance: FloatArray, fraction: float) -> FloatArray:
     """Apply the paper's rule: yield when most of the ego's body is in the shared zone.
 
     A vehicle yields when the ego has put more than ``fraction`` of its length into the
     conflict zone and has not cleared it, while the vehicle has not reached the zone and
-    is within its reaction distance of it.
+    is within its reaction distance of it. All arguments broadcast: the engine passes
+    ``(B, 1)`` ego values and ``(B, N)`` zones and vehicles.
+
+    Args:
+        ego_front, ego_rear: m, the ego's bumpers on its path.
+        ego_length: m.
+        ego_in, ego_out: m, the conflict zone on the ego's path (NaN: none).
+        veh_front: m, the vehicle's front bumper on its path.
+        veh_in: m, the zone's entry on the vehicle's path (NaN: none).
+        reaction_distance: m, how far before the zone the driver reacts.
+        fraction: share of the ego's length inside the zone that triggers.
 
     Returns:
         boolean array, one entry per vehicle.
     """
-    ego_inside = (ego_front - ego_in) > fraction * ego_length and ego_rear < ego_out
+    ego_inside = ((ego_front - ego_in) > fraction * ego_length) & (ego_rear < ego_out)
     ahead_of_vehicle = veh_front < veh_in
     within_reach = (veh_in - veh_front) <= reaction_distance
     return np.asarray(ego_inside & ahead_of_vehicle & within_reach)

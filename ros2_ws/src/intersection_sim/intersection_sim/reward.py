@@ -1,15 +1,22 @@
-"""Reward and episode outcome as pure functions of consecutive snapshots.
+"""Reward and episode outcome: array functions, and the same rules on snapshots.
 
-The same functions run in the simulator, in the online trainer and when transitions are
-rebuilt from a bag, so a reward can always be recomputed from recorded states.
+The engine calls :func:`outcome_codes`, :func:`reward_term_arrays` and :func:`total` for all
+its scenarios at once; :func:`outcome_of`, :func:`reward_terms` and :func:`reward` call them
+for one pair of snapshots, so a reward rebuilt from a bag is the simulator's, bit for bit.
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
-from intersection_sim.geometry import bounding_reach, box_corners, boxes_overlap
+import numpy as np
+
+from intersection_sim.geometry import FloatArray
 from intersection_sim.layout import get_layout
+from intersection_sim.rules import collisions, min_time_to_collision
 from intersection_sim.state import (
     OUTCOME_COLLISION,
     OUTCOME_PASSED,
@@ -57,24 +64,101 @@ class EpisodeLimits:
     max_steps: int = 300
 
 
+def clip_action(action: Any) -> Any:
+    """Clip ego commands (floats or arrays) to ``[ACTION_MIN, ACTION_MAX]``."""
+    return np.minimum(np.maximum(action, ACTION_MIN), ACTION_MAX)
+
+
+def outcome_codes(collided: np.ndarray, ego_s: FloatArray, goal_s: FloatArray,
+                  steps: np.ndarray, max_steps: int) -> np.ndarray:
+    """Outcome per scenario: collision before pass before timeout, else running.
+
+    Args:
+        collided: whether the ego overlaps a vehicle (:func:`rules.collisions`).
+        ego_s: m, the ego's arc length on its path.
+        goal_s: m, the arc length past which the ego has passed.
+        steps: decision steps taken.
+        max_steps: the time limit in steps.
+
+    Returns:
+        ``OUTCOME_*`` codes (int64), the broadcast shape of the arguments.
+    """
+    return np.where(collided, OUTCOME_COLLISION,
+                    np.where(ego_s >= goal_s, OUTCOME_PASSED,
+                             np.where(steps >= max_steps, OUTCOME_TIMEOUT,
+                                      OUTCOME_RUNNING))).astype(np.int64)
+
+
+def reward_term_arrays(ego_v: FloatArray, ego_a: FloatArray, prev_a: FloatArray,
+                       outcome: np.ndarray,
+                       cfg: RewardConfig = RewardConfig()) -> dict[str, FloatArray]:
+    """Named, weighted reward terms of transitions, one entry per scenario.
+
+    Args:
+        ego_v: m/s, the ego's speed after the transition.
+        ego_a: m/s^2, its acceleration after the transition.
+        prev_a: m/s^2, its acceleration before.
+        outcome: ``OUTCOME_*`` codes after the transition.
+        cfg: the weights.
+
+    Returns:
+        ``speed``, ``comfort`` and ``terminal`` (already weighted); :func:`total` sums them.
+    """
+    speed = -cfg.w_speed * np.abs(ego_v - cfg.desired_speed) / cfg.desired_speed
+    jerk_span = ACTION_MAX - ACTION_MIN
+    comfort = -cfg.w_comfort * np.abs(ego_a - prev_a) / jerk_span
+    terminal = np.where(outcome == OUTCOME_COLLISION, cfg.collision,
+                        np.where(outcome == OUTCOME_TIMEOUT, cfg.timeout,
+                                 np.where(outcome == OUTCOME_PASSED, cfg.passed, 0.0)))
+    return {'speed': speed, 'comfort': comfort, 'terminal': terminal}
+
+
+def total(terms: Mapping[str, Any]) -> Any:
+    """Sum reward terms in their order, from 0.0 (floats or arrays)."""
+    out: Any = 0.0
+    for value in terms.values():
+        out = out + value
+    return out
+
+
+# -- the same rules on snapshots (bags, planner-side checks) ----------------------------------
+def _others(others: Sequence[VehicleSnap]) -> dict[str, FloatArray]:
+    """Return vehicles as ``(1, N)`` arrays, with heading cosines and sines from ``math``."""
+    cols = {name: np.array([[getattr(o, name) for o in others]], dtype=np.float64)
+            for name in ('x', 'y', 'yaw', 'speed', 'length', 'width')}
+    cols['cos'] = np.array([[math.cos(o.yaw) for o in others]], dtype=np.float64)
+    cols['sin'] = np.array([[math.sin(o.yaw) for o in others]], dtype=np.float64)
+    return cols
+
+
+def _collided(ego: VehicleSnap, o: dict[str, FloatArray]) -> bool:
+    present = np.ones(o['x'].shape, dtype=bool)
+    return bool(collisions(np.array([ego.x]), np.array([ego.y]), np.array([ego.yaw]),
+                           ego.length, ego.width, o['x'], o['y'], o['yaw'], o['length'],
+                           o['width'], present)[0])
+
+
 def collides(ego: VehicleSnap, other: VehicleSnap) -> bool:
-    """Oriented bounding-box overlap of two vehicles."""
-    reach = bounding_reach(ego.length, ego.width, other.length, other.width)
-    if abs(ego.x - other.x) > reach or abs(ego.y - other.y) > reach:
-        return False
-    return boxes_overlap(box_corners(ego.x, ego.y, ego.yaw, ego.length, ego.width),
-                         box_corners(other.x, other.y, other.yaw, other.length, other.width))
+    """Oriented bounding-box overlap of two vehicles (:func:`rules.collisions`)."""
+    return _collided(ego, _others((other,)))
+
+
+def min_ttc(snap: TrafficSnapshot, margin: float) -> float:
+    """Smallest time to collision of the ego with a vehicle of ``snap`` (inf: none)."""
+    o, ego = _others(snap.others), snap.ego
+    return float(min_time_to_collision(
+        np.array([ego.x]), np.array([ego.y]), np.array([ego.speed]),
+        np.array([math.cos(ego.yaw)]), np.array([math.sin(ego.yaw)]), ego.width, o['x'],
+        o['y'], o['speed'], o['cos'], o['sin'], o['width'],
+        np.ones(o['x'].shape, dtype=bool), margin)[0])
 
 
 def outcome_of(snap: TrafficSnapshot, limits: EpisodeLimits = EpisodeLimits()) -> int:
-    """Outcome of the episode at this snapshot: collision before pass before timeout."""
-    if any(collides(snap.ego, o) for o in snap.others):
-        return OUTCOME_COLLISION
-    if snap.ego.path_s >= get_layout(snap.layout).ego_goal_s:
-        return OUTCOME_PASSED
-    if snap.step >= limits.max_steps:
-        return OUTCOME_TIMEOUT
-    return OUTCOME_RUNNING
+    """Outcome of the episode at this snapshot (:func:`outcome_codes`)."""
+    collided = _collided(snap.ego, _others(snap.others))
+    goal = get_layout(snap.layout).ego_goal_s
+    return int(outcome_codes(np.array([collided]), np.array([snap.ego.path_s]),
+                             np.array([goal]), np.array([snap.step]), limits.max_steps)[0])
 
 
 def reward_terms(prev: TrafficSnapshot, cur: TrafficSnapshot, outcome: int,
@@ -82,17 +166,15 @@ def reward_terms(prev: TrafficSnapshot, cur: TrafficSnapshot, outcome: int,
     """Named, weighted reward terms of the transition ``prev -> cur``.
 
     Returns:
-        ``speed``, ``comfort`` and ``terminal`` (already weighted); their sum is the reward.
+        ``speed``, ``comfort`` and ``terminal`` (:func:`reward_term_arrays`); their sum is
+        the reward.
     """
-    speed = -cfg.w_speed * abs(cur.ego.speed - cfg.desired_speed) / cfg.desired_speed
-    jerk_span = ACTION_MAX - ACTION_MIN
-    comfort = -cfg.w_comfort * abs(cur.ego.acceleration - prev.ego.acceleration) / jerk_span
-    terminal = {OUTCOME_COLLISION: cfg.collision, OUTCOME_TIMEOUT: cfg.timeout,
-                OUTCOME_PASSED: cfg.passed}.get(outcome, 0.0)
-    return {'speed': speed, 'comfort': comfort, 'terminal': terminal}
+    terms = reward_term_arrays(np.array([cur.ego.speed]), np.array([cur.ego.acceleration]),
+                               np.array([prev.ego.acceleration]), np.array([outcome]), cfg)
+    return {name: float(value[0]) for name, value in terms.items()}
 
 
 def reward(prev: TrafficSnapshot, cur: TrafficSnapshot, outcome: int,
            cfg: RewardConfig = RewardConfig()) -> float:
     """Scalar reward of the transition ``prev -> cur``."""
-    return float(sum(reward_terms(prev, cur, outcome, cfg).values()))
+    return float(total(reward_terms(prev, cur, outcome, cfg)))

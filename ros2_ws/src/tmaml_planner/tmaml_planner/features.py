@@ -22,8 +22,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from intersection_sim.batched import BatchedIntersectionEnv
-from intersection_sim.env import EGO_LENGTH
+from intersection_sim.engine import EGO_LENGTH, BatchedIntersectionEnv
 from intersection_sim.layout import Layout, get_layout
 from intersection_sim.state import TrafficSnapshot, VehicleSnap
 

@@ -14,8 +14,7 @@ from typing import overload
 
 import numpy as np
 
-from intersection_sim.batched import BatchedIntersectionEnv
-from intersection_sim.env import SimConfig
+from intersection_sim.engine import BatchedIntersectionEnv, SimConfig
 from intersection_sim.state import TrafficSnapshot
 from tmaml_planner.features import FRAME_SIZE, FrameBuffer, make_frames
 

@@ -4,11 +4,14 @@ Closed loop (nuPlan's non-reactive closed loop): every recorded episode is run a
 the environmental vehicles exactly as logged, step by step, while the ego starts from its
 logged step-0 state and is driven by a policy through a :class:`PlannerCore` (frame buffer,
 resets and fallbacks as in the planner node). The ego moves as in the simulator: the
-decision period split into ``SimConfig.substeps`` calls of :func:`intersection_sim.env.integrate`
-with the command clipped to the action range, its pose from the layout's ego path. Outcomes
-are :func:`intersection_sim.reward.outcome_of` of the composed snapshot (oriented boxes, goal,
-time limit); when the logged traffic runs out before the ego has finished, the outcome is
-:data:`OUTCOME_LOG_ENDED`, counted apart.
+decision period split into ``SimConfig.substeps`` integration steps by the engine's own
+:func:`intersection_sim.rules.advance_ego`, the command clipped by
+:func:`intersection_sim.reward.clip_action`, its pose from the layout's ego path. Outcomes,
+rewards and times to collision are the engine's array rules applied to the composed snapshot
+(:func:`intersection_sim.reward.outcome_of`, :func:`~intersection_sim.reward.reward`,
+:func:`~intersection_sim.reward.min_ttc`: oriented boxes, goal, time limit); when the
+logged traffic runs out before the ego has finished, the outcome is :data:`OUTCOME_LOG_ENDED`,
+counted apart.
 
 The logged vehicles do not react to the replayed ego. When the replayed ego drives like the
 logged one (the same deterministic policy) the replay reproduces the log exactly, reactions
@@ -34,9 +37,10 @@ from typing import Any
 import numpy as np
 
 from intersection_sim.bags import BagContents, BagWarning, event_to_dict, read_bag
-from intersection_sim.env import SimConfig, integrate, time_to_collision
+from intersection_sim.engine import SimConfig
 from intersection_sim.layout import Layout, get_layout
-from intersection_sim.reward import ACTION_MAX, ACTION_MIN, outcome_of, reward_terms
+from intersection_sim.reward import clip_action, min_ttc, outcome_of, reward
+from intersection_sim.rules import advance_ego
 from intersection_sim.state import (
     EGO_ID,
     OUTCOME_NAMES,
@@ -139,14 +143,9 @@ def ego_step(s: float, v: float, action: float,
     Returns:
         the new arc length and speed, and the acceleration over the period (m/s^2).
     """
-    a_cmd = min(max(float(action), ACTION_MIN), ACTION_MAX)
-    dt = config.limits.dt
-    h = dt / config.substeps
-    v_start = v
-    for _ in range(config.substeps):
-        es, ev = integrate(np.array([s]), np.array([v]), np.array([a_cmd]), h)
-        s, v = float(es[0]), float(ev[0])
-    return s, v, (v - v_start) / dt
+    ss, vs, a = advance_ego(np.array([s]), np.array([v]), clip_action(np.array([float(action)])),
+                            config.limits.dt, config.substeps)
+    return float(ss[-1][0]), float(vs[-1][0]), float(a[0])
 
 
 def ego_snapshot(layout: Layout, like: VehicleSnap, s: float, v: float, a: float) -> VehicleSnap:
@@ -221,10 +220,6 @@ class ClosedLoopResult:
         return d
 
 
-def _min_ttc(snap: TrafficSnapshot, margin: float) -> float:
-    return min((time_to_collision(snap.ego, o, margin) for o in snap.others), default=math.inf)
-
-
 def replay_episode(ep: RecordedEpisode, core: PlannerCore, config: SimConfig | None = None,
                    seed: int | None = None) -> ClosedLoopResult:
     """Run one recorded episode again with the logged traffic and ``core``'s policy driving.
@@ -246,7 +241,7 @@ def replay_episode(ep: RecordedEpisode, core: PlannerCore, config: SimConfig | N
     res = ClosedLoopResult(
         episode_id=ep.episode_id, source=ep.source, seed=seed, layout=first.layout,
         num_vehicles=len(first.others), policy=core.policy.name, outcome=OUTCOME_RUNNING,
-        steps=0, duration=0.0, episode_return=0.0, min_ttc=_min_ttc(first, margin),
+        steps=0, duration=0.0, episode_return=0.0, min_ttc=min_ttc(first, margin),
         max_abs_jerk=0.0, fallback_steps=0, logged_outcome=outcome_of(states[-1], config.limits),
         logged_steps=len(states) - 1, traffic_reacted=traffic_reacted(ep),
         ego_s=[s], ego_v=[v], ego_a=[first.ego.acceleration])
@@ -263,8 +258,8 @@ def replay_episode(ep: RecordedEpisode, core: PlannerCore, config: SimConfig | N
                               layout=logged.layout, sim_time=logged.sim_time,
                               ego=ego_snapshot(lay, first.ego, s, v, a), others=logged.others)
         outcome = outcome_of(cur, config.limits)
-        res.episode_return += sum(reward_terms(snap, cur, outcome, config.reward).values())
-        res.min_ttc = min(res.min_ttc, _min_ttc(cur, margin))
+        res.episode_return += reward(snap, cur, outcome, config.reward)
+        res.min_ttc = min(res.min_ttc, min_ttc(cur, margin))
         res.max_abs_jerk = max(res.max_abs_jerk,
                                abs(cur.ego.acceleration - snap.ego.acceleration) / dt)
         res.ego_s.append(s)
@@ -296,7 +291,7 @@ def logged_results(data: ReplayData, config: SimConfig | None = None) -> list[di
         final = ep.states[-1]
         jerks = [abs(b.ego.acceleration - a.ego.acceleration) / config.limits.dt
                  for a, b in zip(ep.states, ep.states[1:], strict=False)]
-        ttc = min(_min_ttc(s, config.ttc_radius_margin) for s in ep.states)
+        ttc = min(min_ttc(s, config.ttc_radius_margin) for s in ep.states)
         out.append({'episode_id': ep.episode_id, 'outcome': outcome_of(final, config.limits),
                     'steps': final.step, 'duration': final.step * config.limits.dt,
                     'min_ttc': None if math.isinf(ttc) else ttc,

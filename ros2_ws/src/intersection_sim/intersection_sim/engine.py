@@ -1,10 +1,15 @@
-"""Many scenarios stepped at once with numpy, identical per scenario to IntersectionEnv.
+"""The simulator engine: many unprotected-left-turn scenarios stepped at once with numpy.
 
 ``BatchedIntersectionEnv`` holds ``num_envs`` slots. Slot ``b`` is reset on its own with
-``reset(b, seed)`` and then runs exactly the episode ``IntersectionEnv.reset(seed)`` runs
-for the same actions: the same task from ``sample_task`` on a fresh
-``np.random.default_rng(seed)``, the same per-step noise draws from that generator, the
-same arithmetic in the same order. ``step(actions)`` advances every running slot at once.
+``reset(b, seed)``: the task comes from ``sample_task`` on a fresh
+``np.random.default_rng(seed)``, and the same generator draws the slot's desired-speed
+noise, so a seed and its actions give the same episode bit for bit, whatever the other
+slots do. ``step(actions)`` advances every running slot at once. It is the only engine:
+:class:`intersection_sim.env.IntersectionEnv` is a view of one slot, and every rule it
+applies is an array function of :mod:`~intersection_sim.behavior` (IDM, yield trigger),
+:mod:`~intersection_sim.rules` (integration, collision, time to collision) and
+:mod:`~intersection_sim.reward` (outcome, reward terms), which the bag replay and the
+reward rebuilt from bags call too.
 
 State lives in arrays: shape ``(B,)`` for the ego and per-slot values, ``(B, N)`` for the
 environmental vehicles, ``N = config.scenario.max_vehicles``; slots with fewer vehicles
@@ -14,17 +19,24 @@ are padded (``present`` and ``active`` False, benign values that never reach a r
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from intersection_sim.behavior import idm_acceleration
-from intersection_sim.env import EGO_LENGTH, EGO_WIDTH, SimConfig, integrate
-from intersection_sim.geometry import FloatArray, Path, bounding_reach, box_corners, boxes_overlap
+from intersection_sim.behavior import idm_acceleration, yield_trigger
+from intersection_sim.geometry import FloatArray, Path
 from intersection_sim.layout import Layout, get_layout
-from intersection_sim.reward import ACTION_MAX, ACTION_MIN
-from intersection_sim.scenario import Task, sample_task
+from intersection_sim.reward import (
+    EpisodeLimits,
+    RewardConfig,
+    clip_action,
+    outcome_codes,
+    reward_term_arrays,
+    total,
+)
+from intersection_sim.rules import advance_ego, collisions, integrate, min_time_to_collision
+from intersection_sim.scenario import ScenarioConfig, Task, sample_task
 from intersection_sim.state import (
     EGO_ID,
     OUTCOME_COLLISION,
@@ -34,6 +46,35 @@ from intersection_sim.state import (
     TrafficSnapshot,
     VehicleSnap,
 )
+
+EGO_LENGTH = 4.5   # m
+EGO_WIDTH = 1.8    # m
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Simulator settings.
+
+    Attributes:
+        scenario: the task distribution.
+        limits: decision period and time limit.
+        reward: reward weights.
+        substeps: integration sub-steps per decision period.
+        yield_fraction: share of the ego's length inside the conflict zone that makes a
+            yielding driver brake (the paper's "most of the ego's body").
+        yield_stop_margin: m, a yielding vehicle aims to stop this far before the zone.
+        speed_noise_rate: 1/s, mean-reversion rate of drivers' desired-speed fluctuation.
+        ttc_radius_margin: m, added to the half widths for the time-to-collision disc.
+    """
+
+    scenario: ScenarioConfig = field(default_factory=ScenarioConfig)
+    limits: EpisodeLimits = field(default_factory=EpisodeLimits)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    substeps: int = 2
+    yield_fraction: float = 0.5
+    yield_stop_margin: float = 1.0
+    speed_noise_rate: float = 0.5
+    ttc_radius_margin: float = 1.0
 
 # Per-vehicle arrays that stay fixed during an episode (gathered once per step).
 _STATIC = ('present', 'lane', 'route', 'pid', 'length', 'width', 'v_mean', 'noise',
@@ -70,7 +111,7 @@ class BatchedStep:
     Attributes:
         stepped: slots that were running and advanced this step (the others are
             untouched and report reward 0, not terminated, not truncated).
-        reward: reward of the transition, ``float(sum(terms))`` as in IntersectionEnv.
+        reward: reward of the transition, :func:`reward.total` of the terms.
         terminated: collision or pass.
         truncated: timeout.
         outcome: outcome at the new state (``OUTCOME_RUNNING`` while going on).
@@ -200,7 +241,7 @@ class BatchedIntersectionEnv:
     # -- episode set-up ------------------------------------------------------------------
     def reset(self, index: int, seed: int | None = None, *, task: Task | None = None,
               episode_id: int | None = None) -> dict[str, Any]:
-        """Start an episode in slot ``index``, exactly as ``IntersectionEnv.reset(seed)``.
+        """Start an episode in slot ``index``.
 
         Args:
             index: the slot.
@@ -261,8 +302,8 @@ class BatchedIntersectionEnv:
             }
             for name, values in cols.items():
                 getattr(self, name)[b, :n] = values
-            # IntersectionEnv triggers yielding per distinct zone entry on the ego path,
-            # with the zone exit of the first vehicle that has that entry.
+            # Yielding triggers per distinct zone entry on the ego path, with the zone exit
+            # of the first vehicle that has that entry.
             ego_in = self.z_ego_in[b, :n]
             for i in range(n):
                 if math.isfinite(ego_in[i]):
@@ -322,9 +363,8 @@ class BatchedIntersectionEnv:
         # Yield rule and its latch.
         front = s + st['half_len']
         ahead = front < z_veh_in
-        trigger = (((ego_front - z_ego_in) > cfg.yield_fraction * EGO_LENGTH)
-                   & (ego_rear < st['z_trigger_out']) & ahead
-                   & ((z_veh_in - front) <= st['reaction']))
+        trigger = yield_trigger(ego_front, ego_rear, EGO_LENGTH, z_ego_in, st['z_trigger_out'],
+                                front, z_veh_in, st['reaction'], cfg.yield_fraction)
         yielding = (yielding | (trigger & st['yields'])) & (ego_rear < st['z_ego_out']) & ahead
         yield_gap = z_veh_in - cfg.yield_stop_margin - front
         use_yield = yielding & (yield_gap < gap)
@@ -335,7 +375,7 @@ class BatchedIntersectionEnv:
         return acc, yielding
 
     def step(self, actions: np.ndarray) -> BatchedStep:
-        """Advance every running slot one decision period, as ``IntersectionEnv.step``.
+        """Advance every running slot one decision period.
 
         Args:
             actions: ``(B,)`` ego accelerations, m/s^2, clipped to [-6, 3]; entries of
@@ -359,7 +399,7 @@ class BatchedIntersectionEnv:
             bad = rows[~np.isfinite(a_run)]
             raise ValueError(f'actions must be finite accelerations; slots {bad.tolist()} '
                              f'got {acts[bad].tolist()}')
-        a_cmd = np.minimum(np.maximum(a_run, ACTION_MIN), ACTION_MAX)
+        a_cmd = clip_action(a_run)
         sel: slice | np.ndarray = slice(None) if rows.size == nb else rows
         st = {name: getattr(self, name)[sel] for name in _STATIC}
         for name in ('shared_until', 'ego_end'):
@@ -370,16 +410,17 @@ class BatchedIntersectionEnv:
         a_prev = self.ego_a[sel].copy()
         dt = cfg.limits.dt
         h = dt / cfg.substeps
-        v_start = ego_v
+        # The ego does not react to the others: its whole period first, then theirs.
+        ego_ss, ego_vs, ego_a = advance_ego(ego_s, ego_v, a_cmd, dt, cfg.substeps)
         acc = self.a[sel]
         self._step_constants(st, active)
-        for _ in range(cfg.substeps):
-            acc, yielding = self._others_acceleration(st, ego_s, ego_v, s, v, v_des, yielding)
+        for sub in range(cfg.substeps):
+            acc, yielding = self._others_acceleration(st, ego_ss[sub], ego_vs[sub], s, v, v_des,
+                                                      yielding)
             s_new, v_new = integrate(s, v, acc, h)
             s = np.where(active, s_new, s)
             v = np.where(active, v_new, v)
-            ego_s, ego_v = integrate(ego_s, ego_v, a_cmd, h)
-        ego_a = (ego_v - v_start) / dt
+        ego_s, ego_v = ego_ss[-1], ego_vs[-1]
         # Desired speeds fluctuate (Ornstein-Uhlenbeck); one draw per vehicle per step,
         # from each slot's own generator.
         k = cfg.speed_noise_rate
@@ -401,18 +442,9 @@ class BatchedIntersectionEnv:
         self._update_poses(rows)
         steps = self.step_count[sel]
         collided = self._collisions(rows)
-        outcome = np.where(collided, OUTCOME_COLLISION,
-                           np.where(ego_s >= self.goal_s[sel], OUTCOME_PASSED,
-                                    np.where(steps >= cfg.limits.max_steps, OUTCOME_TIMEOUT,
-                                             OUTCOME_RUNNING)))
-        # Reward terms, in reward.reward_terms' arithmetic, summed as float(sum(terms)).
-        rc = cfg.reward
-        speed = -rc.w_speed * np.abs(ego_v - rc.desired_speed) / rc.desired_speed
-        comfort = -rc.w_comfort * np.abs(ego_a - a_prev) / (ACTION_MAX - ACTION_MIN)
-        terminal = np.where(collided, rc.collision,
-                            np.where(outcome == OUTCOME_PASSED, rc.passed,
-                                     np.where(outcome == OUTCOME_TIMEOUT, rc.timeout, 0.0)))
-        r = 0.0 + speed + comfort + terminal
+        outcome = outcome_codes(collided, ego_s, self.goal_s[sel], steps, cfg.limits.max_steps)
+        terms = reward_term_arrays(ego_v, ego_a, a_prev, outcome, cfg.reward)
+        r = total(terms)
         self.episode_return[sel] += r
         self.min_ttc[sel] = np.minimum(self.min_ttc[sel], self._min_ttc(rows))
         jerk = np.abs(ego_a - a_prev) / dt
@@ -425,7 +457,7 @@ class BatchedIntersectionEnv:
         result.terminated[rows] = terminated
         result.truncated[rows] = truncated
         result.outcome[rows] = outcome
-        for name, term in (('speed', speed), ('comfort', comfort), ('terminal', terminal)):
+        for name, term in terms.items():
             result.terms[name][rows] = term
         return result
 
@@ -456,53 +488,21 @@ class BatchedIntersectionEnv:
             self.cos_yaw[r, i], self.sin_yaw[r, i] = tab.cos[idx], tab.sin[idx]
 
     def _collisions(self, rows: np.ndarray) -> np.ndarray:
-        """Whether the ego overlaps any active vehicle, per slot in ``rows``.
-
-        The same bounding prefilter as :func:`reward.collides`, then the same box test
-        on the same floats for the few pairs that pass it.
-        """
-        ex, ey = self.ego_x[rows], self.ego_y[rows]
-        x, y = self.x[rows], self.y[rows]
-        reach = bounding_reach(EGO_LENGTH, EGO_WIDTH, self.length[rows], self.width[rows])
-        near = (self.active[rows] & ~(np.abs(ex[:, None] - x) > reach)
-                & ~(np.abs(ey[:, None] - y) > reach))
-        collided = np.zeros(len(rows), dtype=bool)
-        if not near.any():
-            return collided
-        for r, i in zip(*np.nonzero(near), strict=True):
-            if collided[r]:
-                continue
-            b = rows[r]
-            ego = box_corners(float(self.ego_x[b]), float(self.ego_y[b]),
-                              float(self.ego_yaw[b]), EGO_LENGTH, EGO_WIDTH)
-            other = box_corners(float(self.x[b, i]), float(self.y[b, i]),
-                                float(self.yaw[b, i]), float(self.length[b, i]),
-                                float(self.width[b, i]))
-            collided[r] = boxes_overlap(ego, other)
-        return collided
+        """Whether the ego overlaps any active vehicle, per slot in ``rows``."""
+        return collisions(self.ego_x[rows], self.ego_y[rows], self.ego_yaw[rows], EGO_LENGTH,
+                          EGO_WIDTH, self.x[rows], self.y[rows], self.yaw[rows],
+                          self.length[rows], self.width[rows], self.active[rows])
 
     def _min_ttc(self, rows: np.ndarray) -> np.ndarray:
         """Smallest time to collision with any active vehicle, per slot (``inf``: none)."""
-        margin = self.config.ttc_radius_margin
-        ex, ey, ev = self.ego_x[rows, None], self.ego_y[rows, None], self.ego_v[rows, None]
-        v = self.v[rows]
-        radius = 0.5 * (EGO_WIDTH + self.width[rows]) + margin
-        px, py = self.x[rows] - ex, self.y[rows] - ey
-        vx = v * self.cos_yaw[rows] - ev * self.ego_cos[rows, None]
-        vy = v * self.sin_yaw[rows] - ev * self.ego_sin[rows, None]
-        c = px * px + py * py - radius * radius
-        a = vx * vx + vy * vy
-        b = 2.0 * (px * vx + py * vy)
-        disc = b * b - 4.0 * a * c
-        with np.errstate(divide='ignore', invalid='ignore'):
-            hit = (-b - np.sqrt(disc)) / (2.0 * a)
-        ttc = np.where(c <= 0.0, 0.0,
-                       np.where((a < 1e-12) | (b >= 0.0) | (disc < 0.0), math.inf, hit))
-        return np.asarray(np.where(self.active[rows], ttc, math.inf).min(axis=1),
-                          dtype=np.float64)
+        return min_time_to_collision(
+            self.ego_x[rows], self.ego_y[rows], self.ego_v[rows], self.ego_cos[rows],
+            self.ego_sin[rows], EGO_WIDTH, self.x[rows], self.y[rows], self.v[rows],
+            self.cos_yaw[rows], self.sin_yaw[rows], self.width[rows], self.active[rows],
+            self.config.ttc_radius_margin)
 
     def snapshot(self, index: int) -> TrafficSnapshot:
-        """Return the current snapshot of slot ``index`` (equal to IntersectionEnv's)."""
+        """Return the current snapshot of slot ``index``."""
         b = int(index)
         if self.layout_index[b] < 0:
             raise RuntimeError(f'slot {b}: call reset() first')
@@ -524,7 +524,7 @@ class BatchedIntersectionEnv:
                                sim_time=steps * self.config.limits.dt, ego=ego, others=others)
 
     def episode_metrics(self, index: int) -> dict[str, Any]:
-        """Return the metrics of slot ``index`` as IntersectionEnv's final ``info['metrics']``."""
+        """Return the metrics of slot ``index`` (the one-slot env's final ``info['metrics']``)."""
         b = int(index)
         steps = int(self.step_count[b])
         return {'return': float(self.episode_return[b]), 'min_ttc': float(self.min_ttc[b]),
