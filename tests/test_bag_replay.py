@@ -14,7 +14,8 @@ import sys
 import numpy as np
 import pytest
 
-from intersection_sim.env import IntersectionEnv, SimConfig, integrate
+from intersection_sim.env import IntersectionEnv, SimConfig
+from intersection_sim.rules import integrate
 from intersection_sim.state import (
     OUTCOME_COLLISION,
     OUTCOME_PASSED,
@@ -84,7 +85,7 @@ def test_ego_step_is_the_simulators_integration() -> None:
     # (clipped) stops after 1/12 s, 0.5^2 / 12 m on.
     s, v, a = ego_step(0.0, 0.5, -50.0, cfg)
     assert v == 0.0 and s == pytest.approx(1.0 / 48.0) and a == pytest.approx(-5.0)
-    # Bit for bit what IntersectionEnv.step does with its substeps.
+    # Bit for bit the engine's substeps.
     es, ev = np.array([5.0]), np.array([2.0])
     for _ in range(cfg.substeps):
         es, ev = integrate(es, ev, np.array([1.25]), cfg.limits.dt / cfg.substeps)

@@ -1,10 +1,16 @@
-"""BatchedIntersectionEnv and make_frames against IntersectionEnv and make_frame, per seed."""
+"""The engine's slots against its one-slot view, and make_frames against make_frame, per seed.
+
+A slot of a multi-slot ``BatchedIntersectionEnv`` must run exactly (bit for bit) the episode
+the one-slot ``IntersectionEnv`` runs for the same seed and actions, whatever the other slots
+do and whenever they reset; frames of ``make_frames`` match ``make_frame`` within float32
+rounding. ``test_engine_reference.py`` ties both to the single env before the engine merge.
+"""
 
 import math
 import os
 import subprocess
 import sys
-from dataclasses import fields, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -27,8 +33,6 @@ from tmaml_planner.rollout import Episode, run_episodes
 from tmaml_planner.rule_based import GapAcceptancePolicy
 
 ROOT = Path(__file__).resolve().parents[1]
-SNAP_TOL = 1e-9
-REWARD_TOL = 1e-9
 FRAME_TOL = 1e-6
 
 
@@ -56,26 +60,18 @@ class Random:
 
 
 # -- comparisons -----------------------------------------------------------------------------
-def assert_vehicle_close(a: VehicleSnap, b: VehicleSnap) -> None:
-    for f in fields(VehicleSnap):
-        x, y = getattr(a, f.name), getattr(b, f.name)
-        if isinstance(x, float):
-            assert math.isclose(x, y, rel_tol=0.0, abs_tol=SNAP_TOL), (f.name, x, y)
-        else:
-            assert x == y, (f.name, x, y)
-
-
-def assert_snapshot_close(a: TrafficSnapshot, b: TrafficSnapshot) -> None:
-    assert (a.step, a.episode_id, a.layout) == (b.step, b.episode_id, b.layout)
-    assert math.isclose(a.sim_time, b.sim_time, abs_tol=SNAP_TOL)
-    assert_vehicle_close(a.ego, b.ego)
+def assert_snapshot_equal(a: TrafficSnapshot, b: TrafficSnapshot) -> None:
+    """Field by field, exactly (floats compared with ==)."""
+    assert (a.step, a.episode_id, a.layout, a.sim_time) == (b.step, b.episode_id, b.layout,
+                                                            b.sim_time)
+    assert a.ego == b.ego
     assert [o.id for o in a.others] == [o.id for o in b.others]
     for x, y in zip(a.others, b.others, strict=True):
-        assert_vehicle_close(x, y)
+        assert x == y, (x, y)
 
 
 def reference(cfg: SimConfig, seed: int, actions, episode_id: int = 0) -> dict:
-    """Run one IntersectionEnv episode; record every snapshot, frame and reward."""
+    """Run one episode of the one-slot view; record every snapshot, frame and reward."""
     env = IntersectionEnv(cfg)
     snap, _ = env.reset(seed=seed, options={'episode_id': episode_id})
     snaps, frames, rewards, outcomes = [snap], [make_frame(snap)], [], []
@@ -92,10 +88,8 @@ def reference(cfg: SimConfig, seed: int, actions, episode_id: int = 0) -> dict:
                     'outcomes': outcomes, 'metrics': info['metrics'], 'terminated': term}
 
 
-def assert_metrics_close(a: dict, b: dict) -> None:
-    assert (a['steps'], a['outcome']) == (b['steps'], b['outcome'])
-    for key in ('return', 'min_ttc', 'max_abs_jerk', 'duration'):
-        assert a[key] == pytest.approx(b[key], rel=1e-12, abs=REWARD_TOL), key
+def assert_metrics_equal(a: dict, b: dict) -> None:
+    assert a == b
 
 
 def run_batched_against_reference(cfg: SimConfig, seeds: list[int], action_cls,
@@ -122,7 +116,7 @@ def run_batched_against_reference(cfg: SimConfig, seeds: list[int], action_cls,
         assert info['seed'] == seed
         assert len(info['task'].vehicles) == int(env.num_vehicles[slot])
         live[slot] = {'seed': seed, 'acts': acts, 't': 0, 'ref': ref}
-        assert_snapshot_close(env.snapshot(slot), ref['snaps'][0])
+        assert_snapshot_equal(env.snapshot(slot), ref['snaps'][0])
 
     clock = 0
     while queue or live:
@@ -146,15 +140,15 @@ def run_batched_against_reference(cfg: SimConfig, seeds: list[int], action_cls,
                 t = ep['t']
                 assert t <= len(ref['rewards']), 'batched episode runs longer'
                 assert res.outcome[slot] == ref['outcomes'][t - 1]
-                assert abs(res.reward[slot] - ref['rewards'][t - 1]) <= REWARD_TOL
-                assert_snapshot_close(env.snapshot(slot), ref['snaps'][t])
+                assert res.reward[slot] == ref['rewards'][t - 1]
+                assert_snapshot_equal(env.snapshot(slot), ref['snaps'][t])
                 done = bool(res.terminated[slot] or res.truncated[slot])
                 assert done == (t == len(ref['rewards']))
                 if done:
                     assert bool(res.terminated[slot]) == ref['terminated']
                     np.testing.assert_allclose(make_frames(env, [slot])[0], ref['frames'][t],
                                                rtol=0.0, atol=FRAME_TOL)
-                    assert_metrics_close(env.episode_metrics(slot), ref['metrics'])
+                    assert_metrics_equal(env.episode_metrics(slot), ref['metrics'])
                     finished.append((ep['seed'], ref['metrics']['outcome'], t))
                     del live[slot]
         clock += 1
@@ -225,7 +219,7 @@ def test_step_checks_actions_and_ignores_idle_slots():
         env.reset(3, 0)
 
 
-def test_corner_overlap_beyond_the_half_lengths_is_a_collision_in_both_envs():
+def test_corner_overlap_beyond_the_half_lengths_is_a_collision_on_snapshots_and_slots():
     """Two boxes at yaw atan(W/L), L + 0.1 m apart along x: they overlap (closed form).
 
     In the box frame the offset is (d cos t, d sin t) with d = L + 0.1, inside (L, W);
@@ -259,7 +253,7 @@ def test_reset_rejects_tasks_larger_than_the_batch():
 
 
 def test_simulator_does_not_import_the_planner():
-    code = ('import sys; import intersection_sim.batched, intersection_sim.env; '
+    code = ('import sys; import intersection_sim.engine, intersection_sim.env; '
             'assert not [m for m in sys.modules if m.startswith("tmaml_planner")]')
     src = str(ROOT / 'ros2_ws' / 'src' / 'intersection_sim')
     subprocess.run([sys.executable, '-c', code], check=True,

@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 from intersection_sim.behavior import idm_acceleration, yield_trigger
-from intersection_sim.env import IntersectionEnv, SimConfig, integrate
+from intersection_sim.env import IntersectionEnv, SimConfig
 from intersection_sim.layout import NAMED_LAYOUTS, ROUTE_STRAIGHT, get_layout
+from intersection_sim.rules import integrate
 from intersection_sim.scenario import Driver, Task, VehicleSpec
 from intersection_sim.state import OUTCOME_COLLISION, OUTCOME_PASSED, OUTCOME_TIMEOUT
 
