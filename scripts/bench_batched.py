@@ -1,12 +1,17 @@
-"""Simulator throughput: one IntersectionEnv against BatchedIntersectionEnv, frames included.
+"""Simulator throughput: the one-slot IntersectionEnv and engine batches, frames included.
 
 A benchmark, not a test. In one process, one after another:
 
-* single: one IntersectionEnv, ``step`` + ``make_frame`` per decision step;
+* single: one IntersectionEnv (the engine's one-slot view, the sim node's engine),
+  ``step`` + ``make_frame`` per decision step;
 * batched B: one BatchedIntersectionEnv of B slots, ``step`` + ``make_frames`` of the
-  running slots per batched step, for B in ``--sizes``.
+  running slots per batched step, for B in ``--sizes``;
+* reference: the same ``single`` run of the separate single-scenario IntersectionEnv from
+  before the engine merge (commit ``--reference``), checked out by ``git archive`` into a
+  temporary directory and run in a subprocess right after; the table gives the one-slot
+  view's speed relative to it, and to real time (one step per decision period).
 
-Both run the same action schedule (``ACCEL_MEAN + ACCEL_AMP * sin(0.3 t)``, ``t`` the
+All run the same action schedule (``ACCEL_MEAN + ACCEL_AMP * sin(0.3 t)``, ``t`` the
 episode's step) on episodes seeded SEED, SEED + 1, ...; finished episodes are reset with
 the next seed (resets included in the time). The figure is decision steps of one scenario
 per second of wall time (a batched step of B running slots counts B).
@@ -19,14 +24,18 @@ import json
 import math
 import os
 import platform
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 # The pure core from the source tree (as the tests import it), so no rebuild is needed.
-_SRC = Path(__file__).resolve().parents[1] / 'ros2_ws' / 'src'
+_ROOT = Path(__file__).resolve().parents[1]
+_SRC = _ROOT / 'ros2_ws' / 'src'
 sys.path[:0] = [str(_SRC / 'intersection_sim'), str(_SRC / 'tmaml_planner')]
 
 from intersection_sim.engine import BatchedIntersectionEnv, SimConfig  # noqa: E402
@@ -34,6 +43,7 @@ from intersection_sim.env import IntersectionEnv  # noqa: E402
 from tmaml_planner.features import make_frame, make_frames  # noqa: E402
 
 SEED = 1000
+REFERENCE = '779e394'   # the last commit with a separate single-scenario IntersectionEnv
 ACCEL_MEAN, ACCEL_AMP, ACCEL_FREQ = 1.0, 2.0, 0.3
 SCHEDULE = ACCEL_MEAN + ACCEL_AMP * np.sin(ACCEL_FREQ * np.arange(1000))
 
@@ -84,12 +94,38 @@ def bench_batched(num_envs: int, steps: int, config: SimConfig) -> dict[str, flo
             'wall_s': wall, 'steps_per_s': done / wall}
 
 
+def bench_reference(rev: str, steps: int) -> dict[str, Any] | None:
+    """Run this benchmark's ``single`` part on the code of commit ``rev`` in a subprocess.
+
+    Returns its figures, or None (with the reason on stderr) where git or the commit is
+    not available (an archive without history, a shallow clone).
+    """
+    with tempfile.TemporaryDirectory(prefix='bench-ref-') as tmp:
+        archive = subprocess.run(
+            ['git', '-C', str(_ROOT), 'archive', rev, 'ros2_ws/src/intersection_sim',
+             'ros2_ws/src/tmaml_planner', 'scripts/bench_batched.py'],
+            capture_output=True, check=False)
+        if archive.returncode:
+            print(f'reference {rev} skipped: git archive failed: '
+                  f'{archive.stderr.decode().strip()}', file=sys.stderr)
+            return None
+        subprocess.run(['tar', '-x', '-C', tmp], input=archive.stdout, check=True)
+        out = subprocess.run(
+            [sys.executable, str(Path(tmp) / 'scripts' / 'bench_batched.py'), '--steps',
+             str(steps), '--sizes', '1', '--json'],
+            capture_output=True, text=True, check=True, env=dict(os.environ, PYTHONPATH=''))
+    figures: dict[str, Any] = json.loads(out.stdout.strip().splitlines()[-1])['single']
+    return figures
+
+
 def main() -> None:
     """Parse arguments, run the benchmarks, print a table and JSON."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--steps', type=int, default=3000, help='scenario steps per run')
     ap.add_argument('--sizes', type=int, nargs='+', default=[1, 16, 64])
     ap.add_argument('--json', action='store_true', help='print the results as JSON too')
+    ap.add_argument('--reference', default=REFERENCE,
+                    help='commit of the former single env to compare with ("" skips it)')
     args = ap.parse_args()
     config = SimConfig()
     # Warm up caches (layouts, numpy dispatch) outside the timed runs.
@@ -98,6 +134,7 @@ def main() -> None:
     single = bench_single(args.steps, config)
     # At least 150 batched steps per size, so every slot runs through several episodes.
     rows = [bench_batched(b, max(args.steps, 150 * b), config) for b in args.sizes]
+    ref = bench_reference(args.reference, args.steps) if args.reference else None
     print(f'python {platform.python_version()}, numpy {np.__version__}, '
           f'{os.cpu_count()} cores, {platform.processor() or platform.machine()}')
     print(f'{"run":>12} {"steps":>8} {"episodes":>8} {"steps/s":>10} {"x single":>9}')
@@ -107,8 +144,14 @@ def main() -> None:
         print(f'{"batched " + str(r["num_envs"]):>12} {r["steps"]:>8} '
               f'{r["episodes_finished"]:>8} {r["steps_per_s"]:>10.0f} '
               f'{r["steps_per_s"] / single["steps_per_s"]:>9.2f}')
+    real_time = 1.0 / config.limits.dt
+    print(f'single: {single["steps_per_s"] / real_time:.0f}x real time '
+          f'({real_time:.0f} decision steps/s)')
+    if ref is not None:
+        print(f'reference single env ({args.reference}): {ref["steps_per_s"]:.0f} steps/s; '
+              f'one-slot view / reference = {single["steps_per_s"] / ref["steps_per_s"]:.2f}')
     if args.json:
-        print(json.dumps({'single': single, 'batched': rows}))
+        print(json.dumps({'single': single, 'batched': rows, 'reference': ref}))
     assert all(math.isfinite(r['steps_per_s']) for r in rows)
 
 

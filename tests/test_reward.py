@@ -1,8 +1,9 @@
-"""Reward and outcome: pure functions of consecutive snapshots."""
+"""Reward and outcome: array functions, and the same on consecutive snapshots."""
 
 import math
 from dataclasses import replace
 
+import numpy as np
 import pytest
 
 from intersection_sim.env import IntersectionEnv, SimConfig
@@ -12,9 +13,12 @@ from intersection_sim.reward import (
     EpisodeLimits,
     RewardConfig,
     collides,
+    outcome_codes,
     outcome_of,
     reward,
+    reward_term_arrays,
     reward_terms,
+    total,
 )
 from intersection_sim.scenario import Driver, Task, VehicleSpec
 from intersection_sim.state import (
@@ -129,3 +133,27 @@ def test_collision_check_sees_overlaps_beyond_half_the_lengths():
     rotated = replace(ego, yaw=yaw + math.pi / 2)
     assert collides(rotated, replace(rotated, id=1, y=4.7))
     assert not collides(ego, replace(ego, id=1, x=4.9))
+
+
+def test_outcome_codes_rank_collision_before_pass_before_timeout_per_scenario():
+    collided = np.array([True, True, False, False, False])
+    ego_s = np.array([100.0, 100.0, 100.0, 10.0, 10.0])
+    steps = np.array([300, 5, 300, 300, 5])
+    got = outcome_codes(collided, ego_s, np.full(5, 50.0), steps, 300)
+    assert got.tolist() == [OUTCOME_COLLISION, OUTCOME_COLLISION, OUTCOME_PASSED,
+                            OUTCOME_TIMEOUT, OUTCOME_RUNNING]
+
+
+def test_reward_term_arrays_are_the_snapshot_terms_element_by_element():
+    cfg = RewardConfig()
+    v = np.array([0.0, V_DES, 2.0, 7.5])
+    a, a_prev = np.array([3.0, 0.0, -6.0, 1.0]), np.array([-6.0, 0.0, 2.5, 1.0])
+    outcome = np.array([OUTCOME_RUNNING, OUTCOME_PASSED, OUTCOME_COLLISION, OUTCOME_TIMEOUT])
+    terms = reward_term_arrays(v, a, a_prev, outcome, cfg)
+    assert terms['terminal'].tolist() == [0.0, cfg.passed, cfg.collision, cfg.timeout]
+    totals = total(terms)
+    for i in range(4):
+        prev, cur = _pair(V_DES, float(a_prev[i]), float(v[i]), float(a[i]))
+        single = reward_terms(prev, cur, int(outcome[i]), cfg)
+        assert single == {k: float(t[i]) for k, t in terms.items()}
+        assert reward(prev, cur, int(outcome[i]), cfg) == float(totals[i])

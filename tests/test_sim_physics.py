@@ -9,7 +9,13 @@ import pytest
 from intersection_sim.behavior import idm_acceleration, yield_trigger
 from intersection_sim.env import IntersectionEnv, SimConfig
 from intersection_sim.layout import NAMED_LAYOUTS, ROUTE_STRAIGHT, get_layout
-from intersection_sim.rules import integrate
+from intersection_sim.rules import (
+    advance_ego,
+    collisions,
+    integrate,
+    min_time_to_collision,
+    time_to_collision,
+)
 from intersection_sim.scenario import Driver, Task, VehicleSpec
 from intersection_sim.state import OUTCOME_COLLISION, OUTCOME_PASSED, OUTCOME_TIMEOUT
 
@@ -161,3 +167,45 @@ def test_step_rejects_non_finite_action_and_finished_episode():
         env.step(float('nan'))
     with pytest.raises(RuntimeError, match='reset'):
         IntersectionEnv().step(0.0)
+
+
+def test_time_to_collision_head_on_and_the_slot_minimum():
+    """Head-on at 10 + 5 m/s, 40 m apart, radius 0.5 (1.8 + 1.8) + 1 = 2.8 m: (40 - 2.8) / 15."""
+    one = np.array([0.0])
+    ttc = time_to_collision(one, one, np.array([10.0]), np.array([1.0]), one, 1.8,
+                            np.array([[40.0, 1.0, 10.0]]), np.zeros((1, 3)),
+                            np.array([[5.0, 0.0, 20.0]]), np.array([[-1.0, 1.0, 1.0]]),
+                            np.zeros((1, 3)), np.full((1, 3), 1.8), 1.0)
+    # the second is already within the disc; the third drives away faster than the ego
+    assert ttc[0, 0] == pytest.approx((40.0 - 2.8) / 15.0)
+    assert ttc[0, 1] == 0.0 and ttc[0, 2] == math.inf
+    args = (one, one, np.array([10.0]), np.array([1.0]), one, 1.8,
+            np.array([[40.0, 1.0, 10.0]]), np.zeros((1, 3)), np.array([[5.0, 0.0, 20.0]]),
+            np.array([[-1.0, 1.0, 1.0]]), np.zeros((1, 3)), np.full((1, 3), 1.8))
+    assert min_time_to_collision(*args, np.array([[True, False, True]]), 1.0)[0] == \
+        pytest.approx((40.0 - 2.8) / 15.0)
+    assert min_time_to_collision(*args, np.zeros((1, 3), bool), 1.0)[0] == math.inf
+
+
+def test_collisions_per_slot_ignore_absent_vehicles():
+    """Slot 0: a box 4 m ahead overlaps the 4.5 m ego; slot 1: 4.6 m ahead, apart."""
+    x = np.array([[4.0, 0.0], [4.6, 0.0]])
+    present = np.array([[True, False], [True, False]])     # the second vehicles sit on the ego
+    zeros = np.zeros(2)
+    got = collisions(zeros, zeros, zeros, 4.5, 1.8, x, np.zeros((2, 2)), np.zeros((2, 2)),
+                     np.full((2, 2), 4.6), np.full((2, 2), 1.8), present)
+    assert got.tolist() == [True, False]
+    assert collisions(zeros, zeros, zeros, 4.5, 1.8, x, np.zeros((2, 2)), np.zeros((2, 2)),
+                      np.full((2, 2), 4.6), np.full((2, 2), 1.8), np.ones((2, 2), bool)).all()
+
+
+def test_advance_ego_is_the_substeps_of_integrate():
+    s, v, a_cmd = np.array([5.0, 0.0]), np.array([2.0, 0.5]), np.array([1.25, -6.0])
+    ss, vs, acc = advance_ego(s, v, a_cmd, 0.1, 2)
+    es, ev = s, v
+    for k in range(2):
+        assert (ss[k] == es).all() and (vs[k] == ev).all()
+        es, ev = integrate(es, ev, a_cmd, 0.05)
+    assert (ss[2] == es).all() and (vs[2] == ev).all()
+    assert acc.tolist() == ((ev - v) / 0.1).tolist()
+    assert ev[1] == 0.0 and es[1] == pytest.approx(0.25 / 12.0)   # stops, never reverses
