@@ -106,18 +106,18 @@ def collisions(ego_x: FloatArray, ego_y: FloatArray, ego_yaw: FloatArray, ego_le
     once; the few others get the separating-axis test of :func:`geometry.boxes_overlap`.
     Boxes that only touch do not collide.
     """
-    nb = len(ego_x)
-    e_len = np.broadcast_to(np.asarray(ego_length, dtype=np.float64), (nb,))
-    e_wid = np.broadcast_to(np.asarray(ego_width, dtype=np.float64), (nb,))
-    reach = bounding_reach(e_len[:, None], e_wid[:, None], length, width)
+    e_len = np.asarray(ego_length, dtype=np.float64)
+    e_wid = np.asarray(ego_width, dtype=np.float64)
+    reach = bounding_reach(e_len[..., None], e_wid[..., None], length, width)
     near = (present & ~(np.abs(ego_x[:, None] - x) > reach)
             & ~(np.abs(ego_y[:, None] - y) > reach))
-    collided = np.zeros(nb, dtype=bool)
+    collided = np.zeros(len(ego_x), dtype=bool)
     for r, i in zip(*np.nonzero(near), strict=True):
         if collided[r]:
             continue
         ego = box_corners(float(ego_x[r]), float(ego_y[r]), float(ego_yaw[r]),
-                          float(e_len[r]), float(e_wid[r]))
+                          float(e_len if e_len.ndim == 0 else e_len[r]),
+                          float(e_wid if e_wid.ndim == 0 else e_wid[r]))
         other = box_corners(float(x[r, i]), float(y[r, i]), float(yaw[r, i]),
                             float(length[r, i]), float(width[r, i]))
         collided[r] = boxes_overlap(ego, other)
