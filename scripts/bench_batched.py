@@ -8,8 +8,9 @@ A benchmark, not a test. In one process, one after another:
   running slots per batched step, for B in ``--sizes``;
 * reference: the same ``single`` run of the separate single-scenario IntersectionEnv from
   before the engine merge (commit ``--reference``), checked out by ``git archive`` into a
-  temporary directory and run in a subprocess right after; the table gives the one-slot
-  view's speed relative to it, and to real time (one step per decision period).
+  temporary directory and run in a subprocess, alternated with ``single`` ``--repeats``
+  times (best of each kept: the cores are shared); the one-slot view's speed is printed
+  relative to it and to real time (one step per decision period).
 
 All run the same action schedule (``ACCEL_MEAN + ACCEL_AMP * sin(0.3 t)``, ``t`` the
 episode's step) on episodes seeded SEED, SEED + 1, ...; finished episodes are reset with
@@ -94,28 +95,50 @@ def bench_batched(num_envs: int, steps: int, config: SimConfig) -> dict[str, flo
             'wall_s': wall, 'steps_per_s': done / wall}
 
 
-def bench_reference(rev: str, steps: int) -> dict[str, Any] | None:
-    """Run this benchmark's ``single`` part on the code of commit ``rev`` in a subprocess.
+_REFERENCE_RUN = """
+import json, sys
+sys.path.insert(0, sys.argv[1])
+import bench_batched as old
+config = old.SimConfig()
+old.bench_single(50, config)
+print(json.dumps(old.bench_single(int(sys.argv[2]), config)))
+"""
 
-    Returns its figures, or None (with the reason on stderr) where git or the commit is
-    not available (an archive without history, a shallow clone).
+
+class Reference:
+    """The ``single`` part of this benchmark on the code of commit ``rev``, in a subprocess.
+
+    ``git archive`` puts the commit's packages and benchmark in a temporary directory;
+    :meth:`run` runs its ``bench_single`` there (its own imports, not this tree's).
     """
-    with tempfile.TemporaryDirectory(prefix='bench-ref-') as tmp:
+
+    def __init__(self, rev: str) -> None:
+        """Check out ``rev``; ``ok`` is False (reason on stderr) without git or the commit."""
+        self.rev = rev
+        self._tmp = tempfile.TemporaryDirectory(prefix='bench-ref-')
         archive = subprocess.run(
             ['git', '-C', str(_ROOT), 'archive', rev, 'ros2_ws/src/intersection_sim',
              'ros2_ws/src/tmaml_planner', 'scripts/bench_batched.py'],
             capture_output=True, check=False)
-        if archive.returncode:
+        self.ok = archive.returncode == 0
+        if not self.ok:
             print(f'reference {rev} skipped: git archive failed: '
                   f'{archive.stderr.decode().strip()}', file=sys.stderr)
-            return None
-        subprocess.run(['tar', '-x', '-C', tmp], input=archive.stdout, check=True)
+            return
+        subprocess.run(['tar', '-x', '-C', self._tmp.name], input=archive.stdout, check=True)
+
+    def run(self, steps: int) -> dict[str, Any]:
+        """Return the reference's ``bench_single(steps)`` figures."""
         out = subprocess.run(
-            [sys.executable, str(Path(tmp) / 'scripts' / 'bench_batched.py'), '--steps',
-             str(steps), '--sizes', '1', '--json'],
+            [sys.executable, '-c', _REFERENCE_RUN, str(Path(self._tmp.name) / 'scripts'),
+             str(steps)],
             capture_output=True, text=True, check=True, env=dict(os.environ, PYTHONPATH=''))
-    figures: dict[str, Any] = json.loads(out.stdout.strip().splitlines()[-1])['single']
-    return figures
+        figures: dict[str, Any] = json.loads(out.stdout.strip().splitlines()[-1])
+        return figures
+
+    def close(self) -> None:
+        """Remove the checkout."""
+        self._tmp.cleanup()
 
 
 def main() -> None:
@@ -126,15 +149,25 @@ def main() -> None:
     ap.add_argument('--json', action='store_true', help='print the results as JSON too')
     ap.add_argument('--reference', default=REFERENCE,
                     help='commit of the former single env to compare with ("" skips it)')
+    ap.add_argument('--repeats', type=int, default=3,
+                    help='single and reference runs, alternated; the best of each is shown')
     args = ap.parse_args()
     config = SimConfig()
     # Warm up caches (layouts, numpy dispatch) outside the timed runs.
     bench_single(50, config)
     bench_batched(4, 50, config)
-    single = bench_single(args.steps, config)
+    ref_env = Reference(args.reference) if args.reference else None
+    singles, refs = [], []
+    for _ in range(max(args.repeats, 1)):
+        singles.append(bench_single(args.steps, config))
+        if ref_env is not None and ref_env.ok:
+            refs.append(ref_env.run(args.steps))
+    if ref_env is not None:
+        ref_env.close()
+    single = max(singles, key=lambda r: r['steps_per_s'])
+    ref = max(refs, key=lambda r: r['steps_per_s']) if refs else None
     # At least 150 batched steps per size, so every slot runs through several episodes.
     rows = [bench_batched(b, max(args.steps, 150 * b), config) for b in args.sizes]
-    ref = bench_reference(args.reference, args.steps) if args.reference else None
     print(f'python {platform.python_version()}, numpy {np.__version__}, '
           f'{os.cpu_count()} cores, {platform.processor() or platform.machine()}')
     print(f'{"run":>12} {"steps":>8} {"episodes":>8} {"steps/s":>10} {"x single":>9}')
@@ -149,7 +182,8 @@ def main() -> None:
           f'({real_time:.0f} decision steps/s)')
     if ref is not None:
         print(f'reference single env ({args.reference}): {ref["steps_per_s"]:.0f} steps/s; '
-              f'one-slot view / reference = {single["steps_per_s"] / ref["steps_per_s"]:.2f}')
+              f'one-slot view / reference = {single["steps_per_s"] / ref["steps_per_s"]:.2f} '
+              f'(best of {len(refs)} alternated runs each)')
     if args.json:
         print(json.dumps({'single': single, 'batched': rows, 'reference': ref}))
     assert all(math.isfinite(r['steps_per_s']) for r in rows)
