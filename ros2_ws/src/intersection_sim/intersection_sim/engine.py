@@ -76,6 +76,7 @@ class SimConfig:
     speed_noise_rate: float = 0.5
     ttc_radius_margin: float = 1.0
 
+
 # Per-vehicle arrays that stay fixed during an episode (gathered once per step).
 _STATIC = ('present', 'lane', 'route', 'pid', 'length', 'width', 'v_mean', 'noise',
            'headway', 'a_max', 'b_comf', 'min_gap', 'yields', 'reaction', 'path_len',
