@@ -10,7 +10,6 @@ runs are skipped, interrupted ones resume from their last checkpoint.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
@@ -21,9 +20,10 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
+import tyro
 
 from tmaml_planner.evaluation import (
     EARLY_TESTS,
@@ -50,13 +50,26 @@ class Run:
     label: str                      # legend label
     algorithm: str
     seed: int
-    sets: tuple[str, ...] = ()      # extra --set overrides
+    overrides: tuple[tuple[str, Any], ...] = ()     # (TrainConfig key, value): train's flags
 
     @property
     def name(self) -> str:
-        """Folder name."""
-        extra = ''.join('-' + s.replace('=', '').replace('.', '_') for s in self.sets)
+        """Folder name, e.g. ``t_maml_ddpg-episodes2000-maml_first_ordertrue-s0``."""
+        extra = ''.join(f'-{key}{str(value).lower()}'.replace('.', '_')
+                        for key, value in self.overrides)
         return f'{self.algorithm}{extra}-s{self.seed}'
+
+    def train_flags(self) -> list[str]:
+        """Return the overrides as train flags: `--k 2`, `--maml.first-order`, `--maml.no-...`."""
+        flags = []
+        for key, value in self.overrides:
+            group, dot, field_name = key.rpartition('.')
+            if isinstance(value, bool):
+                flag = field_name if value else 'no-' + field_name
+                flags.append(f'--{group}{dot}{flag.replace("_", "-")}')
+            else:
+                flags += [f'--{key.replace("_", "-")}', str(value)]
+        return flags
 
 
 @dataclass(frozen=True)
@@ -78,23 +91,23 @@ def make_preset(name: str) -> Preset:
         p = Preset(200, (0, 1), (0,), (100,))
     else:
         raise SystemExit(f'unknown preset {name!r}: full or quick')
-    ep = f'episodes={p.episodes}'
+    ep = ('episodes', p.episodes)
     for s in p.seeds:   # the longest run of a seed first, so that two jobs finish together
         p.runs.append(Run('main', 'T-MAML-DDPG', 't_maml_ddpg', s, (ep,)))
         p.runs.append(Run('main', 'T-DDPG', 't_ddpg', s, (ep,)))
         p.runs.append(Run('main', 'DDPG', 'ddpg', s, (ep,)))
     for s in p.ablation_seeds:
         for k in (2, 8):
-            p.runs.append(Run('k', f'T-DDPG k={k}', 't_ddpg', s, (ep, f'k={k}')))
+            p.runs.append(Run('k', f'T-DDPG k={k}', 't_ddpg', s, (ep, ('k', k))))
         p.runs.append(Run('order', 'T-MAML-DDPG first order', 't_maml_ddpg', s,
-                          (ep, 'maml.first_order=true')))
+                          (ep, ('maml.first_order', True))))
         p.runs.append(Run('matched', 'T-MAML-DDPG unmatched updates', 't_maml_ddpg', s,
-                          (ep, 'maml.matched_updates=false')))
+                          (ep, ('maml.matched_updates', False))))
         # The inner step at lr 0.05 moves the actions by 0.35-2.35 m/s^2 (scripts/
         # maml_inner_step.py on the seed-0 run): the deployed initial actor is far from the
         # adapted ones MAML optimises.
         p.runs.append(Run('inner_lr', 'T-MAML-DDPG inner lr 0.01', 't_maml_ddpg', s,
-                          (ep, 'maml.inner_lr=0.01')))
+                          (ep, ('maml.inner_lr', 0.01))))
     return p
 
 
@@ -109,9 +122,7 @@ def train_one(preset: str, run: Run) -> tuple[Run, float, int]:
     if (out / 'policy.pt').exists():
         return run, 0.0, 0
     cmd = [sys.executable, '-m', 'tmaml_planner.cli.train', '--algorithm', run.algorithm,
-           '--seed', str(run.seed), '--out', str(out), '--no-progress']
-    for s in run.sets:
-        cmd += ['--set', s]
+           '--seed', str(run.seed), '--out', str(out), '--no-progress', *run.train_flags()]
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     with (out / 'train.log').open('a') as log:
@@ -461,17 +472,26 @@ def markdown(results: dict[str, Any]) -> str:
     return '\n'.join(lines) + '\n'
 
 
-def main() -> None:
+@dataclass(frozen=True)
+class Command:
+    """Regenerate the results (train the grid, then report), or one of the two steps.
+
+    Attributes:
+        command: train (the training runs), report (evaluation, table, figures) or all.
+        preset: full (the protocol, DESIGN.md section 5) or quick (a smoke version).
+        partial: report: leave out runs that are not trained yet.
+        jobs: training runs in parallel (one torch thread each).
+    """
+
+    command: tyro.conf.Positional[Literal['train', 'report', 'all']]
+    preset: Literal['full', 'quick'] = 'full'
+    partial: bool = False
+    jobs: int = max(1, (os.cpu_count() or 2))
+
+
+def main(argv: list[str] | None = None) -> None:
     """Parse the command line and run."""
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument('command', choices=('train', 'report', 'all'))
-    ap.add_argument('--preset', default='full', help='full (the protocol) or quick')
-    ap.add_argument('--partial', action='store_true',
-                    help='report: leave out runs that are not trained yet')
-    ap.add_argument('--jobs', type=int, default=max(1, (os.cpu_count() or 2)),
-                    help='training runs in parallel (one torch thread each)')
-    args = ap.parse_args()
+    args = tyro.cli(Command, description=__doc__, args=argv)
     t0 = time.monotonic()
     if args.command in ('train', 'all'):
         cmd_train(args.preset, args.jobs)

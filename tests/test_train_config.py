@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from tmaml_planner.cli.train import build_config, main
+from tmaml_planner.cli.train import main, parse_args
 from tmaml_planner.learning.sim_training import TrainConfig, config_from_dict
 
 FILE = Path(__file__).resolve().parents[1] / 'ros2_ws/src/tmaml_planner/config/train.yaml'
@@ -24,11 +24,9 @@ def test_train_yaml_lists_every_key_with_its_default():
 
 
 def test_flags_override_the_file():
-    import argparse
-    args = argparse.Namespace(config=str(FILE), algorithm='t_maml_ddpg', episodes=40,
-                              seed=3, k=None, set=['maml.first_order=true',
-                                                   'ddpg.hidden=[64, 64]'])
-    cfg = build_config(args)
+    cmd = parse_args(['--config', str(FILE), '--algorithm', 't_maml_ddpg', '--episodes', '40',
+                      '--seed', '3', '--maml.first-order', '--ddpg.hidden', '64', '64'])
+    cfg = cmd.train
     assert (cfg.algorithm, cfg.episodes, cfg.seed, cfg.frames) == ('t_maml_ddpg', 40, 3, 4)
     assert cfg.maml.first_order and cfg.ddpg.hidden == (64, 64)
     assert cfg.maml.inner_lr == TrainConfig().maml.inner_lr
@@ -47,3 +45,19 @@ def test_bad_values_are_reported(tmp_path, capsys, text):
     bad.write_text(text)
     assert main(['--config', str(bad)]) == 2
     assert 'bad configuration' in capsys.readouterr().err
+
+
+def test_the_file_is_the_base_and_unset_flags_keep_its_values(tmp_path):
+    custom = tmp_path / 'custom.yaml'
+    custom.write_text('episodes: 7\nmaml: {inner_lr: 0.01}\nddpg: {hidden: [32, 32]}\n')
+    cmd = parse_args(['--seed', '5', '--config', str(custom), '--no-progress'])
+    assert cmd.config == custom and not cmd.progress and cmd.tensorboard
+    cfg = cmd.train
+    assert (cfg.episodes, cfg.seed, cfg.maml.inner_lr, cfg.ddpg.hidden) == (7, 5, 0.01, (32, 32))
+    assert cfg.maml.first_order is False and cfg.algorithm == TrainConfig().algorithm
+
+
+def test_bad_flag_values_are_reported(capsys):
+    assert main(['--algorithm', 'sac']) == 2
+    err = capsys.readouterr().err
+    assert 'bad configuration' in err and 't_maml_ddpg' in err

@@ -110,8 +110,14 @@ def test_killed_training_process_resumes_from_its_last_checkpoint(tmp_path):
     assert policy.k == 4 and policy.metadata['episodes'] == 40
 
 
-def test_bad_config_is_reported_with_the_known_keys(capsys):
-    assert train_main(['--set', 'no_such_key=1']) == 2
+def test_bad_config_is_reported_with_the_known_keys(capsys, tmp_path):
+    assert train_main(['--no_such_key', '1']) == 2
+    assert 'no_such_key' in capsys.readouterr().err
+    assert train_main(['--episode', '1']) == 2          # a near miss: the flag meant is named
+    assert '--episodes' in capsys.readouterr().err
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('no_such_key: 1\n')
+    assert train_main(['--config', str(bad)]) == 2
     err = capsys.readouterr().err
     assert 'no_such_key' in err and 'episodes' in err
     with pytest.raises(ValueError, match='algorithm'):

@@ -1,7 +1,8 @@
 # Training configuration: every key of tmaml_planner.learning.sim_training.TrainConfig with its default
 # (tests/test_train_config.py keeps this file equal to the code). Copy it, edit it, and run
 #   ros2 run tmaml_planner train --config my_train.yaml --algorithm t_maml_ddpg --seed 0
-# Flags override the file: --algorithm, --episodes, --seed, --k, --set key=value.
+# Flags override the file, one per key: --episodes 40, --maml.first-order, --ddpg.hidden 64 64
+# (`train --help` lists them all).
 algorithm: t_ddpg           # ddpg | t_ddpg | t_maml_ddpg
 k: 0                        # frames per state; 0 = the algorithm's default (ddpg 1, others 4)
 episodes: 2000              # training budget; MAML's support and query episodes count
