@@ -15,7 +15,6 @@ threads, cores). All three parts run in one process, one after another:
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -24,12 +23,14 @@ import random
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+import tyro
 
 from intersection_sim.env import IntersectionEnv, SimConfig
 from intersection_sim.state import TrafficSnapshot
@@ -252,7 +253,7 @@ def bench_round_trips(targets: list[tuple[str, str, dict[str, Any]]],
 
 
 # -- report ----------------------------------------------------------------------------------
-def settings(args: argparse.Namespace) -> dict[str, Any]:
+def settings(args: BenchOptions) -> dict[str, Any]:
     """Collect what the figures were measured with."""
     try:
         affinity = len(os.sched_getaffinity(0))
@@ -269,18 +270,30 @@ def settings(args: argparse.Namespace) -> dict[str, Any]:
             'load_average_at_start': list(os.getloadavg())}
 
 
-def main() -> int:
+@dataclass(frozen=True)
+class BenchOptions:
+    """Sizes of the three parts.
+
+    Attributes:
+        sim_steps: simulator steps per policy.
+        frames: planner-core frames per policy.
+        round_trips: DDS round trips per target.
+        torch_threads: torch intra-op threads, here and in planner_node.
+        skip_dds: leave out part (c).
+        json: also write the figures here.
+    """
+
+    sim_steps: int = 5000
+    frames: int = 3000
+    round_trips: int = 1000
+    torch_threads: int = 1
+    skip_dds: bool = False
+    json: Path | None = None
+
+
+def main(argv: Sequence[str] | None = None) -> int:
     """Run the benchmark; return the exit code."""
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument('--sim-steps', type=int, default=5000, help='simulator steps per policy')
-    ap.add_argument('--frames', type=int, default=3000, help='planner-core frames per policy')
-    ap.add_argument('--round-trips', type=int, default=1000, help='DDS round trips per target')
-    ap.add_argument('--torch-threads', type=int, default=1,
-                    help='torch intra-op threads, here and in planner_node (default 1)')
-    ap.add_argument('--skip-dds', action='store_true', help='leave out part (c)')
-    ap.add_argument('--json', type=Path, default=None, help='also write the figures here')
-    args = ap.parse_args()
+    args = tyro.cli(BenchOptions, description=__doc__, args=argv)
     torch.set_num_threads(args.torch_threads)
     t_all = time.monotonic()
     report: dict[str, Any] = {'settings': settings(args)}

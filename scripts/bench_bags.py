@@ -17,7 +17,6 @@ expressed in the same unit (the transitions its messages carry), and their ratio
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -25,9 +24,12 @@ import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import tyro
 from builtin_interfaces.msg import Time
 from rclpy.serialization import serialize_message
 from rosbags.rosbag2 import Reader
@@ -131,15 +133,26 @@ def ingest(path: Path, k: int) -> dict[str, float]:
             'buffer_add_s': t4 - t3, 'total_s': t4 - t0, 'transitions': float(len(tr))}
 
 
-def main() -> int:
+@dataclass(frozen=True)
+class BenchOptions:
+    """Size of the benchmark.
+
+    Attributes:
+        episodes: episodes recorded.
+        rounds: alternating rounds.
+        k: frames per state.
+        json: also write the figures here.
+    """
+
+    episodes: int = 40
+    rounds: int = 5
+    k: int = 4
+    json: Path | None = None
+
+
+def main(argv: Sequence[str] | None = None) -> int:
     """Run the benchmark; return the exit code."""
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument('--episodes', type=int, default=40, help='episodes recorded (default 40)')
-    ap.add_argument('--rounds', type=int, default=5, help='alternating rounds (default 5)')
-    ap.add_argument('--k', type=int, default=4, help='frames per state (default 4)')
-    ap.add_argument('--json', type=Path, default=None, help='also write the figures here')
-    args = ap.parse_args()
+    args = tyro.cli(BenchOptions, description=__doc__, args=argv)
     try:
         cores = len(os.sched_getaffinity(0))
     except AttributeError:

@@ -14,16 +14,18 @@ per second of wall time (a batched step of B running slots counts B).
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
 import platform
 import sys
 import time
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import tyro
 
 # The pure core from the source tree (as the tests import it), so no rebuild is needed.
 _SRC = Path(__file__).resolve().parents[1] / 'ros2_ws' / 'src'
@@ -84,13 +86,24 @@ def bench_batched(num_envs: int, steps: int, config: SimConfig) -> dict[str, flo
             'wall_s': wall, 'steps_per_s': done / wall}
 
 
-def main() -> None:
+@dataclass(frozen=True)
+class BenchOptions:
+    """Size of the benchmark.
+
+    Attributes:
+        steps: scenario steps per run.
+        sizes: batch sizes B of the batched runs.
+        json: print the results as JSON too.
+    """
+
+    steps: int = 3000
+    sizes: tuple[int, ...] = (1, 16, 64)
+    json: bool = False
+
+
+def main(argv: Sequence[str] | None = None) -> None:
     """Parse arguments, run the benchmarks, print a table and JSON."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument('--steps', type=int, default=3000, help='scenario steps per run')
-    ap.add_argument('--sizes', type=int, nargs='+', default=[1, 16, 64])
-    ap.add_argument('--json', action='store_true', help='print the results as JSON too')
-    args = ap.parse_args()
+    args = tyro.cli(BenchOptions, description=__doc__, args=argv)
     config = SimConfig()
     # Warm up caches (layouts, numpy dispatch) outside the timed runs.
     bench_single(50, config)
