@@ -14,15 +14,17 @@ with a warning.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import tempfile
 import time
 import warnings
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, ClassVar, Literal, Union
+
+import tyro
 
 from intersection_sim.bags import BagError, BagWarning
 from tmaml_planner.checkpoint import CheckpointError
@@ -53,38 +55,67 @@ class BadInputError(Exception):
     """Input the command cannot use; the text names the problem and the fix."""
 
 
-def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog=PROG, description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = ap.add_subparsers(dest='command', required=True, metavar='{closed-loop,open-loop}')
-    common = argparse.ArgumentParser(add_help=False)
-    common.add_argument('bags', nargs='+', type=Path, metavar='BAG',
-                        help='bag directories (or .mcap files)')
-    common.add_argument('--policy', action='append', default=None, metavar='POLICY',
-                        help="'rule_based', a shipped checkpoint name or a .pt path; repeat "
-                             f'for several (default {DEFAULT_POLICY})')
-    common.add_argument('--json', type=Path, default=None, metavar='PATH',
-                        help='write the figures as JSON to PATH (printed last)')
-    common.add_argument('--plot', type=Path, default=None, metavar='PATH',
-                        help='write a figure (PNG) to PATH')
-    common.add_argument('--torch-threads', type=int, default=1,
-                        help='torch intra-op threads (default 1)')
-    sub.add_parser('closed-loop', parents=[common],
-                   help='non-reactive closed loop on the logged traffic',
-                   description='Replay the logged vehicles as recorded; each policy drives '
-                               'the ego from its logged start with the simulator kinematics.')
-    ol = sub.add_parser('open-loop', parents=[common],
-                        help='recorded states through a planner_node process',
-                        description='Publish the recorded states to planner_node and compare '
-                                    'its commands with the recorded ones.')
-    ol.add_argument('--pace', choices=('recorded', 'answer'), default='recorded',
-                    help='publish at the recorded rate (default) or as fast as the planner '
-                         'answers')
-    ol.add_argument('--answer-timeout', type=float, default=2.0,
-                    help='s to wait for an answer (default 2)')
-    ol.add_argument('--log-dir', type=Path, default=None,
-                    help='keep the planner logs here (default: a temporary folder)')
-    return ap
+@dataclass(frozen=True)
+class _Common:
+    """Options of both commands.
+
+    Attributes:
+        bags: bag directories (or .mcap files), one or more.
+        policy: 'rule_based', a shipped checkpoint name or a .pt path; repeat for several
+            (none given: t_maml_ddpg, the default policy).
+        json: write the figures as JSON to this path (printed last).
+        plot: write a figure (PNG) to this path.
+        torch_threads: torch intra-op threads.
+    """
+
+    bags: Annotated[tuple[Path, ...], tyro.conf.Positional,
+                    tyro.conf.arg(metavar='BAG', help_behavior_hint='(required)')]
+    policy: tyro.conf.UseAppendAction[tuple[str, ...]] = ()
+    json: Path | None = None
+    plot: Path | None = None
+    torch_threads: int = 1
+
+
+@dataclass(frozen=True)
+class ClosedLoopCommand(_Common):
+    """Replay the logged vehicles as recorded; each policy drives the ego from its logged start.
+
+    The ego moves with the simulator kinematics; the traffic does not react to it.
+    """
+
+    name: ClassVar[str] = 'closed-loop'
+
+
+@dataclass(frozen=True)
+class OpenLoopCommand(_Common):
+    """Publish the recorded states to planner_node and compare its commands with the recorded.
+
+    Attributes:
+        pace: publish at the recorded rate, or as fast as the planner answers.
+        answer_timeout: s to wait for an answer.
+        log_dir: keep the planner logs here (None: a temporary folder).
+    """
+
+    name: ClassVar[str] = 'open-loop'
+    pace: Literal['recorded', 'answer'] = 'recorded'
+    answer_timeout: float = 2.0
+    log_dir: Path | None = None
+
+
+Command = Union[  # noqa: UP007 (tyro reads the Annotated subcommand names from a Union)
+    Annotated[ClosedLoopCommand,
+              tyro.conf.subcommand('closed-loop',
+                                   description='non-reactive closed loop on the logged traffic')],
+    Annotated[OpenLoopCommand,
+              tyro.conf.subcommand('open-loop',
+                                   description='recorded states through a planner_node process')],
+]
+
+
+def parse_args(argv: Sequence[str] | None = None) -> ClosedLoopCommand | OpenLoopCommand:
+    """Parse the command line (``--help`` and usage errors exit, as argparse does)."""
+    return tyro.cli(Command, prog=PROG, description=__doc__,  # type: ignore[call-overload]
+                    args=argv)
 
 
 def _load(paths: Sequence[Path]) -> ReplayData:
@@ -124,7 +155,7 @@ def _label(spec: str) -> str:
     return Path(spec).stem if spec.endswith('.pt') else spec
 
 
-def _closed_loop(args: argparse.Namespace, data: ReplayData,
+def _closed_loop(args: ClosedLoopCommand, data: ReplayData,
                  specs: Sequence[str]) -> dict[str, Any]:
     policies = _policies(specs, args.torch_threads)
     logged = logged_results(data)
@@ -148,7 +179,7 @@ def _closed_loop(args: argparse.Namespace, data: ReplayData,
     return {'rows': rows, 'episodes': episodes}
 
 
-def _open_loop(args: argparse.Namespace, data: ReplayData,
+def _open_loop(args: OpenLoopCommand, data: ReplayData,
                specs: Sequence[str]) -> dict[str, Any]:
     _policies(specs, args.torch_threads)          # a bad checkpoint fails here, clearly
     from tmaml_planner.cli.launcher import LaunchError
@@ -242,20 +273,23 @@ def _one_line(exc: BaseException) -> str:
 
 def run(argv: Sequence[str] | None = None) -> int:
     """Parse ``argv``, run the command, print the results; return the exit code."""
-    args = _parser().parse_args(argv)
-    specs = args.policy or [DEFAULT_POLICY]
+    args = parse_args(argv)
+    specs = list(args.policy) or [DEFAULT_POLICY]
     t0 = time.monotonic()
     try:
+        if not args.bags:
+            raise BadInputError('no bag given: name one or more bag directories (or .mcap '
+                                'files) after the command')
         if args.torch_threads < 1:
             raise BadInputError(f'--torch-threads must be >= 1, got {args.torch_threads}')
-        if args.command == 'open-loop' and not args.answer_timeout > 0:
+        if isinstance(args, OpenLoopCommand) and not args.answer_timeout > 0:
             raise BadInputError(f'--answer-timeout must be > 0 s, got {args.answer_timeout}')
         data = _load(args.bags)
-        if args.command == 'closed-loop':
+        if isinstance(args, ClosedLoopCommand):
             report = _closed_loop(args, data, specs)
         else:
             report = _open_loop(args, data, specs)
-        report = {'command': args.command, 'bags': data.bags, 'truncated': data.truncated,
+        report = {'command': args.name, 'bags': data.bags, 'truncated': data.truncated,
                   'skipped': data.skipped, 'warnings': data.warnings,
                   'wall_time_s': round(time.monotonic() - t0, 2), **report}
         if args.plot is not None:
