@@ -17,9 +17,11 @@ pytestmark = [pytest.mark.ros, pytest.mark.timeout(120)]
 
 @pytest.mark.parametrize('policy', ['rule_based', 't_maml_ddpg'])
 def test_demo_prints_the_table_and_the_json_path_last(tmp_path, policy):
-    env = dict(os.environ, ROS_DOMAIN_ID=str(60 + (policy == 'rule_based')))
+    domain = 60 + (policy == 'rule_based')
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain))
     res = subprocess.run([sys.executable, str(ROOT / 'scripts' / 'demo.py'), '--episodes', '3',
-                          '--policy', policy, '--out', str(tmp_path / 'demo')],
+                          '--policy', policy, '--out', str(tmp_path / 'demo'),
+                          '--domain-id', str(domain)],
                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=100)
     assert res.returncode == 0, res.stdout + res.stderr
     lines = res.stdout.strip().splitlines()
@@ -30,6 +32,9 @@ def test_demo_prints_the_table_and_the_json_path_last(tmp_path, policy):
                 'mean_time_to_pass_s'):
         assert key in data, key
     assert data['policy'] == policy and data['scenarios'] == 3
+    # The ROS domain it ran on is printed (first line and the one before the path) and kept.
+    assert data['ros_domain_id'] == domain
+    assert lines[0].endswith(f'ROS domain {domain}') and f'ROS domain {domain};' in lines[-2]
     # The demo leaves its bag behind, named in the JSON, with every episode in it.
     from intersection_sim.bags import read_bag
     bag = read_bag(tmp_path / data['bag'])
@@ -38,3 +43,15 @@ def test_demo_prints_the_table_and_the_json_path_last(tmp_path, policy):
     assert data['pass_rate'] + data['collision_rate'] + data['timeout_rate'] == pytest.approx(1)
     table = next(line for line in lines if line.startswith(policy))
     assert f'{100 * data["pass_rate"]:.1f}%' in table
+
+
+def test_demo_prints_the_random_domain_it_picked(tmp_path):
+    """Without --domain-id the demo picks a private domain and says which."""
+    res = subprocess.run([sys.executable, str(ROOT / 'scripts' / 'demo.py'), '--episodes', '1',
+                          '--policy', 'rule_based', '--no-bag', '--out', str(tmp_path / 'd')],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=100)
+    assert res.returncode == 0, res.stdout + res.stderr
+    lines = res.stdout.strip().splitlines()
+    data = json.loads((tmp_path / lines[-1]).read_text())
+    assert 1 <= data['ros_domain_id'] <= 100 and data['bag'] is None
+    assert lines[0].endswith(f'ROS domain {data["ros_domain_id"]}')

@@ -1,0 +1,253 @@
+"""Every entry point's ``--help`` lists each option with its default; the launcher's options.
+
+The options come from config dataclasses through tyro, so the expected flags and defaults
+are read from the dataclasses themselves: a field added without reaching the command line
+(or a default the help misstates) fails here.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import re
+import subprocess
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import MISSING, fields, is_dataclass
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import pytest
+
+from tmaml_planner.cli import bag_eval, launcher, train
+
+ROOT = Path(__file__).resolve().parents[1]
+SRC = ROOT / 'ros2_ws' / 'src'
+# Wide enough that no option line wraps; the check below does not depend on it.
+COLUMNS = '200'
+
+
+def _script(name: str) -> ModuleType:
+    """Import ``scripts/<name>.py`` as a module."""
+    path = ROOT / 'scripts' / f'{name}.py'
+    spec = importlib.util.spec_from_file_location(f'script_{name}', path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def _default_text(value: Any) -> str:
+    """How tyro prints a default."""
+    if isinstance(value, tuple):
+        return ' '.join(map(str, value))
+    if value == '':
+        return "''"
+    return str(value)
+
+
+def expected_options(cls: type, prefix: str = '', flat: Sequence[str] = ()) -> dict[str, str]:
+    """``{flag: default text}`` of every field of ``cls``, nested dataclasses as ``--a.b``.
+
+    Fields named in ``flat`` are nested dataclasses whose flags carry no prefix.
+    """
+    out: dict[str, str] = {}
+    for f in fields(cls):
+        if f.default is not MISSING:
+            default = f.default
+        elif f.default_factory is not MISSING:
+            default = f.default_factory()
+        else:
+            continue                         # a positional argument: checked on its own
+        if is_dataclass(default):
+            inner = '' if f.name in flat else f'{prefix}{f.name}.'
+            out.update(expected_options(type(default), inner))
+        else:
+            out[f'--{prefix}{f.name.replace("_", "-")}'] = _default_text(default)
+    return out
+
+
+def _normalise(text: str) -> str:
+    """Return the options part of a help text, rules and boxes removed, whitespace collapsed.
+
+    tyro draws boxes on a terminal and plain rules otherwise (as under capsys).
+    """
+    first = re.search(r'^[\s│╭─]*(positional arguments|options)\b', text, re.MULTILINE)
+    assert first, f'no options section in:\n{text}'
+    options = re.sub(r'[│╭╮╰╯─•]|-{3,}', ' ', text[first.start():])
+    return ' '.join(options.split())
+
+
+def assert_lists_options(help_text: str, options: dict[str, str]) -> None:
+    """Each flag appears in ``help_text``, the first default after it being its default."""
+    text = _normalise(help_text)
+    for flag, default in options.items():
+        m = re.search(rf'(?<![\w.-]){re.escape(flag)}(?=[ ,])', text)
+        assert m, f'{flag} missing from the help:\n{help_text}'
+        hint = re.search(r'\((default: .*?|repeatable|required)\)', text[m.end():])
+        assert hint, f'no default after {flag}'
+        want = '(repeatable)' if default == '' else f'(default: {default})'
+        assert hint.group(0) == want, (flag, hint.group(0), want)
+
+
+def _help_of(entry: Callable[[list[str]], Any], argv: list[str],
+             capsys: pytest.CaptureFixture[str]) -> str:
+    """Run ``entry(argv)`` (``--help`` among them); check it exits 0 and return the text."""
+    try:
+        code = entry(argv)
+    except SystemExit as exc:
+        code = exc.code
+    assert code in (0, None)
+    return capsys.readouterr().out
+
+
+@pytest.fixture(autouse=True)
+def _wide(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv('COLUMNS', COLUMNS)
+
+
+def test_train_help_lists_every_config_field(capsys) -> None:
+    text = _help_of(train.main, ['--help'], capsys)
+    options = expected_options(train.TrainCommand, flat=['train'])
+    assert {'--episodes', '--maml.first-order', '--ddpg.hidden', '--progress'} <= set(options)
+    assert_lists_options(text, options)
+    assert '--no-progress' in text and '--no-tensorboard' in text
+
+
+def test_train_help_shows_the_config_file_values_as_defaults(tmp_path, capsys) -> None:
+    cfg = tmp_path / 'cfg.yaml'
+    cfg.write_text('episodes: 7\nddpg: {hidden: [32, 16]}\n')
+    text = _help_of(train.main, ['--config', str(cfg), '--help'], capsys)
+    assert_lists_options(text, {'--episodes': '7', '--ddpg.hidden': '32 16', '--seed': '0'})
+
+
+def test_launcher_help(capsys) -> None:
+    text = _help_of(launcher.main, ['--help'], capsys)
+    options = expected_options(launcher.LaunchOptions)
+    assert {'--mode', '--namespace', '--domain-id', '--policy', '--episodes', '--seed',
+            '--layouts', '--out'} <= set(options)
+    assert_lists_options(text, options)
+    assert '{lockstep,realtime}' in text
+
+
+@pytest.mark.parametrize('command', [bag_eval.ClosedLoopCommand, bag_eval.OpenLoopCommand])
+def test_bag_eval_help(command, capsys) -> None:
+    text = _help_of(bag_eval.parse_args, [command.name, '--help'], capsys)
+    assert_lists_options(text, expected_options(command))
+    assert re.search(r'BAG .*\(required\)', _normalise(text))
+    top = _help_of(bag_eval.parse_args, ['--help'], capsys)
+    assert 'closed-loop' in top and 'open-loop' in top
+
+
+def test_demo_help_keeps_its_options(capsys) -> None:
+    demo = _script('demo')
+    text = _help_of(demo.main, ['--help'], capsys)
+    options = expected_options(launcher.LaunchOptions)
+    assert {'--policy', '--episodes', '--seed', '--layouts'} <= set(options)
+    assert_lists_options(text, options)
+
+
+def test_experiments_help(capsys) -> None:
+    experiments = _script('experiments')
+    text = _help_of(experiments.main, ['--help'], capsys)
+    assert_lists_options(text, expected_options(experiments.Command))
+    assert '{train,report,all}' in text
+
+
+@pytest.mark.parametrize('name', ['bench', 'bench_batched', 'bench_bags'])
+def test_bench_help(name, capsys) -> None:
+    if name == 'bench_bags':
+        pytest.importorskip('rclpy')
+        pytest.importorskip('tmaml_msgs.msg', reason='needs the built colcon workspace')
+    script = _script(name)
+    text = _help_of(script.main, ['--help'], capsys)
+    assert_lists_options(text, expected_options(script.BenchOptions))
+
+
+def test_experiment_runs_reach_train_as_their_overrides() -> None:
+    """Each run of the grid hands its overrides to ``train`` as flags it parses."""
+    experiments = _script('experiments')
+    runs = experiments.make_preset('full').runs
+    assert any(isinstance(v, bool) and not v for r in runs for _, v in r.overrides)
+    for run in runs:
+        cmd = train.parse_args(['--algorithm', run.algorithm, '--seed', str(run.seed),
+                                *run.train_flags()])
+        assert (cmd.train.algorithm, cmd.train.seed) == (run.algorithm, run.seed)
+        for key, value in run.overrides:
+            got: Any = cmd.train
+            for part in key.split('.'):
+                got = getattr(got, part)
+            assert got == value, (run.name, key)
+
+
+@pytest.mark.parametrize('argv', [
+    ['tmaml_planner.cli.train', '--help'],
+    ['tmaml_planner.cli.launcher', '--help'],
+    ['tmaml_planner.cli.bag_eval', 'closed-loop', '--help'],
+])
+def test_python_m_help_of_the_source_tree(argv) -> None:
+    env = dict(os.environ, COLUMNS=COLUMNS, PYTHONPATH=os.pathsep.join(
+        [str(SRC / 'intersection_sim'), str(SRC / 'tmaml_planner')]))
+    res = subprocess.run([sys.executable, '-m', *argv], env=env, capture_output=True,
+                         text=True, timeout=60)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert res.stdout.startswith('usage: ')
+
+
+@pytest.mark.parametrize(('argv', 'needle'), [
+    (['--namespace', '1robot'], 'not a ROS namespace'),
+    (['--namespace', 'a b'], 'not a ROS namespace'),
+    (['--domain-id', '300'], '--domain-id must be in 0-232'),
+    (['--episodes', '0'], '--episodes must be >= 1'),
+])
+def test_launcher_refuses_bad_options_before_starting_anything(argv, needle, tmp_path,
+                                                                capsys) -> None:
+    assert launcher.main([*argv, '--out', str(tmp_path / 'run')]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith('launch_stack: error: ') and needle in err
+    assert not (tmp_path / 'run').exists()
+
+
+@pytest.mark.parametrize(('text', 'ns'), [('', ''), ('/', ''), ('robot1', '/robot1'),
+                                          ('/fleet/robot_2/', '/fleet/robot_2')])
+def test_ros_namespace(text, ns) -> None:
+    assert launcher.ros_namespace(text) == ns
+
+
+@pytest.mark.ros
+@pytest.mark.timeout(120)
+def test_launcher_runs_both_nodes_under_the_namespace(bed) -> None:
+    """Topics connect under /robot1 on the domain asked for; nothing on the bare names."""
+    pytest.importorskip('tmaml_msgs.msg', reason='needs the built colcon workspace')
+    from tmaml_msgs.msg import AccelCommand, TrafficState
+    probe = bed.make_probe()
+    states = probe.subscribe('/robot1/traffic_state', TrafficState)
+    commands = probe.subscribe('/robot1/accel_cmd', AccelCommand)
+    bare = probe.subscribe('/traffic_state', TrafficState)
+    bare_cmd = probe.subscribe('/accel_cmd', AccelCommand)
+    log = bed.tmp / 'launcher.out'
+    with log.open('w') as out:
+        proc = subprocess.Popen(
+            [launcher.ros2_executable(), 'run', 'tmaml_planner', 'launch_stack',
+             '--policy', 'rule_based', '--episodes', '3', '--namespace', 'robot1',
+             '--domain-id', str(bed.domain_id), '--no-bag', '--out', 'run'],
+            cwd=bed.tmp, env=bed.env, stdout=out, stderr=subprocess.STDOUT)
+        try:
+            probe.spin_until(lambda: proc.poll() is not None, 100, 'the launcher to finish')
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    lines = log.read_text().strip().splitlines()
+    assert proc.returncode == 0, '\n'.join(lines)
+    assert 'in namespace /robot1' in lines[0] and f'ROS domain {bed.domain_id}' in lines[0]
+    summary = json.loads((bed.tmp / lines[-1]).read_text())
+    assert summary['scenarios'] == 3 and summary['ros_domain_id'] == bed.domain_id
+    assert summary['bag'] is None
+    assert states and commands, 'nothing heard under /robot1'
+    assert not bare and not bare_cmd
+    assert '[robot1.sim_node]' in (bed.tmp / 'run' / 'sim_node.log').read_text()
+    assert '[robot1.planner_node]' in (bed.tmp / 'run' / 'planner_node.log').read_text()
