@@ -10,11 +10,14 @@ on a task of 64 states makes (over 8 tasks).
 
 from __future__ import annotations
 
-import argparse
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 import torch
+import tyro
 
 from tmaml_planner.checkpoint import load_checkpoint
 from tmaml_planner.learning.agents import MAMLDDPG, MAMLConfig, ReplayBuffer
@@ -22,13 +25,22 @@ from tmaml_planner.learning.sim_training import TrainConfig, config_from_dict
 from tmaml_planner.rollout import state_dim
 
 
-def main() -> None:
+@dataclass(frozen=True)
+class DiagnoseOptions:
+    """The run to diagnose.
+
+    Attributes:
+        run: run folder holding train_state.pt.
+        seed: seed of the replay states drawn.
+    """
+
+    run: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar='RUN')]
+    seed: int = 0
+
+
+def main(argv: Sequence[str] | None = None) -> None:
     """Print the diagnostics of one run folder."""
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument('run', type=Path, help='run folder holding train_state.pt')
-    ap.add_argument('--seed', type=int, default=0)
-    args = ap.parse_args()
+    args = tyro.cli(DiagnoseOptions, description=__doc__, args=argv)
     data = load_checkpoint(args.run / 'train_state.pt')
     saved = dict(data['metadata']['train_config'])
     cfg: TrainConfig = config_from_dict(saved)

@@ -10,10 +10,13 @@ its pass rate dropped.
 
 from __future__ import annotations
 
-import argparse
 import json
 import shutil
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
 
+import tyro
 from experiments import ROOT, make_preset, run_dir
 
 from tmaml_planner.checkpoint import file_sha256
@@ -25,13 +28,22 @@ SOURCE_DIR = ROOT / 'ros2_ws/src/tmaml_planner/tmaml_planner/checkpoints'
 NAMES = {'DDPG': 'ddpg', 'T-DDPG': 't_ddpg', 'T-MAML-DDPG': 't_maml_ddpg'}
 
 
-def main() -> None:
+@dataclass(frozen=True)
+class ShipOptions:
+    """Which runs to ship.
+
+    Attributes:
+        preset: the experiment preset the runs were trained in (scripts/experiments.py).
+        seed: which training seed to ship.
+    """
+
+    preset: Literal['full', 'quick'] = 'full'
+    seed: int = 0
+
+
+def main(argv: Sequence[str] | None = None) -> None:
     """Ship the seed-0 policy of each main model of a preset."""
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument('--preset', default='full')
-    ap.add_argument('--seed', type=int, default=0, help='which training seed to ship')
-    args = ap.parse_args()
+    args = tyro.cli(ShipOptions, description=__doc__, args=argv)
     preset = make_preset(args.preset)
     SOURCE_DIR.mkdir(parents=True, exist_ok=True)
     manifest = {}

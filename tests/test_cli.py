@@ -167,6 +167,15 @@ def test_bench_help(name, capsys) -> None:
     assert_lists_options(text, expected_options(script.BenchOptions))
 
 
+@pytest.mark.parametrize(('name', 'options'), [('ship_checkpoints', 'ShipOptions'),
+                                               ('maml_inner_step', 'DiagnoseOptions')])
+def test_other_script_help(name, options, capsys, monkeypatch) -> None:
+    monkeypatch.syspath_prepend(str(ROOT / 'scripts'))      # ship_checkpoints imports experiments
+    script = _script(name)
+    text = _help_of(script.main, ['--help'], capsys)
+    assert_lists_options(text, expected_options(getattr(script, options)))
+
+
 def test_experiment_runs_reach_train_as_their_overrides() -> None:
     """Each run of the grid hands its overrides to ``train`` as flags it parses."""
     experiments = _script('experiments')
