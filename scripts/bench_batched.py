@@ -20,7 +20,6 @@ per second of wall time (a batched step of B running slots counts B).
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -29,10 +28,13 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import tyro
 
 # The pure core from the source tree (as the tests import it), so no rebuild is needed.
 _ROOT = Path(__file__).resolve().parents[1]
@@ -141,17 +143,28 @@ class Reference:
         self._tmp.cleanup()
 
 
-def main() -> None:
+@dataclass(frozen=True)
+class BenchOptions:
+    """Size of the benchmark.
+
+    Attributes:
+        steps: scenario steps per run.
+        sizes: batch sizes B of the batched runs.
+        json: print the results as JSON too.
+        reference: commit of the former single env to compare with ('' skips it).
+        repeats: single and reference runs, alternated; the best of each is shown.
+    """
+
+    steps: int = 3000
+    sizes: tuple[int, ...] = (1, 16, 64)
+    json: bool = False
+    reference: str = REFERENCE
+    repeats: int = 3
+
+
+def main(argv: Sequence[str] | None = None) -> None:
     """Parse arguments, run the benchmarks, print a table and JSON."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument('--steps', type=int, default=3000, help='scenario steps per run')
-    ap.add_argument('--sizes', type=int, nargs='+', default=[1, 16, 64])
-    ap.add_argument('--json', action='store_true', help='print the results as JSON too')
-    ap.add_argument('--reference', default=REFERENCE,
-                    help='commit of the former single env to compare with ("" skips it)')
-    ap.add_argument('--repeats', type=int, default=3,
-                    help='single and reference runs, alternated; the best of each is shown')
-    args = ap.parse_args()
+    args = tyro.cli(BenchOptions, description=__doc__, args=argv)
     config = SimConfig()
     # Warm up caches (layouts, numpy dispatch) outside the timed runs.
     bench_single(50, config)
