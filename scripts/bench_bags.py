@@ -36,7 +36,7 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from intersection_sim.bags import BagWriter, read_bag
 from intersection_sim.conversions import snapshot_to_msg
 from intersection_sim.env import IntersectionEnv, SimConfig
-from intersection_sim.state import OUTCOME_STARTED
+from intersection_sim.state import Outcome
 from tmaml_msgs.msg import AccelCommand, EpisodeEvent, TrafficState, VehicleState
 from tmaml_planner.features import FRAME_SIZE
 from tmaml_planner.learning.agents import ReplayBuffer
@@ -65,7 +65,7 @@ def record_bag(path: Path, episodes: int) -> dict[str, int]:
             snap, _ = env.reset(seed=SEED + i, options={'episode_id': i})
             policy.reset()
             bag.write('episode_event', serialize_message(EpisodeEvent(
-                episode_id=i, seed=SEED + i, outcome=OUTCOME_STARTED, layout=snap.layout,
+                episode_id=i, seed=SEED + i, outcome=Outcome.STARTED, layout=snap.layout,
                 num_vehicles=len(snap.others), policy='rule_based')), t)
             while True:
                 t += DT_NS

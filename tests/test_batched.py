@@ -14,14 +14,7 @@ from intersection_sim.batched import BatchedIntersectionEnv
 from intersection_sim.env import EGO_LENGTH, EGO_WIDTH, IntersectionEnv, SimConfig
 from intersection_sim.reward import EpisodeLimits, collides
 from intersection_sim.scenario import ScenarioConfig
-from intersection_sim.state import (
-    OUTCOME_COLLISION,
-    OUTCOME_PASSED,
-    OUTCOME_RUNNING,
-    OUTCOME_TIMEOUT,
-    TrafficSnapshot,
-    VehicleSnap,
-)
+from intersection_sim.state import Outcome, TrafficSnapshot, VehicleSnap
 from tmaml_planner.features import FRAME_SIZE, MAX_SLOTS, make_frame, make_frames
 from tmaml_planner.rollout import Episode, run_episodes
 from tmaml_planner.rule_based import GapAcceptancePolicy
@@ -184,14 +177,14 @@ def test_random_actions_dense_traffic_mixed_layouts():
     assert cfg.scenario.max_vehicles > MAX_SLOTS
     seeds = list(range(200, 210))
     done = run_batched_against_reference(cfg, seeds, Random, len(seeds))
-    assert {o for _, o, _ in done} == {OUTCOME_PASSED, OUTCOME_COLLISION, OUTCOME_TIMEOUT}
+    assert {o for _, o, _ in done} == {Outcome.PASSED, Outcome.COLLISION, Outcome.TIMEOUT}
 
 
 def test_staggered_resets_with_new_seeds_stay_identical():
     cfg = SimConfig(scenario=ScenarioConfig(layouts=('A', 'B', 'C')))
     seeds = list(range(300, 312))
     done = run_batched_against_reference(cfg, seeds, Sine, 3, start_at={1: 7, 2: 31})
-    assert {o for _, o, _ in done} == {OUTCOME_PASSED, OUTCOME_COLLISION, OUTCOME_TIMEOUT}
+    assert {o for _, o, _ in done} == {Outcome.PASSED, Outcome.COLLISION, Outcome.TIMEOUT}
 
 
 def test_make_frames_subset_and_shape():
@@ -218,7 +211,7 @@ def test_step_checks_actions_and_ignores_idle_slots():
         env.step(np.array([0.0, 0.0, np.inf]))
     res = env.step(np.array([0.0, np.nan, 0.0]))       # slot 1 was never reset
     assert res.stepped.tolist() == [True, False, True]
-    assert res.outcome[1] == OUTCOME_RUNNING and res.reward[1] == 0.0
+    assert res.outcome[1] == Outcome.RUNNING and res.reward[1] == 0.0
     with pytest.raises(RuntimeError):
         env.snapshot(1)
     with pytest.raises(IndexError):
@@ -352,4 +345,4 @@ def test_run_episodes_rule_based_policy_reads_snapshots():
     old = run_episodes_single(seeds, p_old, 1, reset_hook=h_old)
     for a, b in zip(new, old, strict=True):
         assert_episodes_close(a, b)
-    assert any(e.outcome == OUTCOME_PASSED for e in new)
+    assert any(e.outcome == Outcome.PASSED for e in new)

@@ -19,7 +19,7 @@ pytest.importorskip('tmaml_msgs')
 
 from exploration_bags import OUExplorer, evaluate_explorer, record_exploration_bag  # noqa: E402
 
-from intersection_sim.state import OUTCOME_PASSED  # noqa: E402
+from intersection_sim.state import Outcome  # noqa: E402
 from tmaml_planner.evaluation import bank, evaluate  # noqa: E402
 from tmaml_planner.learning.bag_training import BagTrainer  # noqa: E402
 from tmaml_planner.learning.sim_training import TrainConfig  # noqa: E402
@@ -34,7 +34,7 @@ UPDATES = 5000
 
 def pass_rate(episodes) -> float:
     """Return the fraction of passed episodes."""
-    return float(np.mean([e.outcome == OUTCOME_PASSED for e in episodes]))
+    return float(np.mean([e.outcome == Outcome.PASSED for e in episodes]))
 
 
 def test_t_ddpg_from_exploration_bags_beats_the_explorer(tmp_path: Path) -> None:
@@ -44,7 +44,7 @@ def test_t_ddpg_from_exploration_bags_beats_the_explorer(tmp_path: Path) -> None
     recorded = (record_exploration_bag(tmp_path / 'bag_a', RECORD_SEEDS[:half], explorer, 1)
                 + record_exploration_bag(tmp_path / 'bag_b', RECORD_SEEDS[half:], explorer, 2))
     t_record = time.monotonic() - t0
-    recorded_rate = np.mean([r['outcome'] == OUTCOME_PASSED for r in recorded])
+    recorded_rate = np.mean([r['outcome'] == Outcome.PASSED for r in recorded])
 
     t0 = time.monotonic()
     trainer = BagTrainer(TrainConfig(algorithm='t_ddpg', seed=0))

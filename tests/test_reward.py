@@ -17,13 +17,7 @@ from intersection_sim.reward import (
     reward_terms,
 )
 from intersection_sim.scenario import Driver, Task, VehicleSpec
-from intersection_sim.state import (
-    OUTCOME_COLLISION,
-    OUTCOME_PASSED,
-    OUTCOME_RUNNING,
-    OUTCOME_TIMEOUT,
-    VehicleSnap,
-)
+from intersection_sim.state import Outcome, VehicleSnap
 
 V_DES = 15.0 / 3.6
 
@@ -67,7 +61,7 @@ def test_reward_recomputed_from_successive_snapshots_is_exact(seed):
 
 def test_collision_gives_minus_1000_terminal():
     snaps, rewards, infos = rollout(IntersectionEnv(), 0, lambda t: 1.0, collision_task())
-    assert infos[-1]['outcome'] == OUTCOME_COLLISION
+    assert infos[-1]['outcome'] == Outcome.COLLISION
     terms = infos[-1]['reward_terms']
     assert terms['terminal'] == -1000.0
     assert rewards[-1] == terms['speed'] + terms['comfort'] - 1000.0
@@ -79,15 +73,15 @@ def test_timeout_gives_minus_200_terminal():
     cfg = SimConfig(limits=EpisodeLimits(max_steps=25))
     snaps, rewards, infos = rollout(IntersectionEnv(cfg), 3, lambda t: -6.0)
     assert len(rewards) == 25
-    assert infos[-1]['outcome'] == OUTCOME_TIMEOUT
+    assert infos[-1]['outcome'] == Outcome.TIMEOUT
     assert infos[-1]['reward_terms']['terminal'] == -200.0
-    assert outcome_of(snaps[-1]) == OUTCOME_RUNNING          # default limit: 300 steps
-    assert outcome_of(replace(snaps[-1], step=300)) == OUTCOME_TIMEOUT
+    assert outcome_of(snaps[-1]) == Outcome.RUNNING          # default limit: 300 steps
+    assert outcome_of(replace(snaps[-1], step=300)) == Outcome.TIMEOUT
 
 
 def test_pass_gives_zero_terminal():
     snaps, rewards, infos = rollout(IntersectionEnv(), 0, lambda t: 3.0)
-    assert infos[-1]['outcome'] == OUTCOME_PASSED
+    assert infos[-1]['outcome'] == Outcome.PASSED
     assert infos[-1]['reward_terms']['terminal'] == 0.0
     assert snaps[-1].ego.path_s >= get_layout(snaps[-1].layout).ego_goal_s
 
@@ -102,17 +96,17 @@ def _pair(v_prev: float, a_prev: float, v: float, a: float):
 def test_speed_term_is_zero_at_exactly_15_kmh_and_linear_around_it():
     assert RewardConfig().desired_speed == V_DES
     prev, cur = _pair(V_DES, 0.0, V_DES, 0.0)
-    assert reward_terms(prev, cur, OUTCOME_RUNNING) == {'speed': 0.0, 'comfort': 0.0,
+    assert reward_terms(prev, cur, Outcome.RUNNING) == {'speed': 0.0, 'comfort': 0.0,
                                                         'terminal': 0.0}
     for v, expected in ((0.0, -1.0), (2 * V_DES, -1.0), (0.5 * V_DES, -0.5)):
-        assert reward_terms(*_pair(V_DES, 0.0, v, 0.0), OUTCOME_RUNNING)['speed'] == \
+        assert reward_terms(*_pair(V_DES, 0.0, v, 0.0), Outcome.RUNNING)['speed'] == \
             pytest.approx(expected)
 
 
 def test_comfort_term_scales_with_the_change_of_acceleration():
-    terms = reward_terms(*_pair(V_DES, 3.0, V_DES, -6.0), OUTCOME_RUNNING)
+    terms = reward_terms(*_pair(V_DES, 3.0, V_DES, -6.0), Outcome.RUNNING)
     assert terms['comfort'] == pytest.approx(-0.1)
-    assert reward_terms(*_pair(V_DES, 1.0, V_DES, 1.0), OUTCOME_RUNNING)['comfort'] == 0.0
+    assert reward_terms(*_pair(V_DES, 1.0, V_DES, 1.0), Outcome.RUNNING)['comfort'] == 0.0
 
 
 def test_collision_check_sees_overlaps_beyond_half_the_lengths():

@@ -10,7 +10,7 @@ from intersection_sim.env import IntersectionEnv
 from intersection_sim.layout import ROUTE_RIGHT, ROUTE_STRAIGHT, get_layout
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN
 from intersection_sim.scenario import Driver, Task, VehicleSpec
-from intersection_sim.state import OUTCOME_COLLISION, OUTCOME_PASSED
+from intersection_sim.state import Outcome
 from tmaml_planner.rule_based import GapAcceptancePolicy
 
 SEED_BANK = range(1000, 1040)
@@ -42,9 +42,9 @@ def test_gap_acceptance_collides_less_than_rushing_and_stays_in_range():
         policy = GapAcceptancePolicy()
         _, acts, outcome = run(env, policy.act, seed)
         actions.extend(acts)
-        collisions['rule'] += outcome == OUTCOME_COLLISION
+        collisions['rule'] += outcome == Outcome.COLLISION
         _, _, outcome = run(env, lambda s: 2.0, seed)
-        collisions['rush'] += outcome == OUTCOME_COLLISION
+        collisions['rush'] += outcome == Outcome.COLLISION
     assert collisions['rush'] > 0                   # the bank does hold dangerous scenarios
     assert collisions['rule'] < collisions['rush']
     a = np.array(actions)
@@ -76,9 +76,9 @@ def test_stops_before_the_zone_when_a_non_yielding_vehicle_is_about_to_cross():
                 vehicles=(vehicle(ROUTE_STRAIGHT, 15.0), vehicle(ROUTE_STRAIGHT, 34.6)))
     env = IntersectionEnv()
     _, _, rushed = run(env, lambda s: 2.0, task=task)
-    assert rushed == OUTCOME_COLLISION              # going on would hit the oncoming car
+    assert rushed == Outcome.COLLISION              # going on would hit the oncoming car
     snaps, _, outcome = run(env, GapAcceptancePolicy().act, task=task)
-    assert outcome == OUTCOME_PASSED
+    assert outcome == Outcome.PASSED
 
     def conflict_open(snap):
         return any(o.path_s - 0.5 * o.length < zone.other_out for o in snap.others)
@@ -99,7 +99,7 @@ def test_does_not_wait_inside_an_earlier_zone_for_a_later_one():
     task = Task(layout='A', ego_s=30.0, ego_speed=4.0,
                 vehicles=(vehicle(ROUTE_RIGHT, 60.0), vehicle(ROUTE_STRAIGHT, 110.0)))
     snaps, _, outcome = run(IntersectionEnv(), GapAcceptancePolicy().act, task=task)
-    assert outcome == OUTCOME_PASSED
+    assert outcome == Outcome.PASSED
     for s in snaps:
         front, rear = s.ego.path_s + EGO_HALF, s.ego.path_s - EGO_HALF
         inside_straight_zone = front > straight.ego_in and rear < straight.ego_out
@@ -109,4 +109,4 @@ def test_does_not_wait_inside_an_earlier_zone_for_a_later_one():
 @pytest.mark.parametrize('seed', [1015, 1052])
 def test_regression_seeds_of_waiting_inside_a_zone(seed):
     _, _, outcome = run(IntersectionEnv(), GapAcceptancePolicy().act, seed)
-    assert outcome != OUTCOME_COLLISION
+    assert outcome != Outcome.COLLISION

@@ -10,7 +10,7 @@ from intersection_sim.behavior import idm_acceleration, yield_trigger
 from intersection_sim.env import IntersectionEnv, SimConfig, integrate
 from intersection_sim.layout import NAMED_LAYOUTS, ROUTE_STRAIGHT, get_layout
 from intersection_sim.scenario import Driver, Task, VehicleSpec
-from intersection_sim.state import OUTCOME_COLLISION, OUTCOME_PASSED, OUTCOME_TIMEOUT
+from intersection_sim.state import Outcome
 
 DRIVER = Driver(desired_speed=10.0, speed_noise=0.0, headway=1.5, a_max=1.5, b_comf=2.0,
                 min_gap=2.0, yields=True, reaction_distance=30.0)
@@ -98,13 +98,13 @@ def test_yielding_driver_lets_a_committed_ego_pass():
     # ego 1 m before the zone at 6 m/s; the vehicle 10 m before it: the ego is inside first
     outcome, yielded = _run(_straight_task(True, 10.0, 1.0), accel=1.0)
     assert yielded
-    assert outcome == OUTCOME_PASSED
+    assert outcome == Outcome.PASSED
 
 
 def test_non_yielding_driver_hits_the_same_ego():
     outcome, yielded = _run(_straight_task(False, 10.0, 1.0), accel=1.0)
     assert not yielded
-    assert outcome == OUTCOME_COLLISION
+    assert outcome == Outcome.COLLISION
 
 
 def test_waiting_ego_times_out():
@@ -116,7 +116,7 @@ def test_waiting_ego_times_out():
         if term or trunc:
             break
     assert trunc and not term
-    assert info['outcome'] == OUTCOME_TIMEOUT
+    assert info['outcome'] == Outcome.TIMEOUT
     assert info['metrics']['steps'] == 300
 
 

@@ -25,15 +25,7 @@ from intersection_sim.geometry import FloatArray, Path, bounding_reach, box_corn
 from intersection_sim.layout import Layout, get_layout
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN
 from intersection_sim.scenario import Task, sample_task
-from intersection_sim.state import (
-    EGO_ID,
-    OUTCOME_COLLISION,
-    OUTCOME_PASSED,
-    OUTCOME_RUNNING,
-    OUTCOME_TIMEOUT,
-    TrafficSnapshot,
-    VehicleSnap,
-)
+from intersection_sim.state import EGO_ID, Outcome, TrafficSnapshot, VehicleSnap
 
 # Per-vehicle arrays that stay fixed during an episode (gathered once per step).
 _STATIC = ('present', 'lane', 'route', 'pid', 'length', 'width', 'v_mean', 'noise',
@@ -73,7 +65,7 @@ class BatchedStep:
         reward: reward of the transition, ``float(sum(terms))`` as in IntersectionEnv.
         terminated: collision or pass.
         truncated: timeout.
-        outcome: outcome at the new state (``OUTCOME_RUNNING`` while going on).
+        outcome: outcome at the new state (``Outcome.RUNNING`` while going on).
         terms: ``speed``, ``comfort`` and ``terminal`` reward terms.
     """
 
@@ -135,7 +127,7 @@ class BatchedIntersectionEnv:
         self.step_count = np.zeros(nb, dtype=i8)
         self.episode_id = np.full(nb, -1, dtype=i8)
         self.running = np.zeros(nb, dtype=bool)
-        self.outcome = np.full(nb, OUTCOME_RUNNING, dtype=i8)
+        self.outcome = np.full(nb, Outcome.RUNNING, dtype=i8)
         self.episode_return = np.zeros(nb)
         self.min_ttc = np.full(nb, math.inf)
         self.max_abs_jerk = np.zeros(nb)
@@ -272,7 +264,7 @@ class BatchedIntersectionEnv:
             self.active[b, :n] = True
         self.step_count[b] = 0
         self.running[b] = True
-        self.outcome[b] = OUTCOME_RUNNING
+        self.outcome[b] = Outcome.RUNNING
         self.episode_return[b] = 0.0
         self.max_abs_jerk[b] = 0.0
         rows = np.array([b])
@@ -401,24 +393,24 @@ class BatchedIntersectionEnv:
         self._update_poses(rows)
         steps = self.step_count[sel]
         collided = self._collisions(rows)
-        outcome = np.where(collided, OUTCOME_COLLISION,
-                           np.where(ego_s >= self.goal_s[sel], OUTCOME_PASSED,
-                                    np.where(steps >= cfg.limits.max_steps, OUTCOME_TIMEOUT,
-                                             OUTCOME_RUNNING)))
+        outcome = np.where(collided, Outcome.COLLISION,
+                           np.where(ego_s >= self.goal_s[sel], Outcome.PASSED,
+                                    np.where(steps >= cfg.limits.max_steps, Outcome.TIMEOUT,
+                                             Outcome.RUNNING)))
         # Reward terms, in reward.reward_terms' arithmetic, summed as float(sum(terms)).
         rc = cfg.reward
         speed = -rc.w_speed * np.abs(ego_v - rc.desired_speed) / rc.desired_speed
         comfort = -rc.w_comfort * np.abs(ego_a - a_prev) / (ACTION_MAX - ACTION_MIN)
         terminal = np.where(collided, rc.collision,
-                            np.where(outcome == OUTCOME_PASSED, rc.passed,
-                                     np.where(outcome == OUTCOME_TIMEOUT, rc.timeout, 0.0)))
+                            np.where(outcome == Outcome.PASSED, rc.passed,
+                                     np.where(outcome == Outcome.TIMEOUT, rc.timeout, 0.0)))
         r = 0.0 + speed + comfort + terminal
         self.episode_return[sel] += r
         self.min_ttc[sel] = np.minimum(self.min_ttc[sel], self._min_ttc(rows))
         jerk = np.abs(ego_a - a_prev) / dt
         self.max_abs_jerk[sel] = np.maximum(self.max_abs_jerk[sel], jerk)
-        terminated = (outcome == OUTCOME_PASSED) | (outcome == OUTCOME_COLLISION)
-        truncated = outcome == OUTCOME_TIMEOUT
+        terminated = (outcome == Outcome.PASSED) | (outcome == Outcome.COLLISION)
+        truncated = outcome == Outcome.TIMEOUT
         self.outcome[sel] = outcome
         self.running[sel] = ~(terminated | truncated)
         result.reward[rows] = r

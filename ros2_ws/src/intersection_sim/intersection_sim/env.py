@@ -19,14 +19,7 @@ from intersection_sim.reward import (
     reward_terms,
 )
 from intersection_sim.scenario import ScenarioConfig, Task, sample_task
-from intersection_sim.state import (
-    EGO_ID,
-    OUTCOME_COLLISION,
-    OUTCOME_PASSED,
-    OUTCOME_TIMEOUT,
-    TrafficSnapshot,
-    VehicleSnap,
-)
+from intersection_sim.state import EGO_ID, Outcome, TrafficSnapshot, VehicleSnap
 
 EGO_LENGTH = 4.5   # m
 EGO_WIDTH = 1.8    # m
@@ -273,8 +266,8 @@ class IntersectionEnv:
         m['min_ttc'] = min(m['min_ttc'], self._min_ttc(snap))
         jerk = abs(snap.ego.acceleration - prev.ego.acceleration) / dt
         m['max_abs_jerk'] = max(m['max_abs_jerk'], jerk)
-        terminated = outcome in (OUTCOME_PASSED, OUTCOME_COLLISION)
-        truncated = outcome == OUTCOME_TIMEOUT
+        terminated = outcome in (Outcome.PASSED, Outcome.COLLISION)
+        truncated = outcome == Outcome.TIMEOUT
         self._done = terminated or truncated
         info: dict[str, Any] = {'outcome': outcome, 'reward_terms': terms}
         if self._done:

@@ -10,14 +10,7 @@ from dataclasses import dataclass
 
 from intersection_sim.geometry import bounding_reach, box_corners, boxes_overlap
 from intersection_sim.layout import get_layout
-from intersection_sim.state import (
-    OUTCOME_COLLISION,
-    OUTCOME_PASSED,
-    OUTCOME_RUNNING,
-    OUTCOME_TIMEOUT,
-    TrafficSnapshot,
-    VehicleSnap,
-)
+from intersection_sim.state import Outcome, TrafficSnapshot, VehicleSnap
 
 ACTION_MIN = -6.0   # m/s^2
 ACTION_MAX = 3.0    # m/s^2
@@ -66,15 +59,15 @@ def collides(ego: VehicleSnap, other: VehicleSnap) -> bool:
                          box_corners(other.x, other.y, other.yaw, other.length, other.width))
 
 
-def outcome_of(snap: TrafficSnapshot, limits: EpisodeLimits = EpisodeLimits()) -> int:
+def outcome_of(snap: TrafficSnapshot, limits: EpisodeLimits = EpisodeLimits()) -> Outcome:
     """Outcome of the episode at this snapshot: collision before pass before timeout."""
     if any(collides(snap.ego, o) for o in snap.others):
-        return OUTCOME_COLLISION
+        return Outcome.COLLISION
     if snap.ego.path_s >= get_layout(snap.layout).ego_goal_s:
-        return OUTCOME_PASSED
+        return Outcome.PASSED
     if snap.step >= limits.max_steps:
-        return OUTCOME_TIMEOUT
-    return OUTCOME_RUNNING
+        return Outcome.TIMEOUT
+    return Outcome.RUNNING
 
 
 def reward_terms(prev: TrafficSnapshot, cur: TrafficSnapshot, outcome: int,
@@ -87,8 +80,9 @@ def reward_terms(prev: TrafficSnapshot, cur: TrafficSnapshot, outcome: int,
     speed = -cfg.w_speed * abs(cur.ego.speed - cfg.desired_speed) / cfg.desired_speed
     jerk_span = ACTION_MAX - ACTION_MIN
     comfort = -cfg.w_comfort * abs(cur.ego.acceleration - prev.ego.acceleration) / jerk_span
-    terminal = {OUTCOME_COLLISION: cfg.collision, OUTCOME_TIMEOUT: cfg.timeout,
-                OUTCOME_PASSED: cfg.passed}.get(outcome, 0.0)
+    terminals: dict[int, float] = {Outcome.COLLISION: cfg.collision,
+                                   Outcome.TIMEOUT: cfg.timeout, Outcome.PASSED: cfg.passed}
+    terminal = terminals.get(outcome, 0.0)
     return {'speed': speed, 'comfort': comfort, 'terminal': terminal}
 
 

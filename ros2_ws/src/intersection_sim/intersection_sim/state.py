@@ -2,16 +2,39 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import enum
+import math
+from dataclasses import dataclass, fields
+from typing import Any
 
-OUTCOME_STARTED = 0
-OUTCOME_PASSED = 1
-OUTCOME_COLLISION = 2
-OUTCOME_TIMEOUT = 3
-OUTCOME_RUNNING = 255          # not an EpisodeEvent value: the episode goes on
-OUTCOME_NAMES = {OUTCOME_STARTED: 'started', OUTCOME_PASSED: 'passed',
-                 OUTCOME_COLLISION: 'collision', OUTCOME_TIMEOUT: 'timeout',
-                 OUTCOME_RUNNING: 'running'}
+
+class Outcome(enum.IntEnum):
+    """How an episode stands; values 0-3 are tmaml_msgs/EpisodeEvent's ``OUTCOME_*``.
+
+    ``LOG_ENDED`` (a bag replay whose logged traffic ended first) and ``RUNNING`` (the episode
+    goes on) are never published in an EpisodeEvent.
+    """
+
+    STARTED = 0
+    PASSED = 1
+    COLLISION = 2
+    TIMEOUT = 3
+    LOG_ENDED = 4
+    RUNNING = 255
+
+    @property
+    def label(self) -> str:
+        """The lower-case name written as ``outcome_name`` in JSON (``'passed'``, ...)."""
+        return self.name.lower()
+
+
+def outcome_name(code: int) -> str:
+    """Return the ``outcome_name`` of an outcome code, ``'unknown (<code>)'`` when not one."""
+    try:
+        return Outcome(code).label
+    except ValueError:
+        return f'unknown ({code})'
+
 
 EGO_ID = 0
 
@@ -44,3 +67,51 @@ class TrafficSnapshot:
     sim_time: float
     ego: VehicleSnap
     others: tuple[VehicleSnap, ...]
+
+
+@dataclass(kw_only=True)
+class EpisodeResult:
+    """One finished (or just started) episode: what an EpisodeEvent carries.
+
+    The simulator's runner, the batched rollouts (:class:`tmaml_planner.rollout.Episode`), the
+    bag replay (:class:`tmaml_planner.recorded.replay.ClosedLoopResult`) and recorded episode
+    events all use this record; subclasses add their own fields.
+
+    Attributes:
+        episode_id: the simulator's episode counter.
+        seed: the scenario seed that reproduces the episode (None when unknown).
+        outcome: an :class:`Outcome` code (a plain int when read from a foreign bag).
+        layout: the layout name.
+        num_vehicles: environmental vehicles at reset.
+        policy: the policy named by the commands applied (the last one seen).
+        steps: decision steps taken.
+        duration: s of simulated time.
+        episode_return: the sum of rewards.
+        min_ttc: s, the smallest time to collision seen (inf if none).
+        max_abs_jerk: m/s^3.
+        fallback_steps: steps driven by a fallback.
+        rejected_commands: commands the simulator refused.
+    """
+
+    episode_id: int = 0
+    seed: int | None = None
+    outcome: int = Outcome.RUNNING
+    layout: str = ''
+    num_vehicles: int = 0
+    policy: str = ''
+    steps: int = 0
+    duration: float = 0.0
+    episode_return: float = 0.0
+    min_ttc: float = math.inf
+    max_abs_jerk: float = 0.0
+    fallback_steps: int = 0
+    rejected_commands: int = 0
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-friendly dict of the fields above, ``outcome_name`` added, inf TTC as None."""
+        d = {f.name: getattr(self, f.name) for f in fields(EpisodeResult)}
+        d['outcome'] = int(self.outcome)
+        d['outcome_name'] = outcome_name(self.outcome)
+        if math.isinf(self.min_ttc):
+            d['min_ttc'] = None
+        return d

@@ -22,7 +22,7 @@ import torch
 
 from intersection_sim.env import SimConfig
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN
-from intersection_sim.state import OUTCOME_PASSED
+from intersection_sim.state import Outcome
 from tmaml_planner.checkpoint import load_checkpoint, make_metadata, save_checkpoint
 from tmaml_planner.learning.agents import DDPG, MAMLDDPG, DDPGConfig, MAMLConfig, ReplayBuffer
 from tmaml_planner.rollout import TEST_BANK_SEED, Episode, run_episodes, state_dim, training_seed
@@ -327,7 +327,7 @@ class Trainer:
                     self._test(tests, test_seeds)
             if bar is not None:
                 recent = self.state.recent_outcomes
-                rate = sum(o == OUTCOME_PASSED for o in recent) / max(len(recent), 1)
+                rate = sum(o == Outcome.PASSED for o in recent) / max(len(recent), 1)
                 bar.n = self.state.episodes
                 bar.set_postfix(pass_rate=f'{rate:.2f}', steps=self.state.env_steps)
                 bar.refresh()

@@ -20,12 +20,7 @@ import numpy as np
 from intersection_sim.conversions import check_acceleration
 from intersection_sim.reward import EpisodeLimits, RewardConfig, outcome_of, reward
 from intersection_sim.runner import COMFORTABLE_STOP
-from intersection_sim.state import (
-    OUTCOME_COLLISION,
-    OUTCOME_PASSED,
-    OUTCOME_RUNNING,
-    TrafficSnapshot,
-)
+from intersection_sim.state import Outcome, TrafficSnapshot
 from tmaml_planner.features import FRAME_SIZE, FrameBuffer, make_frame
 
 
@@ -64,7 +59,7 @@ class Transitions:
     rewards: np.ndarray
     next_states: np.ndarray
     terminals: np.ndarray
-    outcome: int = OUTCOME_RUNNING
+    outcome: int = Outcome.RUNNING
     fallback_steps: int = 0
 
     def __len__(self) -> int:
@@ -109,7 +104,7 @@ def episode_transitions(ep: RecordedEpisode, k: int,
     acts = np.zeros(n, np.float32)
     rews = np.zeros(n, np.float32)
     terms = np.zeros(n, np.float32)
-    outcome = OUTCOME_RUNNING
+    outcome = Outcome.RUNNING
     fallbacks = 0
     for t in range(n):
         prev, cur = snaps[t], snaps[t + 1]
@@ -119,9 +114,9 @@ def episode_transitions(ep: RecordedEpisode, k: int,
         fallbacks += fell_back
         out_s[t], out_n[t], acts[t] = state, nxt, a
         rews[t] = reward(prev, cur, outcome, reward_config)
-        terms[t] = float(outcome in (OUTCOME_PASSED, OUTCOME_COLLISION))
+        terms[t] = float(outcome in (Outcome.PASSED, Outcome.COLLISION))
         state = nxt
-        if outcome != OUTCOME_RUNNING and t + 1 < n:
+        if outcome != Outcome.RUNNING and t + 1 < n:
             raise RecordingError(f'{where}: the episode ended at step {t + 1} but '
                                  f'{n - t - 1} more state(s) were recorded')
     return Transitions(out_s, acts, rews, out_n, terms, outcome, fallbacks)
@@ -139,5 +134,5 @@ def concatenate(parts: Sequence[Transitions]) -> Transitions:
     cat = np.concatenate
     return Transitions(cat([p.states for p in parts]), cat([p.actions for p in parts]),
                        cat([p.rewards for p in parts]), cat([p.next_states for p in parts]),
-                       cat([p.terminals for p in parts]), OUTCOME_RUNNING,
+                       cat([p.terminals for p in parts]), Outcome.RUNNING,
                        sum(p.fallback_steps for p in parts))
