@@ -12,6 +12,9 @@ from ros_helpers import RosTestbed, stale_build_note  # noqa: E402
 
 from intersection_sim.bags import BagWarning  # noqa: E402
 from tmaml_planner.cli.launcher import run_closed_loop  # noqa: E402
+from tmaml_planner.learning.agents import DDPGConfig  # noqa: E402
+from tmaml_planner.learning.bag_training import BagTrainer  # noqa: E402
+from tmaml_planner.learning.sim_training import TrainConfig  # noqa: E402
 from tmaml_planner.recorded.episodes import load_episodes, transitions_of  # noqa: E402
 from tmaml_planner.recorded.transitions import (  # noqa: E402
     RecordingError,
@@ -66,9 +69,14 @@ def _truncate(bag: Path, fraction: float, dst: Path) -> Path:
 def test_a_truncated_bag_gives_its_complete_episodes_with_a_warning(recorded, tmp_path):
     bag, results = recorded
     cut = _truncate(bag, 0.7, tmp_path / 'cut')
-    with pytest.warns(BagWarning, match='truncated'):
-        data = load_episodes([cut])
+    data = load_episodes([cut])
     assert data.truncated == [str(cut)]
+    # The warning is data on the result: which bag, what was recovered and what was lost.
+    assert len(data.warnings) == 1 and isinstance(data.warnings[0], BagWarning)
+    assert data.warnings[0].path == cut
+    assert str(data.warnings[0]).startswith(f'{cut}: truncated bag')
+    assert 'recovered' in str(data.warnings[0]) and 'the rest was lost' in str(data.warnings[0])
+    assert not load_episodes([bag]).warnings
     full = load_episodes([bag])
     # A prefix of the episodes, each identical to the full bag's; the cut one left out.
     n = len(data.episodes)
@@ -83,7 +91,20 @@ def test_a_truncated_bag_gives_its_complete_episodes_with_a_warning(recorded, tm
 def test_a_bag_cut_before_any_complete_episode_says_so(recorded, tmp_path):
     bag, _ = recorded
     cut = _truncate(bag, 0.2, tmp_path / 'part')
-    with pytest.warns(BagWarning):
-        data = load_episodes([cut])
+    data = load_episodes([cut])
+    assert [w.path for w in data.warnings] == [cut]
     with pytest.raises(RecordingError, match='no complete episode'):
         transitions_of(data, 4)
+
+
+def test_bag_trainer_reports_the_warnings_of_a_truncated_bag(recorded, tmp_path):
+    """BagTrainer keeps what a truncated bag lost in its report (trainer_node logs it)."""
+    bag, _ = recorded
+    cut = _truncate(bag, 0.7, tmp_path / 'cut')
+    trainer = BagTrainer(TrainConfig(algorithm='t_ddpg', seed=0,
+                                     ddpg=DDPGConfig(hidden=(32, 32), batch_size=32)))
+    report = trainer.add_bag(cut)
+    assert report.ok and report.episodes >= 1
+    assert len(report.warnings) == 1 and report.warnings[0].startswith(f'{cut}: truncated bag')
+    assert report.as_dict()['warnings'] == report.warnings
+    assert not trainer.add_bag(bag).warnings

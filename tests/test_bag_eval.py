@@ -56,7 +56,7 @@ def bag_eval(*args: str | Path, timeout: float = 120.0) -> subprocess.CompletedP
 def test_closed_loop_replay_reproduces_the_simulators_results(recorded) -> None:
     bag, results = recorded
     data = load_replay([bag])
-    assert [e['seed'] for e in data.logged] == [SEED + i for i in range(EPISODES)]
+    assert [e.seed for e in data.logged] == [SEED + i for i in range(EPISODES)]
     replayed = closed_loop(data, make_policy('rule_based'))
     for r, sim, ep in zip(replayed, results, data.episodes, strict=True):
         assert (r.outcome, r.steps, r.seed) == (sim['outcome'], sim['steps'], sim['seed'])
@@ -176,6 +176,9 @@ def test_truncated_bag_evaluates_the_complete_episodes_with_a_warning(recorded,
     report = json.loads(out.read_text())
     n = report['rows'][1]['scenarios']
     assert 0 < n < EPISODES and report['truncated'] == [str(cut)]
+    assert len(report['warnings']) == 1
+    assert report['warnings'][0].startswith(f'{cut}: truncated bag')
+    assert report['warnings'][0] in res.stderr
     assert f'evaluating the {n} complete episode(s)' in res.stderr
     assert report['rows'][1]['same_outcome_as_log'] == n
     part = _truncate(bag, 0.1, tmp_path / 'part')

@@ -15,15 +15,10 @@ import numpy as np
 import pytest
 
 from intersection_sim.env import IntersectionEnv, SimConfig, integrate
-from intersection_sim.state import (
-    OUTCOME_COLLISION,
-    OUTCOME_PASSED,
-    OUTCOME_TIMEOUT,
-)
+from intersection_sim.state import Outcome
 from tmaml_planner.planner_core import SOURCE_FALLBACK, SOURCE_POLICY, PlannerCore
 from tmaml_planner.policies import make_policy
 from tmaml_planner.recorded.replay import (
-    OUTCOME_LOG_ENDED,
     Answer,
     ReplayData,
     closed_loop,
@@ -138,7 +133,7 @@ def test_non_reactive_replay_equals_the_simulator_where_no_vehicle_reacts(runs) 
         if m['steps'] <= r.logged_steps:
             assert (r.outcome, r.steps) == (m['outcome'], m['steps'])
         else:     # the simulator's episode went on past the end of the logged traffic
-            assert (r.outcome, r.steps) == (OUTCOME_LOG_ENDED, r.logged_steps)
+            assert (r.outcome, r.steps) == (Outcome.LOG_ENDED, r.logged_steps)
     assert differ == REACTING
     # The caveat shows: e.g. a vehicle yielded in the simulator and the ego passed earlier.
     outcomes = {ep.episode_id: (replay_episode(ep, core).steps, m['steps'])
@@ -153,10 +148,10 @@ def test_summary_counts_log_ended_apart_and_formats_a_table(runs) -> None:
     row = summarize_closed_loop(results, 't_maml_ddpg')
     n = len(results)
     counts = {k: sum(r.outcome == k for r in results)
-              for k in (OUTCOME_PASSED, OUTCOME_COLLISION, OUTCOME_TIMEOUT, OUTCOME_LOG_ENDED)}
+              for k in (Outcome.PASSED, Outcome.COLLISION, Outcome.TIMEOUT, Outcome.LOG_ENDED)}
     assert sum(counts.values()) == n == row['scenarios']
-    assert counts[OUTCOME_LOG_ENDED] > 0
-    assert row['log_ended_rate'] == counts[OUTCOME_LOG_ENDED] / n
+    assert counts[Outcome.LOG_ENDED] > 0
+    assert row['log_ended_rate'] == counts[Outcome.LOG_ENDED] / n
     assert (row['pass_rate'] + row['collision_rate'] + row['timeout_rate']
             + row['log_ended_rate']) == pytest.approx(1.0)
     lo, hi = row['log_ended_rate_ci95']
@@ -164,7 +159,7 @@ def test_summary_counts_log_ended_apart_and_formats_a_table(runs) -> None:
     assert row['same_outcome_as_log'] == sum(r.outcome == r.logged_outcome for r in results)
     assert row['min_ttc_s'] == min(r.min_ttc for r in results if math.isfinite(r.min_ttc))
     log_row = summarize_closed_loop(logged_results(data), 'log')
-    assert log_row['pass_rate'] == sum(m['outcome'] == OUTCOME_PASSED
+    assert log_row['pass_rate'] == sum(m['outcome'] == Outcome.PASSED
                                        for _, m in runs['rule_based']) / n
     assert log_row['log_ended_rate'] == 0.0
     table = format_closed_loop_table([log_row, row])

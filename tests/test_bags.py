@@ -11,10 +11,10 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import time
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +48,7 @@ from intersection_sim.bags import (  # noqa: E402
 )
 from intersection_sim.conversions import snapshot_to_msg  # noqa: E402
 from intersection_sim.env import IntersectionEnv  # noqa: E402
+from intersection_sim.state import Outcome  # noqa: E402
 from tmaml_msgs.msg import (  # noqa: E402
     AccelCommand,
     EpisodeEvent,
@@ -149,10 +150,8 @@ def _by_topic(msgs: list[tuple[str, Any, int]]) -> dict[str, list[tuple[Any, int
 # -- round trips ---------------------------------------------------------------------------
 def test_read_bag_returns_what_was_written(written) -> None:
     path, msgs = written
-    with warnings.catch_warnings():
-        warnings.simplefilter('error', BagWarning)          # an intact bag reads without a warning
-        got = read_bag(path)
-    assert got.complete and got.path == path
+    got = read_bag(path)
+    assert got.complete and got.path == path and got.warnings == []   # intact: no warning
     assert got.topics == {k: f'/{k}' for k in TOPIC_TYPES}
     expected = _by_topic(msgs)
     for topic in TOPIC_TYPES:
@@ -172,8 +171,9 @@ def test_read_bag_returns_what_was_written(written) -> None:
         snap = env.step(cmd.msg.acceleration)[0]
         assert s == snap
     events = got.events()
-    assert [e['outcome_name'] for e in events][0] == 'started'
-    assert events[0]['min_ttc'] is None and events[1]['min_ttc'] == 1.25
+    assert events[0].outcome == Outcome.STARTED and events[0].as_dict()['outcome_name'] == \
+        'started'
+    assert events[0].as_dict()['min_ttc'] is None and events[1].min_ttc == 1.25
 
 
 def test_rosbags_anyreader_decodes_with_the_stored_definitions(written) -> None:
@@ -385,12 +385,14 @@ def test_truncated_bag_recovers_a_prefix_with_a_warning(written, tmp_path: Path)
     cut = tmp_path / 'cut'
     cut.mkdir()
     (cut / 'cut_0.mcap').write_bytes(data[:int(0.6 * len(data))])
-    with pytest.warns(BagWarning, match=r'truncated bag .*no metadata\.yaml.*recovered (\d+) '
-                                        r'messages, the rest was lost') as rec:
-        got = read_bag(cut)
+    got = read_bag(cut)
     assert not got.complete
+    [warning] = got.warnings
+    assert isinstance(warning, BagWarning) and warning.path == cut
+    assert re.match(rf'{re.escape(str(cut))}: truncated bag .*no metadata\.yaml.*recovered '
+                    rf'(\d+) messages, the rest was lost', str(warning))
     n = sum(len(v) for v in got.messages.values())
-    assert f'recovered {n} messages' in str(rec[0].message)
+    assert f'recovered {n} messages' in str(warning)
     assert 0.4 * len(msgs) < n < 0.6 * len(msgs)
     # Exactly a prefix of what was written, in order, field by field.
     assert [(name, m.log_time_ns) for name, m in got.ordered()] == \
@@ -398,12 +400,9 @@ def test_truncated_bag_recovers_a_prefix_with_a_warning(written, tmp_path: Path)
     for (topic, msg, _), (_, rec_msg) in zip(msgs[:n], got.ordered(), strict=True):
         assert_same(msg, rec_msg.msg, topic)
     # A repaired copy is a complete bag with the same messages, read without a warning.
-    with pytest.warns(BagWarning):
-        assert repair_bag(cut, tmp_path / 'repaired') == n
-    with warnings.catch_warnings():
-        warnings.simplefilter('error', BagWarning)
-        again = read_bag(tmp_path / 'repaired')
-    assert again.complete
+    assert repair_bag(cut, tmp_path / 'repaired') == n
+    again = read_bag(tmp_path / 'repaired')
+    assert again.complete and again.warnings == []
     assert [m.raw for _, m in again.ordered()] == [m.raw for _, m in got.ordered()]
 
 
@@ -412,14 +411,15 @@ def test_complete_mcap_without_metadata_yaml_reads_with_a_warning(written, tmp_p
     copy = tmp_path / 'nometa'
     copy.mkdir()
     shutil.copy(path / f'{path.name}_0.mcap', copy / 'nometa_0.mcap')
-    with pytest.warns(BagWarning, match='no metadata.yaml'):
-        got = read_bag(copy)
+    got = read_bag(copy)
     assert got.complete
+    assert [str(w) for w in got.warnings] == [
+        f'{copy}: no metadata.yaml; reading the .mcap files alone (`ros2 bag reindex` can '
+        f'recreate it)']
     assert [(k, m.log_time_ns) for k, m in got.ordered()] == [(k, t) for k, _, t in msgs]
     # A bare .mcap file reads too (no warning: there is no directory to expect metadata in).
-    with warnings.catch_warnings():
-        warnings.simplefilter('error', BagWarning)
-        bare = read_bag(copy / 'nometa_0.mcap')
+    bare = read_bag(copy / 'nometa_0.mcap')
+    assert bare.warnings == []
     assert sum(len(v) for v in bare.messages.values()) == len(msgs)
 
 
@@ -434,8 +434,8 @@ def test_flush_puts_everything_on_disk(tmp_path: Path) -> None:
     snapshot.mkdir()
     shutil.copy(bag.storage_path, snapshot / 'killed_0.mcap')
     bag.close()
-    with pytest.warns(BagWarning, match=f'recovered {len(msgs)} messages'):
-        got = read_bag(snapshot)
+    got = read_bag(snapshot)
+    assert len(got.warnings) == 1 and f'recovered {len(msgs)} messages' in str(got.warnings[0])
     assert [(k, m.log_time_ns) for k, m in got.ordered()] == [(k, t) for k, _, t in msgs]
 
 
@@ -448,11 +448,9 @@ def test_sim_node_records_the_closed_loop(bed: RosTestbed) -> None:
                               timeout=60.0, env=bed.env,
                               extra_sim_params={'bag_path': str(bag_path)})
     assert len(results) == 2, stale_build_note()
-    with warnings.catch_warnings():
-        warnings.simplefilter('error', BagWarning)
-        got = read_bag(bag_path)
-    assert got.complete
-    events = got.events()
+    got = read_bag(bag_path)
+    assert got.complete and got.warnings == []
+    events = [e.as_dict() for e in got.events()]
     assert [(e['episode_id'], e['outcome_name']) for e in events
             if e['outcome_name'] == 'started'] == [(0, 'started'), (1, 'started')]
     ends = [e for e in events if e['outcome_name'] != 'started']
@@ -494,15 +492,13 @@ def test_sim_node_stopped_by_a_signal_leaves_a_bag(bed: RosTestbed, sig: int) ->
     assert proc.wait(15.0) is not None
     if sig == signal.SIGKILL:
         assert not (bag_path / 'metadata.yaml').exists()
-        with pytest.warns(BagWarning, match='truncated bag'):
-            got = read_bag(bag_path)
+        got = read_bag(bag_path)
         assert not got.complete
+        assert len(got.warnings) == 1 and 'truncated bag' in str(got.warnings[0])
     else:
         assert (bag_path / 'metadata.yaml').exists(), bed.logs()
-        with warnings.catch_warnings():
-            warnings.simplefilter('error', BagWarning)
-            got = read_bag(bag_path)
-        assert got.complete
+        got = read_bag(bag_path)
+        assert got.complete and got.warnings == []
     states = got['traffic_state']
     assert len(states) > 100
     assert got['episode_event'][0].msg.outcome == EpisodeEvent.OUTCOME_STARTED

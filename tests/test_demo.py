@@ -32,8 +32,9 @@ def test_demo_prints_the_table_and_the_json_path_last(tmp_path, policy):
     assert data['policy'] == policy and data['scenarios'] == 3
     # The demo leaves its bag behind, named in the JSON, with every episode in it.
     from intersection_sim.bags import read_bag
+    from intersection_sim.state import Outcome
     bag = read_bag(tmp_path / data['bag'])
-    ends = [e for e in bag.events() if e['outcome_name'] != 'started']
+    ends = [e for e in bag.events() if e.outcome != Outcome.STARTED]
     assert len(ends) == 3 and bag.complete
     assert data['pass_rate'] + data['collision_rate'] + data['timeout_rate'] == pytest.approx(1)
     table = next(line for line in lines if line.startswith(policy))

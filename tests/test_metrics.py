@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from intersection_sim.state import OUTCOME_COLLISION, OUTCOME_PASSED, OUTCOME_TIMEOUT
+from intersection_sim.state import Outcome
 from tmaml_planner.metrics import format_table, summarize, wilson_interval
 
 
@@ -31,13 +31,13 @@ def test_wilson_interval_edges():
 
 
 RESULTS = [
-    {'outcome': OUTCOME_PASSED, 'duration': 8.0, 'min_ttc': 2.0, 'max_abs_jerk': 1.0,
+    {'outcome': Outcome.PASSED, 'duration': 8.0, 'min_ttc': 2.0, 'max_abs_jerk': 1.0,
      'fallback_steps': 2},
-    {'outcome': OUTCOME_PASSED, 'duration': 10.0, 'min_ttc': None, 'max_abs_jerk': 3.0},
-    {'outcome': OUTCOME_PASSED, 'duration': 12.5, 'min_ttc': math.inf},
-    {'outcome': OUTCOME_COLLISION, 'duration': 4.0, 'min_ttc': 0.0, 'max_abs_jerk': 8.0,
+    {'outcome': Outcome.PASSED, 'duration': 10.0, 'min_ttc': None, 'max_abs_jerk': 3.0},
+    {'outcome': Outcome.PASSED, 'duration': 12.5, 'min_ttc': math.inf},
+    {'outcome': Outcome.COLLISION, 'duration': 4.0, 'min_ttc': 0.0, 'max_abs_jerk': 8.0,
      'fallback_steps': 1},
-    {'outcome': OUTCOME_TIMEOUT, 'duration': 30.0, 'min_ttc': 4.0},
+    {'outcome': Outcome.TIMEOUT, 'duration': 30.0, 'min_ttc': 4.0},
 ]
 
 

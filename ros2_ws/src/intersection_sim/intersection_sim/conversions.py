@@ -10,7 +10,7 @@ from typing import Any
 
 from intersection_sim.layout import NAMED_LAYOUTS
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN
-from intersection_sim.state import TrafficSnapshot, VehicleSnap
+from intersection_sim.state import EpisodeResult, TrafficSnapshot, VehicleSnap
 
 MAX_OTHERS = 64
 _FLOAT_FIELDS = ('x', 'y', 'yaw', 'speed', 'acceleration', 'length', 'width', 'path_s')
@@ -89,6 +89,57 @@ def snapshot_from_msg(m: Any) -> TrafficSnapshot:
                                   f'(ids {ids})')
     return TrafficSnapshot(step=int(m.step), episode_id=int(m.episode_id), layout=m.layout,
                            sim_time=float(m.sim_time), ego=ego, others=others)
+
+
+_EVENT_INTS = ('episode_id', 'seed', 'outcome', 'num_vehicles', 'steps', 'fallback_steps',
+               'rejected_commands')
+_EVENT_FLOATS = ('duration', 'episode_return', 'min_ttc', 'max_abs_jerk')
+
+
+def result_to_msg(res: EpisodeResult, msg_cls: Any, stamp: Any = None,
+                  frame_id: str = 'map') -> Any:
+    """Build a ``tmaml_msgs/EpisodeEvent`` from an episode result (``stamp`` a Time)."""
+    m = msg_cls()
+    if stamp is not None:
+        m.header.stamp = stamp
+    m.header.frame_id = frame_id
+    for name in _EVENT_INTS:
+        setattr(m, name, int(getattr(res, name) or 0))
+    for name in _EVENT_FLOATS:
+        setattr(m, name, float(getattr(res, name)))
+    m.layout = res.layout
+    m.policy = res.policy
+    return m
+
+
+def result_from_msg(m: Any) -> EpisodeResult:
+    """Convert a ``tmaml_msgs/EpisodeEvent`` (rosbags or rclpy) to an episode result.
+
+    An outcome code that is not an :class:`~intersection_sim.state.Outcome` stays a plain int
+    (its ``outcome_name`` reads ``unknown (<code>)``).
+    """
+    values: dict[str, Any] = {name: int(getattr(m, name)) for name in _EVENT_INTS}
+    values.update({name: float(getattr(m, name)) for name in _EVENT_FLOATS})
+    return EpisodeResult(layout=str(m.layout), policy=str(m.policy), **values)
+
+
+def command_to_msg(cmd: Any, msg_cls: Any, header: Any = None) -> Any:
+    """Build a ``tmaml_msgs/AccelCommand`` from a command (fields as the message's).
+
+    ``cmd`` has ``episode_id``, ``step``, ``acceleration``, ``source``, ``policy`` and
+    ``reason`` (a :class:`tmaml_planner.planner_core.Command`); ``header`` is the answered
+    state's header, echoed.
+    """
+    m = msg_cls()
+    if header is not None:
+        m.header = header
+    m.episode_id = int(cmd.episode_id)
+    m.step = int(cmd.step)
+    m.acceleration = float(cmd.acceleration)
+    m.source = int(cmd.source)
+    m.policy = str(cmd.policy)
+    m.reason = str(cmd.reason)
+    return m
 
 
 def check_acceleration(value: float) -> str:

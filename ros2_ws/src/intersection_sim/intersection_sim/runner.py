@@ -7,41 +7,11 @@ per-episode metrics that go into an EpisodeEvent.
 
 from __future__ import annotations
 
-import math
-from dataclasses import asdict, dataclass
-
 from intersection_sim.conversions import check_acceleration
 from intersection_sim.env import IntersectionEnv, SimConfig
-from intersection_sim.state import OUTCOME_NAMES, TrafficSnapshot
+from intersection_sim.state import EpisodeResult, Outcome, TrafficSnapshot
 
 COMFORTABLE_STOP = -1.0   # m/s^2, applied when no usable command is there
-
-
-@dataclass
-class EpisodeResult:
-    """What an EpisodeEvent carries at the end of an episode."""
-
-    episode_id: int
-    seed: int
-    outcome: int
-    layout: str
-    num_vehicles: int
-    policy: str
-    steps: int = 0
-    duration: float = 0.0
-    episode_return: float = 0.0
-    min_ttc: float = math.inf
-    max_abs_jerk: float = 0.0
-    fallback_steps: int = 0
-    rejected_commands: int = 0
-
-    def as_dict(self) -> dict[str, object]:
-        """JSON-friendly dict, with the outcome's name added."""
-        d: dict[str, object] = asdict(self)
-        d['outcome_name'] = OUTCOME_NAMES[self.outcome]
-        if math.isinf(self.min_ttc):
-            d['min_ttc'] = None
-        return d
 
 
 class SimRunner:
@@ -74,7 +44,8 @@ class SimRunner:
         seed = self.seed_of(self.episode_index)
         snap, info = self.env.reset(seed=seed, options={'episode_id': self.episode_index})
         self.snapshot = snap
-        self.result = EpisodeResult(episode_id=self.episode_index, seed=seed, outcome=0,
+        self.result = EpisodeResult(episode_id=self.episode_index, seed=seed,
+                                    outcome=Outcome.STARTED,
                                     layout=snap.layout,
                                     num_vehicles=len(info['task'].vehicles), policy='')
         return snap, self.result
@@ -119,7 +90,7 @@ class SimRunner:
         if not (term or trunc):
             return snap, None
         m = info['metrics']
-        res.outcome = int(info['outcome'])
+        res.outcome = Outcome(info['outcome'])
         res.steps = int(m['steps'])
         res.duration = float(m['duration'])
         res.episode_return = float(m['return'])

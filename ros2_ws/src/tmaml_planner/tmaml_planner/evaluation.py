@@ -57,7 +57,7 @@ def evaluate(policy_spec: str, seeds: Sequence[int], config: SimConfig | None = 
 
 def summary(policy_name: str, episodes: Sequence[Episode]) -> dict[str, Any]:
     """:func:`tmaml_planner.metrics.summarize` of evaluated episodes."""
-    return summarize([e.as_result() for e in episodes], policy=policy_name)
+    return summarize([e.as_dict() for e in episodes], policy=policy_name)
 
 
 def early_test_return(test_returns: Sequence[float]) -> float:

@@ -6,7 +6,7 @@ import math
 from collections.abc import Iterable, Mapping
 from typing import Any
 
-from intersection_sim.state import OUTCOME_COLLISION, OUTCOME_PASSED, OUTCOME_TIMEOUT
+from intersection_sim.state import Outcome
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -29,24 +29,24 @@ def summarize(results: Iterable[Mapping[str, Any]], policy: str) -> dict[str, An
     rs = list(results)
     n = len(rs)
     counts = {k: sum(1 for r in rs if r['outcome'] == k)
-              for k in (OUTCOME_PASSED, OUTCOME_COLLISION, OUTCOME_TIMEOUT)}
-    passed = [float(r['duration']) for r in rs if r['outcome'] == OUTCOME_PASSED]
+              for k in (Outcome.PASSED, Outcome.COLLISION, Outcome.TIMEOUT)}
+    passed = [float(r['duration']) for r in rs if r['outcome'] == Outcome.PASSED]
     ttcs = [float(r['min_ttc']) for r in rs if r.get('min_ttc') is not None
             and math.isfinite(float(r['min_ttc']))]
     jerks = [float(r['max_abs_jerk']) for r in rs if 'max_abs_jerk' in r]
 
-    def rate(k: int) -> float:
+    def rate(k: Outcome) -> float:
         return counts[k] / n if n else 0.0
 
     return {
         'policy': policy,
         'scenarios': n,
-        'pass_rate': rate(OUTCOME_PASSED),
-        'collision_rate': rate(OUTCOME_COLLISION),
-        'timeout_rate': rate(OUTCOME_TIMEOUT),
-        'pass_rate_ci95': list(wilson_interval(counts[OUTCOME_PASSED], n)),
-        'collision_rate_ci95': list(wilson_interval(counts[OUTCOME_COLLISION], n)),
-        'timeout_rate_ci95': list(wilson_interval(counts[OUTCOME_TIMEOUT], n)),
+        'pass_rate': rate(Outcome.PASSED),
+        'collision_rate': rate(Outcome.COLLISION),
+        'timeout_rate': rate(Outcome.TIMEOUT),
+        'pass_rate_ci95': list(wilson_interval(counts[Outcome.PASSED], n)),
+        'collision_rate_ci95': list(wilson_interval(counts[Outcome.COLLISION], n)),
+        'timeout_rate_ci95': list(wilson_interval(counts[Outcome.TIMEOUT], n)),
         'mean_time_to_pass_s': sum(passed) / len(passed) if passed else None,
         'mean_min_ttc_s': sum(ttcs) / len(ttcs) if ttcs else None,
         'mean_max_abs_jerk': sum(jerks) / len(jerks) if jerks else None,

@@ -16,7 +16,7 @@ import numpy as np
 
 from intersection_sim.batched import BatchedIntersectionEnv
 from intersection_sim.env import SimConfig
-from intersection_sim.state import TrafficSnapshot
+from intersection_sim.state import EpisodeResult, Outcome, TrafficSnapshot
 from tmaml_planner.features import FRAME_SIZE, FrameBuffer, make_frames
 
 # Seeds of the scenario banks; disjoint ranges, so no test scenario is ever trained on.
@@ -70,32 +70,15 @@ class LazySnapshots(Sequence[TrafficSnapshot]):
         return self._cache[j]
 
 
-@dataclass
-class Episode:
-    """One finished episode and, when recorded, its transitions."""
+@dataclass(kw_only=True)
+class Episode(EpisodeResult):
+    """One finished episode of :func:`run_episodes` and, when recorded, its transitions."""
 
-    seed: int
-    outcome: int
-    steps: int
-    duration: float
-    episode_return: float
-    min_ttc: float
-    max_abs_jerk: float
     states: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
     actions: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
     rewards: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
     next_states: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
     terminals: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
-    num_vehicles: int = 0
-    layout: str = ''
-
-    def as_result(self) -> dict[str, object]:
-        """Return the metrics, in the form :func:`tmaml_planner.metrics.summarize` reads."""
-        return {'seed': self.seed, 'outcome': self.outcome, 'steps': self.steps,
-                'duration': self.duration, 'episode_return': self.episode_return,
-                'min_ttc': self.min_ttc if np.isfinite(self.min_ttc) else None,
-                'max_abs_jerk': self.max_abs_jerk, 'num_vehicles': self.num_vehicles,
-                'layout': self.layout}
 
 
 def run_episodes(seeds: Sequence[int], policy: BatchPolicy, k: int, *,
@@ -152,7 +135,7 @@ def run_episodes(seeds: Sequence[int], policy: BatchPolicy, k: int, *,
 
 
 def _episode(seed: int, m: dict, traj: list, nveh: int, layout: str) -> Episode:
-    ep = Episode(seed=seed, outcome=int(m['outcome']), steps=int(m['steps']),
+    ep = Episode(seed=seed, outcome=Outcome(m['outcome']), steps=int(m['steps']),
                  duration=float(m['duration']), episode_return=float(m['return']),
                  min_ttc=float(m['min_ttc']), max_abs_jerk=float(m['max_abs_jerk']),
                  num_vehicles=nveh, layout=layout)

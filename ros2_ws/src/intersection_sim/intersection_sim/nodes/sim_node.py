@@ -15,13 +15,13 @@ from rclpy.task import Future
 from std_srvs.srv import Trigger
 
 from intersection_sim.bags import BagError, BagWriter, OfferedQos
-from intersection_sim.conversions import snapshot_to_msg
+from intersection_sim.conversions import result_to_msg, snapshot_to_msg
 from intersection_sim.env import SimConfig
 from intersection_sim.layout import NAMED_LAYOUTS
 from intersection_sim.nodes.ros_params import describe
-from intersection_sim.runner import EpisodeResult, SimRunner
+from intersection_sim.runner import SimRunner
 from intersection_sim.scenario import ScenarioConfig
-from intersection_sim.state import OUTCOME_NAMES, TrafficSnapshot
+from intersection_sim.state import EpisodeResult, TrafficSnapshot, outcome_name
 from tmaml_msgs.msg import AccelCommand, EpisodeEvent, TrafficState, VehicleState
 
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
@@ -130,22 +130,7 @@ class SimNode(Node):
         self._last_pub = time.monotonic()
 
     def _publish_event(self, res: EpisodeResult) -> None:
-        e = EpisodeEvent()
-        e.header.stamp = self.get_clock().now().to_msg()
-        e.header.frame_id = 'map'
-        e.episode_id = res.episode_id
-        e.seed = res.seed
-        e.outcome = res.outcome
-        e.layout = res.layout
-        e.num_vehicles = res.num_vehicles
-        e.policy = res.policy
-        e.steps = res.steps
-        e.duration = res.duration
-        e.episode_return = res.episode_return
-        e.min_ttc = res.min_ttc
-        e.max_abs_jerk = res.max_abs_jerk
-        e.fallback_steps = res.fallback_steps
-        e.rejected_commands = res.rejected_commands
+        e = result_to_msg(res, EpisodeEvent, stamp=self.get_clock().now().to_msg())
         self.event_pub.publish(e)
         self._record('episode_event', e)
 
@@ -160,7 +145,7 @@ class SimNode(Node):
         if self.bag is not None:
             self.bag.flush()     # a finished episode is on disk even if the node is killed
         self.get_logger().info(
-            f'episode {res.episode_id} (seed {res.seed}): {OUTCOME_NAMES[res.outcome]} after '
+            f'episode {res.episode_id} (seed {res.seed}): {outcome_name(res.outcome)} after '
             f'{res.duration:.1f} s, return {res.episode_return:.1f}, '
             f'{res.fallback_steps} fallback steps, {res.rejected_commands} rejected commands')
         if self.results_path:

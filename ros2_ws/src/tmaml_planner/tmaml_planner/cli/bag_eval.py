@@ -19,12 +19,11 @@ import json
 import sys
 import tempfile
 import time
-import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from intersection_sim.bags import BagError, BagWarning
+from intersection_sim.bags import BagError
 from tmaml_planner.checkpoint import CheckpointError
 from tmaml_planner.policies import DEFAULT_POLICY, Policy, make_policy
 from tmaml_planner.recorded.replay import (
@@ -88,15 +87,13 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _load(paths: Sequence[Path]) -> ReplayData:
-    with warnings.catch_warnings(record=True):
-        warnings.simplefilter('always', BagWarning)
-        try:
-            data = load_replay(paths)
-        except BagError as exc:
-            hint = f'. {_BAG_HINT}' if 'empty bag' in str(exc) else ''
-            raise BadInputError(f'{exc}{hint}') from None
-        except (ReplayError, RecordingError) as exc:
-            raise BadInputError(str(exc)) from None
+    try:
+        data = load_replay(paths)
+    except BagError as exc:
+        hint = f'. {_BAG_HINT}' if 'empty bag' in str(exc) else ''
+        raise BadInputError(f'{exc}{hint}') from None
+    except (ReplayError, RecordingError) as exc:
+        raise BadInputError(str(exc)) from None
     for w in data.warnings:
         print(f'{PROG}: warning: {w}', file=sys.stderr)
     if data.truncated:
@@ -256,7 +253,7 @@ def run(argv: Sequence[str] | None = None) -> int:
         else:
             report = _open_loop(args, data, specs)
         report = {'command': args.command, 'bags': data.bags, 'truncated': data.truncated,
-                  'skipped': data.skipped, 'warnings': data.warnings,
+                  'skipped': data.skipped, 'warnings': [str(w) for w in data.warnings],
                   'wall_time_s': round(time.monotonic() - t0, 2), **report}
         if args.plot is not None:
             print(f'plot: {args.plot}')

@@ -46,7 +46,6 @@ from __future__ import annotations
 import math
 import os
 import time
-import warnings
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -56,7 +55,7 @@ import numpy as np
 import torch
 import yaml
 
-from intersection_sim.bags import BagError, BagWarning
+from intersection_sim.bags import BagError
 from tmaml_planner.checkpoint import (
     CheckpointError,
     load_checkpoint,
@@ -118,7 +117,7 @@ class BagReport:
         episodes: complete episodes used.
         transitions: transitions added to the replay buffer.
         skipped: episodes left out, with the reason of each.
-        warnings: warnings while reading (a truncated bag).
+        warnings: what reading the bag lost (a truncated bag), as texts.
         error: why the whole bag was refused ('' when it was used).
         duplicate: the bag had been added before (nothing added again).
     """
@@ -243,8 +242,8 @@ class BagTrainer:
     def add_bag(self, path: str | os.PathLike[str]) -> BagReport:
         """Add the complete episodes of one bag to the replay buffer.
 
-        A truncated bag is used up to its last complete chunk; its warning is passed on
-        (:class:`~intersection_sim.bags.BagWarning`) and kept in the report.
+        A truncated bag is used up to its last complete chunk; its warning
+        (:class:`~intersection_sim.bags.BagWarning`) is kept in the report's ``warnings``.
 
         Raises:
             BagError: unreadable, empty, or without our topics (the message says which).
@@ -255,12 +254,8 @@ class BagTrainer:
         if key in self.bags:
             report.duplicate = True
             return report
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter('always', BagWarning)
-            data = load_episodes([path])
-        for w in caught:
-            report.warnings.append(str(w.message))
-            warnings.warn(w.message, w.category, stacklevel=2)
+        data = load_episodes([path])
+        report.warnings = [str(w) for w in data.warnings]
         report.skipped = list(data.skipped)
         parts: list[Transitions] = []
         for ep in data.episodes:

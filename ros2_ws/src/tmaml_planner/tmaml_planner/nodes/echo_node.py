@@ -6,8 +6,10 @@ import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
+from intersection_sim.conversions import command_to_msg
 from tmaml_msgs.msg import AccelCommand, TrafficState
 from tmaml_planner.nodes.planner_node import RELIABLE
+from tmaml_planner.planner_core import SOURCE_POLICY, Command
 
 
 class EchoNode(Node):
@@ -20,13 +22,9 @@ class EchoNode(Node):
         self.create_subscription(TrafficState, 'traffic_state', self._on_state, RELIABLE)
 
     def _on_state(self, msg: TrafficState) -> None:
-        out = AccelCommand()
-        out.header = msg.header
-        out.step = msg.step
-        out.episode_id = msg.episode_id
-        out.acceleration = 0.0
-        out.policy = 'echo'
-        self.pub.publish(out)
+        cmd = Command(episode_id=msg.episode_id, step=msg.step, acceleration=0.0,
+                      source=SOURCE_POLICY, policy='echo')
+        self.pub.publish(command_to_msg(cmd, AccelCommand, msg.header))
 
 
 def main(args: list[str] | None = None) -> None:

@@ -13,7 +13,7 @@ from rclpy.serialization import deserialize_message
 from rclpy.time import Time
 from std_srvs.srv import Trigger
 
-from intersection_sim.conversions import InvalidMessageError, snapshot_from_msg
+from intersection_sim.conversions import InvalidMessageError, command_to_msg, snapshot_from_msg
 from tmaml_msgs.msg import AccelCommand, TrafficState
 from tmaml_planner.checkpoint import CheckpointError
 from tmaml_planner.planner_core import Command, PlannerCore
@@ -93,16 +93,7 @@ class PlannerNode(Node):
         return response
 
     def _publish(self, cmd: Command, header: object | None) -> None:
-        out = AccelCommand()
-        if header is not None:
-            out.header = header
-        out.step = cmd.step
-        out.episode_id = cmd.episode_id
-        out.acceleration = cmd.acceleration
-        out.source = cmd.source
-        out.policy = cmd.policy
-        out.reason = cmd.reason
-        self.pub.publish(out)
+        self.pub.publish(command_to_msg(cmd, AccelCommand, header))
         if cmd.reason:
             self.get_logger().warning(f'fallback for episode {cmd.episode_id} step '
                                       f'{cmd.step}: {cmd.reason}', throttle_duration_sec=1.0)

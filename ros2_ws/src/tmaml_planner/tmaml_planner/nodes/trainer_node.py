@@ -13,7 +13,6 @@ from __future__ import annotations
 import json
 import sys
 import time
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +24,6 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
 from std_msgs.msg import String
 
-from intersection_sim.bags import BagWarning
 from intersection_sim.nodes.ros_params import describe
 from tmaml_planner.checkpoint import CheckpointError
 from tmaml_planner.learning.bag_training import (
@@ -94,9 +92,7 @@ class TrainerNode(Node):
                                 torch_threads=threads)
         state = state_path or state_path_for(output)
         start = str(state) if _exists(state) else (init or None)
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter('always', BagWarning)
-            trainer = BagTrainer(cfg, bc_alpha=bc_alpha, init=start)
+        trainer = BagTrainer(cfg, bc_alpha=bc_alpha, init=start)
         self.session = TrainingSession(trainer, output, updates_per_bag=per_bag,
                                        total_updates=total, state_path=state)
         self.get_logger().info(
@@ -104,9 +100,9 @@ class TrainerNode(Node):
             f'{per_bag} updates per bag, total {total or "unlimited"}; output {output}'
             + (f'; started from {start} ({len(trainer.bags)} bags, {trainer.updates} '
                f'updates)' if start else ''))
-        for w in caught:
-            self.get_logger().warning(str(w.message))
         for report in trainer.resume_reports:
+            for w in report.warnings:
+                self.get_logger().warning(f'resumed bag {report.path}: {w}')
             if report.error:
                 self.get_logger().error(f'resumed state lists bag {report.path}, now '
                                         f'unusable: {report.error}')
@@ -158,9 +154,7 @@ class TrainerNode(Node):
     def _on_tick(self) -> None:
         if self.finished.done():
             return
-        with warnings.catch_warnings(record=True):
-            warnings.simplefilter('always', BagWarning)   # kept in the reports instead
-            events = self.session.step(self.chunk)
+        events = self.session.step(self.chunk)
         for e in events:
             self._publish(e)
         s = self.session

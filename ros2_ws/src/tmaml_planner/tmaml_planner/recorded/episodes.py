@@ -15,7 +15,6 @@ out and counted.
 from __future__ import annotations
 
 import os
-import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,7 +22,7 @@ from pathlib import Path
 from intersection_sim.bags import BagContents, BagWarning, read_bag, state_to_snapshot
 from intersection_sim.conversions import InvalidMessageError
 from intersection_sim.reward import EpisodeLimits, outcome_of
-from intersection_sim.state import OUTCOME_RUNNING
+from intersection_sim.state import Outcome
 from tmaml_planner.recorded.transitions import (
     RecordedEpisode,
     RecordingError,
@@ -35,12 +34,29 @@ from tmaml_planner.recorded.transitions import (
 
 @dataclass
 class BagEpisodes:
-    """The complete episodes of one or more bags and what was left out, with reasons."""
+    """The complete episodes of one or more bags and what was left out, with reasons.
+
+    Attributes:
+        episodes: the complete episodes, bag after bag.
+        skipped: why each left-out episode was left out.
+        bags: the bags read.
+        truncated: the bags recovered from a truncation.
+        warnings: what the bags lost (:attr:`intersection_sim.bags.BagContents.warnings`).
+    """
 
     episodes: list[RecordedEpisode] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     bags: list[str] = field(default_factory=list)
     truncated: list[str] = field(default_factory=list)
+    warnings: list[BagWarning] = field(default_factory=list)
+
+    def extend(self, other: BagEpisodes) -> None:
+        """Append the episodes, reasons, bags and warnings of ``other``."""
+        self.episodes += other.episodes
+        self.skipped += other.skipped
+        self.bags += other.bags
+        self.truncated += other.truncated
+        self.warnings += other.warnings
 
     def summary(self) -> str:
         """One line for logs."""
@@ -60,7 +76,8 @@ def episodes_from_contents(contents: BagContents,
     """Cut one read bag into recorded episodes (see the module docstring)."""
     limits = limits or EpisodeLimits()
     src = str(contents.path)
-    out = BagEpisodes(bags=[src], truncated=[] if contents.complete else [src])
+    out = BagEpisodes(bags=[src], truncated=[] if contents.complete else [src],
+                      warnings=list(contents.warnings))
     segments: list[RecordedEpisode] = []
     for m in contents['traffic_state']:
         try:
@@ -94,7 +111,7 @@ def episodes_from_contents(contents: BagContents,
             out.skipped.append(f'{src}: episode {ep.episode_id} starts at step '
                                f'{ep.states[0].step} (recording started mid-episode)')
             continue
-        if outcome_of(ep.states[-1], limits) == OUTCOME_RUNNING:
+        if outcome_of(ep.states[-1], limits) == Outcome.RUNNING:
             out.skipped.append(f'{src}: episode {ep.episode_id} has no end in the bag '
                                f'(last step {ep.states[-1].step})')
             continue
@@ -118,21 +135,13 @@ def load_episodes(paths: Iterable[str | os.PathLike[str]],
                   limits: EpisodeLimits | None = None) -> BagEpisodes:
     """Read every bag and collect its complete episodes.
 
-    A truncated bag is used up to its last complete chunk: its :class:`BagWarning` is
-    passed on. Errors of unusable bags (:class:`intersection_sim.bags.BagError`) propagate.
+    A truncated bag is used up to its last complete chunk: its :class:`BagWarning` is kept on
+    the result's ``warnings``. Errors of unusable bags (:class:`intersection_sim.bags.BagError`)
+    propagate.
     """
     total = BagEpisodes()
     for p in paths:
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter('always', BagWarning)
-            contents = read_bag(Path(p))
-        for w in caught:
-            warnings.warn(w.message, w.category, stacklevel=2)
-        part = episodes_from_contents(contents, limits)
-        total.episodes += part.episodes
-        total.skipped += part.skipped
-        total.bags += part.bags
-        total.truncated += part.truncated
+        total.extend(episodes_from_contents(read_bag(Path(p)), limits))
     return total
 
 

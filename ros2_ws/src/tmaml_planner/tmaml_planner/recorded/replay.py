@@ -8,7 +8,7 @@ decision period split into ``SimConfig.substeps`` calls of :func:`intersection_s
 with the command clipped to the action range, its pose from the layout's ego path. Outcomes
 are :func:`intersection_sim.reward.outcome_of` of the composed snapshot (oriented boxes, goal,
 time limit); when the logged traffic runs out before the ego has finished, the outcome is
-:data:`OUTCOME_LOG_ENDED`, counted apart.
+:attr:`~intersection_sim.state.Outcome.LOG_ENDED`, counted apart.
 
 The logged vehicles do not react to the replayed ego. When the replayed ego drives like the
 logged one (the same deterministic policy) the replay reproduces the log exactly, reactions
@@ -25,25 +25,25 @@ from __future__ import annotations
 
 import math
 import os
-import warnings
 from collections.abc import Iterable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from intersection_sim.bags import BagContents, BagWarning, event_to_dict, read_bag
+from intersection_sim.bags import BagContents, read_bag
+from intersection_sim.conversions import result_from_msg
 from intersection_sim.env import SimConfig, integrate, time_to_collision
 from intersection_sim.layout import Layout, get_layout
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN, outcome_of, reward_terms
 from intersection_sim.state import (
     EGO_ID,
-    OUTCOME_NAMES,
-    OUTCOME_RUNNING,
-    OUTCOME_STARTED,
+    EpisodeResult,
+    Outcome,
     TrafficSnapshot,
     VehicleSnap,
+    outcome_name,
 )
 from tmaml_planner.metrics import summarize, wilson_interval
 from tmaml_planner.planner_core import SOURCE_FALLBACK, PlannerCore
@@ -51,9 +51,6 @@ from tmaml_planner.policies import Policy
 from tmaml_planner.recorded.episodes import BagEpisodes, episodes_from_contents
 from tmaml_planner.recorded.transitions import RecordedEpisode
 
-OUTCOME_LOG_ENDED = 4
-"""Replay outcome (not an EpisodeEvent value): the logged traffic ended first."""
-REPLAY_OUTCOME_NAMES = {**OUTCOME_NAMES, OUTCOME_LOG_ENDED: 'log_ended'}
 FOLLOW_RANGE_M = 50.0
 """m, a logged vehicle this close behind the logged ego on a shared path may have followed it."""
 
@@ -69,32 +66,30 @@ class ReplayData(BagEpisodes):
 
     Attributes (besides those of :class:`tmaml_planner.recorded.episodes.BagEpisodes`; each
     episode's ``log_times`` are the log times of its states):
-        logged: per episode, the recorded end-of-episode event (``event_to_dict``) or None.
-        warnings: the texts of the bag warnings (also re-emitted as :class:`BagWarning`).
+        logged: per episode, the recorded end-of-episode event or None.
     """
 
-    logged: list[dict[str, Any] | None] = field(default_factory=list)
-    warnings: list[str] = field(default_factory=list)
+    logged: list[EpisodeResult | None] = field(default_factory=list)
 
 
 def _final_events(contents: BagContents,
-                  episodes: Sequence[RecordedEpisode]) -> list[dict[str, Any] | None]:
+                  episodes: Sequence[RecordedEpisode]) -> list[EpisodeResult | None]:
     """Find the first end-of-episode event of each episode logged after its last state."""
     events = [(m.log_time_ns, m.msg) for m in contents['episode_event']
-              if int(m.msg.outcome) != OUTCOME_STARTED]
-    out: list[dict[str, Any] | None] = []
+              if int(m.msg.outcome) != Outcome.STARTED]
+    out: list[EpisodeResult | None] = []
     for ep in episodes:
         found = next((e for t, e in events
                       if t >= ep.log_times[-1] and int(e.episode_id) == ep.episode_id), None)
-        out.append(event_to_dict(found) if found is not None else None)
+        out.append(result_from_msg(found) if found is not None else None)
     return out
 
 
 def load_replay(paths: Iterable[str | os.PathLike[str]]) -> ReplayData:
     """Read bags and collect their complete episodes with log times and recorded results.
 
-    A truncated bag is used up to its last complete chunk; its :class:`BagWarning` is kept in
-    ``warnings`` and passed on.
+    A truncated bag is used up to its last complete chunk; its
+    :class:`~intersection_sim.bags.BagWarning` is kept in ``warnings``.
 
     Raises:
         intersection_sim.bags.BagError: a missing, empty or foreign bag.
@@ -102,19 +97,10 @@ def load_replay(paths: Iterable[str | os.PathLike[str]]) -> ReplayData:
     """
     data = ReplayData()
     for p in paths:
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter('always', BagWarning)
-            contents = read_bag(Path(p))
-        for w in caught:
-            if issubclass(w.category, BagWarning):
-                data.warnings.append(str(w.message))
-            warnings.warn(w.message, w.category, stacklevel=2)
+        contents = read_bag(Path(p))
         part = episodes_from_contents(contents)
-        data.episodes += part.episodes
+        data.extend(part)
         data.logged += _final_events(contents, part.episodes)
-        data.bags += part.bags
-        data.skipped += part.skipped
-        data.truncated += part.truncated
     if not data.bags:
         raise ReplayError('no bag given: pass one or more bag directories (or .mcap files)')
     if not data.episodes:
@@ -182,42 +168,30 @@ def traffic_reacted(ep: RecordedEpisode, follow_range: float = FOLLOW_RANGE_M) -
 
 
 # -- closed loop ---------------------------------------------------------------------------
-@dataclass
-class ClosedLoopResult:
-    """One replayed episode: the fields of an EpisodeEvent result plus the comparison.
+@dataclass(kw_only=True)
+class ClosedLoopResult(EpisodeResult):
+    """One replayed episode: an episode result plus the comparison with the log.
 
+    ``outcome`` is :attr:`Outcome.LOG_ENDED` when the logged traffic ended first;
+    ``rejected_commands`` stays 0 (no simulator refuses the planner's commands here).
     ``ego_s``, ``ego_v`` and ``ego_a`` are the replayed ego's states, one per step.
     """
 
-    episode_id: int
-    source: str
-    seed: int | None
-    layout: str
-    num_vehicles: int
-    policy: str
-    outcome: int
-    steps: int
-    duration: float
-    episode_return: float
-    min_ttc: float
-    max_abs_jerk: float
-    fallback_steps: int
-    logged_outcome: int
-    logged_steps: int
-    traffic_reacted: bool
+    source: str = ''
+    logged_outcome: int = Outcome.RUNNING
+    logged_steps: int = 0
+    traffic_reacted: bool = False
     ego_s: list[float] = field(default_factory=list, repr=False)
     ego_v: list[float] = field(default_factory=list, repr=False)
     ego_a: list[float] = field(default_factory=list, repr=False)
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-friendly dict without the trajectories, with outcome names."""
-        d = asdict(self)
-        for k in ('ego_s', 'ego_v', 'ego_a'):
-            d.pop(k)
-        d['outcome_name'] = REPLAY_OUTCOME_NAMES[self.outcome]
-        d['logged_outcome_name'] = REPLAY_OUTCOME_NAMES.get(self.logged_outcome, 'unknown')
-        if math.isinf(self.min_ttc):
-            d['min_ttc'] = None
+        d = super().as_dict()
+        del d['rejected_commands']
+        d.update(source=self.source, logged_outcome=int(self.logged_outcome),
+                 logged_steps=self.logged_steps, traffic_reacted=self.traffic_reacted,
+                 logged_outcome_name=outcome_name(self.logged_outcome))
         return d
 
 
@@ -245,13 +219,13 @@ def replay_episode(ep: RecordedEpisode, core: PlannerCore, config: SimConfig | N
     s, v = first.ego.path_s, first.ego.speed
     res = ClosedLoopResult(
         episode_id=ep.episode_id, source=ep.source, seed=seed, layout=first.layout,
-        num_vehicles=len(first.others), policy=core.policy.name, outcome=OUTCOME_RUNNING,
+        num_vehicles=len(first.others), policy=core.policy.name, outcome=Outcome.RUNNING,
         steps=0, duration=0.0, episode_return=0.0, min_ttc=_min_ttc(first, margin),
         max_abs_jerk=0.0, fallback_steps=0, logged_outcome=outcome_of(states[-1], config.limits),
         logged_steps=len(states) - 1, traffic_reacted=traffic_reacted(ep),
         ego_s=[s], ego_v=[v], ego_a=[first.ego.acceleration])
     last = len(states) - 1
-    outcome = OUTCOME_RUNNING
+    outcome = Outcome.RUNNING
     for t in range(last):
         cmd = core.on_state(snap, 0.0)
         if cmd is None:     # cannot happen: the steps of an episode only go up
@@ -271,11 +245,11 @@ def replay_episode(ep: RecordedEpisode, core: PlannerCore, config: SimConfig | N
         res.ego_v.append(v)
         res.ego_a.append(a)
         snap = cur
-        if outcome != OUTCOME_RUNNING:
+        if outcome != Outcome.RUNNING:
             break
     res.steps = snap.step
     res.duration = snap.step * dt
-    res.outcome = OUTCOME_LOG_ENDED if outcome == OUTCOME_RUNNING else outcome
+    res.outcome = Outcome.LOG_ENDED if outcome == Outcome.RUNNING else outcome
     return res
 
 
@@ -283,7 +257,7 @@ def closed_loop(data: ReplayData, policy: Policy,
                 config: SimConfig | None = None) -> list[ClosedLoopResult]:
     """Replay every episode of ``data`` with ``policy`` (one planner core for all, in order)."""
     core = PlannerCore(policy)
-    seeds = [None if e is None else int(e['seed']) for e in data.logged]
+    seeds = [None if e is None else e.seed for e in data.logged]
     return [replay_episode(ep, core, config, seed)
             for ep, seed in zip(data.episodes, seeds, strict=True)]
 
@@ -301,7 +275,7 @@ def logged_results(data: ReplayData, config: SimConfig | None = None) -> list[di
                     'steps': final.step, 'duration': final.step * config.limits.dt,
                     'min_ttc': None if math.isinf(ttc) else ttc,
                     'max_abs_jerk': max(jerks, default=0.0),
-                    'policy': (event or {}).get('policy', '')})
+                    'policy': event.policy if event is not None else ''})
     return out
 
 
@@ -316,7 +290,7 @@ def summarize_closed_loop(results: Sequence[ClosedLoopResult | dict[str, Any]],
     """Rates with Wilson intervals (log ended apart), mean time to pass, TTC, agreement."""
     rows = [r.as_dict() if isinstance(r, ClosedLoopResult) else dict(r) for r in results]
     out = summarize(rows, policy)
-    out.update(_rate_fields(rows, OUTCOME_LOG_ENDED, 'log_ended_rate'))
+    out.update(_rate_fields(rows, Outcome.LOG_ENDED, 'log_ended_rate'))
     ttcs = [float(r['min_ttc']) for r in rows if r.get('min_ttc') is not None]
     out['min_ttc_s'] = min(ttcs) if ttcs else None
     if rows and 'logged_outcome' in rows[0]:
