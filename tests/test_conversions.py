@@ -5,15 +5,22 @@ from dataclasses import replace
 
 import pytest
 from builtin_interfaces.msg import Time
+from std_msgs.msg import Header
 
 from intersection_sim.conversions import (
     MAX_OTHERS,
     InvalidMessageError,
+    command_from_msg,
+    command_to_msg,
+    result_from_msg,
+    result_to_msg,
     snapshot_from_msg,
     snapshot_to_msg,
 )
 from intersection_sim.env import IntersectionEnv
-from tmaml_msgs.msg import TrafficState, VehicleState
+from intersection_sim.state import CommandSnap, EpisodeResult, Outcome
+from tmaml_msgs.msg import AccelCommand, EpisodeEvent, TrafficState, VehicleState
+from tmaml_planner.planner_core import SOURCE_FALLBACK, Command
 
 pytestmark = pytest.mark.ros
 
@@ -127,3 +134,46 @@ def test_too_many_vehicles(snapshots):
                                width=1.8) for i in range(MAX_OTHERS + 1)]
     with pytest.raises(InvalidMessageError, match=f'{MAX_OTHERS + 1} vehicles'):
         snapshot_from_msg(msg)
+
+
+def test_outcome_values_are_the_episode_event_constants():
+    for name in ('STARTED', 'PASSED', 'COLLISION', 'TIMEOUT'):
+        assert Outcome[name] == getattr(EpisodeEvent, f'OUTCOME_{name}')
+    assert {o.label for o in Outcome} == {'started', 'passed', 'collision', 'timeout',
+                                          'log_ended', 'running'}
+
+
+@pytest.mark.parametrize('min_ttc', [1.25, math.inf])
+def test_episode_result_round_trip_is_exact(min_ttc):
+    res = EpisodeResult(episode_id=4, seed=1234, outcome=Outcome.COLLISION, layout='B',
+                        num_vehicles=5, policy='actor', steps=77, duration=7.7,
+                        episode_return=-12.5, min_ttc=min_ttc, max_abs_jerk=30.0,
+                        fallback_steps=2, rejected_commands=1)
+    msg = result_to_msg(res, EpisodeEvent, stamp=Time(sec=3, nanosec=4))
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id) == (3, 4, 'map')
+    assert msg.outcome == EpisodeEvent.OUTCOME_COLLISION and msg.min_ttc == min_ttc
+    back = result_from_msg(msg)
+    assert back == res
+    d = back.as_dict()
+    assert d['outcome'] == 2 and d['outcome_name'] == 'collision'
+    assert d['min_ttc'] == (None if math.isinf(min_ttc) else min_ttc)
+
+
+def test_an_unknown_outcome_code_is_kept_and_named_unknown():
+    msg = EpisodeEvent(outcome=9)
+    assert result_from_msg(msg).as_dict()['outcome_name'] == 'unknown (9)'
+
+
+def test_command_to_msg_and_back():
+    """The planner's command goes out field by field; the simulator reads it back."""
+    header = Header(stamp=Time(sec=8, nanosec=9), frame_id='map')
+    planned = Command(episode_id=2, step=6, acceleration=-1.0, source=SOURCE_FALLBACK,
+                      policy='rule_based', reason='stale state')
+    msg = command_to_msg(planned, AccelCommand, header)
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id) == (8, 9, 'map')
+    assert (msg.episode_id, msg.step, msg.acceleration, msg.source, msg.policy, msg.reason) == \
+        (2, 6, -1.0, AccelCommand.SOURCE_FALLBACK, 'rule_based', 'stale state')
+    assert command_from_msg(msg) == CommandSnap(episode_id=2, step=6, acceleration=-1.0,
+                                                policy='rule_based', fallback=True,
+                                                stamp=(8, 9))
+    assert command_from_msg(AccelCommand()).fallback is False

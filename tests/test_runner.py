@@ -1,11 +1,12 @@
-"""SimRunner: episode seeds, command checks, fallbacks and restarts."""
+"""SimRunner: episode seeds, command checks, fallbacks, restarts and its decisions."""
 
 import math
 
 import pytest
 
 from intersection_sim.env import IntersectionEnv, SimConfig
-from intersection_sim.runner import COMFORTABLE_STOP, SimRunner
+from intersection_sim.runner import COMFORTABLE_STOP, Decision, Kind, Mode, SimRunner
+from intersection_sim.state import CommandSnap, Outcome
 
 
 def run_to_end(runner: SimRunner, accel: float = 3.0, limit: int = 400):
@@ -88,3 +89,122 @@ def test_restart_episode_reproduces_the_first_snapshot():
     assert not runner.finished
     end = run_to_end(runner)
     assert end.episode_id == 1 and runner.finished
+
+
+# -- decisions (what sim_node publishes), without ROS --------------------------------------
+def started(mode: Mode = Mode.LOCKSTEP, **kw) -> tuple[SimRunner, Decision]:
+    runner = SimRunner(SimConfig(), seed=7, num_episodes=kw.pop('episodes', 1), mode=mode, **kw)
+    d = runner.on_start()
+    assert d.kind is Kind.START and d.start is not None
+    assert d.start.result.outcome == Outcome.STARTED and d.start.state.step == 0
+    runner.published((1, 0), now=0.0)
+    return runner, d
+
+
+def cmd(runner: SimRunner, accel: float = 0.5, **kw) -> CommandSnap:
+    """Return a command answering the runner's current state."""
+    snap = runner.snapshot
+    return CommandSnap(episode_id=kw.pop('episode_id', snap.episode_id),
+                       step=kw.pop('step', snap.step), acceleration=accel,
+                       policy=kw.pop('policy', 'actor'), stamp=kw.pop('stamp', (1, 0)), **kw)
+
+
+def test_lockstep_a_command_for_the_current_step_steps_at_once():
+    runner, d = started()
+    reference = IntersectionEnv()
+    reference.reset(seed=7, options={'episode_id': 0})
+    d = runner.on_command(cmd(runner, 0.5))
+    assert d.kind is Kind.STEP and not d.rejected and d.ended is None and d.start is None
+    assert d.state == reference.step(0.5)[0] == runner.snapshot and d.state.step == 1
+    assert runner.result.policy == 'actor' and runner.result.fallback_steps == 0
+
+
+def test_lockstep_wrong_step_and_duplicate_commands_are_ignored():
+    runner, _ = started()
+    wrong = runner.on_command(cmd(runner, step=3))
+    assert wrong.kind is Kind.IGNORE and 'answers episode 0 step 3' in wrong.reason
+    other = runner.on_command(cmd(runner, episode_id=1))
+    assert other.kind is Kind.IGNORE and 'current is episode 0 step 0' in other.reason
+    first = cmd(runner)
+    assert runner.on_command(first).kind is Kind.STEP
+    dup = runner.on_command(first)                     # the same answer delivered twice
+    assert dup.kind is Kind.IGNORE and dup.state is None and runner.snapshot.step == 1
+    assert runner.result.rejected_commands == 0
+
+
+def test_lockstep_a_refused_command_steps_with_a_comfortable_stop():
+    runner, _ = started()
+    d = runner.on_command(cmd(runner, math.nan))
+    assert d.kind is Kind.STEP and d.rejected == 'step 0: non-finite acceleration nan'
+    assert d.state.ego.acceleration == pytest.approx(COMFORTABLE_STOP)
+    assert runner.result.rejected_commands == 1 and runner.result.fallback_steps == 1
+
+
+def test_lockstep_a_fallback_for_a_superseded_copy_is_ignored_the_current_one_steps():
+    runner, _ = started()
+    runner.published((2, 0), now=1.0)                   # the state was sent again (resend)
+    stale = runner.on_command(cmd(runner, -1.0, fallback=True, stamp=(1, 0)))
+    assert stale.kind is Kind.IGNORE and 'superseded copy' in stale.reason
+    assert runner.snapshot.step == 0
+    # A policy command answering the old copy still steps: only stale fallbacks are dropped.
+    current = runner.on_command(cmd(runner, -1.0, fallback=True, stamp=(2, 0)))
+    assert current.kind is Kind.STEP and runner.result.fallback_steps == 1
+
+
+def test_lockstep_resend_after_resend_s_without_a_command():
+    runner, d = started(resend_s=1.0)
+    assert runner.on_resend_check(now=0.5).kind is Kind.WAIT
+    again = runner.on_resend_check(now=1.0)
+    assert again.kind is Kind.RESEND and again.state == d.start.state
+
+
+def test_realtime_a_tick_steps_with_the_held_command_or_stops_without_one():
+    runner, _ = started(Mode.REALTIME)
+    assert runner.on_command(cmd(runner, 2.0)).kind is Kind.HOLD
+    assert runner.snapshot.step == 0                    # nothing happens before the tick
+    d = runner.on_tick()
+    assert d.kind is Kind.STEP and d.missed == 0
+    assert d.state.ego.acceleration == pytest.approx(2.0)
+    d = runner.on_tick()                                 # no command came for step 1
+    assert d.kind is Kind.STEP and d.missed == 1
+    assert d.state.ego.acceleration == pytest.approx(COMFORTABLE_STOP)
+    assert runner.result.fallback_steps == 1 and runner.missed == 1
+    refused = runner.on_command(cmd(runner, 99.0))
+    assert refused.kind is Kind.REJECT and 'outside' in refused.rejected
+    assert refused.state is None and runner.result.rejected_commands == 1
+    assert runner.on_tick().missed == 2                 # the refused command is not held
+
+
+def test_episode_end_publishes_the_end_then_the_next_start_and_finishes_after_the_last():
+    runner, _ = started(episodes=2)
+    ends = []
+    while True:
+        d = runner.on_command(cmd(runner, 3.0, policy='rush'))
+        assert d.kind is Kind.STEP
+        if d.ended is None:
+            continue
+        ends.append(d)
+        if d.finished:
+            break
+        # The terminal state of episode 0, its result, then episode 1's start.
+        assert d.state.episode_id == 0 and d.ended.episode_id == 0
+        assert d.ended.outcome in (Outcome.PASSED, Outcome.COLLISION, Outcome.TIMEOUT)
+        assert d.ended.steps == d.state.step and d.ended.policy == 'rush'
+        assert d.start.result.episode_id == 1 and d.start.result.seed == 8
+        assert d.start.state.step == 0 and runner.snapshot == d.start.state
+    assert [e.ended.episode_id for e in ends] == [0, 1]
+    assert ends[-1].start is None and runner.all_done
+    after = runner.on_command(cmd(runner, 0.0))
+    assert after.kind is Kind.IGNORE and after.reason == 'all episodes are done'
+    assert runner.on_tick().kind is Kind.WAIT
+    assert runner.on_resend_check(now=100.0).kind is Kind.WAIT
+
+
+def test_reset_decision_restarts_the_episode_and_drops_the_held_command():
+    runner, d = started(Mode.REALTIME)
+    runner.on_command(cmd(runner, 2.0))
+    runner.on_tick()
+    runner.on_command(cmd(runner, 2.0))
+    again = runner.on_reset()
+    assert again.kind is Kind.START and again.start.state == d.start.state
+    assert runner.on_tick().missed == 1                 # the held command was dropped

@@ -10,7 +10,7 @@ from typing import Any
 
 from intersection_sim.layout import NAMED_LAYOUTS
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN
-from intersection_sim.state import EpisodeResult, TrafficSnapshot, VehicleSnap
+from intersection_sim.state import CommandSnap, EpisodeResult, TrafficSnapshot, VehicleSnap
 
 MAX_OTHERS = 64
 _FLOAT_FIELDS = ('x', 'y', 'yaw', 'speed', 'acceleration', 'length', 'width', 'path_s')
@@ -140,6 +140,17 @@ def command_to_msg(cmd: Any, msg_cls: Any, header: Any = None) -> Any:
     m.policy = str(cmd.policy)
     m.reason = str(cmd.reason)
     return m
+
+
+def command_from_msg(m: Any) -> CommandSnap:
+    """Read a ``tmaml_msgs/AccelCommand`` as the simulator uses it (values are checked later).
+
+    ``fallback`` is ``source == SOURCE_FALLBACK``; ``stamp`` the echoed header stamp.
+    """
+    return CommandSnap(episode_id=int(m.episode_id), step=int(m.step),
+                       acceleration=float(m.acceleration), policy=str(m.policy),
+                       fallback=int(m.source) == int(m.SOURCE_FALLBACK),
+                       stamp=(int(m.header.stamp.sec), int(m.header.stamp.nanosec)))
 
 
 def check_acceleration(value: float) -> str:

@@ -69,6 +69,22 @@ class TrafficSnapshot:
     others: tuple[VehicleSnap, ...]
 
 
+@dataclass(frozen=True)
+class CommandSnap:
+    """An acceleration command as the simulator receives it (mirrors tmaml_msgs/AccelCommand).
+
+    ``fallback`` is the planner's own comfortable stop (``SOURCE_FALLBACK``); ``stamp`` the
+    header stamp it echoes, ``(sec, nanosec)`` of the state copy it answers.
+    """
+
+    episode_id: int
+    step: int
+    acceleration: float
+    policy: str = ''
+    fallback: bool = False
+    stamp: tuple[int, int] | None = None
+
+
 @dataclass(kw_only=True)
 class EpisodeResult:
     """One finished (or just started) episode: what an EpisodeEvent carries.

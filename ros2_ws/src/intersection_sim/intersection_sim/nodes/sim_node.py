@@ -15,11 +15,11 @@ from rclpy.task import Future
 from std_srvs.srv import Trigger
 
 from intersection_sim.bags import BagError, BagWriter, OfferedQos
-from intersection_sim.conversions import result_to_msg, snapshot_to_msg
+from intersection_sim.conversions import command_from_msg, result_to_msg, snapshot_to_msg
 from intersection_sim.env import SimConfig
 from intersection_sim.layout import NAMED_LAYOUTS
 from intersection_sim.nodes.ros_params import describe
-from intersection_sim.runner import SimRunner
+from intersection_sim.runner import Decision, Kind, Mode, SimRunner
 from intersection_sim.scenario import ScenarioConfig
 from intersection_sim.state import EpisodeResult, TrafficSnapshot, outcome_name
 from tmaml_msgs.msg import AccelCommand, EpisodeEvent, TrafficState, VehicleState
@@ -67,12 +67,9 @@ class SimNode(Node):
                              f'{sorted(NAMED_LAYOUTS)}')
         config = SimConfig(scenario=ScenarioConfig(layouts=names, min_vehicles=vmin,
                                                    max_vehicles=vmax))
-        self.runner = SimRunner(config, seed=seed, num_episodes=n)
+        self.runner = SimRunner(config, seed=seed, num_episodes=n, mode=Mode(self.mode),
+                                resend_s=self.resend_s)
         self.finished = Future()
-        self.missed = 0
-        self._pending: AccelCommand | None = None
-        self._last_pub = 0.0
-        self._last_stamp: tuple[int, int] | None = None   # header stamp of the last state sent
 
         self.state_pub = self.create_publisher(TrafficState, 'traffic_state', RELIABLE)
         self.event_pub = self.create_publisher(EpisodeEvent, 'episode_event', EVENTS)
@@ -88,7 +85,7 @@ class SimNode(Node):
             self.create_timer(0.1, self._on_resend_check)
         self.get_logger().info(f'{self.mode} mode, layouts {names}, {vmin}-{vmax} vehicles, '
                                f'seed {seed}, episodes {n or "unlimited"}')
-        self._start_episode()
+        self._apply(self.runner.on_start())
 
     # -- recording -----------------------------------------------------------------------
     def _open_bag(self, path: str) -> BagWriter:
@@ -125,20 +122,41 @@ class SimNode(Node):
         msg = snapshot_to_msg(snap, TrafficState, VehicleState,
                               stamp=self.get_clock().now().to_msg())
         self.state_pub.publish(msg)
-        self._last_stamp = (msg.header.stamp.sec, msg.header.stamp.nanosec)
+        self.runner.published((msg.header.stamp.sec, msg.header.stamp.nanosec),
+                              time.monotonic())
         self._record('traffic_state', msg)
-        self._last_pub = time.monotonic()
 
     def _publish_event(self, res: EpisodeResult) -> None:
         e = result_to_msg(res, EpisodeEvent, stamp=self.get_clock().now().to_msg())
         self.event_pub.publish(e)
         self._record('episode_event', e)
 
-    def _start_episode(self) -> None:
-        snap, res = self.runner.start_episode()
-        self._pending = None
-        self._publish_event(res)
-        self._publish_state(snap)
+    def _apply(self, d: Decision) -> None:
+        """Publish and log what the runner decided."""
+        log = self.get_logger()
+        if d.kind is Kind.IGNORE:
+            log.debug(f'ignored command: {d.reason}')
+        if d.rejected:
+            log.warning(f'rejected command for {d.rejected}; applying a comfortable stop')
+        if d.missed:
+            log.warning(f'no command for step {d.state.step - 1}: comfortable stop '
+                        f'({d.missed} missed so far)', throttle_duration_sec=1.0)
+        if d.kind is Kind.RESEND:
+            log.info(f'no command for step {d.state.step} after {self.resend_s:.1f} s: '
+                     f'publishing it again', throttle_duration_sec=5.0)
+        # The terminal state is published too (then the episode event), so the state stream
+        # of an episode is complete: a recording of it rebuilds every transition.
+        if d.state is not None:
+            self._publish_state(d.state)
+        if d.ended is not None:
+            self._finish(d.ended)
+        if d.start is not None:
+            self._publish_event(d.start.result)
+            self._publish_state(d.start.state)
+        if d.finished:
+            log.info('all episodes done')
+            if not self.finished.done():
+                self.finished.set_result(True)
 
     def _finish(self, res: EpisodeResult) -> None:
         self._publish_event(res)
@@ -153,87 +171,25 @@ class SimNode(Node):
             path.parent.mkdir(parents=True, exist_ok=True)
             with path.open('a') as f:
                 f.write(json.dumps(res.as_dict()) + '\n')
-        if self.runner.finished:
-            self.get_logger().info('all episodes done')
-            if not self.finished.done():
-                self.finished.set_result(True)
-            return
-        self._start_episode()
-
-    def _advance(self, accel: float | None, policy: str = '',
-                 planner_fallback: bool = False) -> None:
-        snap, res = self.runner.advance(accel, policy)
-        if planner_fallback and self.runner.result is not None:
-            self.runner.result.fallback_steps += 1
-        # The terminal state is published too (then the episode event), so the state stream
-        # of an episode is complete: a recording of it rebuilds every transition.
-        self._publish_state(snap)
-        if res is not None:
-            self._finish(res)
 
     # -- callbacks -----------------------------------------------------------------------
     def _on_command(self, msg: AccelCommand) -> None:
         self._record('accel_cmd', msg)   # every command received, also those refused
-        if self.finished.done():
-            return
-        why = self.runner.check_command(msg.episode_id, msg.step, msg.acceleration)
-        if why.startswith('answers') or why == 'no episode running':
-            self.get_logger().debug(f'ignored command: {why}')
-            return
-        if why:
-            self.runner.reject()
-            self.get_logger().warning(f'rejected command for step {msg.step}: {why}; '
-                                      f'applying a comfortable stop')
-            msg = None
-        if self.mode == 'lockstep':
-            stamp = None if msg is None else (msg.header.stamp.sec, msg.header.stamp.nanosec)
-            if (msg is not None and msg.source == AccelCommand.SOURCE_FALLBACK
-                    and stamp != self._last_stamp):
-                # A fallback answering an older copy of the state (e.g. found stale after a
-                # late delivery); the copy published since will get its own answer.
-                self.get_logger().debug(f'ignored a fallback for step {msg.step} answering '
-                                        f'a superseded copy of the state')
-                return
-            if msg is None:
-                self._advance(None)
-            else:
-                self._advance(msg.acceleration, msg.policy,
-                              planner_fallback=msg.source == AccelCommand.SOURCE_FALLBACK)
-        else:
-            if msg is not None:
-                self._pending = msg
+        self._apply(self.runner.on_command(command_from_msg(msg)))
 
     def _on_tick(self) -> None:
-        if self.finished.done():
-            return
-        cmd = self._pending
-        self._pending = None
-        if cmd is None:
-            self.missed += 1
-            self.get_logger().warning(
-                f'no command for step {self.runner.snapshot.step}: comfortable stop '
-                f'({self.missed} missed so far)', throttle_duration_sec=1.0)
-            self._advance(None)
-        else:
-            self._advance(cmd.acceleration, cmd.policy,
-                          planner_fallback=cmd.source == AccelCommand.SOURCE_FALLBACK)
+        self._apply(self.runner.on_tick())
 
     def _on_resend_check(self) -> None:
-        if self.finished.done() or self.runner.snapshot is None:
-            return
-        if time.monotonic() - self._last_pub >= self.resend_s:
-            self.get_logger().info(f'no command for step {self.runner.snapshot.step} '
-                                   f'after {self.resend_s:.1f} s: publishing it again',
-                                   throttle_duration_sec=5.0)
-            self._publish_state(self.runner.snapshot)
+        self._apply(self.runner.on_resend_check(time.monotonic()))
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        snap, res = self.runner.restart_episode()
-        self._pending = None
-        self._publish_event(res)
-        self._publish_state(snap)
+        d = self.runner.on_reset()
+        self._apply(d)
+        assert d.start is not None
         response.success = True
-        response.message = f'episode {res.episode_id} restarted (seed {res.seed})'
+        response.message = (f'episode {d.start.result.episode_id} restarted '
+                            f'(seed {d.start.result.seed})')
         return response
 
 
