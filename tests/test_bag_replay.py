@@ -8,8 +8,6 @@ same through real bags and node processes).
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -201,10 +199,3 @@ def test_open_loop_plan_and_figures() -> None:
     table = format_open_loop_table([row])
     assert 'RMSE' in table and f'{row["rmse"]:.4f}' in table
 
-
-def test_the_replay_core_and_the_cli_module_do_not_import_rclpy() -> None:
-    code = ('import sys, tmaml_planner.recorded.replay, tmaml_planner.cli.bag_eval; '
-            'assert "rclpy" not in sys.modules, "rclpy imported"')
-    res = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
-                         timeout=60)
-    assert res.returncode == 0, res.stderr

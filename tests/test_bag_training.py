@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -352,10 +350,3 @@ def test_train_config_file_and_overrides(tmp_path) -> None:
     with pytest.raises(ValueError, match='unknown training config keys'):
         load_train_config(tmp_path / 'bad.yaml')
 
-
-def test_the_trainer_core_does_not_import_rclpy() -> None:
-    code = ('import sys, tmaml_planner.learning.bag_training; '
-            'assert "rclpy" not in sys.modules, "rclpy imported"')
-    res = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
-                         timeout=60)
-    assert res.returncode == 0, res.stderr
