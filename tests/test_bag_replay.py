@@ -198,4 +198,3 @@ def test_open_loop_plan_and_figures() -> None:
     assert row['late_at_recorded_rate'] == 1
     table = format_open_loop_table([row])
     assert 'RMSE' in table and f'{row["rmse"]:.4f}' in table
-

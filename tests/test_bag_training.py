@@ -349,4 +349,3 @@ def test_train_config_file_and_overrides(tmp_path) -> None:
     (tmp_path / 'bad.yaml').write_text('nonsense_key: 1\n')
     with pytest.raises(ValueError, match='unknown training config keys'):
         load_train_config(tmp_path / 'bad.yaml')
-
