@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import rclpy
+from builtin_interfaces.msg import Time
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
@@ -66,8 +67,9 @@ class OpenLoopClient:
         """Publish request ``index`` with a fresh, unique stamp."""
         ns = max(self.node.get_clock().now().nanoseconds, self._last_ns + 1)
         self._last_ns = ns
-        msg = snapshot_to_msg(req.snap, TrafficState, VehicleState)
-        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, 10**9)
+        sec, nanosec = divmod(ns, 10**9)
+        msg = snapshot_to_msg(req.snap, TrafficState, VehicleState,
+                              stamp=Time(sec=sec, nanosec=nanosec))
         self.sent[(msg.header.stamp.sec, msg.header.stamp.nanosec)] = (index,
                                                                       time.perf_counter())
         self.pub.publish(msg)
