@@ -16,7 +16,7 @@ import numpy as np
 
 from intersection_sim.batched import BatchedIntersectionEnv
 from intersection_sim.env import SimConfig
-from intersection_sim.state import EpisodeResult, Outcome, TrafficSnapshot
+from intersection_sim.state import EpisodeResult, TrafficSnapshot
 from tmaml_planner.features import FRAME_SIZE, FrameBuffer, make_frames
 
 # Seeds of the scenario banks; disjoint ranges, so no test scenario is ever trained on.
@@ -72,7 +72,11 @@ class LazySnapshots(Sequence[TrafficSnapshot]):
 
 @dataclass(kw_only=True)
 class Episode(EpisodeResult):
-    """One finished episode of :func:`run_episodes` and, when recorded, its transitions."""
+    """One finished episode of :func:`run_episodes` and, when recorded, its transitions.
+
+    ``outcome`` is a plain int (an :class:`~intersection_sim.state.Outcome` value): the
+    trainers keep outcomes in states that ``torch.load(weights_only=True)`` reads back.
+    """
 
     states: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
     actions: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
@@ -135,7 +139,7 @@ def run_episodes(seeds: Sequence[int], policy: BatchPolicy, k: int, *,
 
 
 def _episode(seed: int, m: dict, traj: list, nveh: int, layout: str) -> Episode:
-    ep = Episode(seed=seed, outcome=Outcome(m['outcome']), steps=int(m['steps']),
+    ep = Episode(seed=seed, outcome=int(m['outcome']), steps=int(m['steps']),
                  duration=float(m['duration']), episode_return=float(m['return']),
                  min_ttc=float(m['min_ttc']), max_abs_jerk=float(m['max_abs_jerk']),
                  num_vehicles=nveh, layout=layout)
