@@ -32,7 +32,8 @@ import numpy as np
 import torch
 import tyro
 
-from intersection_sim.env import IntersectionEnv, SimConfig
+from intersection_sim.engine import SimConfig
+from intersection_sim.env import IntersectionEnv
 from intersection_sim.state import TrafficSnapshot
 from tmaml_planner.checkpoint import make_metadata, save_checkpoint
 from tmaml_planner.features import FRAME_SIZE

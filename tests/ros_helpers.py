@@ -1,6 +1,6 @@
 """Helpers of the ROS integration tests: node processes, an in-process probe node, references.
 
-Each test gets its own ROS domain (``closed_loop.isolated_env``) so tests, and runs by other
+Each test gets its own ROS domain (``cli.launcher.isolated_env``) so tests, and runs by other
 people on the same machine, do not hear each other. Waiting is always bounded: ``spin_until``
 spins the probe node until a condition holds and fails with the node logs otherwise.
 """
@@ -25,10 +25,11 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
 from intersection_sim.conversions import snapshot_from_msg, snapshot_to_msg
-from intersection_sim.env import IntersectionEnv, SimConfig
+from intersection_sim.engine import SimConfig
+from intersection_sim.env import IntersectionEnv
 from intersection_sim.scenario import ScenarioConfig
 from tmaml_msgs.msg import TrafficState, VehicleState
-from tmaml_planner.cli.launcher import isolated_env, start_node, stop_node
+from tmaml_planner.cli.launcher import isolated_env, run_closed_loop, start_node, stop_node
 from tmaml_planner.planner_core import SOURCE_POLICY, PlannerCore
 from tmaml_planner.policies import RuleBasedPolicy
 
@@ -240,3 +241,22 @@ def stale_build_note() -> str:
         return ''
     return (f'\nnote: the built workspace differs from the source in {stale}: the nodes run '
             f'the built copy; rebuild with scripts/setup.sh')
+
+
+def record_rule_based_bag(tmp: Path, episodes: int, seed: int,
+                          timeout: float) -> tuple[Path, list[dict[str, Any]]]:
+    """Record ``episodes`` lockstep episodes of the rule-based planner into ``tmp/bag``.
+
+    Returns:
+        the bag directory and the simulator's results (one dict per episode).
+    """
+    bed = RosTestbed(tmp)
+    try:
+        bag = tmp / 'bag'
+        results = run_closed_loop(tmp / 'run', policy='rule_based', episodes=episodes,
+                                  seed=seed, timeout=timeout, env=bed.env,
+                                  extra_sim_params={'bag_path': str(bag)})
+    finally:
+        bed.close()
+    assert len(results) == episodes, stale_build_note()
+    return bag, results

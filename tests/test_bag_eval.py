@@ -12,14 +12,14 @@ import torch
 pytest.importorskip('rclpy')
 pytest.importorskip('tmaml_msgs')
 
-from ros_helpers import RosTestbed, stale_build_note  # noqa: E402
+from ros_helpers import record_rule_based_bag  # noqa: E402
 from rosbags.rosbag2 import Writer  # noqa: E402
 from rosbags.rosbag2.enums import StoragePlugin  # noqa: E402
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
 
 from intersection_sim.bags import BagWriter  # noqa: E402
 from tmaml_planner.checkpoint import make_metadata, save_checkpoint  # noqa: E402
-from tmaml_planner.cli.launcher import isolated_env, ros2_executable, run_closed_loop  # noqa: E402
+from tmaml_planner.cli.launcher import isolated_env, ros2_executable  # noqa: E402
 from tmaml_planner.features import FRAME_SIZE  # noqa: E402
 from tmaml_planner.learning.networks import Actor  # noqa: E402
 from tmaml_planner.policies import make_policy  # noqa: E402
@@ -33,17 +33,7 @@ EPISODES = 3
 @pytest.fixture(scope='module')
 def recorded(tmp_path_factory):
     """Record EPISODES lockstep episodes of the rule-based planner; return (bag, results)."""
-    tmp = tmp_path_factory.mktemp('bag_eval')
-    bed = RosTestbed(tmp)
-    try:
-        bag = tmp / 'bag'
-        results = run_closed_loop(tmp / 'run', policy='rule_based', episodes=EPISODES,
-                                  seed=SEED, timeout=90.0, env=bed.env,
-                                  extra_sim_params={'bag_path': str(bag)})
-    finally:
-        bed.close()
-    assert len(results) == EPISODES, stale_build_note()
-    return bag, results
+    return record_rule_based_bag(tmp_path_factory.mktemp('bag_eval'), EPISODES, SEED, 90.0)
 
 
 def bag_eval(*args: str | Path, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
@@ -56,7 +46,7 @@ def bag_eval(*args: str | Path, timeout: float = 120.0) -> subprocess.CompletedP
 def test_closed_loop_replay_reproduces_the_simulators_results(recorded) -> None:
     bag, results = recorded
     data = load_replay([bag])
-    assert [e['seed'] for e in data.logged] == [SEED + i for i in range(EPISODES)]
+    assert [e.seed for e in data.logged] == [SEED + i for i in range(EPISODES)]
     replayed = closed_loop(data, make_policy('rule_based'))
     for r, sim, ep in zip(replayed, results, data.episodes, strict=True):
         assert (r.outcome, r.steps, r.seed) == (sim['outcome'], sim['steps'], sim['seed'])
@@ -176,6 +166,9 @@ def test_truncated_bag_evaluates_the_complete_episodes_with_a_warning(recorded,
     report = json.loads(out.read_text())
     n = report['rows'][1]['scenarios']
     assert 0 < n < EPISODES and report['truncated'] == [str(cut)]
+    assert len(report['warnings']) == 1
+    assert report['warnings'][0].startswith(f'{cut}: truncated bag')
+    assert report['warnings'][0] in res.stderr
     assert f'evaluating the {n} complete episode(s)' in res.stderr
     assert report['rows'][1]['same_outcome_as_log'] == n
     part = _truncate(bag, 0.1, tmp_path / 'part')

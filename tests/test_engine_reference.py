@@ -18,7 +18,7 @@ import pytest
 from intersection_sim.engine import BatchedIntersectionEnv, SimConfig
 from intersection_sim.env import IntersectionEnv
 from intersection_sim.scenario import ScenarioConfig
-from intersection_sim.state import OUTCOME_COLLISION, OUTCOME_PASSED, OUTCOME_TIMEOUT
+from intersection_sim.state import Outcome
 
 DATA = Path(__file__).parent / 'data'
 sys.path.insert(0, str(DATA))
@@ -33,7 +33,7 @@ def test_the_bank_covers_every_outcome_on_every_layout():
     assert [(e['layout'], e['seed'], e['driver']) for e in REFERENCE] == ref.bank()
     for name in ref.LAYOUTS:
         outcomes = {e['outcome'] for e in REFERENCE if e['layout'] == name}
-        assert outcomes == {OUTCOME_PASSED, OUTCOME_COLLISION, OUTCOME_TIMEOUT}, name
+        assert outcomes == {Outcome.PASSED, Outcome.COLLISION, Outcome.TIMEOUT}, name
 
 
 @pytest.mark.parametrize('layout', ref.LAYOUTS)

@@ -6,7 +6,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from intersection_sim.env import IntersectionEnv, SimConfig
+from intersection_sim.engine import SimConfig
+from intersection_sim.env import IntersectionEnv
 from intersection_sim.geometry import box_corners, boxes_overlap
 from intersection_sim.layout import ROUTE_STRAIGHT, get_layout
 from intersection_sim.reward import (
@@ -21,13 +22,7 @@ from intersection_sim.reward import (
     total,
 )
 from intersection_sim.scenario import Driver, Task, VehicleSpec
-from intersection_sim.state import (
-    OUTCOME_COLLISION,
-    OUTCOME_PASSED,
-    OUTCOME_RUNNING,
-    OUTCOME_TIMEOUT,
-    VehicleSnap,
-)
+from intersection_sim.state import Outcome, VehicleSnap
 
 V_DES = 15.0 / 3.6
 
@@ -71,7 +66,7 @@ def test_reward_recomputed_from_successive_snapshots_is_exact(seed):
 
 def test_collision_gives_minus_1000_terminal():
     snaps, rewards, infos = rollout(IntersectionEnv(), 0, lambda t: 1.0, collision_task())
-    assert infos[-1]['outcome'] == OUTCOME_COLLISION
+    assert infos[-1]['outcome'] == Outcome.COLLISION
     terms = infos[-1]['reward_terms']
     assert terms['terminal'] == -1000.0
     assert rewards[-1] == terms['speed'] + terms['comfort'] - 1000.0
@@ -83,15 +78,15 @@ def test_timeout_gives_minus_200_terminal():
     cfg = SimConfig(limits=EpisodeLimits(max_steps=25))
     snaps, rewards, infos = rollout(IntersectionEnv(cfg), 3, lambda t: -6.0)
     assert len(rewards) == 25
-    assert infos[-1]['outcome'] == OUTCOME_TIMEOUT
+    assert infos[-1]['outcome'] == Outcome.TIMEOUT
     assert infos[-1]['reward_terms']['terminal'] == -200.0
-    assert outcome_of(snaps[-1]) == OUTCOME_RUNNING          # default limit: 300 steps
-    assert outcome_of(replace(snaps[-1], step=300)) == OUTCOME_TIMEOUT
+    assert outcome_of(snaps[-1]) == Outcome.RUNNING          # default limit: 300 steps
+    assert outcome_of(replace(snaps[-1], step=300)) == Outcome.TIMEOUT
 
 
 def test_pass_gives_zero_terminal():
     snaps, rewards, infos = rollout(IntersectionEnv(), 0, lambda t: 3.0)
-    assert infos[-1]['outcome'] == OUTCOME_PASSED
+    assert infos[-1]['outcome'] == Outcome.PASSED
     assert infos[-1]['reward_terms']['terminal'] == 0.0
     assert snaps[-1].ego.path_s >= get_layout(snaps[-1].layout).ego_goal_s
 
@@ -106,17 +101,17 @@ def _pair(v_prev: float, a_prev: float, v: float, a: float):
 def test_speed_term_is_zero_at_exactly_15_kmh_and_linear_around_it():
     assert RewardConfig().desired_speed == V_DES
     prev, cur = _pair(V_DES, 0.0, V_DES, 0.0)
-    assert reward_terms(prev, cur, OUTCOME_RUNNING) == {'speed': 0.0, 'comfort': 0.0,
+    assert reward_terms(prev, cur, Outcome.RUNNING) == {'speed': 0.0, 'comfort': 0.0,
                                                         'terminal': 0.0}
     for v, expected in ((0.0, -1.0), (2 * V_DES, -1.0), (0.5 * V_DES, -0.5)):
-        assert reward_terms(*_pair(V_DES, 0.0, v, 0.0), OUTCOME_RUNNING)['speed'] == \
+        assert reward_terms(*_pair(V_DES, 0.0, v, 0.0), Outcome.RUNNING)['speed'] == \
             pytest.approx(expected)
 
 
 def test_comfort_term_scales_with_the_change_of_acceleration():
-    terms = reward_terms(*_pair(V_DES, 3.0, V_DES, -6.0), OUTCOME_RUNNING)
+    terms = reward_terms(*_pair(V_DES, 3.0, V_DES, -6.0), Outcome.RUNNING)
     assert terms['comfort'] == pytest.approx(-0.1)
-    assert reward_terms(*_pair(V_DES, 1.0, V_DES, 1.0), OUTCOME_RUNNING)['comfort'] == 0.0
+    assert reward_terms(*_pair(V_DES, 1.0, V_DES, 1.0), Outcome.RUNNING)['comfort'] == 0.0
 
 
 def test_collision_check_sees_overlaps_beyond_half_the_lengths():
@@ -140,15 +135,15 @@ def test_outcome_codes_rank_collision_before_pass_before_timeout_per_scenario():
     ego_s = np.array([100.0, 100.0, 100.0, 10.0, 10.0])
     steps = np.array([300, 5, 300, 300, 5])
     got = outcome_codes(collided, ego_s, np.full(5, 50.0), steps, 300)
-    assert got.tolist() == [OUTCOME_COLLISION, OUTCOME_COLLISION, OUTCOME_PASSED,
-                            OUTCOME_TIMEOUT, OUTCOME_RUNNING]
+    assert got.tolist() == [Outcome.COLLISION, Outcome.COLLISION, Outcome.PASSED,
+                            Outcome.TIMEOUT, Outcome.RUNNING]
 
 
 def test_reward_term_arrays_are_the_snapshot_terms_element_by_element():
     cfg = RewardConfig()
     v = np.array([0.0, V_DES, 2.0, 7.5])
     a, a_prev = np.array([3.0, 0.0, -6.0, 1.0]), np.array([-6.0, 0.0, 2.5, 1.0])
-    outcome = np.array([OUTCOME_RUNNING, OUTCOME_PASSED, OUTCOME_COLLISION, OUTCOME_TIMEOUT])
+    outcome = np.array([Outcome.RUNNING, Outcome.PASSED, Outcome.COLLISION, Outcome.TIMEOUT])
     terms = reward_term_arrays(v, a, a_prev, outcome, cfg)
     assert terms['terminal'].tolist() == [0.0, cfg.passed, cfg.collision, cfg.timeout]
     totals = total(terms)

@@ -39,10 +39,7 @@ from intersection_sim.rules import advance_ego, collisions, integrate, min_time_
 from intersection_sim.scenario import ScenarioConfig, Task, sample_task
 from intersection_sim.state import (
     EGO_ID,
-    OUTCOME_COLLISION,
-    OUTCOME_PASSED,
-    OUTCOME_RUNNING,
-    OUTCOME_TIMEOUT,
+    Outcome,
     TrafficSnapshot,
     VehicleSnap,
 )
@@ -115,7 +112,7 @@ class BatchedStep:
         reward: reward of the transition, :func:`reward.total` of the terms.
         terminated: collision or pass.
         truncated: timeout.
-        outcome: outcome at the new state (``OUTCOME_RUNNING`` while going on).
+        outcome: outcome at the new state (``Outcome.RUNNING`` while going on).
         terms: ``speed``, ``comfort`` and ``terminal`` reward terms.
     """
 
@@ -177,7 +174,7 @@ class BatchedIntersectionEnv:
         self.step_count = np.zeros(nb, dtype=i8)
         self.episode_id = np.full(nb, -1, dtype=i8)
         self.running = np.zeros(nb, dtype=bool)
-        self.outcome = np.full(nb, OUTCOME_RUNNING, dtype=i8)
+        self.outcome = np.full(nb, Outcome.RUNNING, dtype=i8)
         self.episode_return = np.zeros(nb)
         self.min_ttc = np.full(nb, math.inf)
         self.max_abs_jerk = np.zeros(nb)
@@ -314,7 +311,7 @@ class BatchedIntersectionEnv:
             self.active[b, :n] = True
         self.step_count[b] = 0
         self.running[b] = True
-        self.outcome[b] = OUTCOME_RUNNING
+        self.outcome[b] = Outcome.RUNNING
         self.episode_return[b] = 0.0
         self.max_abs_jerk[b] = 0.0
         rows = np.array([b])
@@ -450,8 +447,8 @@ class BatchedIntersectionEnv:
         self.min_ttc[sel] = np.minimum(self.min_ttc[sel], self._min_ttc(rows))
         jerk = np.abs(ego_a - a_prev) / dt
         self.max_abs_jerk[sel] = np.maximum(self.max_abs_jerk[sel], jerk)
-        terminated = (outcome == OUTCOME_PASSED) | (outcome == OUTCOME_COLLISION)
-        truncated = outcome == OUTCOME_TIMEOUT
+        terminated = (outcome == Outcome.PASSED) | (outcome == Outcome.COLLISION)
+        truncated = outcome == Outcome.TIMEOUT
         self.outcome[sel] = outcome
         self.running[sel] = ~(terminated | truncated)
         result.reward[rows] = r

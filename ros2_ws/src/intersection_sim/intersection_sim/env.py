@@ -7,12 +7,10 @@ from typing import Any
 
 import numpy as np
 
-from intersection_sim.engine import EGO_LENGTH, EGO_WIDTH, BatchedIntersectionEnv, SimConfig
+from intersection_sim.engine import BatchedIntersectionEnv, SimConfig
 from intersection_sim.layout import Layout
 from intersection_sim.scenario import Task
 from intersection_sim.state import TrafficSnapshot
-
-__all__ = ['EGO_LENGTH', 'EGO_WIDTH', 'IntersectionEnv', 'SimConfig']
 
 
 class IntersectionEnv:

@@ -18,10 +18,7 @@ from intersection_sim.geometry import FloatArray
 from intersection_sim.layout import get_layout
 from intersection_sim.rules import collisions, min_time_to_collision
 from intersection_sim.state import (
-    OUTCOME_COLLISION,
-    OUTCOME_PASSED,
-    OUTCOME_RUNNING,
-    OUTCOME_TIMEOUT,
+    Outcome,
     TrafficSnapshot,
     VehicleSnap,
 )
@@ -83,10 +80,10 @@ def outcome_codes(collided: np.ndarray, ego_s: FloatArray, goal_s: FloatArray,
     Returns:
         ``OUTCOME_*`` codes (int64), the broadcast shape of the arguments.
     """
-    return np.where(collided, OUTCOME_COLLISION,
-                    np.where(ego_s >= goal_s, OUTCOME_PASSED,
-                             np.where(steps >= max_steps, OUTCOME_TIMEOUT,
-                                      OUTCOME_RUNNING))).astype(np.int64)
+    return np.where(collided, Outcome.COLLISION,
+                    np.where(ego_s >= goal_s, Outcome.PASSED,
+                             np.where(steps >= max_steps, Outcome.TIMEOUT,
+                                      Outcome.RUNNING))).astype(np.int64)
 
 
 def reward_term_arrays(ego_v: FloatArray, ego_a: FloatArray, prev_a: FloatArray,
@@ -107,9 +104,9 @@ def reward_term_arrays(ego_v: FloatArray, ego_a: FloatArray, prev_a: FloatArray,
     speed = -cfg.w_speed * np.abs(ego_v - cfg.desired_speed) / cfg.desired_speed
     jerk_span = ACTION_MAX - ACTION_MIN
     comfort = -cfg.w_comfort * np.abs(ego_a - prev_a) / jerk_span
-    terminal = np.where(outcome == OUTCOME_COLLISION, cfg.collision,
-                        np.where(outcome == OUTCOME_TIMEOUT, cfg.timeout,
-                                 np.where(outcome == OUTCOME_PASSED, cfg.passed, 0.0)))
+    terminal = np.where(outcome == Outcome.COLLISION, cfg.collision,
+                        np.where(outcome == Outcome.TIMEOUT, cfg.timeout,
+                                 np.where(outcome == Outcome.PASSED, cfg.passed, 0.0)))
     return {'speed': speed, 'comfort': comfort, 'terminal': terminal}
 
 
@@ -153,11 +150,11 @@ def min_ttc(snap: TrafficSnapshot, margin: float) -> float:
         np.ones(o['x'].shape, dtype=bool), margin)[0])
 
 
-def outcome_of(snap: TrafficSnapshot, limits: EpisodeLimits = EpisodeLimits()) -> int:
+def outcome_of(snap: TrafficSnapshot, limits: EpisodeLimits = EpisodeLimits()) -> Outcome:
     """Outcome of the episode at this snapshot (:func:`outcome_codes`)."""
     collided = _collided(snap.ego, _others(snap.others))
     goal = get_layout(snap.layout).ego_goal_s
-    return int(outcome_codes(np.array([collided]), np.array([snap.ego.path_s]),
+    return Outcome(outcome_codes(np.array([collided]), np.array([snap.ego.path_s]),
                              np.array([goal]), np.array([snap.step]), limits.max_steps)[0])
 
 

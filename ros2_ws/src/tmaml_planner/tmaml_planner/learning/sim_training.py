@@ -25,9 +25,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from intersection_sim.env import SimConfig
+from intersection_sim.engine import SimConfig
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN
-from intersection_sim.state import OUTCOME_PASSED
+from intersection_sim.state import Outcome
 from tmaml_planner.checkpoint import load_checkpoint, make_metadata, save_checkpoint
 from tmaml_planner.learning.agents import (
     ALGORITHMS,
@@ -316,7 +316,7 @@ class Trainer:
                     self._test(tests, test_seeds)
             if bar is not None:
                 recent = self.state.recent_outcomes
-                rate = sum(o == OUTCOME_PASSED for o in recent) / max(len(recent), 1)
+                rate = sum(o == Outcome.PASSED for o in recent) / max(len(recent), 1)
                 bar.n = self.state.episodes
                 bar.set_postfix(pass_rate=f'{rate:.2f}', steps=self.state.env_steps)
                 bar.refresh()
@@ -335,11 +335,11 @@ class Trainer:
         n = len(eps)
         row = {
             'mean_return': float(np.mean([e.episode_return for e in eps])),
-            'pass_rate': sum(e.outcome == 1 for e in eps) / n,
-            'collision_rate': sum(e.outcome == 2 for e in eps) / n,
-            'timeout_rate': sum(e.outcome == 3 for e in eps) / n,
+            'pass_rate': sum(e.outcome == Outcome.PASSED for e in eps) / n,
+            'collision_rate': sum(e.outcome == Outcome.COLLISION for e in eps) / n,
+            'timeout_rate': sum(e.outcome == Outcome.TIMEOUT for e in eps) / n,
         }
-        passed = [e.duration for e in eps if e.outcome == 1]
+        passed = [e.duration for e in eps if e.outcome == Outcome.PASSED]
         row['mean_time_to_pass_s'] = float(np.mean(passed)) if passed else float('nan')
         # The paper tests on a single episode; its analogue is the bank's first scenario.
         row['first_scenario_return'] = eps[0].episode_return

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
+from intersection_sim.conversions import command_to_msg
+from intersection_sim.nodes.spin import run_node
 from tmaml_msgs.msg import AccelCommand, TrafficState
 from tmaml_planner.nodes.planner_node import RELIABLE
+from tmaml_planner.planner_core import SOURCE_POLICY, Command
 
 
 class EchoNode(Node):
@@ -20,28 +21,14 @@ class EchoNode(Node):
         self.create_subscription(TrafficState, 'traffic_state', self._on_state, RELIABLE)
 
     def _on_state(self, msg: TrafficState) -> None:
-        out = AccelCommand()
-        out.header = msg.header
-        out.step = msg.step
-        out.episode_id = msg.episode_id
-        out.acceleration = 0.0
-        out.policy = 'echo'
-        self.pub.publish(out)
+        cmd = Command(episode_id=msg.episode_id, step=msg.step, acceleration=0.0,
+                      source=SOURCE_POLICY, policy='echo')
+        self.pub.publish(command_to_msg(cmd, AccelCommand, msg.header))
 
 
 def main(args: list[str] | None = None) -> None:
     """Entry point of ``ros2 run tmaml_planner echo_node``."""
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = EchoNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    run_node(EchoNode, args, name='echo_node')
 
 
 if __name__ == '__main__':

@@ -2,18 +2,15 @@
 
 from __future__ import annotations
 
-import sys
-
-import rclpy
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 from rclpy.time import Time
 from std_srvs.srv import Trigger
 
-from intersection_sim.conversions import InvalidMessageError, snapshot_from_msg
+from intersection_sim.conversions import InvalidMessageError, command_to_msg, snapshot_from_msg
+from intersection_sim.nodes.spin import run_node
 from tmaml_msgs.msg import AccelCommand, TrafficState
 from tmaml_planner.checkpoint import CheckpointError
 from tmaml_planner.planner_core import Command, PlannerCore
@@ -93,16 +90,7 @@ class PlannerNode(Node):
         return response
 
     def _publish(self, cmd: Command, header: object | None) -> None:
-        out = AccelCommand()
-        if header is not None:
-            out.header = header
-        out.step = cmd.step
-        out.episode_id = cmd.episode_id
-        out.acceleration = cmd.acceleration
-        out.source = cmd.source
-        out.policy = cmd.policy
-        out.reason = cmd.reason
-        self.pub.publish(out)
+        self.pub.publish(command_to_msg(cmd, AccelCommand, header))
         if cmd.reason:
             self.get_logger().warning(f'fallback for episode {cmd.episode_id} step '
                                       f'{cmd.step}: {cmd.reason}', throttle_duration_sec=1.0)
@@ -131,20 +119,7 @@ class PlannerNode(Node):
 
 def main(args: list[str] | None = None) -> None:
     """Entry point of ``ros2 run tmaml_planner planner_node``."""
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = PlannerNode()
-        rclpy.spin(node)
-    except CheckpointError as exc:
-        print(f'planner_node: cannot start: {exc}', file=sys.stderr)
-        raise SystemExit(2) from None
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    run_node(PlannerNode, args, name='planner_node', startup_errors=(CheckpointError,))
 
 
 if __name__ == '__main__':
