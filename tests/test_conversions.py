@@ -18,9 +18,8 @@ from intersection_sim.conversions import (
     snapshot_to_msg,
 )
 from intersection_sim.env import IntersectionEnv
-from intersection_sim.state import CommandSnap, EpisodeResult, Outcome
+from intersection_sim.state import SOURCE_FALLBACK, Command, EpisodeResult, Outcome
 from tmaml_msgs.msg import AccelCommand, EpisodeEvent, TrafficState, VehicleState
-from tmaml_planner.planner_core import SOURCE_FALLBACK, Command
 
 pytestmark = pytest.mark.ros
 
@@ -173,7 +172,7 @@ def test_command_to_msg_and_back():
     assert (msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id) == (8, 9, 'map')
     assert (msg.episode_id, msg.step, msg.acceleration, msg.source, msg.policy, msg.reason) == \
         (2, 6, -1.0, AccelCommand.SOURCE_FALLBACK, 'rule_based', 'stale state')
-    assert command_from_msg(msg) == CommandSnap(episode_id=2, step=6, acceleration=-1.0,
-                                                policy='rule_based', fallback=True,
-                                                stamp=(8, 9))
-    assert command_from_msg(AccelCommand()).fallback is False
+    back = command_from_msg(msg)
+    assert back == Command(episode_id=2, step=6, acceleration=-1.0, source=SOURCE_FALLBACK,
+                           policy='rule_based', reason='stale state', stamp=(8, 9))
+    assert back.fallback is True and command_from_msg(AccelCommand()).fallback is False

@@ -7,7 +7,7 @@ import pytest
 from intersection_sim.engine import SimConfig
 from intersection_sim.env import IntersectionEnv
 from intersection_sim.runner import COMFORTABLE_STOP, Decision, Kind, Mode, SimRunner
-from intersection_sim.state import CommandSnap, Outcome
+from intersection_sim.state import SOURCE_FALLBACK, SOURCE_POLICY, Command, Outcome
 
 
 def run_to_end(runner: SimRunner, accel: float = 3.0, limit: int = 400):
@@ -102,12 +102,13 @@ def started(mode: Mode = Mode.LOCKSTEP, **kw) -> tuple[SimRunner, Decision]:
     return runner, d
 
 
-def cmd(runner: SimRunner, accel: float = 0.5, **kw) -> CommandSnap:
+def cmd(runner: SimRunner, accel: float = 0.5, fallback: bool = False, **kw) -> Command:
     """Return a command answering the runner's current state."""
     snap = runner.snapshot
-    return CommandSnap(episode_id=kw.pop('episode_id', snap.episode_id),
-                       step=kw.pop('step', snap.step), acceleration=accel,
-                       policy=kw.pop('policy', 'actor'), stamp=kw.pop('stamp', (1, 0)), **kw)
+    return Command(episode_id=kw.pop('episode_id', snap.episode_id),
+                   step=kw.pop('step', snap.step), acceleration=accel,
+                   source=SOURCE_FALLBACK if fallback else SOURCE_POLICY,
+                   policy=kw.pop('policy', 'actor'), stamp=kw.pop('stamp', (1, 0)), **kw)
 
 
 def test_lockstep_a_command_for_the_current_step_steps_at_once():

@@ -10,7 +10,7 @@ from typing import Any
 
 from intersection_sim.layout import NAMED_LAYOUTS
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN
-from intersection_sim.state import CommandSnap, EpisodeResult, TrafficSnapshot, VehicleSnap
+from intersection_sim.state import Command, EpisodeResult, TrafficSnapshot, VehicleSnap
 
 MAX_OTHERS = 64
 _FLOAT_FIELDS = ('x', 'y', 'yaw', 'speed', 'acceleration', 'length', 'width', 'path_s')
@@ -123,12 +123,10 @@ def result_from_msg(m: Any) -> EpisodeResult:
     return EpisodeResult(layout=str(m.layout), policy=str(m.policy), **values)
 
 
-def command_to_msg(cmd: Any, msg_cls: Any, header: Any = None) -> Any:
-    """Build a ``tmaml_msgs/AccelCommand`` from a command (fields as the message's).
+def command_to_msg(cmd: Command, msg_cls: Any, header: Any = None) -> Any:
+    """Build a ``tmaml_msgs/AccelCommand`` from a :class:`Command`.
 
-    ``cmd`` has ``episode_id``, ``step``, ``acceleration``, ``source``, ``policy`` and
-    ``reason`` (a :class:`tmaml_planner.planner_core.Command`); ``header`` is the answered
-    state's header, echoed.
+    ``header`` is the answered state's header, echoed.
     """
     m = msg_cls()
     if header is not None:
@@ -142,15 +140,15 @@ def command_to_msg(cmd: Any, msg_cls: Any, header: Any = None) -> Any:
     return m
 
 
-def command_from_msg(m: Any) -> CommandSnap:
-    """Read a ``tmaml_msgs/AccelCommand`` as the simulator uses it (values are checked later).
+def command_from_msg(m: Any) -> Command:
+    """Read a ``tmaml_msgs/AccelCommand`` (values are checked by whoever applies it).
 
-    ``fallback`` is ``source == SOURCE_FALLBACK``; ``stamp`` the echoed header stamp.
+    ``stamp`` is the echoed header stamp.
     """
-    return CommandSnap(episode_id=int(m.episode_id), step=int(m.step),
-                       acceleration=float(m.acceleration), policy=str(m.policy),
-                       fallback=int(m.source) == int(m.SOURCE_FALLBACK),
-                       stamp=(int(m.header.stamp.sec), int(m.header.stamp.nanosec)))
+    return Command(episode_id=int(m.episode_id), step=int(m.step),
+                   acceleration=float(m.acceleration), source=int(m.source),
+                   policy=str(m.policy), reason=str(m.reason),
+                   stamp=(int(m.header.stamp.sec), int(m.header.stamp.nanosec)))
 
 
 def check_acceleration(value: float) -> str:

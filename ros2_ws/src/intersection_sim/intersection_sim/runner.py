@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from intersection_sim.conversions import check_acceleration
 from intersection_sim.engine import SimConfig
 from intersection_sim.env import IntersectionEnv
-from intersection_sim.state import CommandSnap, EpisodeResult, Outcome, TrafficSnapshot
+from intersection_sim.state import Command, EpisodeResult, Outcome, TrafficSnapshot
 
 COMFORTABLE_STOP = -1.0   # m/s^2, applied when no usable command is there
 
@@ -98,7 +98,7 @@ class SimRunner:
         self.snapshot: TrafficSnapshot | None = None
         self.missed = 0                               # realtime ticks without a command
         self.all_done = False                         # the last episode ended
-        self._pending: CommandSnap | None = None      # realtime: the command for the next tick
+        self._pending: Command | None = None      # realtime: the command for the next tick
         self._last_stamp: tuple[int, int] | None = None   # stamp of the last state published
         self._last_pub = -float('inf')                # monotonic time of that publish
 
@@ -194,7 +194,7 @@ class SimRunner:
         self._pending = None
         return Decision(Kind.START, start=EpisodeStart(res, snap))
 
-    def on_command(self, cmd: CommandSnap) -> Decision:
+    def on_command(self, cmd: Command) -> Decision:
         """Decide what a received command does (see the module docstring)."""
         if self.all_done:
             return Decision(Kind.IGNORE, reason='all episodes are done')
@@ -237,7 +237,7 @@ class SimRunner:
         self._pending = None
         return EpisodeStart(res, snap)
 
-    def _step(self, cmd: CommandSnap | None, rejected: str = '', missed: int = 0) -> Decision:
+    def _step(self, cmd: Command | None, rejected: str = '', missed: int = 0) -> Decision:
         if cmd is None:
             snap, ended = self.advance(None)
         else:

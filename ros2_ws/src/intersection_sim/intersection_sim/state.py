@@ -69,20 +69,39 @@ class TrafficSnapshot:
     others: tuple[VehicleSnap, ...]
 
 
-@dataclass(frozen=True)
-class CommandSnap:
-    """An acceleration command as the simulator receives it (mirrors tmaml_msgs/AccelCommand).
+SOURCE_POLICY = 0     # tmaml_msgs/AccelCommand.SOURCE_POLICY
+SOURCE_FALLBACK = 1   # tmaml_msgs/AccelCommand.SOURCE_FALLBACK
 
-    ``fallback`` is the planner's own comfortable stop (``SOURCE_FALLBACK``); ``stamp`` the
-    header stamp it echoes, ``(sec, nanosec)`` of the state copy it answers.
+
+@dataclass(frozen=True)
+class Command:
+    """An acceleration command for one state (mirrors tmaml_msgs/AccelCommand).
+
+    The planner core makes them, the simulator's runner and the open-loop replay read them.
+
+    Attributes:
+        episode_id: episode of the state answered.
+        step: step of the state answered.
+        acceleration: m/s^2.
+        source: ``SOURCE_POLICY`` or ``SOURCE_FALLBACK`` (the planner's comfortable stop).
+        policy: name of the policy that answered.
+        reason: why a fallback was sent (empty for a policy command).
+        stamp: ``(sec, nanosec)`` of the answered state's header, as echoed (None when the
+            command was not read from a message).
     """
 
     episode_id: int
     step: int
     acceleration: float
+    source: int = SOURCE_POLICY
     policy: str = ''
-    fallback: bool = False
+    reason: str = ''
     stamp: tuple[int, int] | None = None
+
+    @property
+    def fallback(self) -> bool:
+        """Whether this is the planner's own fallback (``SOURCE_FALLBACK``)."""
+        return self.source == SOURCE_FALLBACK
 
 
 @dataclass(kw_only=True)

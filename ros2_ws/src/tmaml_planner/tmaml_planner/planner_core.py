@@ -17,25 +17,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from intersection_sim.state import TrafficSnapshot
+from intersection_sim.state import SOURCE_FALLBACK, SOURCE_POLICY, Command, TrafficSnapshot
 from tmaml_planner.features import FrameBuffer, make_frame
 from tmaml_planner.policies import Policy
 
-SOURCE_POLICY = 0
-SOURCE_FALLBACK = 1
 COMFORTABLE_STOP = -1.0   # m/s^2 (Autoware's comfortable stop)
-
-
-@dataclass(frozen=True)
-class Command:
-    """A command answering one state (mirrors tmaml_msgs/AccelCommand)."""
-
-    episode_id: int
-    step: int
-    acceleration: float
-    source: int
-    policy: str
-    reason: str = ''
 
 
 @dataclass

@@ -21,7 +21,7 @@ from builtin_interfaces.msg import Time
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
-from intersection_sim.conversions import snapshot_to_msg
+from intersection_sim.conversions import command_from_msg, snapshot_to_msg
 from tmaml_msgs.msg import AccelCommand, TrafficState, VehicleState
 from tmaml_planner.cli.launcher import LaunchError, isolated_env, start_node, stop_node
 from tmaml_planner.nodes.planner_node import RELIABLE
@@ -50,14 +50,13 @@ class OpenLoopClient:
 
     def _on_cmd(self, msg: Any) -> None:
         now = time.perf_counter()
-        key = (int(msg.header.stamp.sec), int(msg.header.stamp.nanosec))
-        hit = self.sent.get(key)
+        cmd = command_from_msg(msg)
+        hit = self.sent.get(cmd.stamp) if cmd.stamp is not None else None
         if hit is None or self.answers[hit[0]] is not None:
             return                      # not one of ours, or answered already
         index, t_pub = hit
-        self.answers[index] = Answer(int(msg.episode_id), int(msg.step),
-                                     float(msg.acceleration), int(msg.source),
-                                     now - t_pub, str(msg.reason))
+        self.answers[index] = Answer(cmd.episode_id, cmd.step, cmd.acceleration, cmd.source,
+                                     now - t_pub, cmd.reason)
 
     def connected(self) -> bool:
         """Whether the planner's subscription and publisher are matched."""
