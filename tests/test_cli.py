@@ -260,3 +260,34 @@ def test_launcher_runs_both_nodes_under_the_namespace(bed) -> None:
     assert not bare and not bare_cmd
     assert '[robot1.sim_node]' in (bed.tmp / 'run' / 'sim_node.log').read_text()
     assert '[robot1.planner_node]' in (bed.tmp / 'run' / 'planner_node.log').read_text()
+
+
+NODE_CONFIGS = {
+    ('intersection_sim', 'sim_node'): SRC / 'intersection_sim' / 'config' / 'sim.yaml',
+    ('tmaml_planner', 'planner_node'): SRC / 'tmaml_planner' / 'config' / 'planner.yaml',
+    ('tmaml_planner', 'trainer_node'): SRC / 'tmaml_planner' / 'config' / 'trainer.yaml',
+}
+
+
+@pytest.mark.ros
+@pytest.mark.parametrize(('package', 'node'), list(NODE_CONFIGS))
+def test_node_help_lists_every_parameter_with_its_default(package, node) -> None:
+    """``ros2 run <pkg> <node> --help`` prints the parameters and exits 0 without starting.
+
+    The parameter file is kept equal to the node's declarations by test_config, so every
+    declared parameter and its default appear.
+    """
+    yaml = pytest.importorskip('yaml')
+    params = yaml.safe_load(NODE_CONFIGS[package, node].read_text())[node]['ros__parameters']
+    res = subprocess.run([launcher.ros2_executable(), 'run', package, node, '--help'],
+                         env=launcher.isolated_env(), capture_output=True, text=True,
+                         timeout=60)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert res.stdout.startswith(f'usage: ros2 run {package} {node} [--ros-args')
+    lines = res.stdout.splitlines()
+    for name, default in params.items():
+        line = next((x for x in lines if x.strip().startswith(f'{name}:')), None)
+        assert line is not None, f'{name} missing from {node} --help'
+        shown = yaml.safe_load(line.split('#')[0])[name]
+        assert shown == default and type(shown) is type(default), (name, line)
+    assert 'Traceback' not in res.stderr

@@ -1,5 +1,5 @@
 # Parameters of sim_node with their defaults (tests/test_config.py keeps them in step with
-# the declarations in intersection_sim/sim_node.py). Use with
+# the declarations in intersection_sim/nodes/sim_node.py). Use with
 #   ros2 run intersection_sim sim_node --ros-args --params-file sim.yaml
 sim_node:
   ros__parameters:

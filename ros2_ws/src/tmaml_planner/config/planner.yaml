@@ -1,5 +1,5 @@
 # Parameters of planner_node with their defaults (tests/test_config.py keeps them in step
-# with the declarations in tmaml_planner/planner_node.py). Use with
+# with the declarations in tmaml_planner/nodes/planner_node.py). Use with
 #   ros2 run tmaml_planner planner_node --ros-args --params-file planner.yaml
 planner_node:
   ros__parameters:

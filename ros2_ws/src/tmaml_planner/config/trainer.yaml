@@ -1,5 +1,5 @@
 # Parameters of trainer_node with their defaults (tests/test_config.py keeps them in
-# step with the declarations in tmaml_planner/trainer_node.py). Use with
+# step with the declarations in tmaml_planner/nodes/trainer_node.py). Use with
 #   ros2 run tmaml_planner trainer_node --ros-args --params-file trainer.yaml \
 #     -p 'bags:=[runs/bag_a, runs/bag_b]'
 trainer_node:

@@ -1,13 +1,15 @@
-"""One ``main()`` for every node of the workspace: init, build, spin, clean shutdown."""
+"""One ``main()`` for every node of the workspace: ``--help``, init, build, spin, shutdown."""
 
 from __future__ import annotations
 
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import TypeVar
 
 import rclpy
+from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.task import Future
@@ -17,16 +19,51 @@ N = TypeVar('N', bound=Node)
 FLUSH_S = 0.2   # s, lets the last messages leave before the participant goes
 
 
-def run_node(make: Callable[[], N], args: list[str] | None, *, name: str,
+def wants_help(args: Sequence[str] | None) -> bool:
+    """Whether ``-h`` / ``--help`` comes before any ``--ros-args`` (``None``: ``sys.argv``)."""
+    argv = list(sys.argv[1:] if args is None else args[1:])
+    if '--ros-args' in argv:
+        argv = argv[:argv.index('--ros-args')]
+    return '-h' in argv or '--help' in argv
+
+
+def help_text(package: str, name: str) -> str:
+    """Usage and every parameter with its default, from the package's ``config/`` file.
+
+    The shipped parameter file lists every declared parameter with its default and a
+    comment (``tests/test_config.py`` keeps it equal to the declarations).
+    """
+    usage = (f'usage: ros2 run {package} {name} [--ros-args (-p NAME:=VALUE | '
+             f'--params-file FILE | -r __ns:=/NS) ...]')
+    try:
+        config = Path(get_package_share_directory(package)) / 'config'
+    except PackageNotFoundError:
+        return f'{usage}\n(package {package} is not installed: no parameter list)'
+    files = sorted(config.glob('*.yaml'))
+    for path in files:
+        lines = path.read_text().splitlines()
+        if f'{name}:' in lines:
+            start = lines.index(f'{name}:') + 2       # after '<name>:' and 'ros__parameters:'
+            params = [line for line in lines[start:] if line.startswith('    ')]
+            return '\n'.join([usage, '', f'ROS parameters with their defaults '
+                              f'({path.name} of {package}; set them with -p or --params-file):',
+                              *params])
+    return f'{usage}\n(no parameter file in {config} lists {name})'
+
+
+def run_node(make: Callable[[], N], args: list[str] | None, *, name: str, package: str,
              until: Callable[[N], Future | None] | None = None,
              exit_code: Callable[[N], int] | None = None,
              startup_errors: tuple[type[Exception], ...] = ()) -> None:
     """Run one node until Ctrl-C, an external shutdown or ``until(node)`` completes.
 
+    ``-h`` / ``--help`` (before ``--ros-args``) prints :func:`help_text` and returns.
+
     Args:
         make: builds the node (after ``rclpy.init``).
         args: command-line arguments for ``rclpy.init`` (``None``: ``sys.argv``).
         name: the executable's name, for the one-line start-up error.
+        package: the ROS package it belongs to (for ``--help``).
         until: returns the node's future that ends the run; without it, or when it returns
             ``None``, the node spins until shutdown.
         exit_code: the process's exit status once ``until`` completed.
@@ -36,6 +73,9 @@ def run_node(make: Callable[[], N], args: list[str] | None, *, name: str,
     Raises:
         SystemExit: with a non-zero status on a start-up error or a failed run.
     """
+    if wants_help(args):
+        print(help_text(package, name))
+        return
     rclpy.init(args=args)
     node: N | None = None
     code = 0

@@ -28,7 +28,7 @@ class EchoNode(Node):
 
 def main(args: list[str] | None = None) -> None:
     """Entry point of ``ros2 run tmaml_planner echo_node``."""
-    run_node(EchoNode, args, name='echo_node')
+    run_node(EchoNode, args, name='echo_node', package='tmaml_planner')
 
 
 if __name__ == '__main__':

@@ -119,7 +119,8 @@ class PlannerNode(Node):
 
 def main(args: list[str] | None = None) -> None:
     """Entry point of ``ros2 run tmaml_planner planner_node``."""
-    run_node(PlannerNode, args, name='planner_node', startup_errors=(CheckpointError,))
+    run_node(PlannerNode, args, name='planner_node', package='tmaml_planner',
+             startup_errors=(CheckpointError,))
 
 
 if __name__ == '__main__':
