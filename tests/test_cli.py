@@ -211,6 +211,8 @@ def test_python_m_help_of_the_source_tree(argv) -> None:
     (['--namespace', 'a b'], 'not a ROS namespace'),
     (['--domain-id', '300'], '--domain-id must be in 0-232'),
     (['--episodes', '0'], '--episodes must be >= 1'),
+    (['--layouts', 'A,Z'], "unknown ['Z']; known layouts ['A', 'B', 'C']"),
+    (['--layouts', ','], 'unknown []'),
 ])
 def test_launcher_refuses_bad_options_before_starting_anything(argv, needle, tmp_path,
                                                                 capsys) -> None:
@@ -229,7 +231,11 @@ def test_ros_namespace(text, ns) -> None:
 @pytest.mark.ros
 @pytest.mark.timeout(120)
 def test_launcher_runs_both_nodes_under_the_namespace(bed) -> None:
-    """Topics connect under /robot1 on the domain asked for; nothing on the bare names."""
+    """Topics connect under /robot1 on the domain asked for; nothing on the bare names.
+
+    10 episodes (a few seconds) so that the probe, which can only discover the nodes once
+    they are up, hears some of the run on a loaded machine too.
+    """
     pytest.importorskip('tmaml_msgs.msg', reason='needs the built colcon workspace')
     from tmaml_msgs.msg import AccelCommand, TrafficState
     probe = bed.make_probe()
@@ -241,7 +247,7 @@ def test_launcher_runs_both_nodes_under_the_namespace(bed) -> None:
     with log.open('w') as out:
         proc = subprocess.Popen(
             [launcher.ros2_executable(), 'run', 'tmaml_planner', 'launch_stack',
-             '--policy', 'rule_based', '--episodes', '3', '--namespace', 'robot1',
+             '--policy', 'rule_based', '--episodes', '10', '--namespace', 'robot1',
              '--domain-id', str(bed.domain_id), '--no-bag', '--out', 'run'],
             cwd=bed.tmp, env=bed.env, stdout=out, stderr=subprocess.STDOUT)
         try:
@@ -254,7 +260,7 @@ def test_launcher_runs_both_nodes_under_the_namespace(bed) -> None:
     assert proc.returncode == 0, '\n'.join(lines)
     assert 'in namespace /robot1' in lines[0] and f'ROS domain {bed.domain_id}' in lines[0]
     summary = json.loads((bed.tmp / lines[-1]).read_text())
-    assert summary['scenarios'] == 3 and summary['ros_domain_id'] == bed.domain_id
+    assert summary['scenarios'] == 10 and summary['ros_domain_id'] == bed.domain_id
     assert summary['bag'] is None
     assert states and commands, 'nothing heard under /robot1'
     assert not bare and not bare_cmd
@@ -290,4 +296,16 @@ def test_node_help_lists_every_parameter_with_its_default(package, node) -> None
         assert line is not None, f'{name} missing from {node} --help'
         shown = yaml.safe_load(line.split('#')[0])[name]
         assert shown == default and type(shown) is type(default), (name, line)
+    assert 'Traceback' not in res.stderr
+
+
+@pytest.mark.ros
+def test_sim_node_with_a_bad_parameter_says_so_in_one_line() -> None:
+    """A bad parameter value stops sim_node with one line naming it, exit 2, no traceback."""
+    res = subprocess.run([launcher.ros2_executable(), 'run', 'intersection_sim', 'sim_node',
+                          '--ros-args', '-p', 'layouts:=A,Z'], env=launcher.isolated_env(),
+                         capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2, res.stdout + res.stderr
+    assert res.stderr.strip().splitlines()[-1].startswith('sim_node: cannot start: parameter '
+                                                          "layouts: unknown ['Z']")
     assert 'Traceback' not in res.stderr

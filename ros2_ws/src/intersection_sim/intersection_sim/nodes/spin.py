@@ -48,13 +48,15 @@ def help_text(package: str, name: str) -> str:
             return '\n'.join([usage, '', f'ROS parameters with their defaults '
                               f'({path.name} of {package}; set them with -p or --params-file):',
                               *params])
-    return f'{usage}\n(no parameter file in {config} lists {name})'
+    return f'{usage}\n\n{name} has no ROS parameters of its own (none of the files in the ' \
+        f"package's config/ folder lists it)."
 
 
 def run_node(make: Callable[[], N], args: list[str] | None, *, name: str, package: str,
              until: Callable[[N], Future | None] | None = None,
              exit_code: Callable[[N], int] | None = None,
-             startup_errors: tuple[type[Exception], ...] = ()) -> None:
+             startup_errors: tuple[type[Exception], ...] = (),
+             run_errors: tuple[type[Exception], ...] = ()) -> None:
     """Run one node until Ctrl-C, an external shutdown or ``until(node)`` completes.
 
     ``-h`` / ``--help`` (before ``--ros-args``) prints :func:`help_text` and returns.
@@ -67,8 +69,11 @@ def run_node(make: Callable[[], N], args: list[str] | None, *, name: str, packag
         until: returns the node's future that ends the run; without it, or when it returns
             ``None``, the node spins until shutdown.
         exit_code: the process's exit status once ``until`` completed.
-        startup_errors: exceptions printed as ``<name>: cannot start: <error>`` with exit
-            status 2 instead of a traceback (bad parameters, checkpoints, files).
+        startup_errors: exceptions raised while building the node (bad parameters,
+            checkpoints, files), printed as one line ``<name>: cannot start: <error>`` with
+            exit status 2 instead of a traceback.
+        run_errors: exceptions raised later that end the run the same way, as
+            ``<name>: stopped: <error>`` (anything else keeps its traceback).
 
     Raises:
         SystemExit: with a non-zero status on a start-up error or a failed run.
@@ -80,7 +85,11 @@ def run_node(make: Callable[[], N], args: list[str] | None, *, name: str, packag
     node: N | None = None
     code = 0
     try:
-        node = make()
+        try:
+            node = make()
+        except startup_errors as exc:
+            print(f'{name}: cannot start: {exc}', file=sys.stderr)
+            raise SystemExit(2) from None
         done = until(node) if until is not None else None
         if done is None:
             rclpy.spin(node)
@@ -88,8 +97,8 @@ def run_node(make: Callable[[], N], args: list[str] | None, *, name: str, packag
             rclpy.spin_until_future_complete(node, done)
             code = exit_code(node) if exit_code is not None else 0
             time.sleep(FLUSH_S)
-    except startup_errors as exc:
-        print(f'{name}: cannot start: {exc}', file=sys.stderr)
+    except run_errors as exc:
+        print(f'{name}: stopped: {exc}', file=sys.stderr)
         code = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

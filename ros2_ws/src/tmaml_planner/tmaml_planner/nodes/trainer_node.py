@@ -177,7 +177,8 @@ def main(args: list[str] | None = None) -> None:
     run_node(TrainerNode, args, name='trainer_node', package='tmaml_planner',
              until=lambda node: node.finished,
              exit_code=lambda node: node.exit_code,
-             startup_errors=(CheckpointError, ValueError, OSError))
+             startup_errors=(CheckpointError, ValueError, OSError),
+             run_errors=(CheckpointError, ValueError, OSError))
 
 
 if __name__ == '__main__':
