@@ -3,9 +3,9 @@
 SHELL := /bin/bash
 
 IN_ENV := scripts/in_env.sh
-# Pure-core modules checked by mypy; the ROS node modules are left out.
+# Every module of both Python packages is checked by mypy, the node layer included.
 MYPY_PATHS := ros2_ws/src/intersection_sim/intersection_sim ros2_ws/src/tmaml_planner/tmaml_planner
-MYPY_ARGS := --exclude '/nodes/'
+MYPY_ARGS :=
 DEMO_ARGS ?=
 
 .PHONY: setup test lint demo bench clean distclean

@@ -28,9 +28,10 @@ from intersection_sim.conversions import snapshot_from_msg, snapshot_to_msg
 from intersection_sim.engine import SimConfig
 from intersection_sim.env import IntersectionEnv
 from intersection_sim.scenario import ScenarioConfig
+from intersection_sim.state import SOURCE_POLICY
 from tmaml_msgs.msg import TrafficState, VehicleState
 from tmaml_planner.cli.launcher import isolated_env, run_closed_loop, start_node, stop_node
-from tmaml_planner.planner_core import SOURCE_POLICY, PlannerCore
+from tmaml_planner.planner_core import PlannerCore
 from tmaml_planner.policies import RuleBasedPolicy
 
 # Deep enough that the probe never drops a message of a test (they publish a few hundred).

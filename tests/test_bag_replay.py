@@ -15,8 +15,8 @@ import pytest
 from intersection_sim.engine import SimConfig
 from intersection_sim.env import IntersectionEnv
 from intersection_sim.rules import integrate
-from intersection_sim.state import Outcome
-from tmaml_planner.planner_core import SOURCE_FALLBACK, SOURCE_POLICY, PlannerCore
+from intersection_sim.state import SOURCE_FALLBACK, SOURCE_POLICY, Outcome
+from tmaml_planner.planner_core import PlannerCore
 from tmaml_planner.policies import make_policy
 from tmaml_planner.recorded.replay import (
     Answer,

@@ -400,7 +400,9 @@ def test_truncated_bag_recovers_a_prefix_with_a_warning(written, tmp_path: Path)
     for (topic, msg, _), (_, rec_msg) in zip(msgs[:n], got.ordered(), strict=True):
         assert_same(msg, rec_msg.msg, topic)
     # A repaired copy is a complete bag with the same messages, read without a warning.
-    assert repair_bag(cut, tmp_path / 'repaired') == n
+    repaired = repair_bag(cut, tmp_path / 'repaired')
+    assert repaired.messages == n
+    assert [str(w) for w in repaired.warnings] == [str(warning)]
     again = read_bag(tmp_path / 'repaired')
     assert again.complete and again.warnings == []
     assert [m.raw for _, m in again.ordered()] == [m.raw for _, m in got.ordered()]

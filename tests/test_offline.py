@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from intersection_sim.env import IntersectionEnv
-from intersection_sim.runner import COMFORTABLE_STOP
+from intersection_sim.state import COMFORTABLE_STOP
 from tmaml_planner.recorded.transitions import (
     RecordedEpisode,
     RecordingError,

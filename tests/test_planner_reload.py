@@ -14,8 +14,9 @@ from pathlib import Path
 import pytest
 
 from intersection_sim.env import IntersectionEnv
+from intersection_sim.state import SOURCE_POLICY
 from tmaml_planner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from tmaml_planner.planner_core import SOURCE_POLICY, PlannerCore
+from tmaml_planner.planner_core import PlannerCore
 from tmaml_planner.policies import CHECKPOINT_DIR, load_policy, make_policy, reload_policy
 
 

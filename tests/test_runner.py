@@ -6,8 +6,14 @@ import pytest
 
 from intersection_sim.engine import SimConfig
 from intersection_sim.env import IntersectionEnv
-from intersection_sim.runner import COMFORTABLE_STOP, Decision, Kind, Mode, SimRunner
-from intersection_sim.state import SOURCE_FALLBACK, SOURCE_POLICY, Command, Outcome
+from intersection_sim.runner import Decision, Kind, Mode, SimRunner
+from intersection_sim.state import (
+    COMFORTABLE_STOP,
+    SOURCE_FALLBACK,
+    SOURCE_POLICY,
+    Command,
+    Outcome,
+)
 
 
 def run_to_end(runner: SimRunner, accel: float = 3.0, limit: int = 400):
@@ -34,24 +40,28 @@ def test_episode_i_gets_seed_base_plus_i_and_the_run_stops_after_num_episodes():
         runner.start_episode()
 
 
-def test_check_command_refuses_wrong_ids_and_unusable_values():
-    runner = SimRunner(SimConfig(), seed=5, num_episodes=1)
-    assert runner.check_command(0, 0, 0.0) == 'no episode running'
+def test_commands_for_other_steps_are_ignored_and_unusable_values_refused():
+    """Wrong ids are ignored with the reason; NaN, inf or out-of-range values are refused."""
+    runner = SimRunner(SimConfig(), seed=5, num_episodes=1, mode=Mode.REALTIME)
+    d = runner.on_command(Command(episode_id=0, step=0, acceleration=0.0))
+    assert d.kind is Kind.IGNORE and d.reason == 'no episode running'
     runner.start_episode()
     runner.advance(0.0)
     assert runner.snapshot.step == 1
-    assert runner.check_command(0, 1, 1.0) == ''
-    assert runner.check_command(0, 1, -6.0) == ''
-    assert runner.check_command(0, 1, 3.0) == ''
-    assert 'step 0' in runner.check_command(0, 0, 1.0)
-    assert 'step 2' in runner.check_command(0, 2, 1.0)
-    assert 'episode 1' in runner.check_command(1, 1, 1.0)
-    for bad in (math.nan, math.inf, -math.inf):
-        assert 'non-finite' in runner.check_command(0, 1, bad)
-    for bad in (3.01, -6.01, 100.0):
-        assert 'outside' in runner.check_command(0, 1, bad)
-    runner.reject()
-    assert runner.result.rejected_commands == 1
+    for ok in (1.0, -6.0, 3.0):
+        assert runner.on_command(Command(0, 1, ok)).kind is Kind.HOLD
+    for (episode, step), needle in (((0, 0), 'step 0'), ((0, 2), 'step 2'),
+                                    ((1, 1), 'episode 1')):
+        d = runner.on_command(Command(episode, step, 1.0))
+        assert d.kind is Kind.IGNORE and needle in d.reason
+    refused = 0
+    for bad, needle in ((math.nan, 'non-finite'), (math.inf, 'non-finite'),
+                        (-math.inf, 'non-finite'), (3.01, 'outside'), (-6.01, 'outside'),
+                        (100.0, 'outside')):
+        d = runner.on_command(Command(0, 1, bad))
+        refused += 1
+        assert d.kind is Kind.REJECT and needle in d.rejected
+        assert runner.result.rejected_commands == refused
 
 
 def test_advance_none_counts_a_fallback_and_applies_a_comfortable_stop():

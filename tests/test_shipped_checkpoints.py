@@ -4,9 +4,10 @@ import json
 
 import pytest
 
+from intersection_sim.state import SOURCE_POLICY
 from tmaml_planner.checkpoint import file_sha256
 from tmaml_planner.evaluation import bank, evaluate, summary
-from tmaml_planner.planner_core import SOURCE_POLICY, PlannerCore
+from tmaml_planner.planner_core import PlannerCore
 from tmaml_planner.policies import CHECKPOINT_DIR, make_policy
 
 MANIFEST = CHECKPOINT_DIR / 'manifest.json'

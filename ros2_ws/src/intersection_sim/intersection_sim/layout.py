@@ -19,7 +19,6 @@ from intersection_sim.geometry import FloatArray, Path, cubic_bezier
 ROUTE_LEFT = 0
 ROUTE_STRAIGHT = 1
 ROUTE_RIGHT = 2
-ROUTE_NAMES = ('left', 'straight', 'right')
 
 # Arms, by the compass direction of the arm seen from the centre.
 SOUTH, EAST, NORTH, WEST = 'south', 'east', 'north', 'west'

@@ -23,9 +23,13 @@ from dataclasses import dataclass
 from intersection_sim.conversions import check_acceleration
 from intersection_sim.engine import SimConfig
 from intersection_sim.env import IntersectionEnv
-from intersection_sim.state import Command, EpisodeResult, Outcome, TrafficSnapshot
-
-COMFORTABLE_STOP = -1.0   # m/s^2, applied when no usable command is there
+from intersection_sim.state import (
+    COMFORTABLE_STOP,
+    Command,
+    EpisodeResult,
+    Outcome,
+    TrafficSnapshot,
+)
 
 
 class Mode(enum.Enum):
@@ -130,10 +134,6 @@ class SimRunner:
         """Run the current episode again from its start (same seed, same id)."""
         self.episode_index = max(self.episode_index - 1, -1)
         return self.start_episode()
-
-    def check_command(self, episode_id: int, step: int, acceleration: float) -> str:
-        """``''`` if the command answers the current step and is usable, else why not."""
-        return self._not_current(episode_id, step) or check_acceleration(acceleration)
 
     def _not_current(self, episode_id: int, step: int) -> str:
         """Why a command for ``(episode_id, step)`` answers no running step ('' if it does)."""

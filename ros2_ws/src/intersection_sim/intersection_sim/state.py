@@ -69,6 +69,7 @@ class TrafficSnapshot:
     others: tuple[VehicleSnap, ...]
 
 
+COMFORTABLE_STOP = -1.0   # m/s^2, the fallback of planner and simulator (Autoware's)
 SOURCE_POLICY = 0     # tmaml_msgs/AccelCommand.SOURCE_POLICY
 SOURCE_FALLBACK = 1   # tmaml_msgs/AccelCommand.SOURCE_FALLBACK
 

@@ -17,11 +17,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from intersection_sim.state import SOURCE_FALLBACK, SOURCE_POLICY, Command, TrafficSnapshot
+from intersection_sim.state import (
+    COMFORTABLE_STOP,
+    SOURCE_FALLBACK,
+    SOURCE_POLICY,
+    Command,
+    TrafficSnapshot,
+)
 from tmaml_planner.features import FrameBuffer, make_frame
 from tmaml_planner.policies import Policy
-
-COMFORTABLE_STOP = -1.0   # m/s^2 (Autoware's comfortable stop)
 
 
 @dataclass

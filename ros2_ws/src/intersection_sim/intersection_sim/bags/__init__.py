@@ -22,7 +22,6 @@ from intersection_sim.bags.messages import (
 from intersection_sim.bags.reader import (
     BagContents,
     BagMessage,
-    iter_messages,
     read_bag,
     state_to_snapshot,
 )
@@ -33,12 +32,13 @@ from intersection_sim.bags.writer import (
     METADATA_VERSION,
     BagWriter,
     OfferedQos,
+    Repaired,
     repair_bag,
 )
 
 __all__ = [
     'DEFAULT_CHUNK_SIZE', 'DEFAULT_QOS', 'MCAP_MAGIC', 'METADATA_VERSION', 'OUR_TYPES',
     'SEPARATOR', 'TOPIC_TYPES', 'BagContents', 'BagError', 'BagMessage', 'BagWarning',
-    'BagWriter', 'MessageDefinitions', 'OfferedQos', 'iter_messages', 'message_definitions',
-    'read_bag', 'repair_bag', 'state_to_snapshot',
+    'BagWriter', 'MessageDefinitions', 'OfferedQos', 'message_definitions',
+    'Repaired', 'read_bag', 'repair_bag', 'state_to_snapshot',
 ]

@@ -7,7 +7,6 @@ What was read only in part comes back as data, :attr:`BagContents.warnings`.
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -268,6 +267,3 @@ def _decode(bag: Path, raw: RawBag, defs: MessageDefinitions) -> BagContents:
                        other_topics=others)
 
 
-def iter_messages(path: str | os.PathLike[str]) -> Iterator[tuple[str, BagMessage]]:
-    """Yield (topic name, message) of every message of our topics in log-time order."""
-    yield from read_bag(path).ordered()

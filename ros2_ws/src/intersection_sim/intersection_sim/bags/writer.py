@@ -32,7 +32,7 @@ import yaml
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
 
-from intersection_sim.bags.errors import BagError
+from intersection_sim.bags.errors import BagError, BagWarning
 from intersection_sim.bags.messages import TOPIC_TYPES, MessageDefinitions, message_definitions
 from intersection_sim.bags.reader import read_bag
 
@@ -263,14 +263,27 @@ class BagWriter:
         self.close()
 
 
-def repair_bag(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> int:
+@dataclass(frozen=True)
+class Repaired:
+    """What :func:`repair_bag` copied.
+
+    Attributes:
+        messages: messages written into the new bag.
+        warnings: what reading the source lost (a truncated bag), as :func:`read_bag` says.
+    """
+
+    messages: int
+    warnings: tuple[BagWarning, ...]
+
+
+def repair_bag(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> Repaired:
     """Copy what :func:`read_bag` can read of ``src`` into a new, complete bag ``dst``.
 
-    The warnings of reading ``src`` (what a truncated bag lost) are not repeated here: call
-    :func:`read_bag` on ``src`` to see them.
+    (It lives with the writer, not in :mod:`~intersection_sim.bags.recovery`, because it
+    needs the reader, which uses the recovery.)
 
     Returns:
-        the number of messages written.
+        the number of messages written and the warnings of reading ``src``.
     """
     contents = read_bag(src)
     n = 0
@@ -278,4 +291,4 @@ def repair_bag(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> int:
         for name, m in contents.ordered():
             out.write(name, m.raw, m.log_time_ns)
             n += 1
-    return n
+    return Repaired(n, tuple(contents.warnings))

@@ -137,10 +137,10 @@ class SimNode(Node):
             log.debug(f'ignored command: {d.reason}')
         if d.rejected:
             log.warning(f'rejected command for {d.rejected}; applying a comfortable stop')
-        if d.missed:
+        if d.missed and d.state is not None:
             log.warning(f'no command for step {d.state.step - 1}: comfortable stop '
                         f'({d.missed} missed so far)', throttle_duration_sec=1.0)
-        if d.kind is Kind.RESEND:
+        if d.kind is Kind.RESEND and d.state is not None:
             log.info(f'no command for step {d.state.step} after {self.resend_s:.1f} s: '
                      f'publishing it again', throttle_duration_sec=5.0)
         # The terminal state is published too (then the episode event), so the state stream

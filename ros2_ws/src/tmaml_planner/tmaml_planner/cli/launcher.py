@@ -32,6 +32,7 @@ import tyro
 from intersection_sim.layout import NAMED_LAYOUTS
 from tmaml_planner.metrics import format_table, summarize
 from tmaml_planner.policies import DEFAULT_POLICY
+from tmaml_planner.rollout import DEMO_BANK_SEED
 
 PROG = 'launch_stack'
 # ROS 2 accepts domain ids 0-232; 0-101 are the ones safe on every Linux host.
@@ -198,7 +199,7 @@ class LaunchOptions:
 
     policy: str = DEFAULT_POLICY
     episodes: int = 30
-    seed: int = 10_000
+    seed: int = DEMO_BANK_SEED
     layouts: str = 'A'
     mode: Literal['lockstep', 'realtime'] = 'lockstep'
     namespace: str = ''

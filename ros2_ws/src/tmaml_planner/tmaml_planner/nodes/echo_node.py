@@ -6,9 +6,9 @@ from rclpy.node import Node
 
 from intersection_sim.conversions import command_to_msg
 from intersection_sim.nodes.spin import run_node
+from intersection_sim.state import SOURCE_POLICY, Command
 from tmaml_msgs.msg import AccelCommand, TrafficState
 from tmaml_planner.nodes.planner_node import RELIABLE
-from tmaml_planner.planner_core import SOURCE_POLICY, Command
 
 
 class EchoNode(Node):

@@ -11,9 +11,10 @@ from std_srvs.srv import Trigger
 
 from intersection_sim.conversions import InvalidMessageError, command_to_msg, snapshot_from_msg
 from intersection_sim.nodes.spin import run_node
+from intersection_sim.state import Command
 from tmaml_msgs.msg import AccelCommand, TrafficState
 from tmaml_planner.checkpoint import CheckpointError
-from tmaml_planner.planner_core import Command, PlannerCore
+from tmaml_planner.planner_core import PlannerCore
 from tmaml_planner.policies import DEFAULT_POLICY, LoadedPolicy, load_policy, reload_policy
 
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,

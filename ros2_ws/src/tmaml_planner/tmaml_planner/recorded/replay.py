@@ -43,6 +43,7 @@ from intersection_sim.reward import clip_action, min_ttc, outcome_of, reward
 from intersection_sim.rules import advance_ego
 from intersection_sim.state import (
     EGO_ID,
+    SOURCE_FALLBACK,
     EpisodeResult,
     Outcome,
     TrafficSnapshot,
@@ -50,7 +51,7 @@ from intersection_sim.state import (
     outcome_name,
 )
 from tmaml_planner.metrics import summarize, wilson_interval
-from tmaml_planner.planner_core import SOURCE_FALLBACK, PlannerCore
+from tmaml_planner.planner_core import PlannerCore
 from tmaml_planner.policies import Policy
 from tmaml_planner.recorded.episodes import BagEpisodes, episodes_from_contents
 from tmaml_planner.recorded.transitions import RecordedEpisode

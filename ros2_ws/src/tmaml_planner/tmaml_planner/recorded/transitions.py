@@ -19,8 +19,7 @@ import numpy as np
 
 from intersection_sim.conversions import check_acceleration
 from intersection_sim.reward import EpisodeLimits, RewardConfig, outcome_of, reward
-from intersection_sim.runner import COMFORTABLE_STOP
-from intersection_sim.state import Outcome, TrafficSnapshot
+from intersection_sim.state import COMFORTABLE_STOP, Outcome, TrafficSnapshot
 from tmaml_planner.features import FRAME_SIZE, FrameBuffer, make_frame
 
 
