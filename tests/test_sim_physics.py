@@ -11,10 +11,13 @@ from intersection_sim.engine import SimConfig
 from intersection_sim.env import IntersectionEnv
 from intersection_sim.layout import NAMED_LAYOUTS, ROUTE_STRAIGHT, get_layout
 from intersection_sim.rules import (
+    EXIT_MARGIN,
     advance_ego,
     collisions,
+    ego_on_merged_path,
     integrate,
     min_time_to_collision,
+    shares_ego_exit,
     time_to_collision,
 )
 from intersection_sim.scenario import Driver, Task, VehicleSpec
@@ -210,3 +213,16 @@ def test_advance_ego_is_the_substeps_of_integrate():
     assert (ss[2] == es).all() and (vs[2] == ev).all()
     assert acc.tolist() == ((ev - v) / 0.1).tolist()
     assert ev[1] == 0.0 and es[1] == pytest.approx(0.25 / 12.0)   # stops, never reverses
+
+
+def test_merge_rule_in_closed_form():
+    """A zone that runs to the ego's exit makes the merged ego a leader at a known place."""
+    length = 40.0
+    shares = shares_ego_exit(np.array([length - EXIT_MARGIN, length - 2.0, math.nan]), length)
+    assert shares.tolist() == [True, False, False]          # NaN: no zone, no merge
+    # Zone entry at 20 m on the ego path and at 30 m on the vehicle's path; the ego's
+    # centre at 22 m (front at 24.25 m) stands at 32 m on the vehicle's path.
+    merged, on_path = ego_on_merged_path(22.0, 24.25, shares, 20.0, 30.0)
+    assert merged.tolist() == [True, False, False] and on_path == 32.0
+    not_yet, _ = ego_on_merged_path(15.0, 17.25, shares, 20.0, 30.0)
+    assert not not_yet.any()

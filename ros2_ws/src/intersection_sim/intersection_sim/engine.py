@@ -35,7 +35,14 @@ from intersection_sim.reward import (
     reward_term_arrays,
     total,
 )
-from intersection_sim.rules import advance_ego, collisions, integrate, min_time_to_collision
+from intersection_sim.rules import (
+    advance_ego,
+    collisions,
+    ego_on_merged_path,
+    integrate,
+    min_time_to_collision,
+    shares_ego_exit,
+)
 from intersection_sim.scenario import ScenarioConfig, Task, sample_task
 from intersection_sim.state import (
     EGO_ID,
@@ -168,7 +175,7 @@ class BatchedIntersectionEnv:
         self.ego_sin = np.zeros(nb)
         self.layout_index = np.full(nb, -1, dtype=i8)
         self.shared_until = np.zeros(nb)
-        self.ego_end = np.zeros(nb)
+        self.ego_path_len = np.zeros(nb)
         self.goal_s = np.zeros(nb)
         self.num_vehicles = np.zeros(nb, dtype=i8)
         self.step_count = np.zeros(nb, dtype=i8)
@@ -270,7 +277,7 @@ class BatchedIntersectionEnv:
         self.episode_id[b] = self.episode_id[b] + 1 if episode_id is None else int(episode_id)
         self.layout_index[b] = li
         self.shared_until[b] = lay.other_stop_line_s + 3.0
-        self.ego_end[b] = lay.ego_path.length - 0.5
+        self.ego_path_len[b] = lay.ego_path.length
         self.goal_s[b] = lay.ego_goal_s
         self.ego_s[b] = float(task.ego_s)
         self.ego_v[b] = float(task.ego_speed)
@@ -332,7 +339,7 @@ class BatchedIntersectionEnv:
         st['half_sum'] = 0.5 * (length[:, :, None] + length[:, None, :])
         st['half_len'] = 0.5 * length
         st['ego_gap_off'] = 0.5 * (length + EGO_LENGTH)
-        st['may_follow'] = (st['z_ego_out'] >= st['ego_end'][:, None]) & active
+        st['may_follow'] = shares_ego_exit(st['z_ego_out'], st['ego_path_len'][:, None]) & active
         st['rows'] = np.arange(len(active))[:, None]
 
     def _others_acceleration(self, st: dict[str, np.ndarray], ego_s: np.ndarray,
@@ -353,9 +360,10 @@ class BatchedIntersectionEnv:
         z_ego_in, z_veh_in = st['z_ego_in'], st['z_veh_in']
         ego_front = (ego_s + 0.5 * EGO_LENGTH)[:, None]
         ego_rear = (ego_s - 0.5 * EGO_LENGTH)[:, None]
-        ego_on_path = z_veh_in + (ego_s[:, None] - z_ego_in)
+        merged, ego_on_path = ego_on_merged_path(ego_s[:, None], ego_front, st['may_follow'],
+                                                 z_ego_in, z_veh_in)
         g_ego = ego_on_path - s - st['ego_gap_off']
-        follow = st['may_follow'] & (ego_front > z_ego_in) & (ego_on_path > s) & (g_ego < gap)
+        follow = merged & (ego_on_path > s) & (g_ego < gap)
         gap = np.where(follow, g_ego, gap)
         lead_v = np.where(follow, ego_v[:, None], lead_v)
         # Yield rule and its latch.
@@ -400,7 +408,7 @@ class BatchedIntersectionEnv:
         a_cmd = clip_action(a_run)
         sel: slice | np.ndarray = slice(None) if rows.size == nb else rows
         st = {name: getattr(self, name)[sel] for name in _STATIC}
-        for name in ('shared_until', 'ego_end'):
+        for name in ('shared_until', 'ego_path_len'):
             st[name] = getattr(self, name)[sel]
         s, v, v_des = self.s[sel], self.v[sel], self.v_des[sel]
         active, yielding = self.active[sel], self.yielding[sel]

@@ -59,6 +59,44 @@ def advance_ego(s: FloatArray, v: FloatArray, a_cmd: FloatArray, dt: float,
     return ss, vs, (vs[-1] - vs[0]) / dt
 
 
+EXIT_MARGIN = 0.5   # m, a zone ending this close to the end of the ego path runs to its exit
+
+
+def shares_ego_exit(z_ego_out: Any, ego_path_length: Any) -> Any:
+    """Whether a vehicle's conflict zone with the ego runs on to the ego's exit lane.
+
+    Such a vehicle (a right turner, or a left turner of another arm) drives on the ego's
+    exit after the zone, so once the ego has merged it is that vehicle's leader.
+
+    Args:
+        z_ego_out: m, the zone's exit on the ego path (NaN without a zone: False).
+        ego_path_length: m, length of the ego path.
+    """
+    return z_ego_out >= ego_path_length - EXIT_MARGIN
+
+
+def ego_on_merged_path(ego_s: Any, ego_front: Any, shares_exit: Any, z_ego_in: Any,
+                       z_veh_in: Any) -> tuple[Any, Any]:
+    """Whether the ego has merged onto a vehicle's path, and where it stands on it.
+
+    The ego has merged when the vehicle :func:`shares_ego_exit` and the ego's front is past
+    the zone entry; it then stands at ``z_veh_in + (ego_s - z_ego_in)`` along the vehicle's
+    own path (the engine makes it that vehicle's leader; the bag replay asks whether a
+    logged vehicle may have followed the logged ego).
+
+    Args:
+        ego_s: m, the ego's arc length (its centre).
+        ego_front: m, arc length of the ego's front.
+        shares_exit: :func:`shares_ego_exit` of each vehicle's zone.
+        z_ego_in: m, the zone's entry on the ego path.
+        z_veh_in: m, the zone's entry on the vehicle's path.
+
+    Returns:
+        ``merged`` (bool) and ``ego_on_path`` (m along the vehicle's path), broadcast.
+    """
+    return shares_exit & (ego_front > z_ego_in), z_veh_in + (ego_s - z_ego_in)
+
+
 def time_to_collision(ego_x: FloatArray, ego_y: FloatArray, ego_v: FloatArray,
                       ego_cos: FloatArray, ego_sin: FloatArray, ego_width: Any,
                       x: FloatArray, y: FloatArray, v: FloatArray, cos: FloatArray,

@@ -40,7 +40,7 @@ from intersection_sim.conversions import result_from_msg
 from intersection_sim.engine import SimConfig
 from intersection_sim.layout import Layout, get_layout
 from intersection_sim.reward import clip_action, min_ttc, outcome_of, reward
-from intersection_sim.rules import advance_ego
+from intersection_sim.rules import advance_ego, ego_on_merged_path, shares_ego_exit
 from intersection_sim.state import (
     EGO_ID,
     SOURCE_FALLBACK,
@@ -152,17 +152,16 @@ def traffic_reacted(ep: RecordedEpisode, follow_range: float = FOLLOW_RANGE_M) -
     for snap in ep.states:
         lay = get_layout(snap.layout)
         ego = snap.ego
-        ego_end = lay.ego_path.length - 0.5
         for o in snap.others:
             if o.yielding:
                 return True
             zone = lay.conflicts.get((o.lane, o.route))
-            if zone is None or zone.ego_out < ego_end:
+            if zone is None:
                 continue
-            if ego.path_s + 0.5 * ego.length <= zone.ego_in:
-                continue                                  # the ego has not merged yet
-            ahead = zone.other_in + (ego.path_s - zone.ego_in) - o.path_s
-            if 0.0 < ahead < follow_range:
+            merged, ego_on_path = ego_on_merged_path(
+                ego.path_s, ego.path_s + 0.5 * ego.length,
+                shares_ego_exit(zone.ego_out, lay.ego_path.length), zone.ego_in, zone.other_in)
+            if merged and 0.0 < ego_on_path - o.path_s < follow_range:
                 return True
     return False
 
