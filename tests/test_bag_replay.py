@@ -170,6 +170,18 @@ def test_summary_counts_log_ended_apart_and_formats_a_table(runs) -> None:
                                                       'log_ended')
 
 
+def test_logged_results_recompute_the_simulators_metrics_from_the_states(runs) -> None:
+    """Outcome, return, min TTC and jerk of a log, from its states, are the simulator's own."""
+    for spec in ('rule_based', 't_maml_ddpg'):
+        data = data_of([ep for ep, _ in runs[spec]])
+        for res, (ep, m) in zip(logged_results(data), runs[spec], strict=True):
+            assert res.episode_id == ep.episode_id and res.steps == m['steps']
+            assert res.outcome == m['outcome'] and res.duration == m['duration']
+            assert res.episode_return == m['return']
+            assert res.min_ttc == m['min_ttc'] and res.max_abs_jerk == m['max_abs_jerk']
+            assert res.seed is None and res.policy == ''          # no recorded event
+
+
 def test_open_loop_plan_and_figures() -> None:
     ep, _ = record(3, 'rule_based')
     ep.late.add(2)               # a command that came too late: nothing to compare with

@@ -36,6 +36,7 @@ from intersection_sim.reward import (
     total,
 )
 from intersection_sim.rules import (
+    abs_jerk,
     advance_ego,
     collisions,
     ego_on_merged_path,
@@ -453,7 +454,7 @@ class BatchedIntersectionEnv:
         r = total(terms)
         self.episode_return[sel] += r
         self.min_ttc[sel] = np.minimum(self.min_ttc[sel], self._min_ttc(rows))
-        jerk = np.abs(ego_a - a_prev) / dt
+        jerk = abs_jerk(ego_a, a_prev, dt)
         self.max_abs_jerk[sel] = np.maximum(self.max_abs_jerk[sel], jerk)
         terminated = (outcome == Outcome.PASSED) | (outcome == Outcome.COLLISION)
         truncated = outcome == Outcome.TIMEOUT

@@ -59,6 +59,11 @@ def advance_ego(s: FloatArray, v: FloatArray, a_cmd: FloatArray, dt: float,
     return ss, vs, (vs[-1] - vs[0]) / dt
 
 
+def abs_jerk(a: Any, a_prev: Any, dt: float) -> Any:
+    """m/s^3, the magnitude of the change of acceleration over one decision period ``dt``."""
+    return np.abs(a - a_prev) / dt
+
+
 EXIT_MARGIN = 0.5   # m, a zone ending this close to the end of the ego path runs to its exit
 
 

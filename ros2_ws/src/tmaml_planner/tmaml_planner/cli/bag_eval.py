@@ -26,6 +26,7 @@ from typing import Annotated, Any, ClassVar, Literal, Union
 import tyro
 
 from intersection_sim.bags import BagError
+from intersection_sim.state import Outcome
 from tmaml_planner.checkpoint import CheckpointError
 from tmaml_planner.policies import DEFAULT_POLICY, Policy, make_policy
 from tmaml_planner.recorded.replay import (
@@ -156,9 +157,9 @@ def _closed_loop(args: ClosedLoopCommand, data: ReplayData,
                  specs: Sequence[str]) -> dict[str, Any]:
     policies = _policies(specs, args.torch_threads)
     logged = logged_results(data)
-    names = sorted({r['policy'] for r in logged if r['policy']})
+    names = sorted({r.policy for r in logged if r.policy})
     rows = [summarize_closed_loop(logged, f'log ({",".join(names) or "recorded"})')]
-    episodes: dict[str, list[dict[str, Any]]] = {'log': logged}
+    episodes: dict[str, list[dict[str, Any]]] = {'log': [r.as_dict() for r in logged]}
     runs: dict[str, list[ClosedLoopResult]] = {}
     for spec, policy in zip(specs, policies, strict=True):
         results = closed_loop(data, policy)
@@ -222,7 +223,8 @@ def _plot_closed_loop(path: Path, data: ReplayData,
     axes[0].plot([], [], color='0.6', label='log')
     axes[0].set(xlabel='time (s)', ylabel='ego speed (m/s)', title='ego speed per episode')
     axes[0].legend(fontsize=8)
-    names = ['passed', 'collision', 'timeout', 'log_ended']
+    names = [o.label for o in (Outcome.PASSED, Outcome.COLLISION, Outcome.TIMEOUT,
+                                Outcome.LOG_ENDED)]
     width = 0.8 / max(len(runs), 1)
     for j, (label, results) in enumerate(runs.items()):
         n = max(len(results), 1)

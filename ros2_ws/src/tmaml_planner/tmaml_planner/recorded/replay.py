@@ -40,7 +40,7 @@ from intersection_sim.conversions import result_from_msg
 from intersection_sim.engine import SimConfig
 from intersection_sim.layout import Layout, get_layout
 from intersection_sim.reward import clip_action, min_ttc, outcome_of, reward
-from intersection_sim.rules import advance_ego, ego_on_merged_path, shares_ego_exit
+from intersection_sim.rules import abs_jerk, advance_ego, ego_on_merged_path, shares_ego_exit
 from intersection_sim.state import (
     EGO_ID,
     SOURCE_FALLBACK,
@@ -235,7 +235,7 @@ def replay_episode(ep: RecordedEpisode, core: PlannerCore, config: SimConfig | N
         res.episode_return += reward(snap, cur, outcome, config.reward)
         res.min_ttc = min(res.min_ttc, min_ttc(cur, margin))
         res.max_abs_jerk = max(res.max_abs_jerk,
-                               abs(cur.ego.acceleration - snap.ego.acceleration) / dt)
+                               float(abs_jerk(cur.ego.acceleration, snap.ego.acceleration, dt)))
         res.ego_s.append(s)
         res.ego_v.append(v)
         res.ego_a.append(a)
@@ -257,20 +257,32 @@ def closed_loop(data: ReplayData, policy: Policy,
             for ep, seed in zip(data.episodes, seeds, strict=True)]
 
 
-def logged_results(data: ReplayData, config: SimConfig | None = None) -> list[dict[str, Any]]:
-    """Describe the recorded episodes as results (outcome, duration, min TTC, jerk)."""
+def logged_results(data: ReplayData, config: SimConfig | None = None) -> list[EpisodeResult]:
+    """Describe the recorded episodes as results, recomputed from their states by the rules.
+
+    Outcome, return, min TTC and jerk come from the logged states (so a bag without episode
+    events is described too); seed, policy, fallback steps and rejected commands, which
+    states do not carry, from the recorded event when there is one.
+    """
     config = config or SimConfig()
+    dt, limits = config.limits.dt, config.limits
     out = []
     for ep, event in zip(data.episodes, data.logged, strict=True):
-        final = ep.states[-1]
-        jerks = [abs(b.ego.acceleration - a.ego.acceleration) / config.limits.dt
-                 for a, b in zip(ep.states, ep.states[1:], strict=False)]
-        ttc = min(min_ttc(s, config.ttc_radius_margin) for s in ep.states)
-        out.append({'episode_id': ep.episode_id, 'outcome': outcome_of(final, config.limits),
-                    'steps': final.step, 'duration': final.step * config.limits.dt,
-                    'min_ttc': None if math.isinf(ttc) else ttc,
-                    'max_abs_jerk': max(jerks, default=0.0),
-                    'policy': event.policy if event is not None else ''})
+        states, final = ep.states, ep.states[-1]
+        ret, jerk = 0.0, 0.0
+        for prev, cur in zip(states, states[1:], strict=False):
+            ret += reward(prev, cur, outcome_of(cur, limits), config.reward)
+            jerk = max(jerk, float(abs_jerk(cur.ego.acceleration, prev.ego.acceleration, dt)))
+        out.append(EpisodeResult(
+            episode_id=ep.episode_id, seed=event.seed if event is not None else None,
+            outcome=outcome_of(final, limits), layout=final.layout,
+            num_vehicles=len(states[0].others),
+            policy=event.policy if event is not None else '', steps=final.step,
+            duration=final.step * dt, episode_return=ret,
+            min_ttc=min(min_ttc(s, config.ttc_radius_margin) for s in states),
+            max_abs_jerk=jerk,
+            fallback_steps=event.fallback_steps if event is not None else 0,
+            rejected_commands=event.rejected_commands if event is not None else 0))
     return out
 
 
@@ -280,10 +292,9 @@ def _rate_fields(results: Sequence[dict[str, Any]], outcome: int, key: str) -> d
     return {key: k / n if n else 0.0, f'{key}_ci95': list(wilson_interval(k, n))}
 
 
-def summarize_closed_loop(results: Sequence[ClosedLoopResult | dict[str, Any]],
-                          policy: str) -> dict[str, Any]:
+def summarize_closed_loop(results: Sequence[EpisodeResult], policy: str) -> dict[str, Any]:
     """Rates with Wilson intervals (log ended apart), mean time to pass, TTC, agreement."""
-    rows = [r.as_dict() if isinstance(r, ClosedLoopResult) else dict(r) for r in results]
+    rows = [r.as_dict() for r in results]
     out = summarize(rows, policy)
     out.update(_rate_fields(rows, Outcome.LOG_ENDED, 'log_ended_rate'))
     ttcs = [float(r['min_ttc']) for r in rows if r.get('min_ttc') is not None]
