@@ -192,16 +192,17 @@ def test_open_loop_plan_and_figures() -> None:
     assert plan[2].recorded is None and plan[3].recorded == ep.commands[3]
     assert plan[5].offset_s == pytest.approx(0.5)
     exact = [Answer(r.snap.episode_id, r.snap.step, ep.commands[r.snap.step], SOURCE_POLICY,
-                    1e-3 * (1 + i % 3)) for i, r in enumerate(plan)]
+                    latency_s=1e-3 * (1 + i % 3)) for i, r in enumerate(plan)]
     row = summarize_open_loop(plan, exact, 'rule_based')
     assert row['max_abs_error'] == 0.0 and row['rmse'] == 0.0 and row['fallbacks'] == 0
     assert row['compared'] == len(plan) - 1 == row['identical_commands']
     assert row['latency_ms_p50'] == pytest.approx(2.0) and row['late_at_recorded_rate'] == 0
     off = list(exact)
-    off[0] = Answer(0, 0, ep.commands[0] + 0.3, SOURCE_POLICY, 1e-3)
-    off[1] = Answer(0, 1, ep.commands[1] - 0.4, SOURCE_FALLBACK, 1e-3, 'stale: old')
+    off[0] = Answer(0, 0, ep.commands[0] + 0.3, SOURCE_POLICY, latency_s=1e-3)
+    off[1] = Answer(0, 1, ep.commands[1] - 0.4, SOURCE_FALLBACK, reason='stale: old',
+                    latency_s=1e-3)
     off[4] = None
-    off[6] = Answer(0, 6, ep.commands[6], SOURCE_POLICY, 0.25)    # after the next was due
+    off[6] = Answer(0, 6, ep.commands[6], SOURCE_POLICY, latency_s=0.25)   # after the next was due
     row = summarize_open_loop(plan, off, 'x')
     m = row['compared']
     assert m == len(plan) - 2 and row['unanswered'] == 1

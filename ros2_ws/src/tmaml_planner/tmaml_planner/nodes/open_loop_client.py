@@ -55,8 +55,7 @@ class OpenLoopClient:
         if hit is None or self.answers[hit[0]] is not None:
             return                      # not one of ours, or answered already
         index, t_pub = hit
-        self.answers[index] = Answer(cmd.episode_id, cmd.step, cmd.acceleration, cmd.source,
-                                     now - t_pub, cmd.reason)
+        self.answers[index] = Answer.to(cmd, now - t_pub)
 
     def connected(self) -> bool:
         """Whether the planner's subscription and publisher are matched."""

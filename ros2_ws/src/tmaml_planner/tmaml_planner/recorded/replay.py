@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +44,7 @@ from intersection_sim.rules import abs_jerk, advance_ego, ego_on_merged_path, sh
 from intersection_sim.state import (
     EGO_ID,
     SOURCE_FALLBACK,
+    Command,
     EpisodeResult,
     Outcome,
     TrafficSnapshot,
@@ -345,15 +346,20 @@ class OpenLoopRequest:
 
 
 @dataclass(frozen=True)
-class Answer:
-    """A planner's command answering one request, and how long it took (s)."""
+class Answer(Command):
+    """A planner's command answering one request, and how long it took.
 
-    episode_id: int
-    step: int
-    acceleration: float
-    source: int
-    latency_s: float
-    reason: str = ''
+    Attributes:
+        latency_s: s from the request's publication to the command's reception.
+    """
+
+    latency_s: float = 0.0
+
+    @classmethod
+    def to(cls, command: Command, latency_s: float) -> Answer:
+        """Return ``command`` as an answer that took ``latency_s``."""
+        return cls(**{f.name: getattr(command, f.name) for f in fields(Command)},
+                   latency_s=latency_s)
 
 
 def open_loop_plan(data: ReplayData) -> list[OpenLoopRequest]:
