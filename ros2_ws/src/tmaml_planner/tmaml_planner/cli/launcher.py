@@ -192,7 +192,8 @@ class LaunchOptions:
             rate whether or not a command came).
         namespace: ROS namespace of both nodes, their topics under it ('' for none).
         domain_id: ROS domain id of both nodes (None: a random one in 1-100).
-        out: output folder (None: runs/<program>-<time> below the working directory).
+        out: output folder (None: runs/<program>-<time>, below the working directory for
+            launch_stack, in the repository for make demo).
         bag: record the run into <out>/bag.
         timeout_s: give up when the run takes longer than this.
     """

@@ -55,7 +55,7 @@ def parse_args(argv: Sequence[str] | None = None) -> TrainCommand:
         OSError: an unreadable file.
     """
     argv = list(sys.argv[1:] if argv is None else argv)
-    pre = argparse.ArgumentParser(add_help=False)
+    pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     pre.add_argument('--config', type=Path, default=None)
     path = pre.parse_known_args(argv)[0].config
     base = TrainCommand(train=load_train_config(path), config=path)
