@@ -261,3 +261,15 @@ def record_rule_based_bag(tmp: Path, episodes: int, seed: int,
         bed.close()
     assert len(results) == episodes, stale_build_note()
     return bag, results
+
+
+def truncate_bag(bag: Path, fraction: float, dst: Path) -> Path:
+    """Copy the first ``fraction`` of ``bag``'s MCAP file into a new directory ``dst``.
+
+    What a recorder killed mid-write leaves: no summary, no metadata.yaml.
+    """
+    dst.mkdir()
+    mcap = next(bag.glob('*.mcap'))
+    data = mcap.read_bytes()
+    (dst / mcap.name).write_bytes(data[:int(len(data) * fraction)])
+    return dst

@@ -1,6 +1,5 @@
 """Episodes and transitions from a sim_node bag equal the simulator's own record of them."""
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -8,7 +7,7 @@ import pytest
 pytest.importorskip('rclpy')
 pytest.importorskip('tmaml_msgs')
 
-from ros_helpers import record_rule_based_bag  # noqa: E402
+from ros_helpers import record_rule_based_bag, truncate_bag  # noqa: E402
 
 from intersection_sim.bags import BagWarning  # noqa: E402
 from tmaml_planner.learning.agents import DDPGConfig  # noqa: E402
@@ -47,17 +46,9 @@ def test_rebuilt_returns_and_outcomes_equal_the_simulators(recorded):
     assert np.isfinite(all_tr.states).all()
 
 
-def _truncate(bag: Path, fraction: float, dst: Path) -> Path:
-    dst.mkdir()
-    mcap = next(bag.glob('*.mcap'))
-    data = mcap.read_bytes()
-    (dst / mcap.name).write_bytes(data[:int(len(data) * fraction)])
-    return dst
-
-
 def test_a_truncated_bag_gives_its_complete_episodes_with_a_warning(recorded, tmp_path):
     bag, results = recorded
-    cut = _truncate(bag, 0.7, tmp_path / 'cut')
+    cut = truncate_bag(bag, 0.7, tmp_path / 'cut')
     data = load_episodes([cut])
     assert data.truncated == [str(cut)]
     # The warning is data on the result: which bag, what was recovered and what was lost.
@@ -79,7 +70,7 @@ def test_a_truncated_bag_gives_its_complete_episodes_with_a_warning(recorded, tm
 
 def test_a_bag_cut_before_any_complete_episode_says_so(recorded, tmp_path):
     bag, _ = recorded
-    cut = _truncate(bag, 0.2, tmp_path / 'part')
+    cut = truncate_bag(bag, 0.2, tmp_path / 'part')
     data = load_episodes([cut])
     assert [w.path for w in data.warnings] == [cut]
     with pytest.raises(RecordingError, match='no complete episode'):
@@ -89,7 +80,7 @@ def test_a_bag_cut_before_any_complete_episode_says_so(recorded, tmp_path):
 def test_bag_trainer_reports_the_warnings_of_a_truncated_bag(recorded, tmp_path):
     """BagTrainer keeps what a truncated bag lost in its report (trainer_node logs it)."""
     bag, _ = recorded
-    cut = _truncate(bag, 0.7, tmp_path / 'cut')
+    cut = truncate_bag(bag, 0.7, tmp_path / 'cut')
     trainer = BagTrainer(TrainConfig(algorithm='t_ddpg', seed=0,
                                      ddpg=DDPGConfig(hidden=(32, 32), batch_size=32)))
     report = trainer.add_bag(cut)

@@ -12,7 +12,7 @@ import torch
 pytest.importorskip('rclpy')
 pytest.importorskip('tmaml_msgs')
 
-from ros_helpers import record_rule_based_bag  # noqa: E402
+from ros_helpers import record_rule_based_bag, truncate_bag  # noqa: E402
 from rosbags.rosbag2 import Writer  # noqa: E402
 from rosbags.rosbag2.enums import StoragePlugin  # noqa: E402
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
@@ -145,18 +145,10 @@ def test_empty_and_foreign_bags(tmp_path, command) -> None:
     assert_bad_input(bag_eval(command, tmp_path / 'missing'), 'no such bag')
 
 
-def _truncate(bag: Path, fraction: float, dst: Path) -> Path:
-    dst.mkdir()
-    mcap = next(bag.glob('*.mcap'))
-    data = mcap.read_bytes()
-    (dst / mcap.name).write_bytes(data[:int(len(data) * fraction)])
-    return dst
-
-
 def test_truncated_bag_evaluates_the_complete_episodes_with_a_warning(recorded,
                                                                        tmp_path) -> None:
     bag, _ = recorded
-    cut = _truncate(bag, 0.7, tmp_path / 'cut')
+    cut = truncate_bag(bag, 0.7, tmp_path / 'cut')
     out = tmp_path / 'cut.json'
     res = bag_eval('closed-loop', cut, '--policy', 'rule_based', '--json', out)
     assert res.returncode == 0, res.stdout + res.stderr
@@ -171,7 +163,7 @@ def test_truncated_bag_evaluates_the_complete_episodes_with_a_warning(recorded,
     assert report['warnings'][0] in res.stderr
     assert f'evaluating the {n} complete episode(s)' in res.stderr
     assert report['rows'][1]['same_outcome_as_log'] == n
-    part = _truncate(bag, 0.1, tmp_path / 'part')
+    part = truncate_bag(bag, 0.1, tmp_path / 'part')
     res = bag_eval('closed-loop', part, '--policy', 'rule_based')
     assert res.returncode == 2 and 'Traceback' not in res.stderr
     assert 'no complete episode' in res.stderr and 'record whole episodes' in res.stderr

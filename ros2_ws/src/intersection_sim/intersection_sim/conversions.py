@@ -115,8 +115,9 @@ def result_to_msg(res: EpisodeResult, msg_cls: Any, stamp: Any = None,
 def result_from_msg(m: Any) -> EpisodeResult:
     """Convert a ``tmaml_msgs/EpisodeEvent`` (rosbags or rclpy) to an episode result.
 
-    An outcome code that is not an :class:`~intersection_sim.state.Outcome` stays a plain int
-    (its ``outcome_name`` reads ``unknown (<code>)``).
+    The outcome stays the message's plain int (a foreign bag may carry a code that is not an
+    :class:`~intersection_sim.state.Outcome`; its ``outcome_name`` then reads
+    ``unknown (<code>)``).
     """
     values: dict[str, Any] = {name: int(getattr(m, name)) for name in _EVENT_INTS}
     values.update({name: float(getattr(m, name)) for name in _EVENT_FLOATS})

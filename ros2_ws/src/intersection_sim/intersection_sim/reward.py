@@ -78,7 +78,8 @@ def outcome_codes(collided: np.ndarray, ego_s: FloatArray, goal_s: FloatArray,
         max_steps: the time limit in steps.
 
     Returns:
-        ``OUTCOME_*`` codes (int64), the broadcast shape of the arguments.
+        :class:`~intersection_sim.state.Outcome` codes (int64), the broadcast shape of the
+        arguments.
     """
     return np.where(collided, Outcome.COLLISION,
                     np.where(ego_s >= goal_s, Outcome.PASSED,
@@ -95,7 +96,7 @@ def reward_term_arrays(ego_v: FloatArray, ego_a: FloatArray, prev_a: FloatArray,
         ego_v: m/s, the ego's speed after the transition.
         ego_a: m/s^2, its acceleration after the transition.
         prev_a: m/s^2, its acceleration before.
-        outcome: ``OUTCOME_*`` codes after the transition.
+        outcome: :class:`~intersection_sim.state.Outcome` codes after the transition.
         cfg: the weights.
 
     Returns:
@@ -154,8 +155,9 @@ def outcome_of(snap: TrafficSnapshot, limits: EpisodeLimits = EpisodeLimits()) -
     """Outcome of the episode at this snapshot (:func:`outcome_codes`)."""
     collided = _collided(snap.ego, _others(snap.others))
     goal = get_layout(snap.layout).ego_goal_s
-    return Outcome(outcome_codes(np.array([collided]), np.array([snap.ego.path_s]),
-                             np.array([goal]), np.array([snap.step]), limits.max_steps)[0])
+    codes = outcome_codes(np.array([collided]), np.array([snap.ego.path_s]), np.array([goal]),
+                          np.array([snap.step]), limits.max_steps)
+    return Outcome(codes[0])
 
 
 def reward_terms(prev: TrafficSnapshot, cur: TrafficSnapshot, outcome: int,
