@@ -6,7 +6,9 @@ stamped with the current time, so the planner's staleness check sees a live stre
 collects the AccelCommand answering each one, matched by the echoed header stamp.
 Two paces: ``recorded`` publishes each state at its recorded offset from the first whatever
 the planner does (a planner slower than the recording falls behind and may drop states);
-``answer`` publishes the next state as soon as the previous one is answered.
+``answer`` publishes the next state as soon as the previous one is answered. With either,
+the first state is published again every ``FIRST_RESEND_S`` until it is answered (a state
+written just after discovery can be lost), and the pace starts from that answer.
 """
 
 from __future__ import annotations
@@ -85,6 +87,9 @@ class OpenLoopClient:
         rclpy.try_shutdown(context=self.context)
 
 
+FIRST_RESEND_S = 0.25   # s between copies of the first state until the planner answers it
+
+
 def run_open_loop(plan: Sequence[OpenLoopRequest], policy: str, *, pace: str = 'recorded',
                   answer_timeout: float = 2.0, startup_timeout: float = 60.0,
                   log_dir: Path, planner_params: Mapping[str, Any] | None = None,
@@ -134,9 +139,21 @@ def run_open_loop(plan: Sequence[OpenLoopRequest], policy: str, *, pace: str = '
                                   f's; see {log}')
             client.spin_until(time.monotonic() + 0.05)
         answers = client.answers
-        t0 = time.monotonic()
+        # Discovery is not symmetric: a state written right after the match can be lost. The
+        # first state goes out until it is answered (a repeated state gets the command
+        # already sent), then the clock starts.
+        while plan and answers[0] is None:
+            check_alive()
+            if time.monotonic() > deadline:
+                raise LaunchError(f'planner_node did not answer the first state within '
+                                  f'{startup_timeout:.0f} s; see {log}')
+            client.publish(0, plan[0])
+            client.spin_until(time.monotonic() + FIRST_RESEND_S, lambda: answers[0] is not None)
+        t0 = time.monotonic() - (plan[0].offset_s if plan else 0.0)
         misses = 0
         for i, req in enumerate(plan):
+            if i == 0:
+                continue
             if pace == 'recorded':
                 client.spin_until(t0 + req.offset_s)
                 client.publish(i, req)
