@@ -9,6 +9,7 @@ from std_msgs.msg import Header
 
 from intersection_sim.conversions import (
     MAX_OTHERS,
+    PLAUSIBLE,
     InvalidMessageError,
     command_from_msg,
     command_to_msg,
@@ -17,7 +18,9 @@ from intersection_sim.conversions import (
     snapshot_from_msg,
     snapshot_to_msg,
 )
+from intersection_sim.engine import SimConfig
 from intersection_sim.env import IntersectionEnv
+from intersection_sim.scenario import ScenarioConfig
 from intersection_sim.state import SOURCE_FALLBACK, Command, EpisodeResult, Outcome
 from tmaml_msgs.msg import AccelCommand, EpisodeEvent, TrafficState, VehicleState
 
@@ -61,6 +64,34 @@ def test_non_finite_float_is_refused_naming_the_field(snapshots, who, field, val
     setattr(vehicle, field, value)
     with pytest.raises(InvalidMessageError, match=rf'^{re_escape(who)}\.{field} is '):
         snapshot_from_msg(msg)
+
+
+@pytest.mark.parametrize('value', [1e154, -1e300, 1.7976931348623157e308])
+@pytest.mark.parametrize('field', FLOAT_FIELDS)
+def test_finite_but_implausible_values_are_refused_naming_the_field(snapshots, field, value):
+    """A finite huge value (1e154 m/s crashed the rule's stopping-distance check)."""
+    msg = to_msg(snapshots[0])
+    setattr(msg.others[1], field, value)
+    with pytest.raises(InvalidMessageError,
+                       match=rf'^others\[1\]\.{field} is .* outside the plausible range'):
+        snapshot_from_msg(msg)
+
+
+def test_every_simulated_state_is_plausible():
+    """The bounds leave room: no state of 60 simulated episodes comes near them."""
+    env = IntersectionEnv(SimConfig(scenario=ScenarioConfig(layouts=('A', 'B', 'C'))))
+    worst = dict.fromkeys(PLAUSIBLE, 0.0)
+    for seed in range(60):
+        snap, _ = env.reset(seed=seed)
+        done = False
+        while not done:
+            for v in (snap.ego, *snap.others):
+                for name in PLAUSIBLE:
+                    worst[name] = max(worst[name], abs(getattr(v, name)))
+            snap, _, term, trunc, _ = env.step(3.0 if seed % 2 else -0.5 + (snap.step % 7))
+            done = term or trunc
+    for name, (_, bound) in PLAUSIBLE.items():
+        assert worst[name] < 0.5 * bound, (name, worst[name])
 
 
 def re_escape(s: str) -> str:

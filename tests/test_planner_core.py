@@ -1,6 +1,7 @@
 """PlannerCore: the defined behaviour for every kind of input (DESIGN.md section 9)."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -184,8 +185,55 @@ def test_on_invalid_without_ids_answers_the_step_after_the_last_one(ep0):
     assert (cmd.episode_id, cmd.step) == (0, 4)
     assert cmd.source == SOURCE_FALLBACK and cmd.acceleration == -1.0
     assert cmd.reason == 'invalid: others[0].speed is nan'
-    assert core.on_invalid('invalid: again').step == 5
+    # Bad input does not move the current step: the next garbage is labelled 4 again.
+    assert core.on_invalid('invalid: again').step == 4
     explicit = core.on_invalid('invalid: layout', episode_id=3, step=9)
     assert (explicit.episode_id, explicit.step) == (3, 9)
     assert core.stats.fallbacks == 4
     assert core.stats.reasons == {'decode': 1, 'invalid': 3}
+
+
+def test_garbage_labelled_next_step_does_not_turn_the_genuine_state_into_a_duplicate(ep0):
+    """Undecodable bytes get 'last step + 1'; the genuine state of that step gets the policy."""
+    pol = StubPolicy(value=2.0)
+    core = PlannerCore(pol)
+    for s in ep0[:3]:
+        core.on_state(s)
+    garbage = core.on_invalid('malformed: cannot deserialise 7 bytes')
+    assert (garbage.step, garbage.source) == (3, SOURCE_FALLBACK)
+    genuine = core.on_state(ep0[3])
+    assert genuine.source == SOURCE_POLICY and genuine.step == 3
+    assert core.stats.duplicates == 0
+
+
+@pytest.mark.parametrize('kind', ['invalid', 'stale', 'future'])
+def test_a_bad_state_with_a_huge_step_does_not_stall_the_episode(ep0, kind):
+    """One unusable state of step 4294967295 is answered; the genuine states still are."""
+    pol = StubPolicy(value=2.0)
+    core = PlannerCore(pol, max_state_age=0.5, max_state_lead=0.5)
+    core.on_state(ep0[0])
+    huge = replace(ep0[1], step=4294967295)
+    if kind == 'invalid':
+        bad = core.on_invalid('invalid: others[0].x is nan', huge.episode_id, huge.step)
+    else:
+        bad = core.on_state(huge, age=5.0 if kind == 'stale' else -3600.0)
+    assert bad.source == SOURCE_FALLBACK and bad.step == 4294967295
+    assert bad.reason.startswith(kind)
+    for s in ep0[1:4]:
+        cmd = core.on_state(s)
+        assert cmd is not None and cmd.source == SOURCE_POLICY and cmd.step == s.step
+    assert core.stats.out_of_order == 0
+
+
+@pytest.mark.parametrize(('age', 'source'), [(-0.4, SOURCE_POLICY), (-0.6, SOURCE_FALLBACK),
+                                             (-3600.0, SOURCE_FALLBACK),
+                                             (-1e9, SOURCE_FALLBACK)])
+def test_a_state_stamped_ahead_of_the_clock_beyond_the_bound_gets_a_fallback(ep0, age,
+                                                                             source):
+    core = PlannerCore(StubPolicy(value=2.0), max_state_lead=0.5)
+    cmd = core.on_state(ep0[0], age=age)
+    assert cmd.source == source
+    if source == SOURCE_FALLBACK:
+        assert cmd.reason.startswith('future: state is stamped') and '(limit 0.500 s)' in \
+            cmd.reason
+        assert core.on_state(ep0[0], age=0.0).source == SOURCE_POLICY   # a good copy: used

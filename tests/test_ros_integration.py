@@ -196,7 +196,8 @@ def test_planner_faults_fallback_and_recovery(bed: RosTestbed) -> None:
     c = ask(cut)
     assert c.source == AccelCommand.SOURCE_FALLBACK and c.acceleration == COMFORTABLE_STOP
     assert 'malformed' in c.reason
-    assert (c.episode_id, c.step) == (0, 3)
+    # Labelled the step after the last usable state (0): bad states do not move it.
+    assert (c.episode_id, c.step) == (0, 1)
 
     # Recovery: the next good state gets a policy command.
     good = state(4)
@@ -222,6 +223,30 @@ def test_planner_faults_fallback_and_recovery(bed: RosTestbed) -> None:
     assert c.reason.startswith('stale')
     c = ask(state(7))
     assert (c.step, c.source) == (7, AccelCommand.SOURCE_POLICY)
+
+    # A finite but huge speed (the rule's stopping distance overflowed on it): invalid.
+    bad = state(8)
+    bad.others[1].speed = 1e154
+    c = ask(bad)
+    assert (c.step, c.source) == (8, AccelCommand.SOURCE_FALLBACK)
+    assert 'others[1].speed' in c.reason and 'plausible' in c.reason
+    # A negative stamp (Time.from_msg raised on it): stale, the node lives on.
+    neg = state(9)
+    neg.header.stamp.sec = -5
+    c = ask(neg)
+    assert (c.step, c.source) == (9, AccelCommand.SOURCE_FALLBACK)
+    assert c.reason.startswith('stale')
+    # A stamp an hour ahead of the clock: 'future' fallback (max_state_lead_s = 0.5 s).
+    c = ask(state(10, age=-3600.0))
+    assert (c.step, c.source) == (10, AccelCommand.SOURCE_FALLBACK)
+    assert c.reason.startswith('future')
+    # One bad state with a huge step does not make the genuine ones look old.
+    huge = state(4294967295, age=2.0)
+    c = ask(huge)
+    assert c.source == AccelCommand.SOURCE_FALLBACK and c.step == 4294967295
+    for step in (11, 12):
+        c = ask(state(step))
+        assert (c.step, c.source) == (step, AccelCommand.SOURCE_POLICY)
 
     assert all(math.isfinite(x.msg.acceleration) for x in cmds)
 

@@ -14,6 +14,11 @@ from intersection_sim.state import Command, EpisodeResult, TrafficSnapshot, Vehi
 
 MAX_OTHERS = 64
 _FLOAT_FIELDS = ('x', 'y', 'yaw', 'speed', 'acceleration', 'length', 'width', 'path_s')
+# Plausible magnitudes of a vehicle's fields (unit, bound): a finite value beyond them is a
+# corrupt message, not a vehicle (a speed of 1e154 m/s would overflow the rule's checks).
+PLAUSIBLE = {'x': ('m', 1e4), 'y': ('m', 1e4), 'yaw': ('rad', 100.0), 'speed': ('m/s', 100.0),
+             'acceleration': ('m/s^2', 100.0), 'length': ('m', 50.0), 'width': ('m', 10.0),
+             'path_s': ('m', 1e4)}
 
 
 class InvalidMessageError(ValueError):
@@ -54,6 +59,10 @@ def _vehicle_from_msg(m: Any, where: str) -> VehicleSnap:
         x = float(getattr(m, name))
         if not math.isfinite(x):
             raise InvalidMessageError(f'{where}.{name} is {x} (must be finite)')
+        unit, bound = PLAUSIBLE[name]
+        if abs(x) > bound:
+            raise InvalidMessageError(f'{where}.{name} is {x} {unit}: outside the plausible '
+                                      f'range [-{bound:g}, {bound:g}] {unit}')
         values[name] = x
     for name in ('length', 'width'):
         if values[name] <= 0.0:

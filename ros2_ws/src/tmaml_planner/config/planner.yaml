@@ -5,4 +5,5 @@ planner_node:
   ros__parameters:
     policy: t_maml_ddpg       # 'rule_based', a shipped checkpoint name, or a .pt path
     max_state_age_s: 0.5      # s, a state older than this (stamp vs clock) gets a fallback
+    max_state_lead_s: 0.5     # s, a state stamped further ahead of the clock gets a fallback
     torch_threads: 1          # torch intra-op threads (1 avoids contention on small machines)

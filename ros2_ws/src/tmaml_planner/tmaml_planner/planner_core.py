@@ -7,9 +7,15 @@ Defined behaviour for every input (DESIGN.md section 9):
   reset first;
 * the same (episode, step) again: the command already sent is sent again, unchanged;
 * an older step of the current episode: dropped (no command), counted;
-* invalid input (malformed, non-finite, unknown layout), stale stamp or a non-finite
-  policy output: a comfortable stop marked ``SOURCE_FALLBACK`` with the reason; the next
-  good state is used normally.
+* invalid input (malformed, non-finite, implausible, unknown layout), a stale stamp, a stamp
+  too far ahead of the clock, or a non-finite policy output: a comfortable stop marked
+  ``SOURCE_FALLBACK`` with the reason; the next good state is used normally.
+
+Only a usable state (valid and fresh) moves the planner's current (episode, step): an
+invalid, stale or future-stamped state is answered but leaves it where it was, so one bad
+message carrying a huge step cannot make the genuine states that follow look old, and a
+garbage message labelled "last step + 1" cannot turn the genuine state of that step into a
+duplicate.
 """
 
 from __future__ import annotations
@@ -26,6 +32,15 @@ from intersection_sim.state import (
 )
 from tmaml_planner.features import FrameBuffer, make_frame
 from tmaml_planner.policies import Policy
+
+
+def stamp_age(now_ns: int, sec: int, nanosec: int) -> float:
+    """Return how old a header stamp ``(sec, nanosec)`` is at clock time ``now_ns``, in s.
+
+    Any integers are accepted (a negative or absurd stamp gives a huge age, then a stale
+    fallback, never an exception); negative ages are stamps ahead of the clock.
+    """
+    return (int(now_ns) - (int(sec) * 1_000_000_000 + int(nanosec))) * 1e-9
 
 
 @dataclass
@@ -45,16 +60,20 @@ class PlannerCore:
     """Turns traffic states into commands; one instance per planner node."""
 
     def __init__(self, policy: Policy, max_state_age: float = 0.5,
-                 fallback_accel: float = COMFORTABLE_STOP) -> None:
+                 fallback_accel: float = COMFORTABLE_STOP,
+                 max_state_lead: float = 0.5) -> None:
         """Create the core around ``policy``.
 
         Args:
             policy: the decision policy.
             max_state_age: s, a state whose stamp is older than this is stale.
             fallback_accel: m/s^2, the comfortable-stop command.
+            max_state_lead: s, a state stamped further than this ahead of the clock is
+                suspect (a clock that jumped) and gets a fallback too.
         """
         self.policy = policy
         self.max_state_age = max_state_age
+        self.max_state_lead = max_state_lead
         self.fallback_accel = fallback_accel
         self.buffer = FrameBuffer(policy.k)
         self.stats = PlannerStats()
@@ -72,18 +91,25 @@ class PlannerCore:
         self.policy = policy
         self.policy.reset()
 
-    def _fallback(self, episode_id: int, step: int, reason: str) -> Command:
+    def _fallback(self, episode_id: int, step: int, reason: str, *,
+                  current: bool = False) -> Command:
+        """Return a comfortable stop; with ``current`` it answers a usable state (its step)."""
         self.stats.fallbacks += 1
         key = reason.split(':')[0]
         self.stats.reasons[key] = self.stats.reasons.get(key, 0) + 1
         cmd = Command(episode_id, step, self.fallback_accel, SOURCE_FALLBACK,
                       self.policy.name, reason)
-        self._last = cmd
+        if current:
+            self._last = cmd
         return cmd
 
     def on_invalid(self, reason: str, episode_id: int | None = None,
                    step: int | None = None) -> Command:
-        """Answer a state that could not be used (or the step after the last one)."""
+        """Answer a state that could not be used (or the step after the last one).
+
+        Without ids (undecodable bytes) the fallback is labelled with the step after the
+        last usable one; either way the current step does not move.
+        """
         self.stats.states += 1
         if episode_id is None or step is None:
             last = self._last
@@ -96,29 +122,33 @@ class PlannerCore:
         self.stats.states += 1
         last = self._last
         if last is not None and snap.episode_id == last.episode_id:
-            # The same step again gets the same answer, unless that answer was a stale
-            # fallback: a fresh copy (a simulator's resend) is then answered on its own.
-            if snap.step == last.step and not last.reason.startswith('stale'):
+            # The same step again gets the same answer. (A copy answered stale before is not
+            # the last answer: a fresh copy, a simulator's resend, is answered on its own.)
+            if snap.step == last.step:
                 self.stats.duplicates += 1
                 return last
             if 0 < snap.step < last.step:
                 self.stats.out_of_order += 1
                 return None
+        if not math.isfinite(age) or age > self.max_state_age:
+            return self._fallback(snap.episode_id, snap.step,
+                                  f'stale: state is {age:.3f} s old '
+                                  f'(limit {self.max_state_age:.3f} s)')
+        if age < -self.max_state_lead:
+            return self._fallback(snap.episode_id, snap.step,
+                                  f'future: state is stamped {-age:.3f} s ahead of the clock '
+                                  f'(limit {self.max_state_lead:.3f} s)')
         new_episode = (self.buffer.episode_id != snap.episode_id or snap.step == 0
                        or (last is not None and snap.step < last.step))
         if new_episode:
             self.buffer.reset()
             self.policy.reset()
             self.stats.resets += 1
-        if not math.isfinite(age) or age > self.max_state_age:
-            return self._fallback(snap.episode_id, snap.step,
-                                  f'stale: state is {age:.3f} s old '
-                                  f'(limit {self.max_state_age:.3f} s)')
         state = self.buffer.push(make_frame(snap), snap.episode_id)
         accel = self.policy.act(snap, state)
         if not math.isfinite(accel):
             return self._fallback(snap.episode_id, snap.step,
-                                  f'policy: non-finite output {accel!r}')
+                                  f'policy: non-finite output {accel!r}', current=True)
         cmd = Command(snap.episode_id, snap.step, float(accel), SOURCE_POLICY,
                       self.policy.name)
         self.stats.policy_commands += 1

@@ -6,7 +6,6 @@ from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParam
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
-from rclpy.time import Time
 from std_srvs.srv import Trigger
 
 from intersection_sim.conversions import InvalidMessageError, command_to_msg, snapshot_from_msg
@@ -14,7 +13,7 @@ from intersection_sim.nodes.spin import run_node
 from intersection_sim.state import Command
 from tmaml_msgs.msg import AccelCommand, TrafficState
 from tmaml_planner.checkpoint import CheckpointError
-from tmaml_planner.planner_core import PlannerCore
+from tmaml_planner.planner_core import PlannerCore, stamp_age
 from tmaml_planner.policies import DEFAULT_POLICY, LoadedPolicy, load_policy, reload_policy
 
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
@@ -38,17 +37,21 @@ class PlannerNode(Node):
         age = p('max_state_age_s', 0.5, ParameterDescriptor(
             description='a state older than this (stamp vs clock) gets a fallback, s',
             floating_point_range=[FloatingPointRange(from_value=0.01, to_value=60.0)])).value
+        lead = p('max_state_lead_s', 0.5, ParameterDescriptor(
+            description='a state stamped further ahead of the clock than this gets a '
+                        'fallback (a clock that jumped), s',
+            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=3600.0)])).value
         self.threads = p('torch_threads', 1, ParameterDescriptor(
             description='torch intra-op threads (1 avoids contention on small machines)')).value
         self.loaded = load_policy(spec, threads=self.threads)
-        self.core = PlannerCore(self.loaded.policy, max_state_age=age)
+        self.core = PlannerCore(self.loaded.policy, max_state_age=age, max_state_lead=lead)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.create_service(Trigger, '~/reload', self._on_reload)
         self.pub = self.create_publisher(AccelCommand, 'accel_cmd', RELIABLE)
         self.create_subscription(TrafficState, 'traffic_state', self._on_state, RELIABLE,
                                  raw=True)
         self.get_logger().info(f'policy {self.core.policy.name!r} (k={self.core.policy.k}), '
-                               f'max state age {age:.2f} s')
+                               f'max state age {age:.2f} s, lead {lead:.2f} s')
 
     def _on_set_parameters(self, params: list) -> SetParametersResult:
         for prm in params:
@@ -60,6 +63,8 @@ class PlannerNode(Node):
                 self._use(loaded)
             elif prm.name == 'max_state_age_s':
                 self.core.max_state_age = float(prm.value)
+            elif prm.name == 'max_state_lead_s':
+                self.core.max_state_lead = float(prm.value)
         return SetParametersResult(successful=True)
 
     def _use(self, loaded: LoadedPolicy) -> None:
@@ -109,7 +114,8 @@ class PlannerNode(Node):
             self._publish(self.core.on_invalid(f'invalid: {exc}', msg.episode_id, msg.step),
                           msg.header)
             return
-        age = (self.get_clock().now() - Time.from_msg(msg.header.stamp)).nanoseconds * 1e-9
+        stamp = msg.header.stamp
+        age = stamp_age(self.get_clock().now().nanoseconds, stamp.sec, stamp.nanosec)
         cmd = self.core.on_state(snap, age)
         if cmd is None:
             self.get_logger().warning(f'dropped out-of-order state: episode {snap.episode_id} '
