@@ -96,8 +96,10 @@ def test_pickled_code_is_refused_and_never_runs(tmp_path):
     path = tmp_path / 'evil.pt'
     meta = make_metadata('ddpg', k=1, hidden=HIDDEN, activation='tanh')
     torch.save({'metadata': meta, 'actor': {}, 'extra': Payload(marker)}, path)
-    with pytest.raises(CheckpointError, match='weights_only'):
+    with pytest.raises(CheckpointError, match='is not a weights-only file') as err:
         load_checkpoint(path)
+    assert 'weights_only=False' not in str(err.value)     # torch's advice is not passed on
+    assert 'Unsupported global' in str(err.value) and '\n' not in str(err.value)
     with pytest.raises(CheckpointError):
         ActorPolicy(path)
     assert not marker.exists()
@@ -211,3 +213,53 @@ def test_resolve_checkpoint_lists_the_shipped_names(tmp_path, monkeypatch):
     monkeypatch.setattr(policies, 'CHECKPOINT_DIR', tmp_path / 'absent')
     with pytest.raises(CheckpointError, match='shipped: none'):
         resolve_checkpoint('t_ddpg_k4')
+
+
+@pytest.mark.parametrize(('meta', 'needle'), [
+    ({'activation': 'gelu_new'}, "unknown activation 'gelu_new'"),
+    ({'hidden': [10**9, 16]}, 'hidden is'),
+    ({'hidden': [-32, 16]}, 'hidden is'),
+    ({'hidden': [32.5, 16]}, 'hidden is'),
+    ({'hidden': []}, 'hidden is'),
+    ({'hidden': 'big'}, 'hidden is'),
+    ({'k': 2.5}, 'k is 2.5'),
+    ({'k': True}, 'k is True'),
+    ({'k': 0}, 'k is 0'),
+    ({'k': 10**6}, 'k is 1000000'),
+    ({'algorithm': 'sac'}, "unknown algorithm 'sac'"),
+])
+def test_bad_network_metadata_is_refused_in_one_line(tmp_path, meta, needle):
+    """Metadata that crashed the planner at start (or a running planner on a policy change)."""
+    path = tmp_path / 'bad.pt'
+    good = make_metadata('t_maml_ddpg', k=K, hidden=HIDDEN, activation='tanh')
+    save_checkpoint(path, {**good, **meta}, {'actor': make_actor().state_dict()})
+    with pytest.raises(CheckpointError, match='bad.pt: ') as err:
+        ActorPolicy(path)
+    assert needle in str(err.value) and '\n' not in str(err.value)
+
+
+@pytest.mark.parametrize('bad', [float('nan'), float('inf')])
+def test_non_finite_weights_are_refused_at_load(tmp_path, bad):
+    path = tmp_path / 'diverged.pt'
+    actor = make_actor()
+    sd = actor.state_dict()
+    sd['net.2.bias'][0] = bad
+    save_checkpoint(path, make_metadata('t_ddpg', k=K, hidden=HIDDEN, activation='tanh'),
+                    {'actor': sd})
+    with pytest.raises(CheckpointError, match=r'actor\.net\.2\.bias holds NaN or inf'):
+        load_checkpoint(path)
+
+
+def test_a_directory_named_like_a_checkpoint_is_refused(tmp_path):
+    path = tmp_path / 'x.pt'
+    path.mkdir()
+    with pytest.raises(CheckpointError, match='x.pt is a directory'):
+        policies.load_policy(str(path))
+
+
+def test_garbage_is_not_a_weights_only_file(tmp_path):
+    path = tmp_path / 'garbage.pt'
+    path.write_bytes(b'not a checkpoint' * 10)
+    with pytest.raises(CheckpointError, match='garbage.pt is not a weights-only file') as err:
+        load_checkpoint(path)
+    assert 'weights_only=False' not in str(err.value) and '\n' not in str(err.value)

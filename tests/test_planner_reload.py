@@ -39,7 +39,7 @@ def test_reload_only_when_the_file_changed(tmp_path: Path) -> None:
     new = reload_policy(loaded)
     assert new is not None and new.policy.name == 'second' and new.digest != loaded.digest
     path.write_bytes(b'not a checkpoint')
-    with pytest.raises(CheckpointError, match='could not be read safely'):
+    with pytest.raises(CheckpointError, match='is not a weights-only file'):
         reload_policy(new)
     path.unlink()
     with pytest.raises(CheckpointError, match='no checkpoint'):

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -16,11 +17,15 @@ import torch
 
 from tmaml_planner.features import FRAME_LAYOUT_VERSION, FRAME_SIZE
 from tmaml_planner.learning.agents import ALGORITHMS
+from tmaml_planner.learning.networks import ACTIVATIONS
 
 CHECKPOINT_FORMAT = 'tmaml-checkpoint'
 CHECKPOINT_VERSION = 1
 REQUIRED_METADATA = ('format', 'version', 'algorithm', 'k', 'frame_layout_version',
                      'frame_size', 'hidden', 'activation')
+MAX_K = 64              # frames per state a checkpoint may ask for
+MAX_LAYERS = 8          # hidden layers
+MAX_WIDTH = 4096        # units per hidden layer
 
 
 class CheckpointError(RuntimeError):
@@ -73,14 +78,20 @@ def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
         CheckpointError: missing file, unreadable content or incomplete metadata.
     """
     p = Path(path)
+    if p.is_dir():
+        raise CheckpointError(f'checkpoint {p} is a directory, not a checkpoint file; pass '
+                              f'the .pt file itself')
     if not p.is_file():
         raise CheckpointError(f'checkpoint {p} does not exist; pass an existing .pt file '
                               f'(the shipped ones are in tmaml_planner/checkpoints/)')
     try:
         data = torch.load(p, map_location='cpu', weights_only=True)
     except Exception as exc:  # noqa: BLE001 - any unpickling failure means unusable
-        raise CheckpointError(f'checkpoint {p} could not be read safely '
-                              f'(torch.load weights_only=True): {exc}') from exc
+        raise CheckpointError(f'checkpoint {p} is not a weights-only file: torch.load with '
+                              f'weights_only=True refused it ({_torch_reason(exc)}); only '
+                              f'checkpoints '
+                              f'written by tmaml_planner.checkpoint.save_checkpoint (plain '
+                              f'tensors and metadata) are loaded') from None
     if not isinstance(data, dict) or not isinstance(data.get('metadata'), dict):
         raise CheckpointError(f'checkpoint {p} has no metadata dict; it was not written by '
                               f'tmaml_planner.checkpoint.save_checkpoint')
@@ -92,7 +103,55 @@ def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
     if meta['version'] != CHECKPOINT_VERSION:
         raise CheckpointError(f'checkpoint {p} has format version {meta["version"]}, this '
                               f'code reads version {CHECKPOINT_VERSION}')
+    problem = metadata_problem(meta) or non_finite_tensor(data)
+    if problem:
+        raise CheckpointError(f'checkpoint {p}: {problem}')
     return dict(data)
+
+
+def _torch_reason(exc: Exception) -> str:
+    """Return the reason in torch's load error, without its advice (weights_only=False)."""
+    text = str(exc)
+    found = re.search(r'WeightsUnpickler error:\s*(.+?)(?:\.\s|\n\n|$)', text, re.S)
+    if found:
+        return found.group(1).strip().splitlines()[0]
+    return text.strip().splitlines()[0] if text.strip() else type(exc).__name__
+
+
+def _whole(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def metadata_problem(meta: dict[str, Any]) -> str:
+    """Why the network metadata cannot describe a usable actor ('' when it can)."""
+    if meta['algorithm'] not in ALGORITHMS:
+        return f'unknown algorithm {meta["algorithm"]!r} (known: {list(ALGORITHMS)})'
+    k = meta['k']
+    if not _whole(k) or not 1 <= k <= MAX_K:
+        return f'k is {k!r}: frames per state must be a whole number in 1-{MAX_K}'
+    hidden = meta['hidden']
+    if (not isinstance(hidden, list | tuple) or not 1 <= len(hidden) <= MAX_LAYERS
+            or not all(_whole(h) and 1 <= h <= MAX_WIDTH for h in hidden)):
+        return (f'hidden is {hidden!r}: 1-{MAX_LAYERS} layer widths, whole numbers in '
+                f'1-{MAX_WIDTH}')
+    if meta['activation'] not in ACTIVATIONS:
+        return f'unknown activation {meta["activation"]!r} (known: {sorted(ACTIVATIONS)})'
+    return ''
+
+
+def non_finite_tensor(data: dict[str, Any], prefix: str = '') -> str:
+    """Name the first tensor holding NaN or inf ('' when every tensor is finite)."""
+    for key, value in data.items():
+        name = f'{prefix}{key}'
+        if isinstance(value, torch.Tensor) and value.is_floating_point() and not bool(
+                torch.isfinite(value).all()):
+            return (f'{name} holds NaN or inf weights ({int((~torch.isfinite(value)).sum())} '
+                    f'of {value.numel()}): the training run that wrote it diverged')
+        if isinstance(value, dict):
+            found = non_finite_tensor(value, f'{name}.')
+            if found:
+                return found
+    return ''
 
 
 def check_compatible(meta: dict[str, Any], path: str | os.PathLike[str], *,

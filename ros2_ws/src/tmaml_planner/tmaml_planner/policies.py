@@ -109,6 +109,9 @@ class ActorPolicy:
 def resolve_checkpoint(spec: str) -> Path:
     """Find a checkpoint from a file path or the name of a shipped checkpoint."""
     p = Path(spec)
+    if p.suffix == '.pt' and p.is_dir():
+        raise CheckpointError(f'checkpoint {p} is a directory, not a checkpoint file; pass '
+                              f'the .pt file itself')
     if p.suffix == '.pt' and p.exists():
         return p
     shipped = CHECKPOINT_DIR / f'{spec}.pt'
