@@ -132,6 +132,31 @@ def test_sim_rejects_bad_commands_and_ignores_wrong_steps(bed: RosTestbed) -> No
     assert sim.wait(10.0) == 0, bed.logs()
 
 
+def test_a_flood_of_bad_commands_is_counted_but_logged_throttled(bed: RosTestbed) -> None:
+    """Hundreds of NaN commands in real time: each refused, the warning at most once a second."""
+    probe = bed.make_probe()
+    pub = probe.publisher('accel_cmd', AccelCommand)
+    sent = {'n': 0}
+
+    def flood(msg: TrafficState) -> None:
+        for _ in range(40):
+            pub.publish(_command(msg.episode_id, msg.step, math.nan))
+            sent['n'] += 1
+
+    probe.subscribe('traffic_state', TrafficState, flood)
+    sim = bed.start('intersection_sim', 'sim_node',
+                    {'mode': 'realtime', 'rate_hz': 10.0, 'seed': 4, 'num_episodes': 0},
+                    'sim_node')
+    probe.wait_matched(pub, 'traffic_state')
+    probe.spin_until(lambda: sent['n'] >= 400, 30.0, '400 bad commands sent')
+    t_flood = 1.0 + sent['n'] / 400       # generous: the flood took about a second
+    probe.spin_for(0.5)
+    bed.kill(sim)
+    log = bed.log_path('sim_node').read_text()
+    warned = log.count('rejected command for')
+    assert 1 <= warned <= 2 + t_flood, f'{warned} warnings for {sent["n"]} bad commands'
+
+
 def test_planner_faults_fallback_and_recovery(bed: RosTestbed) -> None:
     """NaN field, truncated bytes, stale stamp: fallbacks; then recovery, duplicates, order."""
     probe = bed.make_probe()

@@ -168,7 +168,7 @@ def test_watched_folder_rounds_then_resume(bed: RosTestbed) -> None:
     assert meta['updates'] == 180 and meta['episodes'] == 5
 
 
-def test_only_bad_bags_exit_1_with_a_clear_error(bed: RosTestbed) -> None:
+def test_only_bad_bags_exit_2_with_a_clear_error(bed: RosTestbed) -> None:
     empty = empty_bag(bed.tmp / 'empty_bag')
     out = bed.tmp / 'policy.pt'
     trainer = bed.start('tmaml_planner', 'trainer_node',
@@ -176,7 +176,7 @@ def test_only_bad_bags_exit_1_with_a_clear_error(bed: RosTestbed) -> None:
                         'trainer_node')
     trainer.wait(60.0)
     log = bed.log_path('trainer_node').read_text()
-    assert trainer.returncode == 1, log
+    assert trainer.returncode == 2, log
     assert 'Traceback' not in log
     assert 'empty bag' in log and 'no such bag' in log
     assert 'no usable bag: nothing was trained' in log

@@ -136,7 +136,8 @@ class SimNode(Node):
         if d.kind is Kind.IGNORE:
             log.debug(f'ignored command: {d.reason}')
         if d.rejected:
-            log.warning(f'rejected command for {d.rejected}; applying a comfortable stop')
+            log.warning(f'rejected command for {d.rejected}; applying a comfortable stop',
+                        throttle_duration_sec=1.0)
         if d.missed and d.state is not None:
             log.warning(f'no command for step {d.state.step - 1}: comfortable stop '
                         f'({d.missed} missed so far)', throttle_duration_sec=1.0)

@@ -159,7 +159,7 @@ class TrainerNode(Node):
             return
         if s.budget_spent or self.watcher is None:
             if not _exists(s.output):
-                self.exit_code = 1
+                self.exit_code = 2   # bad input, as bag_eval
                 self.get_logger().error(
                     'no usable bag: nothing was trained and no checkpoint was written '
                     '(see the skipped bags above)')
