@@ -284,7 +284,7 @@ def test_node_help_lists_every_parameter_with_its_default(package, node) -> None
     declared parameter and its default appear.
     """
     yaml = pytest.importorskip('yaml')
-    params = yaml.safe_load(NODE_CONFIGS[package, node].read_text())[node]['ros__parameters']
+    params = yaml.safe_load(NODE_CONFIGS[package, node].read_text())['/**']['ros__parameters']
     res = subprocess.run([launcher.ros2_executable(), 'run', package, node, '--help'],
                          env=launcher.isolated_env(), capture_output=True, text=True,
                          timeout=60)

@@ -59,11 +59,14 @@ def _typed(params: dict[str, Any]) -> dict[str, tuple[str, Any]]:
     return {k: (type(v).__name__, v) for k, v in params.items()}
 
 
+ANY = '/**'   # the key that applies a file to a node of any name and namespace
+
+
 def _read_yaml(node_name: str, path: Path) -> dict[str, Any]:
     data = yaml.safe_load(path.read_text())
-    assert list(data) == [node_name], f'{path}: top-level key must be {node_name!r}'
-    assert list(data[node_name]) == ['ros__parameters'], f'{path}: expected ros__parameters'
-    return dict(data[node_name]['ros__parameters'])
+    assert list(data) == [ANY], f'{path}: top-level key must be {ANY!r} (any node name)'
+    assert list(data[ANY]) == ['ros__parameters'], f'{path}: expected ros__parameters'
+    return dict(data[ANY]['ros__parameters'])
 
 
 def _node_parameters(node_name: str, ros_args: list[str]) -> dict[str, Any]:
@@ -104,11 +107,71 @@ def test_params_file_loads_in_process(node_name: str, tmp_path: Path) -> None:
     assert _typed(loaded) == _typed(_read_yaml(node_name, path))
     # A changed copy: the values come from the file, not from the defaults.
     data = yaml.safe_load(path.read_text())
-    data[node_name]['ros__parameters'].update(CHANGED[node_name])
+    data[ANY]['ros__parameters'].update(CHANGED[node_name])
     changed = tmp_path / path.name
     changed.write_text(yaml.safe_dump(data))
     loaded = _node_parameters(node_name, ['--ros-args', '--params-file', str(changed)])
-    assert _typed(loaded) == _typed(data[node_name]['ros__parameters'])
+    assert _typed(loaded) == _typed(data[ANY]['ros__parameters'])
+    # Under a namespace and another node name, the same file applies (it did not with
+    # '<node_name>:' keys: a params file was silently ignored under -r __ns:=/car1).
+    loaded = _node_parameters(node_name, ['--ros-args', '-r', '__ns:=/car1', '-r',
+                                          f'__node:={node_name}_2', '--params-file',
+                                          str(changed)])
+    assert _typed(loaded) == _typed(data[ANY]['ros__parameters'])
+
+
+def test_params_files_run_two_namespaced_pairs(tmp_path: Path) -> None:
+    """Two sim/planner pairs under /car1 and /car2 on one domain, each from its params files.
+
+    Each pair's files differ (seed, policy), so the results show that every file applied
+    under its namespace, and that the pairs did not hear each other.
+    """
+    env = isolated_env()
+    ros2 = ros2_executable()
+    pairs = {'car1': {'seed': 7, 'policy': 'rule_based'},
+             'car2': {'seed': 8, 'policy': 't_maml_ddpg'}}
+    procs: list[subprocess.Popen[bytes]] = []
+    sims: dict[str, subprocess.Popen[bytes]] = {}
+    logs: list[Any] = []
+    try:
+        for ns, values in pairs.items():
+            files = {}
+            for node, key in (('sim_node', 'seed'), ('planner_node', 'policy')):
+                data = yaml.safe_load(NODES[node][0].read_text())
+                data[ANY]['ros__parameters'][key] = values[key]
+                if node == 'sim_node':
+                    data[ANY]['ros__parameters'].update(
+                        num_episodes=1, results_path=str(tmp_path / f'{ns}.jsonl'))
+                files[node] = tmp_path / f'{ns}_{node}.yaml'
+                files[node].write_text(yaml.safe_dump(data))
+            for node, package in (('planner_node', 'tmaml_planner'),
+                                  ('sim_node', 'intersection_sim')):
+                log = (tmp_path / f'{ns}_{node}.log').open('wb')
+                logs.append(log)
+                proc = subprocess.Popen(
+                    [ros2, 'run', package, node, '--ros-args', '-r', f'__ns:=/{ns}',
+                     '--params-file', str(files[node])],
+                    env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+                procs.append(proc)
+                if node == 'sim_node':
+                    sims[ns] = proc
+        deadline = time.monotonic() + 120.0
+        while any(s.poll() is None for s in sims.values()) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        for ns, sim in sims.items():
+            log = (tmp_path / f'{ns}_sim_node.log').read_text()
+            assert sim.returncode == 0, f'{ns} sim_node did not finish cleanly:\n{log}'
+            assert f'[{ns}.sim_node]' in log
+    finally:
+        for proc in reversed(procs):
+            stop_node(proc)
+        for log in logs:
+            log.close()
+    for ns, values in pairs.items():
+        episodes = read_results(tmp_path / f'{ns}.jsonl')
+        assert len(episodes) == 1
+        assert episodes[0]['seed'] == values['seed']          # its own sim file
+        assert episodes[0]['policy'] == values['policy']      # its own planner file
 
 
 def test_params_files_run_the_closed_loop(tmp_path: Path) -> None:

@@ -1,7 +1,8 @@
 # Parameters of sim_node with their defaults (tests/test_config.py keeps them in step with
 # the declarations in intersection_sim/nodes/sim_node.py). Use with
 #   ros2 run intersection_sim sim_node --ros-args --params-file sim.yaml
-sim_node:
+# `/**` applies the file to the node under any name and namespace (-r __ns:=/car1).
+/**:
   ros__parameters:
     mode: lockstep            # lockstep or realtime
     rate_hz: 10.0             # Hz, decision rate in realtime mode

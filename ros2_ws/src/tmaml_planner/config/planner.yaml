@@ -1,7 +1,8 @@
 # Parameters of planner_node with their defaults (tests/test_config.py keeps them in step
 # with the declarations in tmaml_planner/nodes/planner_node.py). Use with
 #   ros2 run tmaml_planner planner_node --ros-args --params-file planner.yaml
-planner_node:
+# `/**` applies the file to the node under any name and namespace (-r __ns:=/car1).
+/**:
   ros__parameters:
     policy: t_maml_ddpg       # 'rule_based', a shipped checkpoint name, or a .pt path
     max_state_age_s: 0.5      # s, a state older than this (stamp vs clock) gets a fallback

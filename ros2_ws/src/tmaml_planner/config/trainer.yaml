@@ -2,7 +2,8 @@
 # step with the declarations in tmaml_planner/nodes/trainer_node.py). Use with
 #   ros2 run tmaml_planner trainer_node --ros-args --params-file trainer.yaml \
 #     -p 'bags:=[runs/bag_a, runs/bag_b]'
-trainer_node:
+# `/**` applies the file to the node under any name and namespace (-r __ns:=/car1).
+/**:
   ros__parameters:
     bags: []                  # bag directories (or .mcap files) to train on
     watch_dir: ''             # train on each new complete bag directory in this folder

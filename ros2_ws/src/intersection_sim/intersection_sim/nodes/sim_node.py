@@ -197,7 +197,8 @@ def main(args: list[str] | None = None) -> None:
     """Entry point of ``ros2 run intersection_sim sim_node``."""
     def until(node: SimNode) -> Future | None:
         return node.finished if node.exit_on_finish else None
-    run_node(SimNode, args, name='sim_node', package='intersection_sim', until=until,
+    run_node(SimNode, args, name='sim_node', package='intersection_sim',
+             params_file='sim.yaml', until=until,
              startup_errors=(ValueError,))
 
 

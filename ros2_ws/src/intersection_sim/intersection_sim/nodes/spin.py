@@ -27,32 +27,29 @@ def wants_help(args: Sequence[str] | None) -> bool:
     return '-h' in argv or '--help' in argv
 
 
-def help_text(package: str, name: str) -> str:
+def help_text(package: str, name: str, params_file: str | None = None) -> str:
     """Usage and every parameter with its default, from the package's ``config/`` file.
 
-    The shipped parameter file lists every declared parameter with its default and a
-    comment (``tests/test_config.py`` keeps it equal to the declarations).
+    The shipped parameter file ``params_file`` lists every declared parameter with its
+    default and a comment (``tests/test_config.py`` keeps it equal to the declarations).
     """
     usage = (f'usage: ros2 run {package} {name} [--ros-args (-p NAME:=VALUE | '
              f'--params-file FILE | -r __ns:=/NS) ...]')
+    if params_file is None:
+        return f'{usage}\n\n{name} has no ROS parameters of its own.'
     try:
         config = Path(get_package_share_directory(package)) / 'config'
     except PackageNotFoundError:
         return f'{usage}\n(package {package} is not installed: no parameter list)'
-    files = sorted(config.glob('*.yaml'))
-    for path in files:
-        lines = path.read_text().splitlines()
-        if f'{name}:' in lines:
-            start = lines.index(f'{name}:') + 2       # after '<name>:' and 'ros__parameters:'
-            params = [line for line in lines[start:] if line.startswith('    ')]
-            return '\n'.join([usage, '', f'ROS parameters with their defaults '
-                              f'({path.name} of {package}; set them with -p or --params-file):',
-                              *params])
-    return f'{usage}\n\n{name} has no ROS parameters of its own (none of the files in the ' \
-        f"package's config/ folder lists it)."
+    lines = (config / params_file).read_text().splitlines()
+    start = lines.index('  ros__parameters:') + 1
+    params = [line for line in lines[start:] if line.startswith('    ')]
+    return '\n'.join([usage, '', f'ROS parameters with their defaults ({params_file} of '
+                      f'{package}; set them with -p or --params-file):', *params])
 
 
 def run_node(make: Callable[[], N], args: list[str] | None, *, name: str, package: str,
+             params_file: str | None = None,
              until: Callable[[N], Future | None] | None = None,
              exit_code: Callable[[N], int] | None = None,
              startup_errors: tuple[type[Exception], ...] = (),
@@ -66,6 +63,7 @@ def run_node(make: Callable[[], N], args: list[str] | None, *, name: str, packag
         args: command-line arguments for ``rclpy.init`` (``None``: ``sys.argv``).
         name: the executable's name, for the one-line start-up error.
         package: the ROS package it belongs to (for ``--help``).
+        params_file: its shipped parameter file in the package's ``config/`` (for ``--help``).
         until: returns the node's future that ends the run; without it, or when it returns
             ``None``, the node spins until shutdown.
         exit_code: the process's exit status once ``until`` completed.
@@ -79,7 +77,7 @@ def run_node(make: Callable[[], N], args: list[str] | None, *, name: str, packag
         SystemExit: with a non-zero status on a start-up error or a failed run.
     """
     if wants_help(args):
-        print(help_text(package, name))
+        print(help_text(package, name, params_file))
         return
     rclpy.init(args=args)
     node: N | None = None

@@ -127,6 +127,7 @@ class PlannerNode(Node):
 def main(args: list[str] | None = None) -> None:
     """Entry point of ``ros2 run tmaml_planner planner_node``."""
     run_node(PlannerNode, args, name='planner_node', package='tmaml_planner',
+             params_file='planner.yaml',
              startup_errors=(CheckpointError,))
 
 

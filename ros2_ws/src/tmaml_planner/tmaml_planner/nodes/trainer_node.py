@@ -175,6 +175,7 @@ def _exists(path: str | Path) -> bool:
 def main(args: list[str] | None = None) -> None:
     """Entry point of ``ros2 run tmaml_planner trainer_node``."""
     run_node(TrainerNode, args, name='trainer_node', package='tmaml_planner',
+             params_file='trainer.yaml',
              until=lambda node: node.finished,
              exit_code=lambda node: node.exit_code,
              startup_errors=(CheckpointError, ValueError, OSError),
