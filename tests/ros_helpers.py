@@ -74,7 +74,8 @@ class Probe:
         self.describe: Callable[[], str] = lambda: ''
 
     def subscribe(self, topic: str, msg_type: Any,
-                  callback: Callable[[Any], None] | None = None) -> list[Received]:
+                  callback: Callable[[Any], None] | None = None,
+                  qos: QoSProfile | None = None) -> list[Received]:
         """Collect the messages on ``topic``; ``callback`` is called after each is stored."""
         box: list[Received] = []
         self.inbox[topic] = box
@@ -84,7 +85,8 @@ class Probe:
             if callback is not None:
                 callback(msg)
 
-        self.subs[topic] = self.node.create_subscription(msg_type, topic, on_msg, PROBE_QOS)
+        self.subs[topic] = self.node.create_subscription(msg_type, topic, on_msg,
+                                                         qos or PROBE_QOS)
         return box
 
     def publisher(self, topic: str, msg_type: Any) -> Any:

@@ -212,10 +212,10 @@ def test_mcap_ros2_decoder_reads_it_independently(written) -> None:
             assert_same(msg, dec, topic)
 
 
-def _expected_qos(depth: int) -> dict[str, Any]:
+def _expected_qos(depth: int, durability: str = 'volatile') -> dict[str, Any]:
     inf = {'sec': 9223372036, 'nsec': 854775807}
     return {'history': 'keep_last', 'depth': depth, 'reliability': 'reliable',
-            'durability': 'volatile', 'deadline': inf, 'lifespan': inf,
+            'durability': durability, 'deadline': inf, 'lifespan': inf,
             'liveliness': 'automatic', 'liveliness_lease_duration': inf,
             'avoid_ros_namespace_conventions': False}
 
@@ -241,7 +241,8 @@ def test_metadata_yaml_is_rosbag2_version_9(written) -> None:
                               'duration': info['duration'], 'message_count': len(msgs)}]
     assert info['compression_format'] == '' and info['compression_mode'] == ''
     counts = {k: len(v) for k, v in _by_topic(msgs).items()}
-    depths = {'traffic_state': 10, 'accel_cmd': 10, 'episode_event': 100}
+    depths = {'traffic_state': (10,), 'accel_cmd': (10,),
+              'episode_event': (100, 'transient_local')}
     topics = {t['topic_metadata']['name']: t for t in info['topics_with_message_count']}
     assert sorted(topics) == sorted(f'/{k}' for k in TOPIC_TYPES)
     for name, typename in TOPIC_TYPES.items():
@@ -250,7 +251,7 @@ def test_metadata_yaml_is_rosbag2_version_9(written) -> None:
         meta = t['topic_metadata']
         assert meta['type'] == typename
         assert meta['serialization_format'] == 'cdr'
-        assert meta['offered_qos_profiles'] == [_expected_qos(depths[name])]
+        assert meta['offered_qos_profiles'] == [_expected_qos(*depths[name])]
         # The RIHS01 hash rosidl generated for the installed package.
         assert meta['type_description_hash'] == _rosidl_hash(typename)
 
@@ -262,14 +263,15 @@ def test_mcap_schemas_and_channels_follow_the_ros2_profile(written) -> None:
     assert summary is not None
     schemas = {s.name: s for s in summary.schemas.values()}
     assert sorted(schemas) == sorted(TOPIC_TYPES.values())
-    depths = {'traffic_state': 10, 'accel_cmd': 10, 'episode_event': 100}
+    depths = {'traffic_state': (10,), 'accel_cmd': (10,),
+              'episode_event': (100, 'transient_local')}
     for channel in summary.channels.values():
         name = channel.topic.lstrip('/')
         schema = summary.schemas[channel.schema_id]
         assert schema.name == TOPIC_TYPES[name] and schema.encoding == 'ros2msg'
         assert channel.message_encoding == 'cdr'
         assert yaml.safe_load(channel.metadata['offered_qos_profiles']) == [
-            _expected_qos(depths[name])]
+            _expected_qos(*depths[name])]
         assert channel.metadata['topic_type_hash'] == _rosidl_hash(schema.name)
     # Schema text: the package's own .msg, then each dependency after 80 '=' and MSG: line.
     text = schemas['tmaml_msgs/msg/TrafficState'].data.decode()

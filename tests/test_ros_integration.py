@@ -7,12 +7,14 @@ to inject faults. Every test runs on its own ROS domain and waits with bounded t
 from __future__ import annotations
 
 import math
+import time
 
 import pytest
 
 pytest.importorskip('rclpy')
 pytest.importorskip('tmaml_msgs')
 
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 from rclpy.serialization import deserialize_message, serialize_message  # noqa: E402
 from rclpy.time import Duration  # noqa: E402
 from ros_helpers import (  # noqa: E402
@@ -130,6 +132,32 @@ def test_sim_rejects_bad_commands_and_ignores_wrong_steps(bed: RosTestbed) -> No
     assert end.steps == max_step()       # the terminal state is published too
     assert end.policy == 'test_probe'
     assert sim.wait(10.0) == 0, bed.logs()
+
+
+def test_episode_events_are_kept_for_a_late_joiner(bed: RosTestbed) -> None:
+    """A transient-local subscriber that joins after two episodes still gets their events."""
+    results = bed.tmp / 'episodes.jsonl'
+    bed.start('tmaml_planner', 'planner_node', {'policy': 'rule_based'}, 'planner_node')
+    bed.start('intersection_sim', 'sim_node',
+              {'mode': 'lockstep', 'seed': 11, 'num_episodes': 2, 'exit_on_finish': False,
+               'results_path': str(results)}, 'sim_node')
+    deadline = time.monotonic() + 90.0
+    while len(read_results(results) if results.exists() else []) < 2:
+        assert time.monotonic() < deadline, f'two episodes did not finish{bed.logs()}'
+        time.sleep(0.1)
+    probe = bed.make_probe()
+    late = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                      history=HistoryPolicy.KEEP_LAST,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    events = probe.subscribe('episode_event', EpisodeEvent, qos=late)
+    probe.spin_until(lambda: len(events) >= 4, 15.0, 'the four events of two episodes')
+    outcomes = [(e.msg.episode_id, e.msg.outcome) for e in events]
+    assert [o[0] for o in outcomes] == [0, 0, 1, 1]
+    assert outcomes[0][1] == outcomes[2][1] == EpisodeEvent.OUTCOME_STARTED
+    assert {e.msg.seed for e in events} == {11, 12}
+    ends = [e.msg for e in events if e.msg.outcome != EpisodeEvent.OUTCOME_STARTED]
+    assert [(e.episode_id, e.steps) for e in ends] == \
+        [(r['episode_id'], r['steps']) for r in read_results(results)]
 
 
 def test_a_flood_of_bad_commands_is_counted_but_logged_throttled(bed: RosTestbed) -> None:

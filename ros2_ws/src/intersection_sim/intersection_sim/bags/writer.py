@@ -61,11 +61,11 @@ class OfferedQos:
 
 
 # The QoS of sim_node and planner_node: reliable, keep last 10 for states and commands,
-# keep last 100 for episode events.
+# keep last 100 for episode events, which are transient local (late joiners get them).
 DEFAULT_QOS: dict[str, OfferedQos] = {
     'traffic_state': OfferedQos(depth=10),
     'accel_cmd': OfferedQos(depth=10),
-    'episode_event': OfferedQos(depth=100),
+    'episode_event': OfferedQos(depth=100, durability='transient_local'),
 }
 
 

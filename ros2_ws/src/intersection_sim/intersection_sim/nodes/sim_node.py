@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
 from rclpy.task import Future
 from std_srvs.srv import Trigger
@@ -25,8 +25,10 @@ from tmaml_msgs.msg import AccelCommand, EpisodeEvent, TrafficState, VehicleStat
 
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                       history=HistoryPolicy.KEEP_LAST)
+# Episode events stay available to late joiners (the last 100), like a latched topic.
 EVENTS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
-                    history=HistoryPolicy.KEEP_LAST)
+                    history=HistoryPolicy.KEEP_LAST,
+                    durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 class SimNode(Node):
@@ -93,7 +95,8 @@ class SimNode(Node):
                   'episode_event': self.event_pub.topic_name}
         qos = {'traffic_state': OfferedQos(depth=RELIABLE.depth),
                'accel_cmd': OfferedQos(depth=RELIABLE.depth),
-               'episode_event': OfferedQos(depth=EVENTS.depth)}
+               'episode_event': OfferedQos(depth=EVENTS.depth,
+                                           durability='transient_local')}
         try:
             bag = BagWriter(path, topics=topics, qos=qos, serialize=serialize_message).open()
         except BagError as exc:
