@@ -49,7 +49,10 @@ def test_commands_for_other_steps_are_ignored_and_unusable_values_refused():
     runner.advance(0.0)
     assert runner.snapshot.step == 1
     for ok in (1.0, -6.0, 3.0):
-        assert runner.on_command(Command(0, 1, ok)).kind is Kind.HOLD
+        fresh = SimRunner(SimConfig(), seed=5, num_episodes=1, mode=Mode.REALTIME)
+        fresh.start_episode()
+        fresh.advance(0.0)
+        assert fresh.on_command(Command(0, 1, ok)).kind is Kind.HOLD
     for (episode, step), needle in (((0, 0), 'step 0'), ((0, 2), 'step 2'),
                                     ((1, 1), 'episode 1')):
         d = runner.on_command(Command(episode, step, 1.0))
@@ -220,3 +223,17 @@ def test_reset_decision_restarts_the_episode_and_drops_the_held_command():
     again = runner.on_reset()
     assert again.kind is Kind.START and again.start.state == d.start.state
     assert runner.on_tick().missed == 1                 # the held command was dropped
+
+
+def test_realtime_a_second_command_for_a_step_is_ignored_the_first_applied():
+    """As in lockstep: a duplicated or replayed command cannot change one already held."""
+    runner = SimRunner(SimConfig(), seed=3, num_episodes=1, mode=Mode.REALTIME)
+    runner.on_start()
+    first = runner.on_command(cmd(runner, 2.0))
+    second = runner.on_command(cmd(runner, -5.0))
+    assert first.kind is Kind.HOLD
+    assert second.kind is Kind.IGNORE and 'second command' in second.reason
+    d = runner.on_tick()
+    assert d.kind is Kind.STEP and d.state.ego.acceleration == pytest.approx(2.0)
+    # The next step takes a command again.
+    assert runner.on_command(cmd(runner, 1.0)).kind is Kind.HOLD

@@ -209,6 +209,11 @@ class SimRunner:
                 return Decision(Kind.REJECT, rejected=refused)
             return self._step(None, rejected=refused)
         if self.mode is Mode.REALTIME:
+            if self._pending is not None:
+                # As in lockstep, the first command for a step is the one applied: a
+                # replayed or duplicated message cannot change it.
+                return Decision(Kind.IGNORE, reason=f'a second command for step {cmd.step} '
+                                                    f'(the first one is kept)')
             self._pending = cmd
             return Decision(Kind.HOLD)
         if cmd.fallback and cmd.stamp != self._last_stamp:
