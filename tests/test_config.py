@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import importlib
 import random
+import re
 import subprocess
 import time
 from pathlib import Path
@@ -207,3 +208,53 @@ def test_params_files_run_the_closed_loop(tmp_path: Path) -> None:
     assert len(episodes) == 1
     assert episodes[0]['seed'] == 0          # the file's seed
     assert episodes[0]['policy'] == 't_maml_ddpg'   # the file's (default) policy
+
+
+FLOAT_PARAMS = {'sim_node': ('rate_hz', 'lockstep_resend_s'),
+                'planner_node': ('max_state_age_s', 'max_state_lead_s'),
+                'trainer_node': ('watch_period_s', 'bc_alpha')}
+
+
+@pytest.mark.parametrize('node_name', sorted(FLOAT_PARAMS))
+def test_float_parameters_take_integer_values(node_name: str) -> None:
+    """``-p rate_hz:=20`` (an integer) is a number like 20.0, not a type error."""
+    args = ['--ros-args']
+    for name in FLOAT_PARAMS[node_name]:
+        args += ['-p', f'{name}:=2']
+    loaded = _node_parameters(node_name, args)
+    for name in FLOAT_PARAMS[node_name]:
+        assert loaded[name] == 2
+
+
+@pytest.mark.parametrize(('node_name', 'name', 'value', 'needle'), [
+    ('sim_node', 'rate_hz', '1000', 'outside the allowed range 0.1 to 100'),
+    ('sim_node', 'lockstep_resend_s', 'soon', "'soon' is not a number"),
+    ('planner_node', 'max_state_age_s', '-1.0', 'outside the allowed range 0.01 to 60'),
+    ('trainer_node', 'bc_alpha', 'true', 'True is not a number'),
+])
+def test_an_unusable_number_names_the_parameter_and_the_range(node_name, name, value, needle):
+    with pytest.raises(ValueError, match=rf'^parameter {name}: .*{re.escape(needle)}'):
+        _node_parameters(node_name, ['--ros-args', '-p', f'{name}:={value}'])
+
+
+def test_planner_checks_numbers_set_at_run_time() -> None:
+    """``ros2 param set`` of an age: an int is taken, a word or an out-of-range value refused."""
+    from rclpy.parameter import Parameter
+
+    from tmaml_planner.nodes.planner_node import PlannerNode
+    rclpy.init(args=['test_config', '--ros-args', '-p', 'policy:=rule_based'],
+               domain_id=random.randint(1, 100))
+    try:
+        node = PlannerNode()
+        try:
+            ok, word, far = node.set_parameters([
+                Parameter('max_state_age_s', value=2), Parameter('max_state_lead_s', value='x'),
+                Parameter('max_state_age_s', value=600.0)])
+            assert ok.successful and node.core.max_state_age == 2.0
+            assert not word.successful and "'x' is not a number" in word.reason
+            assert not far.successful and 'outside the allowed range' in far.reason
+            assert node.core.max_state_lead == 0.5 and node.core.max_state_age == 2.0
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.shutdown()

@@ -16,7 +16,7 @@ from intersection_sim.bags import BagError, BagWriter, OfferedQos
 from intersection_sim.conversions import command_from_msg, result_to_msg, snapshot_to_msg
 from intersection_sim.engine import SimConfig
 from intersection_sim.layout import NAMED_LAYOUTS
-from intersection_sim.nodes.ros_params import describe
+from intersection_sim.nodes.ros_params import declare_number, describe
 from intersection_sim.nodes.spin import run_node
 from intersection_sim.runner import Decision, Kind, Mode, SimRunner
 from intersection_sim.scenario import ScenarioConfig
@@ -39,8 +39,8 @@ class SimNode(Node):
         super().__init__('sim_node')
         p = self.declare_parameter
         self.mode = p('mode', 'lockstep', describe('lockstep or realtime')).value
-        self.rate = p('rate_hz', 10.0, describe('decision rate in realtime mode, Hz',
-                                             0.1, 100.0)).value
+        self.rate = declare_number(self, 'rate_hz', 10.0, 'decision rate in realtime mode, Hz',
+                                   0.1, 100.0)
         layouts = p('layouts', 'A', describe(f'comma-separated layouts drawn per episode, '
                                           f'from {sorted(NAMED_LAYOUTS)}')).value
         vmin = p('min_vehicles', 3, describe('fewest oncoming vehicles', 1, 5, True)).value
@@ -48,9 +48,9 @@ class SimNode(Node):
         seed = p('seed', 0, describe('seed of episode 0; episode i uses seed + i')).value
         n = p('num_episodes', 0, describe('episodes to run, 0 = forever', 0, 1_000_000,
                                        True)).value
-        self.resend_s = p('lockstep_resend_s', 1.0, describe(
-            'lockstep: republish the state when no command came for this long, s',
-            0.05, 60.0)).value
+        self.resend_s = declare_number(
+            self, 'lockstep_resend_s', 1.0,
+            'lockstep: republish the state when no command came for this long, s', 0.05, 60.0)
         self.results_path = p('results_path', '', describe(
             'append one JSON line per finished episode to this file ("" = off)')).value
         self.exit_on_finish = p('exit_on_finish', True, describe(

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 from std_srvs.srv import Trigger
 
 from intersection_sim.conversions import InvalidMessageError, command_to_msg, snapshot_from_msg
+from intersection_sim.nodes.ros_params import declare_number, number_problem
 from intersection_sim.nodes.spin import run_node
 from intersection_sim.state import Command
 from tmaml_msgs.msg import AccelCommand, TrafficState
@@ -16,6 +17,8 @@ from tmaml_planner.checkpoint import CheckpointError
 from tmaml_planner.planner_core import PlannerCore, stamp_age
 from tmaml_planner.policies import DEFAULT_POLICY, LoadedPolicy, load_policy, reload_policy
 
+AGE_RANGE = (0.01, 60.0)     # s, max_state_age_s
+LEAD_RANGE = (0.0, 3600.0)   # s, max_state_lead_s
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                       history=HistoryPolicy.KEEP_LAST)
 
@@ -34,13 +37,11 @@ class PlannerNode(Node):
         p = self.declare_parameter
         spec = p('policy', DEFAULT_POLICY, ParameterDescriptor(
             description="'rule_based', a shipped checkpoint name, or a .pt path")).value
-        age = p('max_state_age_s', 0.5, ParameterDescriptor(
-            description='a state older than this (stamp vs clock) gets a fallback, s',
-            floating_point_range=[FloatingPointRange(from_value=0.01, to_value=60.0)])).value
-        lead = p('max_state_lead_s', 0.5, ParameterDescriptor(
-            description='a state stamped further ahead of the clock than this gets a '
-                        'fallback (a clock that jumped), s',
-            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=3600.0)])).value
+        age = declare_number(self, 'max_state_age_s', 0.5, 'a state older than this (stamp '
+                             'vs clock) gets a fallback, s', *AGE_RANGE)
+        lead = declare_number(self, 'max_state_lead_s', 0.5, 'a state stamped further ahead '
+                              'of the clock than this gets a fallback (a clock that jumped), s',
+                              *LEAD_RANGE)
         self.threads = p('torch_threads', 1, ParameterDescriptor(
             description='torch intra-op threads (1 avoids contention on small machines)')).value
         self.loaded = load_policy(spec, threads=self.threads)
@@ -61,10 +62,15 @@ class PlannerNode(Node):
                 except CheckpointError as exc:
                     return SetParametersResult(successful=False, reason=str(exc))
                 self._use(loaded)
-            elif prm.name == 'max_state_age_s':
-                self.core.max_state_age = float(prm.value)
-            elif prm.name == 'max_state_lead_s':
-                self.core.max_state_lead = float(prm.value)
+            elif prm.name in ('max_state_age_s', 'max_state_lead_s'):
+                lo, hi = AGE_RANGE if prm.name == 'max_state_age_s' else LEAD_RANGE
+                problem = number_problem(prm.name, prm.value, lo, hi)
+                if problem:
+                    return SetParametersResult(successful=False, reason=problem)
+                if prm.name == 'max_state_age_s':
+                    self.core.max_state_age = float(prm.value)
+                else:
+                    self.core.max_state_lead = float(prm.value)
         return SetParametersResult(successful=True)
 
     def _use(self, loaded: LoadedPolicy) -> None:
@@ -128,7 +134,7 @@ def main(args: list[str] | None = None) -> None:
     """Entry point of ``ros2 run tmaml_planner planner_node``."""
     run_node(PlannerNode, args, name='planner_node', package='tmaml_planner',
              params_file='planner.yaml',
-             startup_errors=(CheckpointError,))
+             startup_errors=(CheckpointError, ValueError))
 
 
 if __name__ == '__main__':

@@ -20,7 +20,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.task import Future
 from std_msgs.msg import String
 
-from intersection_sim.nodes.ros_params import describe
+from intersection_sim.nodes.ros_params import declare_number, describe
 from intersection_sim.nodes.spin import run_node
 from tmaml_planner.checkpoint import CheckpointError
 from tmaml_planner.learning.bag_training import (
@@ -50,8 +50,8 @@ class TrainerNode(Node):
         bags = list(bags_param.value or [])
         watch_dir = p('watch_dir', '', describe(
             'folder whose new bag directories are trained on once complete ("" = off)')).value
-        watch_period = p('watch_period_s', 1.0, describe(
-            'seconds between two looks at watch_dir', 0.05, 3600.0)).value
+        watch_period = declare_number(self, 'watch_period_s', 1.0,
+                                      'seconds between two looks at watch_dir', 0.05, 3600.0)
         algorithm = p('algorithm', 't_ddpg', describe('ddpg, t_ddpg or t_maml_ddpg')).value
         k = p('k', 0, describe('frames per state; 0 = the algorithm default (ddpg 1, else 4)',
                             0, 64, True)).value
@@ -60,9 +60,9 @@ class TrainerNode(Node):
             'YAML of TrainConfig keys (config/train.yaml) for ddpg and maml settings; '
             'algorithm, k, seed and torch_threads here override it ("" = defaults)')).value
         threads = p('torch_threads', 1, describe('torch intra-op threads', 1, 256, True)).value
-        bc_alpha = p('bc_alpha', 0.0, describe(
-            'TD3+BC actor-loss weight for ddpg / t_ddpg; 0 = the DDPG actor loss',
-            0.0, 1e6)).value
+        bc_alpha = declare_number(
+            self, 'bc_alpha', 0.0,
+            'TD3+BC actor-loss weight for ddpg / t_ddpg; 0 = the DDPG actor loss', 0.0, 1e6)
         per_bag = p('updates_per_bag', 2000, describe(
             'gradient updates per new bag in a round', 1, 100_000_000, True)).value
         total = p('total_updates', 0, describe(
