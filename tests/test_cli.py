@@ -300,12 +300,20 @@ def test_node_help_lists_every_parameter_with_its_default(package, node) -> None
 
 
 @pytest.mark.ros
-def test_sim_node_with_a_bad_parameter_says_so_in_one_line() -> None:
-    """A bad parameter value stops sim_node with one line naming it, exit 2, no traceback."""
-    res = subprocess.run([launcher.ros2_executable(), 'run', 'intersection_sim', 'sim_node',
-                          '--ros-args', '-p', 'layouts:=A,Z'], env=launcher.isolated_env(),
-                         capture_output=True, text=True, timeout=60)
+@pytest.mark.parametrize(('package', 'node', 'param', 'needle'), [
+    ('intersection_sim', 'sim_node', 'layouts:=A,Z', "parameter layouts: unknown ['Z']"),
+    ('intersection_sim', 'sim_node', 'max_vehicles:=9', 'max_vehicles out of range'),
+    ('intersection_sim', 'sim_node', 'seed:=abc', 'seed'),
+    ('intersection_sim', 'sim_node', 'rate_hz:=0', 'parameter rate_hz: 0 is outside'),
+    ('tmaml_planner', 'planner_node', 'max_state_age_s:=fast', 'parameter max_state_age_s'),
+])
+def test_a_bad_parameter_value_stops_the_node_in_one_line(package, node, param,
+                                                           needle) -> None:
+    """One line naming the parameter and what is allowed, exit 2, no traceback."""
+    res = subprocess.run([launcher.ros2_executable(), 'run', package, node, '--ros-args',
+                          '-p', param], env=launcher.isolated_env(), capture_output=True,
+                         text=True, timeout=60)
     assert res.returncode == 2, res.stdout + res.stderr
-    assert res.stderr.strip().splitlines()[-1].startswith('sim_node: cannot start: parameter '
-                                                          "layouts: unknown ['Z']")
+    last = res.stderr.strip().splitlines()[-1]
+    assert last.startswith(f'{node}: cannot start: ') and needle in last, res.stderr
     assert 'Traceback' not in res.stderr

@@ -10,6 +10,7 @@ from typing import TypeVar
 
 import rclpy
 from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.task import Future
@@ -17,6 +18,9 @@ from rclpy.task import Future
 N = TypeVar('N', bound=Node)
 
 FLUSH_S = 0.2   # s, lets the last messages leave before the participant goes
+# rclpy's own refusals of a parameter value (out of a declared range, of another type):
+# bad input at start-up for every node.
+PARAMETER_ERRORS = (InvalidParameterValueException, InvalidParameterTypeException)
 
 
 def wants_help(args: Sequence[str] | None) -> bool:
@@ -69,7 +73,7 @@ def run_node(make: Callable[[], N], args: list[str] | None, *, name: str, packag
         exit_code: the process's exit status once ``until`` completed.
         startup_errors: exceptions raised while building the node (bad parameters,
             checkpoints, files), printed as one line ``<name>: cannot start: <error>`` with
-            exit status 2 instead of a traceback.
+            exit status 2 instead of a traceback; rclpy's parameter refusals always are.
         run_errors: exceptions raised later that end the run the same way, as
             ``<name>: stopped: <error>`` (anything else keeps its traceback).
 
@@ -85,7 +89,7 @@ def run_node(make: Callable[[], N], args: list[str] | None, *, name: str, packag
     try:
         try:
             node = make()
-        except startup_errors as exc:
+        except (*startup_errors, *PARAMETER_ERRORS) as exc:
             print(f'{name}: cannot start: {exc}', file=sys.stderr)
             raise SystemExit(2) from None
         done = until(node) if until is not None else None
