@@ -83,13 +83,14 @@ def run_node(make: Callable[[], N], args: list[str] | None, *, name: str, packag
     if wants_help(args):
         print(help_text(package, name, params_file))
         return
+    refused: tuple[type[Exception], ...] = (*startup_errors, *PARAMETER_ERRORS)
     rclpy.init(args=args)
     node: N | None = None
     code = 0
     try:
         try:
             node = make()
-        except (*startup_errors, *PARAMETER_ERRORS) as exc:
+        except refused as exc:
             print(f'{name}: cannot start: {exc}', file=sys.stderr)
             raise SystemExit(2) from None
         done = until(node) if until is not None else None
