@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from intersection_sim.geometry import Path, box_corners, boxes_overlap
+from intersection_sim.layout import parse_layouts
 
 
 def test_straight_path_pose_is_linear():
@@ -40,3 +41,11 @@ def test_box_overlap_cases(other, expected):
 
 def test_touching_boxes_do_not_overlap():
     assert not boxes_overlap(box(0.0, 0.0, 0.0), box(4.0, 0.0, 0.0))
+
+
+def test_parse_layouts_names_the_unknown_and_the_known():
+    assert parse_layouts(' A, C ,') == ('A', 'C')
+    with pytest.raises(ValueError, match=r"unknown \['Z'\]; known layouts \['A', 'B', 'C'\]"):
+        parse_layouts('A,Z')
+    with pytest.raises(ValueError, match=r'unknown \[\]'):
+        parse_layouts(' , ')

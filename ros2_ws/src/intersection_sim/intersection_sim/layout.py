@@ -212,6 +212,20 @@ def build_layout(params: LayoutParams) -> Layout:
                   other_paths=others, other_stop_line_s=other_stop, conflicts=conflicts)
 
 
+def parse_layouts(text: str) -> tuple[str, ...]:
+    """Return the layout names of a comma-separated list (``'A, B'`` -> ``('A', 'B')``).
+
+    Raises:
+        ValueError: an empty list or an unknown name (the message lists the known ones).
+    """
+    names = tuple(x.strip() for x in text.split(',') if x.strip())
+    unknown = [x for x in names if x not in NAMED_LAYOUTS]
+    if unknown or not names:
+        raise ValueError(f'unknown {unknown}; known layouts {sorted(NAMED_LAYOUTS)} '
+                         f'(comma-separated, e.g. A,B,C)')
+    return names
+
+
 @lru_cache(maxsize=16)
 def get_layout(name: str) -> Layout:
     """Return the built named layout (cached), or raise with the known names."""

@@ -11,8 +11,9 @@ Lockstep: a usable command answering the current step steps the simulator at onc
 refused one (non-finite, out of range) steps with a comfortable stop; a command for another
 step is ignored, and so is a planner fallback answering a copy of the state that a newer copy
 superseded (the newer copy gets its own answer). When no command came for ``resend_s``, the
-current state is published again. Realtime: a usable command is held, and every tick steps
-with the held command or, without one, with a comfortable stop.
+current state is published again. Realtime: the first usable command for the current step
+is held (a second one is ignored, as in lockstep), and every tick steps with the held
+command or, without one, with a comfortable stop.
 """
 
 from __future__ import annotations

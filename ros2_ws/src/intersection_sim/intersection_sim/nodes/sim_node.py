@@ -15,7 +15,7 @@ from std_srvs.srv import Trigger
 from intersection_sim.bags import BagError, BagWriter, OfferedQos
 from intersection_sim.conversions import command_from_msg, result_to_msg, snapshot_to_msg
 from intersection_sim.engine import SimConfig
-from intersection_sim.layout import NAMED_LAYOUTS
+from intersection_sim.layout import NAMED_LAYOUTS, parse_layouts
 from intersection_sim.nodes.ros_params import declare_number, describe
 from intersection_sim.nodes.spin import run_node
 from intersection_sim.runner import Decision, Kind, Mode, SimRunner
@@ -61,11 +61,10 @@ class SimNode(Node):
         if self.mode not in ('lockstep', 'realtime'):
             raise ValueError(f"parameter mode must be 'lockstep' or 'realtime', "
                              f'got {self.mode!r}')
-        names = tuple(x.strip() for x in layouts.split(',') if x.strip())
-        unknown = [x for x in names if x not in NAMED_LAYOUTS]
-        if unknown or not names:
-            raise ValueError(f'parameter layouts: unknown {unknown}; known '
-                             f'{sorted(NAMED_LAYOUTS)}')
+        try:
+            names = parse_layouts(layouts)
+        except ValueError as exc:
+            raise ValueError(f'parameter layouts: {exc}') from None
         config = SimConfig(scenario=ScenarioConfig(layouts=names, min_vehicles=vmin,
                                                    max_vehicles=vmax))
         self.runner = SimRunner(config, seed=seed, num_episodes=n, mode=Mode(self.mode),

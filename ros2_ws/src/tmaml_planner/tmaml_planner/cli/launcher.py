@@ -29,7 +29,7 @@ from typing import Any, Literal
 
 import tyro
 
-from intersection_sim.layout import NAMED_LAYOUTS
+from intersection_sim.layout import parse_layouts
 from tmaml_planner.metrics import format_table, summarize
 from tmaml_planner.policies import DEFAULT_POLICY
 from tmaml_planner.rollout import DEMO_BANK_SEED
@@ -229,11 +229,10 @@ def launch(opts: LaunchOptions, prog: str = PROG, runs_dir: Path = Path('runs'))
         namespace = ros_namespace(opts.namespace)
         if opts.episodes < 1:
             raise ValueError(f'--episodes must be >= 1, got {opts.episodes}')
-        names = [x.strip() for x in opts.layouts.split(',') if x.strip()]
-        unknown = [x for x in names if x not in NAMED_LAYOUTS]
-        if unknown or not names:
-            raise ValueError(f'--layouts {opts.layouts!r}: unknown {unknown}; known layouts '
-                             f'{sorted(NAMED_LAYOUTS)} (comma-separated, e.g. A,B,C)')
+        try:
+            parse_layouts(opts.layouts)
+        except ValueError as exc:
+            raise ValueError(f'--layouts {opts.layouts!r}: {exc}') from None
         if opts.domain_id is not None and not 0 <= opts.domain_id <= MAX_DOMAIN_ID:
             raise ValueError(f'--domain-id must be in 0-{MAX_DOMAIN_ID} (0-101 on any Linux '
                              f'host), got {opts.domain_id}')
