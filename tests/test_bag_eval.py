@@ -51,8 +51,7 @@ def test_closed_loop_replay_reproduces_the_simulators_results(recorded) -> None:
     for r, sim, ep in zip(replayed, results, data.episodes, strict=True):
         assert (r.outcome, r.steps, r.seed) == (sim['outcome'], sim['steps'], sim['seed'])
         assert r.episode_return == pytest.approx(sim['episode_return'], abs=1e-9)
-        assert r.min_ttc == pytest.approx(sim['min_ttc'] if sim['min_ttc'] is not None
-                                          else float('inf'))
+        assert r.min_ttc == pytest.approx(float(sim['min_ttc']))
         assert r.ego_s == [s.ego.path_s for s in ep.states]
         assert not r.traffic_reacted         # no vehicle reacts to the rule-based ego
 

@@ -173,7 +173,7 @@ def test_read_bag_returns_what_was_written(written) -> None:
     events = got.events()
     assert events[0].outcome == Outcome.STARTED and events[0].as_dict()['outcome_name'] == \
         'started'
-    assert events[0].as_dict()['min_ttc'] is None and events[1].min_ttc == 1.25
+    assert events[0].as_dict()['min_ttc'] == 'inf' and events[1].min_ttc == 1.25
 
 
 def test_rosbags_anyreader_decodes_with_the_stored_definitions(written) -> None:

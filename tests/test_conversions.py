@@ -1,5 +1,6 @@
 """Snapshot <-> tmaml_msgs conversion and validation (needs the built workspace)."""
 
+import json
 import math
 from dataclasses import replace
 
@@ -178,7 +179,8 @@ def test_episode_result_round_trip_is_exact(min_ttc):
     res = EpisodeResult(episode_id=4, seed=1234, outcome=Outcome.COLLISION, layout='B',
                         num_vehicles=5, policy='actor', steps=77, duration=7.7,
                         episode_return=-12.5, min_ttc=min_ttc, max_abs_jerk=30.0,
-                        fallback_steps=2, rejected_commands=1)
+                        fallback_steps=2, rejected_commands=1, duplicate_commands=3,
+                        late_commands=4, mismatched_commands=5)
     msg = result_to_msg(res, EpisodeEvent, stamp=Time(sec=3, nanosec=4))
     assert (msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id) == (3, 4, 'map')
     assert msg.outcome == EpisodeEvent.OUTCOME_COLLISION and msg.min_ttc == min_ttc
@@ -186,7 +188,8 @@ def test_episode_result_round_trip_is_exact(min_ttc):
     assert back == res
     d = back.as_dict()
     assert d['outcome'] == 2 and d['outcome_name'] == 'collision'
-    assert d['min_ttc'] == (None if math.isinf(min_ttc) else min_ttc)
+    assert d['min_ttc'] == ('inf' if math.isinf(min_ttc) else min_ttc)
+    assert float(json.loads(json.dumps(d, allow_nan=False))['min_ttc']) == min_ttc
 
 
 def test_an_unknown_outcome_code_is_kept_and_named_unknown():

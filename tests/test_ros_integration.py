@@ -129,6 +129,14 @@ def test_sim_rejects_bad_commands_and_ignores_wrong_steps(bed: RosTestbed) -> No
     assert end.episode_id == 0 and end.seed == seed
     assert end.rejected_commands == 3
     assert end.fallback_steps == 3
+    # Each ignored command is counted as what it was: (0, 99) and (7, 3) name no step
+    # reached, (0, 1), (0, 2) and the second (0, 3) steps already driven (a resend answered
+    # on a loaded machine could add a duplicate).
+    assert end.mismatched_commands == 2 and end.late_commands == 0, end
+    assert end.duplicate_commands >= 3, end
+    log = bed.log_path('sim_node').read_text()
+    assert 'ignored a mismatched command: answers episode 0 step 99' in log
+    assert 'ignored a duplicate command' in log
     assert end.steps == max_step()       # the terminal state is published too
     assert end.policy == 'test_probe'
     assert sim.wait(10.0) == 0, bed.logs()
@@ -421,3 +429,66 @@ def test_sim_restarted_under_running_planner(bed: RosTestbed) -> None:
     got = [{k: r[k] for k in ('episode_id', 'seed', 'outcome', 'steps', 'episode_return')}
            for r in results]
     assert got == reference_episodes(seed, episodes), stale_build_note()
+
+
+def test_realtime_sim_waits_for_a_planner_before_episode_0(bed: RosTestbed) -> None:
+    """No state goes out until a planner is there; then episode 0 is driven from step 0."""
+    probe = bed.make_probe()
+    states = probe.subscribe('traffic_state', TrafficState)
+    events = probe.subscribe('episode_event', EpisodeEvent)
+    sim = bed.start('intersection_sim', 'sim_node',
+                    {'mode': 'realtime', 'rate_hz': 20.0, 'time_scale': 2.0, 'seed': 14,
+                     'num_episodes': 1, 'planner_wait_s': 60.0}, 'sim_node')
+    probe.wait_matched(sub_topic='traffic_state')
+    probe.spin_for(2.0)      # a subscriber alone (like a bag recorder) is not a planner
+    assert not states and not events, 'the simulator started without a planner'
+    assert 'waiting up to 60 s for a planner' in bed.log_path('sim_node').read_text()
+    bed.start('tmaml_planner', 'planner_node', {'policy': 'rule_based'}, 'planner_node')
+    probe.spin_until(lambda: any(r.msg.outcome != EpisodeEvent.OUTCOME_STARTED
+                                 for r in events), 40.0, 'the end of episode 0')
+    assert sim.wait(10.0) == 0, bed.logs()
+    end = next(r.msg for r in events if r.msg.outcome != EpisodeEvent.OUTCOME_STARTED)
+    assert 'episode 0: a planner is connected' in bed.log_path('sim_node').read_text()
+    assert states[0].msg.step == 0
+    # Not a single step waited for the planner to come up (a loaded machine may miss one).
+    assert end.fallback_steps <= 1, end
+    assert end.policy == 'rule_based' and end.outcome == EpisodeEvent.OUTCOME_PASSED
+
+
+def test_realtime_sim_without_a_planner_stops_comfortably_counted(bed: RosTestbed) -> None:
+    """After planner_wait_s the episode runs anyway: every step a counted comfortable stop."""
+    results = bed.tmp / 'results.jsonl'
+    sim = bed.start('intersection_sim', 'sim_node',
+                    {'mode': 'realtime', 'rate_hz': 50.0, 'time_scale': 5.0, 'seed': 14,
+                     'num_episodes': 1, 'planner_wait_s': 1.0,
+                     'results_path': str(results)}, 'sim_node')
+    assert sim.wait(40.0) == 0, bed.logs()
+    (end,) = read_results(results)
+    assert end['fallback_steps'] == end['steps'] > 0, end
+    assert end['outcome'] == EpisodeEvent.OUTCOME_TIMEOUT and end['duration'] == \
+        pytest.approx(30.0)
+    assert 'episode 0: no planner after 1.' in bed.log_path('sim_node').read_text()
+
+
+def test_realtime_simulated_time_follows_the_wall_clock(bed: RosTestbed) -> None:
+    """rate_hz 20 at time_scale 1: 0.05 s decision periods, simulated time never ahead."""
+    probe = bed.make_probe()
+    states = probe.subscribe('traffic_state', TrafficState)
+    probe.publisher('accel_cmd', AccelCommand)     # counts as a planner: no wait
+    bed.start('intersection_sim', 'sim_node',
+              {'mode': 'realtime', 'rate_hz': 20.0, 'seed': 14, 'num_episodes': 0},
+              'sim_node')
+    probe.spin_until(lambda: len(states) >= 60, 20.0, '60 states')
+    first, last = states[0].msg, states[-1].msg
+    assert last.episode_id == first.episode_id, 'seed choice: one episode in the window'
+    steps = last.step - first.step
+    assert steps >= 59
+    simulated = last.sim_time - first.sim_time
+    assert simulated == pytest.approx(steps * 0.05)
+    # The states' stamps are the simulator's wall clock at publish. Timers fire late, never
+    # early, so simulated time cannot run ahead of them; the slack covers a late first tick
+    # (at the old 0.1 s a step, simulated time ran twice as fast as the wall clock).
+    wall = (last.header.stamp.sec - first.header.stamp.sec
+            + (last.header.stamp.nanosec - first.header.stamp.nanosec) * 1e-9)
+    assert simulated <= wall + 0.25, (simulated, wall)
+    assert 'shipped policies were trained at 0.1 s' in bed.log_path('sim_node').read_text()

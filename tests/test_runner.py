@@ -6,7 +6,7 @@ import pytest
 
 from intersection_sim.engine import SimConfig
 from intersection_sim.env import IntersectionEnv
-from intersection_sim.runner import Decision, Kind, Mode, SimRunner
+from intersection_sim.runner import Decision, Ignored, Kind, Mode, SimRunner
 from intersection_sim.state import (
     COMFORTABLE_STOP,
     SOURCE_FALLBACK,
@@ -63,8 +63,14 @@ def test_commands_for_other_steps_are_ignored_and_unusable_values_refused():
                         (100.0, 'outside')):
         d = runner.on_command(Command(0, 1, bad))
         refused += 1
-        assert d.kind is Kind.REJECT and needle in d.rejected
+        # The first refused command decides step 1 (a comfortable stop); later ones are
+        # refused and counted too, and ignored as duplicates of a decided step.
+        assert d.kind is (Kind.REJECT if refused == 1 else Kind.IGNORE)
+        assert needle in d.rejected
         assert runner.result.rejected_commands == refused
+    assert runner.result.duplicate_commands == 0    # each command counted once
+    assert runner.on_command(Command(0, 1, 1.0)).ignored is Ignored.DUPLICATE
+    assert runner.result.duplicate_commands == 1
 
 
 def test_advance_none_counts_a_fallback_and_applies_a_comfortable_stop():
@@ -187,7 +193,12 @@ def test_realtime_a_tick_steps_with_the_held_command_or_stops_without_one():
     refused = runner.on_command(cmd(runner, 99.0))
     assert refused.kind is Kind.REJECT and 'outside' in refused.rejected
     assert refused.state is None and runner.result.rejected_commands == 1
-    assert runner.on_tick().missed == 2                 # the refused command is not held
+    late = runner.on_command(cmd(runner, 1.0))           # the refused one decided the step
+    assert late.ignored is Ignored.DUPLICATE and runner.result.duplicate_commands == 1
+    d = runner.on_tick()                                 # the refused command is not held:
+    assert d.kind is Kind.STEP and d.missed == 0         # a comfortable stop, not a miss
+    assert d.state.ego.acceleration == pytest.approx(COMFORTABLE_STOP)
+    assert runner.result.fallback_steps == 2 and runner.missed == 1
 
 
 def test_episode_end_publishes_the_end_then_the_next_start_and_finishes_after_the_last():
@@ -237,3 +248,105 @@ def test_realtime_a_second_command_for_a_step_is_ignored_the_first_applied():
     assert d.kind is Kind.STEP and d.state.ego.acceleration == pytest.approx(2.0)
     # The next step takes a command again.
     assert runner.on_command(cmd(runner, 1.0)).kind is Kind.HOLD
+
+
+def _counts(res) -> tuple[int, int, int, int]:
+    return (res.rejected_commands, res.duplicate_commands, res.late_commands,
+            res.mismatched_commands)
+
+
+@pytest.mark.parametrize('mode', [Mode.LOCKSTEP, Mode.REALTIME])
+def test_every_ignored_command_is_counted_as_what_it_is(mode):
+    """Duplicate, late and mismatched commands each have their counter, in both modes."""
+    runner = SimRunner(SimConfig(), seed=3, num_episodes=2, mode=mode)
+    runner.on_start()
+
+    def drive(step: int) -> None:
+        assert runner.on_command(Command(0, step, 0.5)).kind is (
+            Kind.STEP if mode is Mode.LOCKSTEP else Kind.HOLD)
+        if mode is Mode.REALTIME:
+            assert runner.on_tick().kind is Kind.STEP
+
+    drive(0)
+    drive(1)
+    res = runner.result
+    assert _counts(res) == (0, 0, 0, 0)
+    d = runner.on_command(Command(0, 1, 0.5))           # step 1 again, it was driven
+    assert (d.kind, d.ignored) == (Kind.IGNORE, Ignored.DUPLICATE)
+    d = runner.on_command(Command(0, 7, 0.5))           # a step not reached yet
+    assert (d.kind, d.ignored) == (Kind.IGNORE, Ignored.MISMATCHED) and 'step 7' in d.reason
+    d = runner.on_command(Command(3, 2, 0.5))           # another episode
+    assert d.ignored is Ignored.MISMATCHED and 'episode 3' in d.reason
+    assert _counts(res) == (0, 1, 0, 2)
+    if mode is Mode.REALTIME:
+        assert runner.on_tick().missed == 1             # step 2 driven without a command
+        d = runner.on_command(Command(0, 2, 0.5))       # ... then its command came
+        assert d.ignored is Ignored.LATE and 'late' in d.reason
+        assert _counts(res) == (0, 1, 1, 2)
+        assert runner.on_command(Command(0, 3, 0.5)).kind is Kind.HOLD
+        d = runner.on_command(Command(0, 3, -2.0))      # a second one for the held step
+        assert d.ignored is Ignored.DUPLICATE
+        assert runner.on_tick().kind is Kind.STEP
+        assert runner.snapshot.ego.acceleration == pytest.approx(0.5)   # the first one
+        assert _counts(res) == (0, 2, 1, 2)
+    d = runner.on_command(Command(0, runner.snapshot.step, math.nan))   # refused: counted
+    assert d.rejected and _counts(res)[0] == 1
+    before = _counts(res)
+    assert runner.on_command(Command(0, 0, math.nan)).rejected      # refused, for a past step
+    assert _counts(res) == (before[0] + 1, *before[1:])             # counted once, as refused
+
+
+def test_commands_for_an_ended_episode_are_late_in_the_next_one():
+    runner = SimRunner(SimConfig(), seed=3, num_episodes=3)
+    runner.on_start()
+    while True:
+        d = runner.on_command(Command(runner.snapshot.episode_id, runner.snapshot.step, 3.0))
+        if d.ended is not None:
+            break
+    last = d.ended.steps - 1
+    d = runner.on_command(Command(0, last, 3.0))
+    assert d.ignored is Ignored.LATE and 'ended' in d.reason
+    assert runner.result.episode_id == 1 and runner.result.late_commands == 1
+    assert d.ended is None and runner.snapshot.step == 0
+
+
+def test_realtime_waits_for_a_planner_then_starts_episode_0():
+    runner = SimRunner(SimConfig(), seed=0, num_episodes=1, mode=Mode.REALTIME,
+                       planner_wait_s=5.0)
+    assert runner.on_tick().kind is Kind.WAIT                 # no episode, nothing to step
+    assert runner.on_planner_check(False, 100.0).kind is Kind.WAIT
+    assert runner.on_planner_check(False, 104.9).kind is Kind.WAIT
+    d = runner.on_planner_check(True, 105.0 - 2.0)
+    assert d.kind is Kind.START and 'a planner is connected' in d.reason
+    assert d.start.result.episode_id == 0 and d.start.state.step == 0
+    assert runner.on_planner_check(True, 106.0).kind is Kind.WAIT   # only once
+
+
+def test_realtime_without_a_planner_starts_after_the_wait_and_counts_every_stop():
+    runner = SimRunner(SimConfig(), seed=0, num_episodes=1, mode=Mode.REALTIME,
+                       planner_wait_s=2.0)
+    assert runner.on_planner_check(False, 10.0).kind is Kind.WAIT
+    d = runner.on_planner_check(False, 12.0)
+    assert d.kind is Kind.START and 'no planner after 2.0 s' in d.reason
+    while True:
+        d = runner.on_tick()
+        if d.ended is not None:
+            break
+    assert d.ended.fallback_steps == d.ended.steps > 0
+
+
+def test_with_period_keeps_the_time_limit_and_short_substeps():
+    base = SimConfig()
+    assert base.with_period(0.1) == base
+    fast = base.with_period(0.05)
+    assert (fast.limits.dt, fast.limits.max_steps, fast.substeps) == (0.05, 600, 2)
+    slow = base.with_period(0.5)
+    assert (slow.limits.max_steps, slow.substeps) == (60, 10)
+    for bad in (0.001, 2.0):
+        with pytest.raises(ValueError, match='decision period'):
+            base.with_period(bad)
+    env = IntersectionEnv(fast)
+    snap, _ = env.reset(seed=1)
+    for _ in range(10):
+        snap, *_ = env.step(0.0)
+    assert snap.sim_time == pytest.approx(0.5)

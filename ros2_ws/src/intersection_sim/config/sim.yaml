@@ -5,7 +5,10 @@
 /**:
   ros__parameters:
     mode: lockstep            # lockstep or realtime
-    rate_hz: 10.0             # Hz, decision rate in realtime mode
+    rate_hz: 10.0             # Hz, decision rate; realtime ticks this often
+    time_scale: 1.0           # simulated s per wall-clock s (realtime); the decision period
+                              # is time_scale / rate_hz s of simulated time, 0.1 s here
+    planner_wait_s: 10.0      # s, realtime: wait this long for a planner before episode 0
     layouts: A                # comma-separated layouts drawn per episode (A, B, C, ...)
     min_vehicles: 3           # fewest oncoming vehicles
     max_vehicles: 5           # most oncoming vehicles

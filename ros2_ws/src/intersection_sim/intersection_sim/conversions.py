@@ -101,7 +101,8 @@ def snapshot_from_msg(m: Any) -> TrafficSnapshot:
 
 
 _EVENT_INTS = ('episode_id', 'seed', 'outcome', 'num_vehicles', 'steps', 'fallback_steps',
-               'rejected_commands')
+               'rejected_commands', 'duplicate_commands', 'late_commands',
+               'mismatched_commands')
 _EVENT_FLOATS = ('duration', 'episode_return', 'min_ttc', 'max_abs_jerk')
 
 

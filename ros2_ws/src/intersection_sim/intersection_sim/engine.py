@@ -19,7 +19,7 @@ are padded (``present`` and ``active`` False, benign values that never reach a r
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -81,6 +81,28 @@ class SimConfig:
     speed_noise_rate: float = 0.5
     ttc_radius_margin: float = 1.0
 
+    def with_period(self, dt: float) -> SimConfig:
+        """Return these settings with decision period ``dt`` s (sim_node off 10 Hz).
+
+        The time limit stays the same in seconds (``max_steps`` scales), and integration
+        sub-steps stay at most :data:`MAX_SUBSTEP_S` long. Rewards are per step, so an
+        episode's return is on another scale at another period.
+
+        Raises:
+            ValueError: ``dt`` outside :data:`PERIOD_RANGE`.
+        """
+        lo, hi = PERIOD_RANGE
+        if not (lo <= dt <= hi):
+            raise ValueError(f'decision period {dt:g} s is outside [{lo:g}, {hi:g}] s')
+        limit_s = self.limits.max_steps * self.limits.dt
+        substeps = max(self.substeps, math.ceil(dt / MAX_SUBSTEP_S - 1e-9))
+        return replace(self, limits=EpisodeLimits(dt=dt, max_steps=round(limit_s / dt)),
+                       substeps=substeps)
+
+
+# Decision periods with_period accepts, s, and the longest integration sub-step it makes.
+PERIOD_RANGE = (0.01, 1.0)
+MAX_SUBSTEP_S = 0.05
 
 # Per-vehicle arrays that stay fixed during an episode (gathered once per step).
 _STATIC = ('present', 'lane', 'route', 'pid', 'length', 'width', 'v_mean', 'noise',

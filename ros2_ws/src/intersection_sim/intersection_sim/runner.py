@@ -11,9 +11,16 @@ Lockstep: a usable command answering the current step steps the simulator at onc
 refused one (non-finite, out of range) steps with a comfortable stop; a command for another
 step is ignored, and so is a planner fallback answering a copy of the state that a newer copy
 superseded (the newer copy gets its own answer). When no command came for ``resend_s``, the
-current state is published again. Realtime: the first usable command for the current step
-is held (a second one is ignored, as in lockstep), and every tick steps with the held
-command or, without one, with a comfortable stop.
+current state is published again. Realtime: the first command for the current step decides
+it (a usable one is held, a refused one means a comfortable stop; later ones are ignored, as
+in lockstep), and every tick steps with the held command or, without one, with a
+comfortable stop. A realtime run waits (up to ``planner_wait_s``) for a planner before
+episode 0 (:meth:`SimRunner.on_planner_check`).
+
+Every ignored command is counted in the running episode's result as what it is
+(:class:`Ignored`): a duplicate (its step already had a command), late (its step was driven
+without one, or it answers a superseded copy of the state) or mismatched (a step not reached
+yet, or another episode).
 """
 
 from __future__ import annotations
@@ -38,6 +45,15 @@ class Mode(enum.Enum):
 
     LOCKSTEP = 'lockstep'
     REALTIME = 'realtime'
+
+
+class Ignored(enum.Enum):
+    """Why a command was ignored; each kind has its counter in :class:`EpisodeResult`."""
+
+    IDLE = 'idle'               # no episode running (before the first, after the last)
+    DUPLICATE = 'duplicate'     # its step already had a command (the first one decides)
+    LATE = 'late'               # its step was driven without it, or a superseded copy's answer
+    MISMATCHED = 'mismatched'   # a step not reached yet, or another episode
 
 
 class Kind(enum.Enum):
@@ -66,9 +82,12 @@ class Decision:
 
     Attributes:
         kind: what happened.
-        reason: IGNORE: why the command was ignored.
-        rejected: REJECT, or STEP with a comfortable stop: the refused command's step and
-            why it was refused (``'step 3: non-finite acceleration nan'``).
+        reason: IGNORE: why the command was ignored; START: why the episode started now
+            (realtime episode 0: a planner came, or the wait for one ended).
+        ignored: IGNORE of a command: what kind of command it was.
+        rejected: REJECT, STEP with a comfortable stop, or IGNORE of a command that also
+            answers no open step: the refused command's step and why it was refused
+            (``'step 3: non-finite acceleration nan'``).
         missed: STEP on a realtime tick without a command: the ticks missed so far.
         state: STEP: the new state (the terminal one too); RESEND: the state again.
         ended: STEP: the episode that ended with this step (publish its event after
@@ -79,6 +98,7 @@ class Decision:
 
     kind: Kind
     reason: str = ''
+    ignored: Ignored | None = None
     rejected: str = ''
     missed: int = 0
     state: TrafficSnapshot | None = None
@@ -91,19 +111,28 @@ class SimRunner:
     """Runs episodes ``0 .. num_episodes - 1`` (``0`` = forever) one step at a time."""
 
     def __init__(self, config: SimConfig, seed: int, num_episodes: int, *,
-                 mode: Mode = Mode.LOCKSTEP, resend_s: float = 1.0) -> None:
-        """Create the runner; ``start_episode`` (or :meth:`on_start`) begins episode 0."""
+                 mode: Mode = Mode.LOCKSTEP, resend_s: float = 1.0,
+                 planner_wait_s: float = 0.0) -> None:
+        """Create the runner; ``start_episode`` (or :meth:`on_start`) begins episode 0.
+
+        ``planner_wait_s``: realtime, how long :meth:`on_planner_check` waits for a planner
+        before it starts episode 0 anyway.
+        """
         self.env = IntersectionEnv(config)
         self.base_seed = int(seed)
         self.num_episodes = int(num_episodes)
         self.mode = mode
         self.resend_s = float(resend_s)
+        self.planner_wait_s = float(planner_wait_s)
         self.episode_index = -1
         self.result: EpisodeResult | None = None
         self.snapshot: TrafficSnapshot | None = None
         self.missed = 0                               # realtime ticks without a command
         self.all_done = False                         # the last episode ended
         self._pending: Command | None = None      # realtime: the command for the next tick
+        self._answered = False                    # the current step had a command
+        self._commanded: set[int] = set()         # steps of this episode driven by a command
+        self._wait_start: float | None = None     # realtime: when the wait for a planner began
         self._last_stamp: tuple[int, int] | None = None   # stamp of the last state published
         self._last_pub = -float('inf')                # monotonic time of that publish
 
@@ -125,6 +154,7 @@ class SimRunner:
         seed = self.seed_of(self.episode_index)
         snap, info = self.env.reset(seed=seed, options={'episode_id': self.episode_index})
         self.snapshot = snap
+        self._pending, self._answered, self._commanded = None, False, set()
         self.result = EpisodeResult(episode_id=self.episode_index, seed=seed,
                                     outcome=Outcome.STARTED,
                                     layout=snap.layout,
@@ -136,15 +166,38 @@ class SimRunner:
         self.episode_index = max(self.episode_index - 1, -1)
         return self.start_episode()
 
-    def _not_current(self, episode_id: int, step: int) -> str:
-        """Why a command for ``(episode_id, step)`` answers no running step ('' if it does)."""
+    def _not_current(self, episode_id: int, step: int) -> tuple[Ignored, str] | None:
+        """Classify a command for ``(episode_id, step)`` that answers no open step (else None)."""
         snap = self.snapshot
         if snap is None or self.env.done:
-            return 'no episode running'
-        if episode_id != snap.episode_id or step != snap.step:
-            return (f'answers episode {episode_id} step {step}, current is episode '
-                    f'{snap.episode_id} step {snap.step}')
-        return ''
+            return Ignored.IDLE, 'no episode running'
+        where = (f'answers episode {episode_id} step {step}, current is episode '
+                 f'{snap.episode_id} step {snap.step}')
+        if episode_id == snap.episode_id and step == snap.step:
+            if self._answered:
+                return Ignored.DUPLICATE, (f'a second command for step {step} (the first '
+                                           f'one decides the step)')
+            return None
+        if episode_id == snap.episode_id and 0 <= step < snap.step:
+            if step in self._commanded:
+                return Ignored.DUPLICATE, f'{where}: a second command for a step already driven'
+            return Ignored.LATE, (f'{where}: late, that step was driven by a comfortable stop '
+                                  f'before it came')
+        if episode_id < snap.episode_id:
+            return Ignored.LATE, f'{where}: late, that episode has ended'
+        return Ignored.MISMATCHED, f'{where}: a step not reached yet or another episode'
+
+    def _ignore(self, kind: Ignored, reason: str) -> Decision:
+        """Count an ignored command in the running episode (when there is one)."""
+        res = self.result
+        if res is not None and kind is not Ignored.IDLE:
+            if kind is Ignored.DUPLICATE:
+                res.duplicate_commands += 1
+            elif kind is Ignored.LATE:
+                res.late_commands += 1
+            else:
+                res.mismatched_commands += 1
+        return Decision(Kind.IGNORE, reason=reason, ignored=kind)
 
     def reject(self) -> None:
         """Count a refused command."""
@@ -192,45 +245,79 @@ class SimRunner:
     def on_reset(self) -> Decision:
         """Run the current episode again from its start (the node's ``~/reset`` service)."""
         snap, res = self.restart_episode()
-        self._pending = None
         return Decision(Kind.START, start=EpisodeStart(res, snap))
 
     def on_command(self, cmd: Command) -> Decision:
-        """Decide what a received command does (see the module docstring)."""
+        """Decide what a received command does (see the module docstring).
+
+        Each command of a running episode is counted once: refused (an unusable value, for
+        whatever step), or ignored as a duplicate, late or mismatched, or applied.
+        """
         if self.all_done:
-            return Decision(Kind.IGNORE, reason='all episodes are done')
+            return Decision(Kind.IGNORE, reason='all episodes are done', ignored=Ignored.IDLE)
         why = self._not_current(cmd.episode_id, cmd.step)
-        if why:
-            return Decision(Kind.IGNORE, reason=why)
+        if why is not None and why[0] is Ignored.IDLE:
+            return Decision(Kind.IGNORE, reason=why[1], ignored=Ignored.IDLE)
         refused = check_acceleration(cmd.acceleration)
         if refused:
-            refused = f'step {cmd.step}: {refused}'
             self.reject()
+            refused = f'step {cmd.step}: {refused}'
+            if why is not None:     # refused, and it answers no open step either
+                return Decision(Kind.IGNORE, reason=f'{why[1]}; {refused}', ignored=why[0],
+                                rejected=refused)
+        elif why is not None:
+            return self._ignore(*why)
+        if self.mode is Mode.LOCKSTEP and cmd.fallback and cmd.stamp != self._last_stamp:
+            return self._ignore(Ignored.LATE, f'a fallback for step {cmd.step} answering a '
+                                              f'superseded copy of the state')
+        self._answered = True
+        if refused:
             if self.mode is Mode.REALTIME:
                 return Decision(Kind.REJECT, rejected=refused)
-            return self._step(None, rejected=refused)
+            return self._step(None, rejected=refused, commanded=True)
         if self.mode is Mode.REALTIME:
-            if self._pending is not None:
-                # As in lockstep, the first command for a step is the one applied: a
-                # replayed or duplicated message cannot change it.
-                return Decision(Kind.IGNORE, reason=f'a second command for step {cmd.step} '
-                                                    f'(the first one is kept)')
             self._pending = cmd
             return Decision(Kind.HOLD)
-        if cmd.fallback and cmd.stamp != self._last_stamp:
-            return Decision(Kind.IGNORE, reason=f'a fallback for step {cmd.step} answering a '
-                                                f'superseded copy of the state')
         return self._step(cmd)
 
     def on_tick(self) -> Decision:
         """Realtime: step with the held command, or with a comfortable stop without one."""
         if self.all_done:
             return Decision(Kind.WAIT)
+        if self.snapshot is None:
+            return Decision(Kind.WAIT)              # episode 0 has not started yet
         cmd, self._pending = self._pending, None
         if cmd is None:
+            if self._answered:                      # a refused command: comfortable stop
+                return self._step(None, commanded=True)
             self.missed += 1
             return self._step(None, missed=self.missed)
         return self._step(cmd)
+
+    def on_planner_check(self, present: bool, now: float) -> Decision:
+        """Realtime, before episode 0: start it once a planner is there, or after the wait.
+
+        Args:
+            present: a planner is connected (it subscribes to the state and publishes
+                commands).
+            now: monotonic time, s.
+
+        Returns:
+            START (``reason`` says whether a planner came or the wait ended), or WAIT.
+        """
+        if self.episode_index >= 0:
+            return Decision(Kind.WAIT)
+        if self._wait_start is None:
+            self._wait_start = now
+        waited = now - self._wait_start
+        if present:
+            return Decision(Kind.START, reason=f'a planner is connected after {waited:.1f} s',
+                            start=self._start())
+        if waited >= self.planner_wait_s:
+            return Decision(Kind.START, reason=(
+                f'no planner after {waited:.1f} s: starting anyway; steps without a command '
+                f'get a comfortable stop (counted in fallback_steps)'), start=self._start())
+        return Decision(Kind.WAIT)
 
     def on_resend_check(self, now: float) -> Decision:
         """Lockstep: publish the state again when no command came for ``resend_s``."""
@@ -240,10 +327,13 @@ class SimRunner:
 
     def _start(self) -> EpisodeStart:
         snap, res = self.start_episode()
-        self._pending = None
         return EpisodeStart(res, snap)
 
-    def _step(self, cmd: Command | None, rejected: str = '', missed: int = 0) -> Decision:
+    def _step(self, cmd: Command | None, rejected: str = '', missed: int = 0,
+              commanded: bool = False) -> Decision:
+        if self.snapshot is not None and (commanded or cmd is not None):
+            self._commanded.add(self.snapshot.step)
+        self._answered = False
         if cmd is None:
             snap, ended = self.advance(None)
         else:

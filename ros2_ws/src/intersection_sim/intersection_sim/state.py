@@ -105,6 +105,10 @@ class Command:
         return self.source == SOURCE_FALLBACK
 
 
+# How JSON files write an infinite time to collision; ``float(TTC_NONE) == math.inf``.
+TTC_NONE = 'inf'
+
+
 @dataclass(kw_only=True)
 class EpisodeResult:
     """One finished (or just started) episode: what an EpisodeEvent carries.
@@ -126,7 +130,14 @@ class EpisodeResult:
         min_ttc: s, the smallest time to collision seen (inf if none).
         max_abs_jerk: m/s^3.
         fallback_steps: steps driven by a fallback.
-        rejected_commands: commands the simulator refused.
+        rejected_commands: commands the simulator refused: a non-finite or out-of-range
+            acceleration, whatever step it named (a comfortable stop drove their step).
+        duplicate_commands: commands ignored because their step already had one (the first
+            command for a step decides it).
+        late_commands: commands ignored because they came after their step was driven by a
+            comfortable stop (or, lockstep, a fallback answering a superseded state copy).
+        mismatched_commands: commands ignored because they name a step not reached yet or
+            another episode.
     """
 
     episode_id: int = 0
@@ -142,12 +153,20 @@ class EpisodeResult:
     max_abs_jerk: float = 0.0
     fallback_steps: int = 0
     rejected_commands: int = 0
+    duplicate_commands: int = 0
+    late_commands: int = 0
+    mismatched_commands: int = 0
 
     def as_dict(self) -> dict[str, Any]:
-        """JSON-friendly dict of the fields above, ``outcome_name`` added, inf TTC as None."""
+        """JSON-friendly dict of the fields above, ``outcome_name`` added.
+
+        JSON has no infinity: an infinite ``min_ttc`` (no vehicle was ever on a collision
+        course with the ego) is written as the string ``"inf"``, which ``float()`` reads back
+        (:data:`TTC_NONE`).
+        """
         d = {f.name: getattr(self, f.name) for f in fields(EpisodeResult)}
         d['outcome'] = int(self.outcome)
         d['outcome_name'] = outcome_name(self.outcome)
         if math.isinf(self.min_ttc):
-            d['min_ttc'] = None
+            d['min_ttc'] = TTC_NONE
         return d

@@ -17,7 +17,14 @@ string policy              # policy named by the commands applied (last one seen
 uint32 steps               # decision steps taken
 float64 duration           # s of simulated time
 float64 episode_return     # sum of rewards
-float64 min_ttc            # s, smallest time-to-collision seen (inf if none)
+float64 min_ttc            # s, smallest time-to-collision seen (inf: no vehicle was ever
+                           # on a collision course; JSON files write "inf")
 float64 max_abs_jerk       # m/s^3
-uint32 fallback_steps      # steps driven by a fallback (missing, late or invalid command)
-uint32 rejected_commands   # commands refused (non-finite, out of range, wrong step)
+uint32 fallback_steps      # steps driven by a comfortable stop: no command came in time, a
+                           # refused command, or the planner's own fallback
+uint32 rejected_commands   # commands refused for their value (non-finite or out-of-range
+                           # acceleration), whatever step they named
+uint32 duplicate_commands  # commands ignored: their step already had one (the first decides)
+uint32 late_commands       # commands ignored: their step was driven without them (they came
+                           # after the tick), or a fallback answering a superseded state copy
+uint32 mismatched_commands # commands ignored: a step not reached yet, or another episode

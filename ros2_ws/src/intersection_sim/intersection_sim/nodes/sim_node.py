@@ -18,7 +18,7 @@ from intersection_sim.engine import SimConfig
 from intersection_sim.layout import NAMED_LAYOUTS, parse_layouts
 from intersection_sim.nodes.ros_params import declare_number, describe
 from intersection_sim.nodes.spin import run_node
-from intersection_sim.runner import Decision, Kind, Mode, SimRunner
+from intersection_sim.runner import Decision, Ignored, Kind, Mode, SimRunner
 from intersection_sim.scenario import ScenarioConfig
 from intersection_sim.state import EpisodeResult, TrafficSnapshot, outcome_name
 from tmaml_msgs.msg import AccelCommand, EpisodeEvent, TrafficState, VehicleState
@@ -31,6 +31,17 @@ EVENTS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
+NOMINAL_PERIOD_S = 0.1     # the decision period of DESIGN.md and of the shipped policies
+
+
+def ignored_summary(res: EpisodeResult) -> str:
+    """``', 2 duplicate, 1 late commands ignored'`` ('' when none was ignored)."""
+    parts = [f'{n} {name}' for n, name in ((res.duplicate_commands, 'duplicate'),
+                                          (res.late_commands, 'late'),
+                                          (res.mismatched_commands, 'mismatched')) if n]
+    return f', {", ".join(parts)} commands ignored' if parts else ''
+
+
 class SimNode(Node):
     """Thin adapter around :class:`SimRunner`."""
 
@@ -39,8 +50,15 @@ class SimNode(Node):
         super().__init__('sim_node')
         p = self.declare_parameter
         self.mode = p('mode', 'lockstep', describe('lockstep or realtime')).value
-        self.rate = declare_number(self, 'rate_hz', 10.0, 'decision rate in realtime mode, Hz',
-                                   0.1, 100.0)
+        self.rate = declare_number(
+            self, 'rate_hz', 10.0, 'decision rate, Hz: realtime ticks this often; a decision '
+            'period is time_scale / rate_hz s of simulated time (both modes)', 0.1, 100.0)
+        self.time_scale = declare_number(
+            self, 'time_scale', 1.0, 'simulated seconds per wall-clock second in realtime '
+            'mode (1 = wall-clock speed); sets the decision period with rate_hz', 0.01, 100.0)
+        self.planner_wait_s = declare_number(
+            self, 'planner_wait_s', 10.0, 'realtime: wait this long for a planner before '
+            'episode 0 (0 = do not wait), s', 0.0, 3600.0)
         layouts = p('layouts', 'A', describe(f'comma-separated layouts drawn per episode, '
                                           f'from {sorted(NAMED_LAYOUTS)}')).value
         vmin = p('min_vehicles', 3, describe('fewest oncoming vehicles', 1, 5, True)).value
@@ -67,8 +85,14 @@ class SimNode(Node):
             raise ValueError(f'parameter layouts: {exc}') from None
         config = SimConfig(scenario=ScenarioConfig(layouts=names, min_vehicles=vmin,
                                                    max_vehicles=vmax))
+        self.period = self.time_scale / self.rate
+        try:
+            config = config.with_period(self.period)
+        except ValueError as exc:
+            raise ValueError(f'parameters time_scale {self.time_scale:g} / rate_hz '
+                             f'{self.rate:g}: {exc}') from None
         self.runner = SimRunner(config, seed=seed, num_episodes=n, mode=Mode(self.mode),
-                                resend_s=self.resend_s)
+                                resend_s=self.resend_s, planner_wait_s=self.planner_wait_s)
         self.finished = Future()
 
         self.state_pub = self.create_publisher(TrafficState, 'traffic_state', RELIABLE)
@@ -80,12 +104,24 @@ class SimNode(Node):
             self.bag = self._open_bag(self.bag_path)
         self.create_service(Trigger, '~/reset', self._on_reset)
         if self.mode == 'realtime':
-            self.create_timer(1.0 / self.rate, self._on_tick)
+            self.create_timer(1.0 / self.rate, self._on_tick)   # rate_hz of wall-clock time
         else:
             self.create_timer(0.1, self._on_resend_check)
-        self.get_logger().info(f'{self.mode} mode, layouts {names}, {vmin}-{vmax} vehicles, '
-                               f'seed {seed}, episodes {n or "unlimited"}')
-        self._apply(self.runner.on_start())
+        log = self.get_logger()
+        speed = (f', {self.time_scale:g}x wall-clock speed at {self.rate:g} Hz'
+                 if self.mode == 'realtime' else '')
+        log.info(f'{self.mode} mode, layouts {names}, {vmin}-{vmax} vehicles, seed {seed}, '
+                 f'episodes {n or "unlimited"}, decision period {self.period:g} s{speed}')
+        if abs(self.period - NOMINAL_PERIOD_S) > 1e-9:
+            log.warning(f'decision period {self.period:g} s (time_scale / rate_hz): the '
+                        f'shipped policies were trained at {NOMINAL_PERIOD_S:g} s; set '
+                        f'time_scale to rate_hz * {NOMINAL_PERIOD_S:g} to keep it')
+        if self.mode == 'realtime' and self.planner_wait_s > 0:
+            log.info(f'waiting up to {self.planner_wait_s:g} s for a planner (a subscriber of '
+                     f'{self.state_pub.topic_name} and a publisher of '
+                     f'{self.cmd_sub.topic_name}) before episode 0')
+        else:
+            self._apply(self.runner.on_start())
 
     # -- recording -----------------------------------------------------------------------
     def _open_bag(self, path: str) -> BagWriter:
@@ -136,8 +172,14 @@ class SimNode(Node):
         """Publish and log what the runner decided."""
         log = self.get_logger()
         if d.kind is Kind.IGNORE:
-            log.debug(f'ignored command: {d.reason}')
-        if d.rejected:
+            if d.ignored in (Ignored.LATE, Ignored.MISMATCHED) or d.rejected:
+                log.warning(f'ignored a {d.ignored.value if d.ignored else ""} command: '
+                            f'{d.reason}', throttle_duration_sec=1.0)
+            elif d.ignored is Ignored.DUPLICATE:
+                log.info(f'ignored a duplicate command: {d.reason}', throttle_duration_sec=1.0)
+            else:
+                log.debug(f'ignored command: {d.reason}')
+        elif d.rejected:
             log.warning(f'rejected command for {d.rejected}; applying a comfortable stop',
                         throttle_duration_sec=1.0)
         if d.missed and d.state is not None:
@@ -152,6 +194,8 @@ class SimNode(Node):
             self._publish_state(d.state)
         if d.ended is not None:
             self._finish(d.ended)
+        if d.kind is Kind.START and d.reason:
+            log.info(f'episode 0: {d.reason}')
         if d.start is not None:
             self._publish_event(d.start.result)
             self._publish_state(d.start.state)
@@ -167,7 +211,8 @@ class SimNode(Node):
         self.get_logger().info(
             f'episode {res.episode_id} (seed {res.seed}): {outcome_name(res.outcome)} after '
             f'{res.duration:.1f} s, return {res.episode_return:.1f}, '
-            f'{res.fallback_steps} fallback steps, {res.rejected_commands} rejected commands')
+            f'{res.fallback_steps} fallback steps, {res.rejected_commands} rejected commands'
+            f'{ignored_summary(res)}')
         if self.results_path:
             path = Path(self.results_path)
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -180,6 +225,11 @@ class SimNode(Node):
         self._apply(self.runner.on_command(command_from_msg(msg)))
 
     def _on_tick(self) -> None:
+        if self.runner.snapshot is None:         # realtime, before episode 0
+            present = (self.state_pub.get_subscription_count() > 0
+                       and self.cmd_sub.get_publisher_count() > 0)
+            self._apply(self.runner.on_planner_check(present, time.monotonic()))
+            return
         self._apply(self.runner.on_tick())
 
     def _on_resend_check(self) -> None:

@@ -44,6 +44,7 @@ from intersection_sim.rules import abs_jerk, advance_ego, ego_on_merged_path, sh
 from intersection_sim.state import (
     EGO_ID,
     SOURCE_FALLBACK,
+    TTC_NONE,
     Command,
     EpisodeResult,
     Outcome,
@@ -299,7 +300,8 @@ def summarize_closed_loop(results: Sequence[EpisodeResult], policy: str) -> dict
     out = summarize(rows, policy)
     out.update(_rate_fields(rows, Outcome.LOG_ENDED, 'log_ended_rate'))
     ttcs = [float(r['min_ttc']) for r in rows if r.get('min_ttc') is not None]
-    out['min_ttc_s'] = min(ttcs) if ttcs else None
+    finite = [t for t in ttcs if math.isfinite(t)]
+    out['min_ttc_s'] = min(finite) if finite else (TTC_NONE if ttcs else None)
     if rows and 'logged_outcome' in rows[0]:
         out['same_outcome_as_log'] = sum(r['outcome'] == r['logged_outcome'] for r in rows)
         out['traffic_reacted_episodes'] = sum(bool(r['traffic_reacted']) for r in rows)
