@@ -28,6 +28,7 @@ from exploration_bags import (  # noqa: E402
 from intersection_sim.bags import BagError  # noqa: E402
 from tmaml_planner.checkpoint import (  # noqa: E402
     CheckpointError,
+    NonFiniteWeightsError,
     load_checkpoint,
     save_checkpoint,
 )
@@ -383,3 +384,35 @@ def test_train_config_file_and_overrides(tmp_path) -> None:
     (tmp_path / 'bad.yaml').write_text('nonsense_key: 1\n')
     with pytest.raises(ValueError, match='unknown training config keys'):
         load_train_config(tmp_path / 'bad.yaml')
+
+
+def test_a_diverged_run_writes_no_checkpoint_and_stops(bags, tmp_path) -> None:
+    """NaN weights: the last good policy and state stay, the session reports and stops."""
+    trainer = BagTrainer(config())
+    out = tmp_path / 'policy.pt'
+    session = TrainingSession(trainer, out, updates_per_bag=10)
+    session.queue([bags['a']])
+    kinds = [e['event'] for _ in range(3) for e in session.step(20)]
+    assert kinds == ['bag_added', 'progress', 'checkpoint']
+    good = out.read_bytes(), session.state_path.read_bytes()
+    with torch.no_grad():
+        next(trainer.agent.actor.parameters()).fill_(float('nan'))
+    session.queue([bags['b']])
+    events = [e for _ in range(3) for e in session.step(20)]
+    assert [e['event'] for e in events] == ['bag_added', 'progress', 'diverged']
+    assert 'NaN or inf' in events[-1]['error'] and str(out) in events[-1]['error']
+    assert (out.read_bytes(), session.state_path.read_bytes()) == good
+    assert make_policy(str(out)).name == 't_ddpg_bags_u10'
+    assert session.idle and session.diverged
+    session.queue([bags['a']])
+    assert session.step(20) == [] and trainer.updates == 20    # no more training
+
+
+def test_save_checkpoint_refuses_non_finite_tensors(tmp_path) -> None:
+    path = tmp_path / 'x.pt'
+    save_checkpoint(path, {'note': 'ok'}, {'w': torch.ones(2)})
+    before = path.read_bytes()
+    with pytest.raises(NonFiniteWeightsError, match=r'not writing .*x\.pt: w holds NaN'):
+        save_checkpoint(path, {'note': 'bad'}, {'w': torch.tensor([1.0, float('inf')])})
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ['x.pt']      # no temp file left

@@ -32,6 +32,10 @@ class CheckpointError(RuntimeError):
     """A checkpoint cannot be used: unreadable, malformed or built for other inputs."""
 
 
+class NonFiniteWeightsError(CheckpointError):
+    """Weights that hold NaN or inf: :func:`save_checkpoint` does not write them."""
+
+
 def file_sha256(path: str | os.PathLike[str]) -> str:
     """SHA-256 of a file, hex."""
     h = hashlib.sha256()
@@ -54,8 +58,17 @@ def make_metadata(algorithm: str, k: int, hidden: tuple[int, ...], activation: s
 
 def save_checkpoint(path: str | os.PathLike[str], metadata: dict[str, Any],
                     tensors: dict[str, Any]) -> Path:
-    """Write ``{'metadata': ..., **tensors}`` atomically (temp file, fsync, rename)."""
+    """Write ``{'metadata': ..., **tensors}`` atomically (temp file, fsync, rename).
+
+    Raises:
+        NonFiniteWeightsError: a tensor holds NaN or inf (a diverged run); nothing is
+            written and a file already at ``path`` is kept.
+    """
     target = Path(path)
+    problem = non_finite_tensor(tensors)
+    if problem:
+        raise NonFiniteWeightsError(f'not writing {target}: {problem}; the file there '
+                                    f'(if any) is kept')
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f'.{target.name}.', suffix='.tmp', dir=target.parent)
     try:

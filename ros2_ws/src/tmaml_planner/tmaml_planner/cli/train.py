@@ -20,6 +20,7 @@ from typing import Annotated
 import tyro
 import yaml
 
+from tmaml_planner.checkpoint import NonFiniteWeightsError
 from tmaml_planner.learning.bag_training import load_train_config
 from tmaml_planner.learning.sim_training import TrainConfig, Trainer
 
@@ -63,7 +64,11 @@ def parse_args(argv: Sequence[str] | None = None) -> TrainCommand:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Train one model; return the exit code (0 after ``--help``, 2 on a bad configuration)."""
+    """Train one model; return the exit code.
+
+    0 (also after ``--help``), 2 on a bad configuration, 1 when the networks turned NaN or
+    inf (nothing NaN is written; the last good state and policy stay).
+    """
     try:
         cmd = parse_args(argv)
     except SystemExit as exc:         # --help, or a flag tyro refused (it printed why)
@@ -77,10 +82,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     if trainer.resumed:
         print(f'{PROG}: resuming {out} at episode {trainer.state.episodes}', flush=True)
     (out / 'config.json').write_text(json.dumps(asdict(cfg), indent=2) + '\n')
-    state = trainer.train(progress=cmd.progress)
-    policy = trainer.save_policy(out / 'policy.pt')
-    if cmd.policy_out:
-        trainer.save_policy(cmd.policy_out)
+    try:
+        state = trainer.train(progress=cmd.progress)
+        policy = trainer.save_policy(out / 'policy.pt')
+        if cmd.policy_out:
+            trainer.save_policy(cmd.policy_out)
+    except NonFiniteWeightsError as exc:     # the run diverged; the last good files stay
+        print(f'{PROG}: training diverged: {exc}', file=sys.stderr)
+        return 1
     print(f'{PROG}: {state.episodes} episodes, {state.env_steps} steps, '
           f'{state.wall_time:.0f} s; policy {policy}')
     return 0

@@ -59,6 +59,7 @@ import yaml
 from intersection_sim.bags import BagError
 from tmaml_planner.checkpoint import (
     CheckpointError,
+    NonFiniteWeightsError,
     load_checkpoint,
     make_metadata,
     save_checkpoint,
@@ -415,7 +416,9 @@ class TrainingSession:
 
     :meth:`step` does a bounded amount of work and returns progress events (dicts with an
     ``event`` key: ``bag_added``, ``bag_skipped``, ``progress``, ``checkpoint``,
-    ``budget_spent``), so a node can call it from a timer and stay responsive.
+    ``budget_spent``, ``diverged``), so a node can call it from a timer and stay responsive.
+    A run whose networks turned NaN or inf is ``diverged``: its checkpoint is not written (the
+    last good one stays), and the session trains no more.
     """
 
     def __init__(self, trainer: BagTrainer, output: str | os.PathLike[str], *,
@@ -441,6 +444,7 @@ class TrainingSession:
         self.round_left = 0
         self.rounds = 0
         self.checkpoints = 0
+        self.diverged = ''                   # why training stopped: NaN or inf weights
         self._budget_reported = False
 
     @property
@@ -450,8 +454,8 @@ class TrainingSession:
 
     @property
     def idle(self) -> bool:
-        """Nothing queued and no round under way."""
-        return not self.pending and self.round_left == 0
+        """Nothing queued and no round under way (or training diverged)."""
+        return bool(self.diverged) or (not self.pending and self.round_left == 0)
 
     def queue(self, paths: Iterable[str | os.PathLike[str]]) -> None:
         """Queue bags for the next round (bags already added are skipped then)."""
@@ -466,6 +470,8 @@ class TrainingSession:
     def step(self, max_updates: int) -> list[dict[str, Any]]:
         """Add the queued bags, or run up to ``max_updates`` updates of the current round."""
         events: list[dict[str, Any]] = []
+        if self.diverged:
+            return events
         if self.pending:
             paths, self.pending = self.pending, []
             added = 0
@@ -507,8 +513,12 @@ class TrainingSession:
     def checkpoint(self) -> dict[str, Any]:
         """Write the policy and the state atomically; return the ``checkpoint`` event."""
         name = self.trainer.default_name()
-        self.trainer.save_policy(self.output, name=name)
-        self.trainer.save_state(self.state_path)
+        try:
+            self.trainer.save_policy(self.output, name=name)
+            self.trainer.save_state(self.state_path)
+        except NonFiniteWeightsError as exc:
+            self.diverged, self.round_left, self.pending = str(exc), 0, []
+            return {'event': 'diverged', 'error': self.diverged, **self._status()}
         self.checkpoints += 1
         return {'event': 'checkpoint', 'path': str(self.output), 'name': name,
                 'state_path': str(self.state_path), **self._status()}

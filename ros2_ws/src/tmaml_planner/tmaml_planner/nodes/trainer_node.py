@@ -139,6 +139,9 @@ class TrainerNode(Node):
                      f'bags, {event["episodes_total"]} episodes, {event["updates"]} updates)')
         elif kind == 'budget_spent':
             log.info(f'total_updates reached ({event["updates"]} updates)')
+        elif kind == 'diverged':
+            log.error(f'training diverged after {event["updates"]} updates, stopped: '
+                      f'{event["error"]}')
 
     def _on_watch(self) -> None:
         assert self.watcher is not None
@@ -155,10 +158,12 @@ class TrainerNode(Node):
         for e in events:
             self._publish(e)
         s = self.session
-        if not self.exit_when_done or not s.idle:
-            return
-        if s.budget_spent or self.watcher is None:
-            if not _exists(s.output):
+        if not s.idle or not (self.exit_when_done or s.diverged):
+            return          # a diverged run stops even when watching: it cannot recover
+        if s.budget_spent or self.watcher is None or s.diverged:
+            if s.diverged:
+                self.exit_code = 1   # the run failed; the last good checkpoint stays
+            elif not _exists(s.output):
                 self.exit_code = 2   # bad input, as bag_eval
                 self.get_logger().error(
                     'no usable bag: nothing was trained and no checkpoint was written '
