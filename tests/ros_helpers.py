@@ -154,9 +154,10 @@ class RosTestbed:
         return self.probe
 
     def start(self, package: str, executable: str, params: Mapping[str, Any],
-              name: str) -> subprocess.Popen[bytes]:
-        """Start a node process; its output goes to ``<tmp>/<name>.log``."""
-        proc = start_node(package, executable, params, self.env, self.log_path(name))
+              name: str, namespace: str = '') -> subprocess.Popen[bytes]:
+        """Start a node process (in ``namespace``); its output goes to ``<tmp>/<name>.log``."""
+        proc = start_node(package, executable, params, self.env, self.log_path(name),
+                          namespace=namespace)
         self.procs.append((name, proc))
         return proc
 

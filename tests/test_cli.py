@@ -317,3 +317,26 @@ def test_a_bad_parameter_value_stops_the_node_in_one_line(package, node, param,
     last = res.stderr.strip().splitlines()[-1]
     assert last.startswith(f'{node}: cannot start: ') and needle in last, res.stderr
     assert 'Traceback' not in res.stderr
+
+
+def test_pip_only_tool_help(capsys) -> None:
+    """planner_policy's subcommands and topic_rate list their options with defaults."""
+    pytest.importorskip('rclpy')
+    pytest.importorskip('tmaml_msgs.msg', reason='needs the built colcon workspace')
+    from tmaml_planner.nodes import planner_policy, topic_rate, trigger
+
+    for name, command in (('get', planner_policy.GetCommand),
+                          ('set', planner_policy.SetCommand),
+                          ('reload', planner_policy.ReloadCommand)):
+        text = _help_of(planner_policy.main, [name, '--help'], capsys)
+        assert_lists_options(text, expected_options(command))
+    assert re.search(r'POLICY .*\(required\)', _normalise(
+        _help_of(planner_policy.main, ['set', '--help'], capsys)))
+    top = _help_of(planner_policy.main, ['--help'], capsys)
+    assert all(name in top for name in ('get', 'set', 'reload', 'ros2 param set'))
+    text = _help_of(topic_rate.main, ['--help'], capsys)
+    assert_lists_options(text, expected_options(topic_rate.RateOptions))
+    assert 'ros2 topic hz' in text
+    text = _help_of(trigger.main, ['--help'], capsys)
+    assert_lists_options(text, expected_options(trigger.TriggerOptions))
+    assert 'ros2 service call' in text

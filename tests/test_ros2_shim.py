@@ -87,3 +87,12 @@ def test_usage_for_anything_else(tmp_path: pathlib.Path, args: list[str]) -> Non
     assert result.returncode == 2
     assert 'usage: ros2 run' in result.stderr
     assert 'minimal stand-in' in result.stderr
+
+
+@pytest.mark.parametrize(('verb', 'tool'), [('param', 'planner_policy'), ('service', 'trigger'),
+                                            ('topic', 'topic_rate'), ('bag', 'bag_info')])
+def test_missing_verbs_name_the_project_tool(tmp_path: pathlib.Path, verb: str,
+                                             tool: str) -> None:
+    result = run_shim([verb, 'anything'], make_prefix(tmp_path, 'fake_pkg', {}))
+    assert result.returncode == 2
+    assert f'use instead: ros2 run tmaml_planner {tool}' in result.stderr

@@ -29,6 +29,9 @@ setup(
             'train = tmaml_planner.cli.train:main',
             'bag_eval = tmaml_planner.cli.bag_eval:main',
             'launch_stack = tmaml_planner.cli.launcher:main',
+            'planner_policy = tmaml_planner.nodes.planner_policy:main',
+            'topic_rate = tmaml_planner.nodes.topic_rate:main',
+            'trigger = tmaml_planner.nodes.trigger:main',
         ],
     },
 )

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
 from typing import Any
 
 from intersection_sim.state import Outcome
@@ -70,3 +72,45 @@ def format_table(rows: list[dict[str, Any]]) -> str:
                      f'{pct(r, "collision_rate"):>18}{pct(r, "timeout_rate"):>18}'
                      f'{(f"{t:.2f} s" if t is not None else "-"):>14}')
     return '\n'.join(lines)
+
+
+@dataclass(frozen=True)
+class RateStats:
+    """Message rate over a window of arrivals (what ``ros2 topic hz`` prints)."""
+
+    rate_hz: float        # 1 / mean interval
+    min_s: float          # shortest interval
+    max_s: float          # longest interval
+    std_s: float          # standard deviation of the intervals
+    window: int           # intervals in the window
+
+    def __str__(self) -> str:
+        """``10.00 Hz (min 0.098 s, max 0.102 s, std dev 0.0010 s, window 99)``."""
+        return (f'{self.rate_hz:.2f} Hz (min {self.min_s:.3f} s, max {self.max_s:.3f} s, '
+                f'std dev {self.std_s:.4f} s, window {self.window})')
+
+
+class RateMeter:
+    """Arrival times of the last ``window + 1`` messages and the rate they give."""
+
+    def __init__(self, window: int = 100) -> None:
+        """Keep the last ``window`` intervals (at least 1)."""
+        if window < 1:
+            raise ValueError(f'window must be at least 1, got {window}')
+        self.times: deque[float] = deque(maxlen=window + 1)
+        self.count = 0
+
+    def add(self, t: float) -> None:
+        """Note a message that arrived at monotonic time ``t`` (s)."""
+        self.times.append(float(t))
+        self.count += 1
+
+    def stats(self) -> RateStats | None:
+        """Return the rate over the window (None before two messages, or if no time passed)."""
+        t = list(self.times)
+        gaps = [b - a for a, b in zip(t, t[1:], strict=False)]
+        if not gaps or sum(gaps) <= 0.0:
+            return None
+        mean = sum(gaps) / len(gaps)
+        std = math.sqrt(sum((g - mean) ** 2 for g in gaps) / len(gaps))
+        return RateStats(1.0 / mean, min(gaps), max(gaps), std, len(gaps))
