@@ -28,7 +28,6 @@ from exploration_bags import (  # noqa: E402
 from intersection_sim.bags import BagError  # noqa: E402
 from tmaml_planner.checkpoint import (  # noqa: E402
     CheckpointError,
-    NonFiniteWeightsError,
     load_checkpoint,
     save_checkpoint,
 )
@@ -407,12 +406,3 @@ def test_a_diverged_run_writes_no_checkpoint_and_stops(bags, tmp_path) -> None:
     session.queue([bags['a']])
     assert session.step(20) == [] and trainer.updates == 20    # no more training
 
-
-def test_save_checkpoint_refuses_non_finite_tensors(tmp_path) -> None:
-    path = tmp_path / 'x.pt'
-    save_checkpoint(path, {'note': 'ok'}, {'w': torch.ones(2)})
-    before = path.read_bytes()
-    with pytest.raises(NonFiniteWeightsError, match=r'not writing .*x\.pt: w holds NaN'):
-        save_checkpoint(path, {'note': 'bad'}, {'w': torch.tensor([1.0, float('inf')])})
-    assert path.read_bytes() == before
-    assert [p.name for p in tmp_path.iterdir()] == ['x.pt']      # no temp file left

@@ -10,6 +10,7 @@ from tmaml_planner import checkpoint, policies
 from tmaml_planner.checkpoint import (
     REQUIRED_METADATA,
     CheckpointError,
+    NonFiniteWeightsError,
     check_compatible,
     file_sha256,
     load_checkpoint,
@@ -244,8 +245,11 @@ def test_non_finite_weights_are_refused_at_load(tmp_path, bad):
     actor = make_actor()
     sd = actor.state_dict()
     sd['net.2.bias'][0] = bad
-    save_checkpoint(path, make_metadata('t_ddpg', k=K, hidden=HIDDEN, activation='tanh'),
-                    {'actor': sd})
+    meta = make_metadata('t_ddpg', k=K, hidden=HIDDEN, activation='tanh')
+    with pytest.raises(NonFiniteWeightsError, match=r'not writing .*diverged\.pt'):
+        save_checkpoint(path, meta, {'actor': sd})
+    assert not path.exists()
+    torch.save({'metadata': meta, 'actor': sd}, path)     # written by something else
     with pytest.raises(CheckpointError, match=r'actor\.net\.2\.bias holds NaN or inf'):
         load_checkpoint(path)
 
@@ -263,3 +267,13 @@ def test_garbage_is_not_a_weights_only_file(tmp_path):
     with pytest.raises(CheckpointError, match='garbage.pt is not a weights-only file') as err:
         load_checkpoint(path)
     assert 'weights_only=False' not in str(err.value) and '\n' not in str(err.value)
+
+
+def test_save_checkpoint_refuses_non_finite_tensors(tmp_path) -> None:
+    path = tmp_path / 'x.pt'
+    save_checkpoint(path, {'note': 'ok'}, {'w': torch.ones(2)})
+    before = path.read_bytes()
+    with pytest.raises(NonFiniteWeightsError, match=r'not writing .*x\.pt: w holds NaN'):
+        save_checkpoint(path, {'note': 'bad'}, {'w': torch.tensor([1.0, float('inf')])})
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ['x.pt']      # no temp file left
