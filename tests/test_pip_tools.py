@@ -67,7 +67,7 @@ def test_planner_policy_gets_sets_and_reloads(bed: RosTestbed) -> None:
     assert nobody.returncode == 2 and 'Traceback' not in nobody.stderr
     assert nobody.stderr.strip().splitlines() == [
         'planner_policy: no service /car9/planner_node/get_parameters after 1 s: is the '
-        'planner running, on this ROS_DOMAIN_ID, under this name (--node)?']
+        'planner (--node) running, on this ROS_DOMAIN_ID, under this name?']
 
 
 def test_topic_rate_measures_a_realtime_simulator(bed: RosTestbed) -> None:

@@ -14,21 +14,21 @@ domain is the environment's (``ROS_DOMAIN_ID``). Exit codes: 0 done, 1 the plann
 
 from __future__ import annotations
 
-import os
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Annotated, Any, Union
+from typing import Annotated, Union
 
-import rclpy
 import tyro
 from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import GetParameters, SetParameters
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_srvs.srv import Trigger
 
+from tmaml_planner.nodes.tools import call_service, run_tool
+
 PROG = 'planner_policy'
+WHO = 'the planner (--node)'
 
 
 @dataclass(frozen=True)
@@ -92,28 +92,12 @@ def full_name(node: str) -> str:
     return '/' + node.strip('/')
 
 
-class UnansweredError(Exception):
-    """No planner answered within the wait."""
-
-
-def _call(node: Node, srv_type: Any, name: str, request: Any, wait_s: float) -> Any:
-    client = node.create_client(srv_type, name)
-    if not client.wait_for_service(timeout_sec=wait_s):
-        raise UnansweredError(f'no service {name} after {wait_s:g} s: is the planner running, on '
-                          f'this ROS_DOMAIN_ID, under this name (--node)?')
-    future = client.call_async(request)
-    rclpy.spin_until_future_complete(node, future, timeout_sec=wait_s)
-    if not future.done() or future.result() is None:
-        raise UnansweredError(f'{name} did not answer within {wait_s:g} s')
-    return future.result()
-
-
 def run(cmd: GetCommand | SetCommand | ReloadCommand, node: Node) -> int:
     """Carry out ``cmd`` through ``node``; print the outcome; return the exit code."""
     target = full_name(cmd.node)
     if isinstance(cmd, GetCommand):
-        got = _call(node, GetParameters, f'{target}/get_parameters',
-                    GetParameters.Request(names=['policy']), cmd.wait_s)
+        got = call_service(node, GetParameters, f'{target}/get_parameters',
+                    GetParameters.Request(names=['policy']), cmd.wait_s, WHO)
         if not got.values or got.values[0].type != ParameterType.PARAMETER_STRING:
             print(f'{PROG}: {target} has no policy parameter: is it a planner_node?',
                   file=sys.stderr)
@@ -122,9 +106,9 @@ def run(cmd: GetCommand | SetCommand | ReloadCommand, node: Node) -> int:
         return 0
     if isinstance(cmd, SetCommand):
         value = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=cmd.policy)
-        res = _call(node, SetParameters, f'{target}/set_parameters',
+        res = call_service(node, SetParameters, f'{target}/set_parameters',
                     SetParameters.Request(parameters=[Parameter(name='policy', value=value)]),
-                    cmd.wait_s)
+                    cmd.wait_s, WHO)
         result = res.results[0]
         if not result.successful:
             print(f'{PROG}: {target} refused policy {cmd.policy!r} and keeps its policy: '
@@ -132,7 +116,8 @@ def run(cmd: GetCommand | SetCommand | ReloadCommand, node: Node) -> int:
             return 1
         print(f'{PROG}: {target} now runs policy {cmd.policy!r}')
         return 0
-    answer = _call(node, Trigger, f'{target}/reload', Trigger.Request(), cmd.wait_s)
+    answer = call_service(node, Trigger, f'{target}/reload', Trigger.Request(), cmd.wait_s,
+                          WHO)
     print(f'{PROG}: {target}: {answer.message}',
           file=sys.stdout if answer.success else sys.stderr)
     return 0 if answer.success else 1
@@ -144,19 +129,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         cmd = parse_args(argv)
     except SystemExit as exc:
         return int(exc.code or 0)
-    rclpy.init()
-    node = rclpy.create_node(f'planner_policy_{os.getpid()}')
-    try:
-        return run(cmd, node)
-    except UnansweredError as exc:
-        print(f'{PROG}: {exc}', file=sys.stderr)
-        return 2
-    except (KeyboardInterrupt, ExternalShutdownException):    # Ctrl-C, SIGTERM
-        return 130
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-
+    return run_tool(PROG, lambda node: run(cmd, node))
 
 if __name__ == '__main__':
     sys.exit(main())

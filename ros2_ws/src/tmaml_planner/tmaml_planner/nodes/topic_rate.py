@@ -16,7 +16,6 @@ its type cannot be imported.
 from __future__ import annotations
 
 import importlib
-import os
 import sys
 import time
 from collections.abc import Sequence
@@ -30,6 +29,7 @@ from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
 
 from tmaml_planner.metrics import RateMeter
+from tmaml_planner.nodes.tools import run_tool
 
 PROG = 'topic_rate'
 
@@ -95,22 +95,24 @@ def main(argv: Sequence[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     topic = '/' + opts.topic.lstrip('/')
-    rclpy.init()
-    node = rclpy.create_node(f'topic_rate_{os.getpid()}',
-                             start_parameter_services=False)
+    return run_tool(PROG, lambda node: watch(node, topic, opts))
+
+
+def watch(node: Node, topic: str, opts: RateOptions) -> int:
+    """Wait for a publisher of ``topic``, then print its rate until ``opts.duration``."""
     meter = RateMeter(opts.window)
     try:
-        try:
-            type_name = find_type(node, topic, opts.wait_s)
-            msg_type = message_class(type_name)
-        except ValueError as exc:
-            print(f'{PROG}: {exc}', file=sys.stderr)
-            return 2
-        node.create_subscription(msg_type, topic, lambda _raw: meter.add(time.monotonic()),
-                                 qos_profile_sensor_data, raw=True)
-        print(f'{PROG}: {topic} ({type_name})', flush=True)
-        start = next_print = time.monotonic()
-        printed = 0
+        type_name = find_type(node, topic, opts.wait_s)
+        msg_type = message_class(type_name)
+    except ValueError as exc:
+        print(f'{PROG}: {exc}', file=sys.stderr)
+        return 2
+    node.create_subscription(msg_type, topic, lambda _raw: meter.add(time.monotonic()),
+                             qos_profile_sensor_data, raw=True)
+    print(f'{PROG}: {topic} ({type_name})', flush=True)
+    start = next_print = time.monotonic()
+    printed = 0
+    try:
         while not opts.duration or time.monotonic() - start < opts.duration:
             rclpy.spin_once(node, timeout_sec=0.05)
             if time.monotonic() >= next_print + opts.period:
@@ -122,15 +124,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                     line = str(stats) if stats else f'{meter.count} message(s) so far'
                 printed = meter.count
                 print(f'{topic}: {line}', flush=True)
-        stats = meter.stats()
-        print(f'{topic}: {meter.count} messages in {time.monotonic() - start:.1f} s'
-              + (f'; last {stats}' if stats else ''), flush=True)
-        return 0
-    except (KeyboardInterrupt, ExternalShutdownException):    # Ctrl-C, SIGTERM
-        return 0
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+    except (KeyboardInterrupt, ExternalShutdownException):    # Ctrl-C ends a watch: a summary
+        pass
+    stats = meter.stats()
+    print(f'{topic}: {meter.count} messages in {time.monotonic() - start:.1f} s'
+          + (f'; last {stats}' if stats else ''), flush=True)
+    return 0
 
 
 if __name__ == '__main__':

@@ -9,16 +9,16 @@ such service answered within ``--wait-s``.
 
 from __future__ import annotations
 
-import os
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Annotated
 
-import rclpy
 import tyro
-from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
 from std_srvs.srv import Trigger
+
+from tmaml_planner.nodes.tools import call_service, run_tool
 
 PROG = 'trigger'
 
@@ -43,29 +43,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as exc:
         return int(exc.code or 0)
     name = '/' + opts.service.strip('/')
-    rclpy.init()
-    node = rclpy.create_node(f'trigger_{os.getpid()}', start_parameter_services=False)
-    try:
-        client = node.create_client(Trigger, name)
-        if not client.wait_for_service(timeout_sec=opts.wait_s):
-            print(f'{PROG}: no service {name} after {opts.wait_s:g} s: is its node running, '
-                  f'on this ROS_DOMAIN_ID, under this name?', file=sys.stderr)
-            return 2
-        future = client.call_async(Trigger.Request())
-        rclpy.spin_until_future_complete(node, future, timeout_sec=opts.wait_s)
-        answer = future.result() if future.done() else None
-        if answer is None:
-            print(f'{PROG}: {name} did not answer within {opts.wait_s:g} s', file=sys.stderr)
-            return 2
+
+    def body(node: Node) -> int:
+        answer = call_service(node, Trigger, name, Trigger.Request(), opts.wait_s)
         print(f'{PROG}: {name}: {answer.message}',
               file=sys.stdout if answer.success else sys.stderr)
         return 0 if answer.success else 1
-    except (KeyboardInterrupt, ExternalShutdownException):    # Ctrl-C, SIGTERM
-        return 130
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
 
+    return run_tool(PROG, body)
 
 if __name__ == '__main__':
     sys.exit(main())
