@@ -443,6 +443,207 @@ def test_flush_puts_everything_on_disk(tmp_path: Path) -> None:
     assert [(k, m.log_time_ns) for k, m in got.ordered()] == [(k, t) for k, _, t in msgs]
 
 
+# -- damaged bags: streaming recovery, CRCs ----------------------------------------------------
+def _chunk_index(mcap: Path) -> list[Any]:
+    """Return the chunk index of a complete MCAP file (offsets, lengths, times), in file order."""
+    with mcap.open('rb') as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    return sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+
+
+def _copy(data: bytes, dst: Path, meta: Path | None = None) -> Path:
+    """Write ``data`` as the MCAP file of a new bag directory ``dst`` (metadata.yaml too)."""
+    dst.mkdir()
+    name = f'{dst.name}_0.mcap'
+    if meta is not None:
+        shutil.copy(meta, dst / 'metadata.yaml')
+        [name] = yaml.safe_load(meta.read_text())['rosbag2_bagfile_information'][
+            'relative_file_paths']
+    (dst / name).write_bytes(data)
+    return dst
+
+
+def _flip(data: bytes, offset: int) -> bytes:
+    out = bytearray(data)
+    out[offset] ^= 0x04
+    return bytes(out)
+
+
+def _records(got: Any) -> list[tuple[str, int, bytes]]:
+    return [(m.topic, m.log_time_ns, m.raw) for _, m in got.ordered()]
+
+
+def _written_records(msgs: list[tuple[str, Any, int]]) -> list[tuple[str, int, bytes]]:
+    return [(f'/{k}', t, RAW[id(m)]) for k, m, t in msgs]
+
+
+def _in_chunk(msgs: list[tuple[str, Any, int]], chunk: Any) -> list[tuple[str, Any, int]]:
+    return [m for m in msgs if chunk.message_start_time <= m[2] <= chunk.message_end_time]
+
+
+@pytest.mark.timeout(30)
+def test_a_huge_sparse_file_is_read_quickly_without_loading_it(written, tmp_path) -> None:
+    """64 GiB: a truncated bag with a zero (sparse) tail, a header alone, all zeros.
+
+    Recovery streams the file and stops at the first record that is not valid, so each
+    read takes well under a second and never holds more than one record in memory.
+    """
+    path, msgs = written
+    data = (path / f'{path.name}_0.mcap').read_bytes()
+    huge = 64 * 2**30
+    cut = _copy(data[:int(0.6 * len(data))], tmp_path / 'cut')
+    tail = _copy(data[:int(0.6 * len(data))], tmp_path / 'tail')
+    os.truncate(tail / 'tail_0.mcap', huge)
+    if (tail / 'tail_0.mcap').stat().st_blocks * 512 > 2**30:
+        pytest.skip('this file system does not keep sparse files sparse')
+    t0 = time.monotonic()
+    got = read_bag(tail)
+    assert time.monotonic() - t0 < 5.0
+    assert _records(got) == _records(read_bag(cut))       # the same prefix as without the tail
+    # The unfinished chunk now reaches into the zeros: dropped as damaged (its CRC).
+    warning, unfinished = (str(w) for w in got.warnings)
+    assert 'truncated bag' in warning and 'does not start a record (opcode 0x00)' in warning
+    assert f'of {huge} bytes' in warning
+    assert 'damaged chunk' in unfinished and 'CRC mismatch' in unfinished
+    header = _copy(data[:64], tmp_path / 'header')        # magic and header record only
+    os.truncate(header / 'header_0.mcap', huge)
+    zeros = tmp_path / 'zeros'
+    zeros.mkdir()
+    (zeros / 'zeros_0.mcap').touch()
+    os.truncate(zeros / 'zeros_0.mcap', huge)
+    t0 = time.monotonic()
+    with pytest.raises(BagError, match='empty bag.*opcode 0x00'):
+        read_bag(header)
+    with pytest.raises(BagError, match='not an MCAP file.*zeroed or sparse'):
+        read_bag(zeros)
+    assert time.monotonic() - t0 < 5.0
+
+
+def test_a_flipped_byte_in_a_chunk_of_a_truncated_bag_drops_that_chunk(written,
+                                                                       tmp_path) -> None:
+    """The chunk's CRC no longer matches: its messages are lost and counted, none changes.
+
+    (Before, recovery did not check CRCs: a flipped bit silently changed a recorded value.)
+    """
+    path, msgs = written
+    mcap = path / f'{path.name}_0.mcap'
+    data = mcap.read_bytes()
+    chunks = _chunk_index(mcap)
+    second = chunks[1]
+    # A byte of a message inside the second chunk (past its header), in a file cut at 80 %.
+    bad = _flip(data[:int(0.8 * len(data))], second.chunk_start_offset + second.chunk_length // 2)
+    got = read_bag(_copy(bad, tmp_path / 'flipped'))
+    lost = _in_chunk(msgs, second)
+    assert lost
+    kept = [r for r in _written_records(msgs) if r[1] not in {t for _, _, t in lost}]
+    # Exactly the written messages outside that chunk, up to the cut, byte for byte.
+    assert _records(got) == kept[:len(_records(got))]
+    assert set(_records(got)) <= set(_written_records(msgs))
+    assert not got.complete
+    truncated, dropped = got.warnings
+    assert 'truncated bag' in str(truncated)
+    assert re.search(rf'damaged chunk at bytes {second.chunk_start_offset}-\d+ dropped \(CRC '
+                     rf'mismatch: stored 0x[0-9a-f]{{8}}, computed 0x[0-9a-f]{{8}}\): '
+                     rf'{len(lost)} messages lost$', str(dropped)), str(dropped)
+
+
+def test_a_flipped_byte_in_a_complete_bag_drops_that_chunk(written, tmp_path) -> None:
+    """A chunk CRC fails: rosbags refuses the file; read_bag reads the rest by the chunk index."""
+    path, msgs = written
+    mcap = path / f'{path.name}_0.mcap'
+    data = mcap.read_bytes()
+    third = _chunk_index(mcap)[2]
+    bag = _copy(_flip(data, third.chunk_start_offset + third.chunk_length - 100),
+                tmp_path / 'flipped', path / 'metadata.yaml')
+    got = read_bag(bag)
+    lost = _in_chunk(msgs, third)
+    assert _records(got) == [r for r in _written_records(msgs)
+                             if r[1] not in {t for _, _, t in lost}]
+    assert not got.complete
+    dropped, tally = (str(w) for w in got.warnings)
+    assert f'{len(lost)} messages lost' in dropped and 'CRC mismatch' in dropped
+    assert f'{len(msgs) - len(lost)} messages recovered' in tally and 'repair_bag' in tally
+    # A damaged record length too (a scan from the start would lose its way there): the
+    # chunk index still finds every other chunk.
+    length_field = third.chunk_start_offset + 1 + 7     # the top byte of the record length
+    got = read_bag(_copy(_flip(_flip(data, third.chunk_start_offset + 100), length_field),
+                         tmp_path / 'length'))
+    assert _records(got) == [r for r in _written_records(msgs)
+                             if r[1] not in {t for _, _, t in lost}]
+    assert f'{len(lost)} messages lost (by its message index)' in str(got.warnings[1])
+    # The repaired copy is complete and reads without warnings.
+    repaired = repair_bag(bag, tmp_path / 'repaired')
+    assert repaired.messages == len(msgs) - len(lost)
+    assert read_bag(tmp_path / 'repaired').warnings == []
+
+
+def test_a_damaged_summary_is_not_trusted(written, tmp_path) -> None:
+    """A flipped byte in the summary (its CRC): every message is read by scanning the data."""
+    path, msgs = written
+    mcap = path / f'{path.name}_0.mcap'
+    data = mcap.read_bytes()
+    summary_start = int.from_bytes(data[-37 + 9:-37 + 17], 'little')
+    got = read_bag(_copy(_flip(data, summary_start + 40), tmp_path / 'summary',
+                         path / 'metadata.yaml'))
+    assert _records(got) == _written_records(msgs)
+    warning, tally = (str(w) for w in got.warnings)
+    assert 'its summary is damaged (CRC mismatch' in warning
+    assert 'its data section was read record by record' in warning
+    assert f'{len(msgs)} messages recovered' in tally and not got.complete
+
+
+def test_metadata_yaml_that_does_not_describe_the_files_is_said(written, tmp_path) -> None:
+    path, msgs = written
+    bag = _copy((path / f'{path.name}_0.mcap').read_bytes(), tmp_path / 'lying')
+    meta = yaml.safe_load((path / 'metadata.yaml').read_text())
+    info = meta['rosbag2_bagfile_information']
+    info['relative_file_paths'] = ['lying_0.mcap']
+    info['message_count'] = 7
+    info['topics_with_message_count'][0]['message_count'] = 3
+    (bag / 'metadata.yaml').write_text(yaml.safe_dump(meta))
+    got = read_bag(bag)
+    assert _records(got) == _written_records(msgs)          # the files, as they are
+    [warning] = got.warnings
+    name = info['topics_with_message_count'][0]['topic_metadata']['name']
+    n = sum(1 for k, _, _ in msgs if f'/{k}' == name)
+    assert (f'metadata.yaml does not describe its files: it says 7 messages, the files hold '
+            f'{len(msgs)} ({name}: 3 said, {n} held)') in str(warning)
+
+
+def test_compressed_chunks_are_checked_too(written, tmp_path) -> None:
+    """An lz4 bag cut short, and one with a flipped byte in a compressed chunk."""
+    from mcap.writer import CompressionType
+    from mcap.writer import Writer as McapWriter
+    path, msgs = written
+    defs = message_definitions()
+    mcap = tmp_path / 'lz4.mcap'
+    with mcap.open('wb') as f:
+        w = McapWriter(f, chunk_size=8 * 1024, compression=CompressionType.LZ4)
+        w.start(profile='ros2', library='test')
+        channels = {}
+        for topic, typename in TOPIC_TYPES.items():
+            sid = w.register_schema(typename, 'ros2msg', defs.schema(typename).encode())
+            channels[topic] = w.register_channel(f'/{topic}', 'cdr', sid,
+                                                 {'topic_type_hash': defs.rihs01(typename)})
+        for topic, msg, t in msgs:
+            w.add_message(channels[topic], log_time=t, data=RAW[id(msg)], publish_time=t)
+        w.finish()
+    data = mcap.read_bytes()
+    assert _records(read_bag(mcap)) == _written_records(msgs)
+    (tmp_path / 'cut.mcap').write_bytes(data[:len(data) // 2])
+    cut = read_bag(tmp_path / 'cut.mcap')
+    assert 0 < len(_records(cut)) < len(msgs)
+    assert _records(cut) == _written_records(msgs)[:len(_records(cut))]
+    first = _chunk_index(mcap)[0]
+    assert first.compression == 'lz4'
+    (tmp_path / 'flip.mcap').write_bytes(_flip(data, first.chunk_start_offset + 200)[
+        :len(data) // 2])
+    with pytest.raises(BagError, match='damaged chunk at bytes .* dropped .*their channel was '
+                                       'defined only in a damaged chunk'):
+        read_bag(tmp_path / 'flip.mcap')      # the first chunk defines every channel
+
+
 # -- sim_node recording ----------------------------------------------------------------------
 @pytest.mark.timeout(90)
 def test_sim_node_records_the_closed_loop(bed: RosTestbed) -> None:

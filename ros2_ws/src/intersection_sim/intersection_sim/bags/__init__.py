@@ -5,7 +5,8 @@ A small package (DESIGN.md 7):
 * :mod:`~intersection_sim.bags.messages`: our message types (type store, .msg texts, hashes);
 * :mod:`~intersection_sim.bags.writer`: :class:`BagWriter` and :func:`repair_bag`;
 * :mod:`~intersection_sim.bags.reader`: :func:`read_bag` and :class:`BagContents`;
-* :mod:`~intersection_sim.bags.recovery`: salvage of truncated MCAP files;
+* :mod:`~intersection_sim.bags.recovery`: the checked, streaming scan that salvages
+  truncated or damaged MCAP files (chunk CRCs, framing, summary);
 * :mod:`~intersection_sim.bags.errors`: :class:`BagError`, and :class:`BagWarning`, which is
   data on :attr:`BagContents.warnings` (what a bag read only in part lost), never a Python
   warning.

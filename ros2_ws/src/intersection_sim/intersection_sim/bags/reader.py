@@ -1,7 +1,10 @@
 """Reading our topics from a rosbag2 MCAP bag (a directory or a single .mcap file).
 
-Intact bags are read with rosbags; truncated ones through :mod:`intersection_sim.bags.recovery`.
-What was read only in part comes back as data, :attr:`BagContents.warnings`.
+Each MCAP file is read on its own: an intact one (a valid summary) with rosbags, which checks
+every chunk's CRC; a truncated one, and an intact one rosbags refuses (a damaged chunk), by the
+checked scan of :mod:`intersection_sim.bags.recovery`, which drops what fails its checks.
+metadata.yaml only names the files (its counts are compared with what the files hold). What was
+read only in part comes back as data, :attr:`BagContents.warnings`.
 """
 
 from __future__ import annotations
@@ -22,7 +25,14 @@ from intersection_sim.bags.messages import (
     dependencies,
     message_definitions,
 )
-from intersection_sim.bags.recovery import RawBag, RawConnection, mcap_complete, recover_files
+from intersection_sim.bags.recovery import (
+    MAX_CHUNK_WARNINGS,
+    FileScan,
+    RawBag,
+    RawConnection,
+    read_summary,
+    scan_file,
+)
 from intersection_sim.conversions import result_from_msg, snapshot_from_msg
 from intersection_sim.state import EpisodeResult, TrafficSnapshot
 
@@ -182,49 +192,170 @@ def read_bag(path: str | os.PathLike[str]) -> BagContents:
     """Read our topics from a bag, each topic's messages in log-time order.
 
     Accepts a bag directory (metadata.yaml and .mcap files) or a single .mcap file. A bag whose
-    MCAP file has no summary (the recorder was killed) is read up to its last complete chunk;
-    a :class:`BagWarning` on the result's ``warnings`` says what was recovered and lost (a
-    directory without metadata.yaml gets one too).
+    MCAP file has no summary (the recorder was killed) is read up to its last complete chunk,
+    and a chunk that fails its checks (CRC, sizes, framing) is dropped; a :class:`BagWarning`
+    on the result's ``warnings`` says what was recovered and lost (a directory without
+    metadata.yaml, or with one that does not describe its files, gets one too).
 
     Raises:
         BagError: a missing path, an empty bag, a bag without our topics (the text lists the
             topics it has), a bag recording one of our types with another message definition
             than the installed one, or an unreadable bag.
     """
+    bag, raw, found = read_raw(path)
+    contents = _decode(bag, raw, message_definitions())
+    contents.warnings = found
+    return contents
+
+
+def read_raw(path: str | os.PathLike[str]) -> tuple[Path, RawBag, list[BagWarning]]:
+    """Read a bag's channels and undecoded messages, all topics (see :func:`read_bag`).
+
+    Returns:
+        the bag (directory or file), what was read, and the warnings.
+
+    Raises:
+        BagError: a missing path, a bag whose files are all empty, a path that is not a bag.
+    """
     bag, files, meta = _locate(Path(path))
-    defs = message_definitions()
-    if files and all(f.stat().st_size == 0 for f in files):
+    try:
+        sizes = [f.stat().st_size for f in files]
+    except OSError as exc:
+        raise BagError(f'{bag}: cannot read its storage files ({exc})') from exc
+    if files and not any(sizes):
         raise BagError(f'{bag}: empty bag (its storage files are 0 bytes): nothing was '
                        f'recorded')
     found: list[BagWarning] = []
-    if all(mcap_complete(f) for f in files):
-        if meta is None and bag.is_dir():
-            found.append(BagWarning(bag, 'no metadata.yaml; reading the .mcap files alone '
-                                         '(`ros2 bag reindex` can recreate it)'))
-            raws = [_read_with_rosbags(f) for f in files]
-            raw = RawBag(conns={}, messages=[])
-            for r in raws:
-                base = len(raw.conns)
-                raw.conns.update({base + i: c for i, c in r.conns.items()})
-                raw.messages += [(base + i, t, d) for i, t, d in r.messages]
-        else:
-            raw = _read_with_rosbags(bag)
-    else:
-        raw, warning = recover_files(files, meta is not None, bag)
-        found += [warning] if warning is not None else []
-    contents = _decode(bag, raw, defs)
-    contents.warnings = found
-    return contents
+    raw = RawBag(conns={}, messages=[])
+    cut: list[tuple[str, FileScan]] = []
+    for f in files:
+        part, scan, notes = _read_file(f)
+        if scan is not None:
+            cut.append((f.name, scan))
+        found += _damage_warnings(bag, f.name, notes, part, tally=scan is None)
+        raw.extend(part)
+    if cut:       # it says whether metadata.yaml is missing too
+        found.insert(0, _truncation_warning(bag, raw, meta is not None, cut))
+    elif meta is None and bag.is_dir():
+        found.insert(0, BagWarning(bag, 'no metadata.yaml; reading the .mcap files alone '
+                                        '(`ros2 bag reindex` can recreate it)'))
+    if meta is not None and raw.complete:
+        found += _metadata_warnings(bag, meta, raw)
+    return bag, raw, found
+
+
+def _read_file(path: Path) -> tuple[RawBag, FileScan | None, list[str]]:
+    """Read one MCAP file: with rosbags when it is intact, else by the checked scan.
+
+    Returns:
+        what was read; the scan when the file has no footer (a killed writer: the caller's
+        truncation warning describes it), else None; notes on what was damaged and dropped.
+    """
+    summary = read_summary(path)
+    refused = ''
+    if summary.ok:
+        try:
+            return _read_with_rosbags(path), None, []
+        except BagError as exc:
+            refused = ' '.join(str(exc.__cause__ or exc).split())
+    try:
+        scan = scan_file(path, summary if summary.ok else None)
+    except OSError as exc:
+        raise BagError(f'{path}: cannot be read ({exc})') from exc
+    notes = list(scan.dropped)
+    scan.raw.complete = summary.ok and scan.data_end and not scan.dropped
+    if summary.ok and not scan.dropped and scan.data_end:
+        notes.append(f'rosbags could not read it ({refused}); every record was read one by '
+                     f'one and passed its checks')
+    elif summary.problem:
+        notes.append(f'{summary.problem}; its data section was read record by record')
+    scan.raw.dropped += [f'{path.name}: {text}' for text in scan.dropped]
+    if scan.stop:
+        scan.raw.problems.append(f'{path.name}: {scan.stop}')
+        if summary.ok or summary.problem:
+            notes.append(f'the read stopped {scan.size - scan.read_to} bytes before the end '
+                         f'of the file, the rest is lost: {scan.stop}')
+    return scan.raw, (None if summary.ok or summary.problem else scan), notes
+
+
+def _damage_warnings(bag: Path, name: str, notes: list[str], raw: RawBag,
+                     tally: bool) -> list[BagWarning]:
+    """One warning per note (a dropped chunk...; the first few, the rest summed up).
+
+    ``tally`` adds a line with the messages recovered (a truncated file has it in the
+    truncation warning instead).
+    """
+    out = [BagWarning(bag, f'{name}: {text}') for text in notes[:MAX_CHUNK_WARNINGS]]
+    if len(notes) > MAX_CHUNK_WARNINGS:
+        out.append(BagWarning(bag, f'{name}: {len(notes) - MAX_CHUNK_WARNINGS} more damaged '
+                                   f'chunks or records dropped'))
+    if tally and notes and not raw.complete:
+        out.append(BagWarning(bag, f'{name}: {len(raw.messages)} messages recovered; to keep '
+                                   f'a clean copy, write them to a new bag with '
+                                   f'intersection_sim.bags.repair_bag'))
+    return out
+
+
+def _truncation_warning(bag: Path, raw: RawBag, had_metadata: bool,
+                        cut: list[tuple[str, FileScan]]) -> BagWarning:
+    notes = []
+    for name, s in cut:
+        if s.stop.startswith(('not an MCAP file', 'empty')):
+            notes.append(f'{name}: {s.stop}')
+            continue
+        what = ('its data section is whole, the summary' if s.data_end else
+                'an unfinished chunk, or the summary')
+        notes.append(f'{name}: read {s.chunks} complete chunks; the last {s.size - s.read_to} '
+                     f'of {s.size} bytes ({what}) could not be read'
+                     + (f': {s.stop}' if s.stop else ''))
+    missing = '' if had_metadata else ' and no metadata.yaml'
+    return BagWarning(
+        bag, f'truncated bag (the writer was stopped before closing it: no MCAP '
+        f'summary{missing}); recovered {len(raw.messages)} messages, the rest was lost. '
+        f'{"; ".join(notes)}. To keep a clean copy, write the recovered messages to a new '
+        f'bag with intersection_sim.bags.repair_bag (or use `mcap recover` / '
+        f'`ros2 bag reindex`).')
+
+
+def _metadata_warnings(bag: Path, meta: dict[str, Any], raw: RawBag) -> list[BagWarning]:
+    """Say when metadata.yaml's message counts are not what the files hold."""
+    held: dict[str, int] = {}
+    for cid, _, _ in raw.messages:
+        topic = raw.conns[cid].topic
+        held[topic] = held.get(topic, 0) + 1
+    try:
+        said = {str(t['topic_metadata']['name']): int(t['message_count'])
+                for t in meta.get('topics_with_message_count') or []}
+        total = int(meta.get('message_count', sum(said.values())))
+    except (TypeError, KeyError, ValueError, AttributeError):
+        return [BagWarning(bag, 'metadata.yaml: its topics_with_message_count or message_count '
+                                'do not parse; read the files alone (`ros2 bag reindex` '
+                                'rewrites it)')]
+    if total == len(raw.messages) and all(said.get(t, 0) == n for t, n in held.items()) and \
+            all(held.get(t, 0) == n for t, n in said.items()):
+        return []
+    differ = sorted(t for t in {*said, *held} if said.get(t, 0) != held.get(t, 0))
+    parts = ', '.join(f'{t}: {said.get(t, 0)} said, {held.get(t, 0)} held' for t in differ[:5])
+    return [BagWarning(bag, f'metadata.yaml does not describe its files: it says '
+                            f'{total} messages, the files hold {len(raw.messages)}'
+                            f'{f" ({parts})" if parts else ""}; the files were read as they '
+                            f'are (`ros2 bag reindex` rewrites metadata.yaml)')]
 
 
 def _decode(bag: Path, raw: RawBag, defs: MessageDefinitions) -> BagContents:
     counts: dict[int, int] = dict.fromkeys(raw.conns, 0)
     for cid, _, _ in raw.messages:
         counts[cid] += 1
+    if not raw.messages and raw.dropped:
+        said = '; '.join(raw.dropped[:3]) + ('; ...' if len(raw.dropped) > 3 else '')
+        raise BagError(f'{bag}: no message could be read: the bag is damaged ({said}'
+                       f'{"; " if raw.problems else ""}{"; ".join(raw.problems)})')
     if not raw.messages:
         what = ', '.join(f'{c.topic} ({c.msgtype})' for c in raw.conns.values()) or 'no topics'
+        why = (f', or its files are damaged ({"; ".join(raw.problems)})' if raw.problems
+               else '')
         raise BagError(f'{bag}: empty bag: no messages ({what}); nothing was recorded, or the '
-                       f'recorder was killed before its first chunk was written')
+                       f'recorder was killed before its first chunk was written{why}')
     role_of_type = {t: k for k, t in TOPIC_TYPES.items()}
     ours: dict[str, list[int]] = {}
     others: dict[str, str] = {}
