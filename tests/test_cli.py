@@ -21,7 +21,7 @@ from typing import Any
 
 import pytest
 
-from tmaml_planner.cli import bag_eval, launcher, train
+from tmaml_planner.cli import bag_eval, bag_info, launcher, train
 
 ROOT = Path(__file__).resolve().parents[1]
 SRC = ROOT / 'ros2_ws' / 'src'
@@ -142,6 +142,13 @@ def test_bag_eval_help(command, capsys) -> None:
     assert 'closed-loop' in top and 'open-loop' in top
 
 
+def test_bag_info_help(capsys) -> None:
+    text = _help_of(bag_info.parse_args, ['--help'], capsys)
+    assert_lists_options(text, expected_options(bag_info.BagInfoCommand))
+    assert re.search(r'BAG .*\(required\)', _normalise(text))
+    assert '--json' in text and 'ros2 bag info' in text
+
+
 def test_demo_help_keeps_its_options(capsys) -> None:
     demo = _script('demo')
     text = _help_of(demo.main, ['--help'], capsys)
@@ -192,11 +199,23 @@ def test_experiment_runs_reach_train_as_their_overrides() -> None:
             assert got == value, (run.name, key)
 
 
-@pytest.mark.parametrize('argv', [
+PYTHON_M_HELP = [
     ['tmaml_planner.cli.train', '--help'],
     ['tmaml_planner.cli.launcher', '--help'],
     ['tmaml_planner.cli.bag_eval', 'closed-loop', '--help'],
-])
+    ['tmaml_planner.cli.bag_info', '--help'],
+]
+
+
+def test_every_cli_console_script_is_in_the_help_checks() -> None:
+    """Each ``tmaml_planner.cli`` entry point of setup.py has its ``python -m`` check."""
+    setup = (SRC / 'tmaml_planner' / 'setup.py').read_text()
+    scripts = dict(re.findall(r"'(\w+) = (tmaml_planner\.cli\.\w+):main'", setup))
+    assert {'train', 'launch_stack', 'bag_eval', 'bag_info'} <= set(scripts)
+    assert set(scripts.values()) == {argv[0] for argv in PYTHON_M_HELP}
+
+
+@pytest.mark.parametrize('argv', PYTHON_M_HELP)
 def test_python_m_help_of_the_source_tree(argv) -> None:
     env = dict(os.environ, COLUMNS=COLUMNS, PYTHONPATH=os.pathsep.join(
         [str(SRC / 'intersection_sim'), str(SRC / 'tmaml_planner')]))

@@ -28,6 +28,7 @@ setup(
             'trainer_node = tmaml_planner.nodes.trainer_node:main',
             'train = tmaml_planner.cli.train:main',
             'bag_eval = tmaml_planner.cli.bag_eval:main',
+            'bag_info = tmaml_planner.cli.bag_info:main',
             'launch_stack = tmaml_planner.cli.launcher:main',
         ],
     },

@@ -202,17 +202,18 @@ def read_bag(path: str | os.PathLike[str]) -> BagContents:
             topics it has), a bag recording one of our types with another message definition
             than the installed one, or an unreadable bag.
     """
-    bag, raw, found = read_raw(path)
+    bag, _, raw, found = read_raw(path)
     contents = _decode(bag, raw, message_definitions())
     contents.warnings = found
     return contents
 
 
-def read_raw(path: str | os.PathLike[str]) -> tuple[Path, RawBag, list[BagWarning]]:
+def read_raw(path: str | os.PathLike[str]) -> tuple[Path, list[Path], RawBag,
+                                                     list[BagWarning]]:
     """Read a bag's channels and undecoded messages, all topics (see :func:`read_bag`).
 
     Returns:
-        the bag (directory or file), what was read, and the warnings.
+        the bag (directory or file), its MCAP files, what was read, and the warnings.
 
     Raises:
         BagError: a missing path, a bag whose files are all empty, a path that is not a bag.
@@ -241,7 +242,7 @@ def read_raw(path: str | os.PathLike[str]) -> tuple[Path, RawBag, list[BagWarnin
                                         '(`ros2 bag reindex` can recreate it)'))
     if meta is not None and raw.complete:
         found += _metadata_warnings(bag, meta, raw)
-    return bag, raw, found
+    return bag, files, raw, found
 
 
 def _read_file(path: Path) -> tuple[RawBag, FileScan | None, list[str]]:

@@ -1,1 +1,1 @@
-"""Command-line tools: train, bag_eval and the process launcher."""
+"""Command-line tools: train, bag_eval, bag_info and the process launcher."""
