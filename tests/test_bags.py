@@ -593,6 +593,23 @@ def test_a_damaged_summary_is_not_trusted(written, tmp_path) -> None:
     assert f'{len(msgs)} messages recovered' in tally and not got.complete
 
 
+def test_bag_errors_and_warnings_are_one_line(written, tmp_path) -> None:
+    """One line each, whatever the quoted exceptions span (found by tests/test_bag_fuzz.py).
+
+    YAML's error text spans lines, and so did the BagError quoting it: trainer_node logged
+    a bad bag over several lines.
+    """
+    path, _ = written
+    bag = _copy((path / f'{path.name}_0.mcap').read_bytes(), tmp_path / 'garbage',
+                path / 'metadata.yaml')
+    (bag / 'metadata.yaml').write_text('rosbag2_bagfile_information: {version: [9\n  : ]]')
+    with pytest.raises(BagError, match='unreadable rosbag2 metadata') as err:
+        read_bag(bag)
+    assert '\n' not in str(err.value) and 'column' in str(err.value)
+    assert str(BagError('a\n  b\tc')) == 'a b c'
+    assert BagWarning(bag, 'lost\nthis').message == 'lost this'
+
+
 def test_metadata_yaml_that_does_not_describe_the_files_is_said(written, tmp_path) -> None:
     path, msgs = written
     bag = _copy((path / f'{path.name}_0.mcap').read_bytes(), tmp_path / 'lying')

@@ -11,8 +11,21 @@ from dataclasses import dataclass
 from pathlib import Path
 
 
+def one_line(text: str) -> str:
+    """Collapse ``text`` (an exception's message may span lines: YAML's do) to one line."""
+    return ' '.join(str(text).split())
+
+
 class BagError(RuntimeError):
-    """A bag that cannot be written or read; the text names the problem and the fix."""
+    """A bag that cannot be written or read; the text names the problem and the fix.
+
+    The text is always one line (what a tool prints as its one ``error:`` line, what
+    trainer_node logs), whatever the exceptions quoted in it spanned.
+    """
+
+    def __init__(self, message: str) -> None:
+        """Keep ``message`` on one line."""
+        super().__init__(one_line(message))
 
 
 @dataclass(frozen=True)
@@ -26,6 +39,10 @@ class BagWarning:
 
     path: Path
     message: str
+
+    def __post_init__(self) -> None:
+        """Keep the message on one line."""
+        object.__setattr__(self, 'message', one_line(self.message))
 
     def __str__(self) -> str:
         """``<path>: <message>``, the text shown to the user."""
