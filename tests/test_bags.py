@@ -610,6 +610,27 @@ def test_bag_errors_and_warnings_are_one_line(written, tmp_path) -> None:
     assert BagWarning(bag, 'lost\nthis').message == 'lost this'
 
 
+def test_a_summary_without_crc_is_not_trusted(written, tmp_path) -> None:
+    """A summary CRC of 0 (a writer may leave it so): the summary is not used.
+
+    A damaged summary could mislead rosbags (a type name changed in its schema copy, a chunk
+    skipped by its index), so such a file is read record by record, every chunk checked, and
+    nothing is lost or renamed.
+    """
+    path, msgs = written
+    data = bytearray((path / f'{path.name}_0.mcap').read_bytes())
+    data[-12:-8] = bytes(4)                                  # the footer's summary CRC
+    summary_start = int.from_bytes(data[-37 + 9:-37 + 17], 'little')
+    at = data.index(b'tmaml_msgs/msg/TrafficState', summary_start)
+    data[at + 15] ^= 0x01                                    # 'msg' -> 'lsg' in the summary
+    got = read_bag(_copy(bytes(data), tmp_path / 'nocrc'))
+    assert _records(got) == _written_records(msgs)
+    assert got.complete and got.other_topics == {}
+    assert [str(w) for w in got.warnings] == [
+        f'{tmp_path / "nocrc"}: no metadata.yaml; reading the .mcap files alone (`ros2 bag '
+        f'reindex` can recreate it)']
+
+
 def test_metadata_yaml_that_does_not_describe_the_files_is_said(written, tmp_path) -> None:
     path, msgs = written
     bag = _copy((path / f'{path.name}_0.mcap').read_bytes(), tmp_path / 'lying')

@@ -18,7 +18,7 @@ import yaml
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import get_types_from_msg
 
-from intersection_sim.bags.errors import BagError, BagWarning
+from intersection_sim.bags.errors import BagError, BagWarning, one_line
 from intersection_sim.bags.messages import (
     TOPIC_TYPES,
     MessageDefinitions,
@@ -30,6 +30,7 @@ from intersection_sim.bags.recovery import (
     FileScan,
     RawBag,
     RawConnection,
+    Summary,
     read_summary,
     scan_file,
 )
@@ -248,24 +249,34 @@ def read_raw(path: str | os.PathLike[str]) -> tuple[Path, list[Path], RawBag,
 def _read_file(path: Path) -> tuple[RawBag, FileScan | None, list[str]]:
     """Read one MCAP file: with rosbags when it is intact, else by the checked scan.
 
+    Intact means a summary whose CRC matches: rosbags reads by its chunk index (and checks
+    every chunk's CRC). A summary without CRC (a writer may leave it 0) cannot be trusted, a
+    damaged index would skip chunks silently: such a file is read by the scan alone.
+
     Returns:
         what was read; the scan when the file has no footer (a killed writer: the caller's
         truncation warning describes it), else None; notes on what was damaged and dropped.
     """
     summary = read_summary(path)
     refused = ''
-    if summary.ok:
+    if summary.ok and summary.crc:
         try:
-            return _read_with_rosbags(path), None, []
+            raw = _read_with_rosbags(path)
         except BagError as exc:
-            refused = ' '.join(str(exc.__cause__ or exc).split())
+            refused = one_line(str(exc.__cause__ or exc))
+        else:
+            if summary.message_count in (None, len(raw.messages)):
+                return raw, None, []
+            summary = Summary(problem=f'its summary counts {summary.message_count} messages, '
+                                      f'rosbags read {len(raw.messages)} by its index')
+    trusted = summary.ok and summary.crc
     try:
-        scan = scan_file(path, summary if summary.ok else None)
+        scan = scan_file(path, summary if trusted else None)
     except OSError as exc:
         raise BagError(f'{path}: cannot be read ({exc})') from exc
     notes = list(scan.dropped)
     scan.raw.complete = summary.ok and scan.data_end and not scan.dropped
-    if summary.ok and not scan.dropped and scan.data_end:
+    if refused and not scan.dropped and scan.data_end:
         notes.append(f'rosbags could not read it ({refused}); every record was read one by '
                      f'one and passed its checks')
     elif summary.problem:

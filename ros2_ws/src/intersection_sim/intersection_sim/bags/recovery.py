@@ -40,7 +40,7 @@ MAX_CHUNK_WARNINGS = 10       # dropped chunks named one by one per file; the re
 # MCAP opcodes (https://mcap.dev/spec).
 HEADER, FOOTER, SCHEMA, CHANNEL, MESSAGE, CHUNK, MESSAGE_INDEX = 0x01, 0x02, 0x03, 0x04, 0x05, \
     0x06, 0x07
-CHUNK_INDEX, DATA_END = 0x08, 0x0F
+CHUNK_INDEX, STATISTICS, DATA_END = 0x08, 0x0B, 0x0F
 _OPCODE_NAMES = {0x01: 'header', 0x02: 'footer', 0x03: 'schema', 0x04: 'channel',
                  0x05: 'message', 0x06: 'chunk', 0x07: 'message index', 0x08: 'chunk index',
                  0x09: 'attachment', 0x0A: 'attachment index', 0x0B: 'statistics',
@@ -273,6 +273,10 @@ class Summary:
         schemas, channels: the summary's copies of the file's schemas and channels.
         chunks: the chunk index (where each chunk is).
         data_end: the byte where the summary starts (the data section ends before it).
+        crc: whether its CRC was there to check (a writer may leave it 0: then nothing in
+            the summary is verified, and the reader compares ``message_count`` with what it
+            read).
+        message_count: the messages its statistics record counts (None: no statistics).
     """
 
     ok: bool = False
@@ -281,6 +285,8 @@ class Summary:
     channels: dict[int, _Channel] = field(default_factory=dict)
     chunks: list[_ChunkIndex] = field(default_factory=list)
     data_end: int = 0
+    crc: bool = False
+    message_count: int | None = None
 
 
 def _parse_chunk_index(body: bytes) -> _ChunkIndex:
@@ -320,7 +326,7 @@ def read_summary(path: Path) -> Summary:
         if got != crc:
             return Summary(problem=f'its summary is damaged (CRC mismatch: stored '
                                    f'0x{crc:08x}, computed 0x{got:08x})')
-    out = Summary(ok=True, data_end=start)
+    out = Summary(ok=True, data_end=start, crc=bool(crc))
     try:
         for op, body in _records(section, 'summary', lambda op: op in _OPCODE_NAMES):
             if op == SCHEMA:
@@ -336,6 +342,8 @@ def read_summary(path: Path) -> Summary:
                     raise DamagedError(f'a chunk index entry outside the data section '
                                        f'({index.offset}+{index.length})')
                 out.chunks.append(index)
+            elif op == STATISTICS:
+                out.message_count = _Cursor(body, 'statistics record').num('<Q')
     except DamagedError as exc:
         return Summary(problem=f'its summary does not parse ({exc})')
     return out
