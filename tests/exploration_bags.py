@@ -20,7 +20,7 @@ import numpy as np
 from builtin_interfaces.msg import Time
 from rclpy.serialization import serialize_message
 
-from intersection_sim.bags import BagWriter
+from intersection_sim.bags import DEFAULT_CHUNK_SIZE, BagWriter
 from intersection_sim.conversions import snapshot_to_msg
 from intersection_sim.engine import BatchedIntersectionEnv
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN
@@ -81,8 +81,10 @@ def _event(snap: TrafficSnapshot, seed: int, outcome: int, steps: int, ret: floa
 
 
 def record_exploration_bag(path: Path, seeds: Sequence[int], explorer: OUExplorer,
-                           noise_seed: int) -> list[dict]:
+                           noise_seed: int, chunk_size: int = DEFAULT_CHUNK_SIZE) -> list[dict]:
     """Record one episode per seed (episode ids 0..n-1) into a new bag at ``path``.
+
+    ``chunk_size`` is the BagWriter's (smaller: more chunks in a small bag).
 
     Returns:
         per episode: seed, outcome, steps and return as the simulator counted them.
@@ -109,7 +111,7 @@ def record_exploration_bag(path: Path, seeds: Sequence[int], explorer: OUExplore
         running = still
     results = []
     ns = T0
-    with BagWriter(path) as bag:
+    with BagWriter(path, chunk_size=chunk_size) as bag:
         for i in range(n):
             m = env.episode_metrics(i)
             first = snaps[i][0]
