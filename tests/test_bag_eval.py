@@ -17,7 +17,8 @@ from rosbags.rosbag2 import Writer  # noqa: E402
 from rosbags.rosbag2.enums import StoragePlugin  # noqa: E402
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
 
-from intersection_sim.bags import BagWriter  # noqa: E402
+from intersection_sim.bags import BagWriter, bag_info  # noqa: E402
+from intersection_sim.state import outcome_name  # noqa: E402
 from tmaml_planner.checkpoint import make_metadata, save_checkpoint  # noqa: E402
 from tmaml_planner.cli.launcher import isolated_env, ros2_executable  # noqa: E402
 from tmaml_planner.features import FRAME_SIZE  # noqa: E402
@@ -118,6 +119,21 @@ def test_open_loop_at_the_recorded_rate(recorded, tmp_path) -> None:
     assert row['answered'] + row['unanswered'] == row['states']
     assert row['answered'] > row['states'] // 2 and row['fallbacks'] == 0
     assert 0 <= row['late_at_recorded_rate'] <= row['answered']
+
+
+def test_bag_info_on_the_sim_node_bag(recorded) -> None:
+    """bag_info's episodes are the simulator's: id, seed, outcome and steps of each."""
+    bag, results = recorded
+    info = bag_info(bag)
+    assert info.status == 'complete' and info.warnings == []
+    assert {t.name for t in info.topics} >= {'/traffic_state', '/accel_cmd', '/episode_event'}
+    assert [(e.seed, e.outcome, e.steps) for e in info.episodes] == [
+        (r['seed'], outcome_name(r['outcome']), r['steps']) for r in results]
+    assert sum(info.outcome_counts().values()) == EPISODES
+    res = subprocess.run([ros2_executable(), 'run', 'tmaml_planner', 'bag_info', str(bag)],
+                         env=isolated_env(), capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0 and res.stderr == '', res.stderr
+    assert f'Episodes:       {EPISODES} (' in res.stdout
 
 
 # -- bad input -------------------------------------------------------------------------------

@@ -228,6 +228,9 @@ def _chunk_records(chunk: _Chunk) -> list[tuple[int, bytes]]:
         data = _decompress(chunk.compression, chunk.data, chunk.size)
     except DamagedError:
         raise
+    except ImportError as exc:
+        raise DamagedError(f'a {chunk.compression} chunk, and no {chunk.compression} '
+                           f'decompressor is installed') from exc
     except Exception as exc:       # a decompressor's own error: damaged compressed bytes
         raise DamagedError(f'{chunk.compression} data that does not decompress '
                            f'({type(exc).__name__})') from exc
