@@ -42,6 +42,7 @@ from intersection_sim.bags import (  # noqa: E402
     BagError,
     BagWarning,
     BagWriter,
+    bag_info,
     message_definitions,
     read_bag,
     repair_bag,
@@ -749,3 +750,34 @@ def test_sim_node_stopped_by_a_signal_leaves_a_bag(bed: RosTestbed, sig: int) ->
     steps = [(m.msg.episode_id, m.msg.step) for m in states]
     for (e0, s0), (e1, s1) in zip(steps, steps[1:], strict=False):
         assert (e1 == e0 and s1 == s0 + 1) or (e1 == e0 + 1 and s1 == 0), (e0, s0, e1, s1)
+
+
+def test_a_bag_with_the_earlier_episode_event_is_read_with_the_new_counters_zero(
+        tmp_path: Path) -> None:
+    """Bags recorded before the ignored-command counters keep working (they read 0)."""
+    defs = message_definitions()
+    name = 'tmaml_msgs/msg/EpisodeEvent'
+    added = ('duplicate_commands', 'late_commands', 'mismatched_commands')
+    old_text = ''.join(line for line in defs.texts[name].splitlines(keepends=True)
+                       if not line.startswith(tuple(f'uint32 {f}' for f in added)))
+    store = get_typestore(Stores.ROS2_JAZZY)
+    store.register(get_types_from_msg(old_text, name))
+    event = _default(store, name)
+    event.episode_id, event.seed, event.outcome, event.steps = 4, 77, Outcome.PASSED, 12
+    event.rejected_commands, event.min_ttc = 2, math.inf
+    _rosbags_bag(tmp_path / 'old', '/episode_event', name, store, [event])
+    got = read_bag(tmp_path / 'old')
+    (res,) = got.events()
+    assert (res.episode_id, res.seed, res.outcome, res.steps, res.rejected_commands) == \
+        (4, 77, Outcome.PASSED, 12, 2)
+    assert (res.duplicate_commands, res.late_commands, res.mismatched_commands) == (0, 0, 0)
+    assert any('earlier tmaml_msgs/msg/EpisodeEvent without' in w.message and
+               'those read 0' in w.message for w in got.warnings), got.warnings
+    info = bag_info(tmp_path / 'old')
+    assert [(e.episode_id, e.outcome, e.steps) for e in info.episodes] == [(4, 'passed', 12)]
+    # Any other difference is still refused.
+    store = get_typestore(Stores.ROS2_JAZZY)
+    store.register(get_types_from_msg(old_text + 'float64 jerk\n', name))
+    _rosbags_bag(tmp_path / 'other', '/episode_event', name, store, [_default(store, name)])
+    with pytest.raises(BagError, match='different definition'):
+        read_bag(tmp_path / 'other')

@@ -129,7 +129,9 @@ def result_from_msg(m: Any) -> EpisodeResult:
     :class:`~intersection_sim.state.Outcome`; its ``outcome_name`` then reads
     ``unknown (<code>)``).
     """
-    values: dict[str, Any] = {name: int(getattr(m, name)) for name in _EVENT_INTS}
+    # Counters added to the message later are absent from one decoded with an earlier
+    # release's definition (a bag recorded before them): they read 0.
+    values: dict[str, Any] = {name: int(getattr(m, name, 0)) for name in _EVENT_INTS}
     values.update({name: float(getattr(m, name)) for name in _EVENT_FLOATS})
     return EpisodeResult(layout=str(m.layout), policy=str(m.policy), **values)
 

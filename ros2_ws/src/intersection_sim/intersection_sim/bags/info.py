@@ -156,19 +156,21 @@ def _episodes(bag: Path, raw: RawBag) -> tuple[list[EpisodeInfo], str]:
     cids = [cid for cid, c in raw.conns.items() if c.msgtype == typename]
     if not cids:
         return [], 'no episode_event topic in the bag'
+    stores: dict[int, Any] = {}          # an earlier release of EpisodeEvent: its own store
     try:
         for cid in cids:
-            _check_definition(bag, raw.conns[cid], defs)
+            earlier = _check_definition(bag, raw.conns[cid], defs)
+            stores[cid] = defs.store if earlier is None else earlier[0]
     except BagError as exc:
         return [], str(exc)
-    events = sorted((t, data) for cid, t, data in raw.messages if cid in cids)
+    events = sorted((t, cid, data) for cid, t, data in raw.messages if cid in cids)
     out: list[EpisodeInfo] = []
     started: dict[int, tuple[int, Any]] = {}
     seen: set[tuple[int, int, int, int]] = set()
     bad = 0
-    for t, data in events:
+    for t, cid, data in events:
         try:
-            m: Any = defs.store.deserialize_cdr(data, typename)
+            m: Any = stores[cid].deserialize_cdr(data, typename)
             key = (int(m.episode_id), int(m.outcome), int(m.seed), int(m.steps))
         except Exception:       # an event that does not decode: counted, not fatal
             bad += 1

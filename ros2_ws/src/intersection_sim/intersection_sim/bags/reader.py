@@ -16,7 +16,7 @@ from typing import Any
 
 import yaml
 from rosbags.rosbag2 import Reader
-from rosbags.typesys import get_types_from_msg
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from intersection_sim.bags.errors import BagError, BagWarning, one_line
 from intersection_sim.bags.messages import (
@@ -145,8 +145,22 @@ def _locate(bag: Path) -> tuple[Path, list[Path], dict[str, Any] | None]:
     return bag, files, meta
 
 
-def _check_definition(bag: Path, conn: RawConnection, defs: MessageDefinitions) -> None:
-    """Raise BagError when the bag's definition of one of our types differs from ours."""
+# Fields appended to our messages since their first release. A bag whose definition lacks
+# only these, at the end, is still read (with its own definition; the fields read 0).
+ADDED_FIELDS = {
+    'tmaml_msgs/msg/EpisodeEvent': ('duplicate_commands', 'late_commands',
+                                    'mismatched_commands'),
+}
+
+
+def _check_definition(bag: Path, conn: RawConnection,
+                      defs: MessageDefinitions) -> tuple[Any, BagWarning] | None:
+    """Raise BagError when the bag's definition of one of our types differs from ours.
+
+    Returns:
+        None when it is ours; for an earlier release of the type (lacking only trailing
+        :data:`ADDED_FIELDS`), a type store that decodes it and a warning saying so.
+    """
     if conn.msgdef.strip():
         try:
             theirs = get_types_from_msg(conn.msgdef, conn.msgtype)
@@ -155,6 +169,13 @@ def _check_definition(bag: Path, conn: RawConnection, defs: MessageDefinitions) 
                            f'does not parse ({exc}); the bag is damaged or not from this '
                            f'project') from exc
         ours = get_types_from_msg(defs.schema(conn.msgtype), conn.msgtype)
+        earlier = _earlier_release(conn.msgtype, ours, theirs)
+        if earlier:
+            store = get_typestore(Stores.EMPTY)
+            store.register(theirs)
+            return store, BagWarning(bag, (
+                f'{conn.topic} was recorded with an earlier {conn.msgtype} without '
+                f'{list(earlier)}: those read 0'))
         for typename in [conn.msgtype, *dependencies(defs.store, conn.msgtype)]:
             mine, stored = ours[typename], theirs.get(typename)
             if stored is None or list(stored[1]) != list(mine[1]) \
@@ -168,6 +189,23 @@ def _check_definition(bag: Path, conn: RawConnection, defs: MessageDefinitions) 
                        f'{conn.digest}, the installed definition hashes to '
                        f'{defs.rihs01(conn.msgtype)}: a different message definition; read it '
                        f'with the tmaml_msgs version that recorded it')
+    return None
+
+
+def _earlier_release(msgtype: str, ours: Any, theirs: Any) -> tuple[str, ...]:
+    """Return the trailing added fields ``theirs`` lacks, if that is all it lacks (else ())."""
+    added = ADDED_FIELDS.get(msgtype, ())
+    mine, stored = ours[msgtype], theirs.get(msgtype)
+    if not added or stored is None or list(stored[0]) != list(mine[0]):
+        return ()
+    fields, theirs_fields = list(mine[1]), list(stored[1])
+    for n in range(1, len(added) + 1):
+        lacking = tuple(added[-n:])
+        if [f[0] for f in fields[-n:]] == list(lacking) and theirs_fields == fields[:-n]:
+            deps_same = all(theirs.get(t) is not None and list(theirs[t][1]) == list(ours[t][1])
+                            for t in ours if t != msgtype)
+            return lacking if deps_same else ()
+    return ()
 
 
 def _describe_diff(mine: Any, stored: Any) -> str:
@@ -205,7 +243,7 @@ def read_bag(path: str | os.PathLike[str]) -> BagContents:
     """
     bag, _, raw, found = read_raw(path)
     contents = _decode(bag, raw, message_definitions())
-    contents.warnings = found
+    contents.warnings = found + contents.warnings
     return contents
 
 
@@ -383,6 +421,8 @@ def _decode(bag: Path, raw: RawBag, defs: MessageDefinitions) -> BagContents:
                        f'this bag; it has: {listed}. Record with sim_node (bag_path:=...) or '
                        f'`ros2 bag record -s mcap /traffic_state /accel_cmd /episode_event`')
     topics: dict[str, str] = {}
+    stores: dict[int, Any] = {}              # connection -> the store of an earlier release
+    notes: list[BagWarning] = []
     for role, cids in ours.items():
         names = sorted({raw.conns[i].topic for i in cids})
         if len(names) > 1:
@@ -390,7 +430,10 @@ def _decode(bag: Path, raw: RawBag, defs: MessageDefinitions) -> BagContents:
                            f'one of them (e.g. record again with only one)')
         topics[role] = names[0]
         for i in cids:
-            _check_definition(bag, raw.conns[i], defs)
+            earlier = _check_definition(bag, raw.conns[i], defs)
+            if earlier is not None:
+                stores[i] = earlier[0]
+                notes.append(earlier[1])
     cid_role = {i: role for role, cids in ours.items() for i in cids}
     messages: dict[str, list[BagMessage]] = {k: [] for k in TOPIC_TYPES}
     for cid, t, data in raw.messages:
@@ -399,7 +442,7 @@ def _decode(bag: Path, raw: RawBag, defs: MessageDefinitions) -> BagContents:
             continue
         c = raw.conns[cid]
         try:
-            msg = defs.store.deserialize_cdr(data, c.msgtype)
+            msg = stores.get(cid, defs.store).deserialize_cdr(data, c.msgtype)
         except Exception as exc:
             raise BagError(f'{bag}: message {len(messages[name])} on {c.topic} at '
                            f'{t} ns does not decode as {c.msgtype} ({exc})') from exc
@@ -407,6 +450,6 @@ def _decode(bag: Path, raw: RawBag, defs: MessageDefinitions) -> BagContents:
     for msgs in messages.values():
         msgs.sort(key=lambda m: m.log_time_ns)
     return BagContents(path=bag, messages=messages, topics=topics, complete=raw.complete,
-                       other_topics=others)
+                       other_topics=others, warnings=notes)
 
 
