@@ -237,3 +237,37 @@ def test_a_state_stamped_ahead_of_the_clock_beyond_the_bound_gets_a_fallback(ep0
         assert cmd.reason.startswith('future: state is stamped') and '(limit 0.500 s)' in \
             cmd.reason
         assert core.on_state(ep0[0], age=0.0).source == SOURCE_POLICY   # a good copy: used
+
+
+@pytest.mark.ros
+def test_on_message_validates_ages_and_answers_as_planner_node_does(ep0):
+    """The node's path for a decoded message and for undecodable bytes, without ROS."""
+    msgs = pytest.importorskip('tmaml_msgs.msg')
+    from intersection_sim.conversions import snapshot_to_msg
+
+    def msg(snap, sec=100, nanosec=0):
+        return snapshot_to_msg(snap, msgs.TrafficState, msgs.VehicleState,
+                               stamp=_Time(sec, nanosec))
+
+    now = 100 * 10**9 + 100_000_000                       # 0.1 s after the stamps
+    core = PlannerCore(StubPolicy(value=2.0), max_state_age=0.5, max_state_lead=0.5)
+    assert core.on_message(msg(ep0[0]), now).source == SOURCE_POLICY
+    bad = msg(ep0[1])
+    bad.others[0].speed = math.nan
+    cmd = core.on_message(bad, now)
+    assert (cmd.step, cmd.source) == (1, SOURCE_FALLBACK)
+    assert cmd.reason.startswith('invalid: others[0].speed is nan')
+    assert core.on_message(msg(ep0[1], sec=-5), now).reason.startswith('stale: ')
+    assert core.on_message(msg(ep0[1], sec=2**31 - 1), now).reason.startswith('future: ')
+    garbage = core.on_malformed(7, 'Fast CDR exception')
+    assert garbage.reason == 'malformed: cannot deserialise 7 bytes (Fast CDR exception)'
+    assert (garbage.step, garbage.source) == (1, SOURCE_FALLBACK)
+    good = core.on_message(msg(ep0[1]), now)
+    assert (good.step, good.source, good.acceleration) == (1, SOURCE_POLICY, 2.0)
+    assert core.on_message(msg(ep0[2]), now).step == 2
+    assert core.on_message(msg(ep0[1]), now) is None       # older: dropped
+
+
+def _Time(sec, nanosec):  # noqa: N802 - stands for builtin_interfaces/Time
+    from builtin_interfaces.msg import Time
+    return Time(sec=sec, nanosec=nanosec)

@@ -22,7 +22,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
+from intersection_sim.conversions import InvalidMessageError, snapshot_from_msg
 from intersection_sim.state import (
     COMFORTABLE_STOP,
     SOURCE_FALLBACK,
@@ -116,6 +118,25 @@ class PlannerCore:
             episode_id = last.episode_id if last else 0
             step = last.step + 1 if last else 0
         return self._fallback(episode_id, step, reason)
+
+    def on_malformed(self, nbytes: int, error: object) -> Command:
+        """Answer ``nbytes`` of a serialized state that could not be decoded (``error``)."""
+        return self.on_invalid(f'malformed: cannot deserialise {nbytes} bytes ({error})')
+
+    def on_message(self, msg: Any, now_ns: int) -> Command | None:
+        """Answer a received ``tmaml_msgs/TrafficState`` at clock time ``now_ns``.
+
+        What planner_node does with every decoded message: an invalid one (see
+        :func:`~intersection_sim.conversions.snapshot_from_msg`) gets an ``invalid: ...``
+        fallback labelled with the message's own ids; a valid one goes to :meth:`on_state`
+        with the age of its header stamp. ``None``: an older step, dropped.
+        """
+        try:
+            snap = snapshot_from_msg(msg)
+        except InvalidMessageError as exc:
+            return self.on_invalid(f'invalid: {exc}', int(msg.episode_id), int(msg.step))
+        stamp = msg.header.stamp
+        return self.on_state(snap, stamp_age(now_ns, stamp.sec, stamp.nanosec))
 
     def on_state(self, snap: TrafficSnapshot, age: float = 0.0) -> Command | None:
         """Answer a decoded, validated state whose stamp is ``age`` seconds old."""

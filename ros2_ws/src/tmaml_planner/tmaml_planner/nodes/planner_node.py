@@ -8,13 +8,13 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 from std_srvs.srv import Trigger
 
-from intersection_sim.conversions import InvalidMessageError, command_to_msg, snapshot_from_msg
+from intersection_sim.conversions import command_to_msg
 from intersection_sim.nodes.ros_params import declare_number, number_problem
 from intersection_sim.nodes.spin import run_node
 from intersection_sim.state import Command
 from tmaml_msgs.msg import AccelCommand, TrafficState
 from tmaml_planner.checkpoint import CheckpointError
-from tmaml_planner.planner_core import PlannerCore, stamp_age
+from tmaml_planner.planner_core import PlannerCore
 from tmaml_planner.policies import DEFAULT_POLICY, LoadedPolicy, load_policy, reload_policy
 
 AGE_RANGE = (0.01, 60.0)     # s, max_state_age_s
@@ -111,21 +111,12 @@ class PlannerNode(Node):
         try:
             msg = deserialize_message(raw, TrafficState)
         except Exception as exc:  # noqa: BLE001 - any decoding failure is a malformed input
-            self._publish(self.core.on_invalid(f'malformed: cannot deserialise '
-                                               f'{len(raw)} bytes ({exc})'), None)
+            self._publish(self.core.on_malformed(len(raw), exc), None)
             return
-        try:
-            snap = snapshot_from_msg(msg)
-        except InvalidMessageError as exc:
-            self._publish(self.core.on_invalid(f'invalid: {exc}', msg.episode_id, msg.step),
-                          msg.header)
-            return
-        stamp = msg.header.stamp
-        age = stamp_age(self.get_clock().now().nanoseconds, stamp.sec, stamp.nanosec)
-        cmd = self.core.on_state(snap, age)
+        cmd = self.core.on_message(msg, self.get_clock().now().nanoseconds)
         if cmd is None:
-            self.get_logger().warning(f'dropped out-of-order state: episode {snap.episode_id} '
-                                      f'step {snap.step}', throttle_duration_sec=1.0)
+            self.get_logger().warning(f'dropped out-of-order state: episode {msg.episode_id} '
+                                      f'step {msg.step}', throttle_duration_sec=1.0)
             return
         self._publish(cmd, msg.header)
 
