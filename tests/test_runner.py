@@ -350,3 +350,31 @@ def test_with_period_keeps_the_time_limit_and_short_substeps():
     for _ in range(10):
         snap, *_ = env.step(0.0)
     assert snap.sim_time == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize('mode', [Mode.LOCKSTEP, Mode.REALTIME])
+def test_reset_after_the_last_episode_runs_it_again(mode):
+    """Found by tests/test_fuzz_core.py: a reset after the last episode ran nothing.
+
+    (sim_node with ``exit_on_finish:=false``: ``~/reset`` announced the restart, then every
+    command and tick was ignored as 'all episodes are done'.)
+    """
+    runner, d = started(mode)
+    while not runner.all_done:
+        runner.on_command(cmd(runner, 3.0))
+        if mode is Mode.REALTIME:
+            runner.on_tick()
+    first = runner.on_reset()
+    assert first.kind is Kind.START and first.start.state == d.start.state
+    assert not runner.all_done
+    runner.published((5, 0), now=10.0)
+    steps = 0
+    while True:
+        c = runner.on_command(cmd(runner, 3.0, stamp=(5, 0)))
+        step = runner.on_tick() if mode is Mode.REALTIME else c
+        assert step.kind is Kind.STEP
+        steps += 1
+        if step.ended is not None:
+            break
+    assert step.finished and runner.all_done and step.ended.steps == steps
+    assert runner.on_command(cmd(runner, 0.0)).reason == 'all episodes are done'

@@ -243,8 +243,12 @@ class SimRunner:
         return Decision(Kind.START, start=self._start())
 
     def on_reset(self) -> Decision:
-        """Run the current episode again from its start (the node's ``~/reset`` service)."""
+        """Run the current episode again from its start (the node's ``~/reset`` service).
+
+        After the last episode ended this runs the last one again (it ends the run again).
+        """
         snap, res = self.restart_episode()
+        self.all_done = False
         return Decision(Kind.START, start=EpisodeStart(res, snap))
 
     def on_command(self, cmd: Command) -> Decision:
