@@ -378,3 +378,17 @@ def test_reset_after_the_last_episode_runs_it_again(mode):
             break
     assert step.finished and runner.all_done and step.ended.steps == steps
     assert runner.on_command(cmd(runner, 0.0)).reason == 'all episodes are done'
+
+
+def test_lockstep_a_refused_fallback_for_a_superseded_copy_is_counted_once():
+    """Found by tests/test_fuzz_core.py: it counted as rejected and as late."""
+    runner, _ = started()
+    runner.published((2, 0), now=1.0)                   # the state was sent again
+    d = runner.on_command(cmd(runner, math.nan, fallback=True, stamp=(1, 0)))
+    assert (d.kind, d.ignored) == (Kind.IGNORE, Ignored.LATE) and 'superseded' in d.reason
+    assert d.rejected == 'step 0: non-finite acceleration nan' and runner.snapshot.step == 0
+    assert _counts(runner.result) == (1, 0, 0, 0)
+    d = runner.on_command(cmd(runner, -1.0, fallback=True, stamp=(1, 0)))   # usable: late
+    assert d.ignored is Ignored.LATE and not d.rejected
+    assert _counts(runner.result) == (1, 0, 1, 0)
+    assert runner.on_command(cmd(runner, -1.0, fallback=True, stamp=(2, 0))).kind is Kind.STEP

@@ -262,6 +262,10 @@ class SimRunner:
         why = self._not_current(cmd.episode_id, cmd.step)
         if why is not None and why[0] is Ignored.IDLE:
             return Decision(Kind.IGNORE, reason=why[1], ignored=Ignored.IDLE)
+        if why is None and self.mode is Mode.LOCKSTEP and cmd.fallback and (
+                cmd.stamp != self._last_stamp):
+            why = Ignored.LATE, (f'a fallback for step {cmd.step} answering a superseded copy '
+                                 f'of the state')
         refused = check_acceleration(cmd.acceleration)
         if refused:
             self.reject()
@@ -271,9 +275,6 @@ class SimRunner:
                                 rejected=refused)
         elif why is not None:
             return self._ignore(*why)
-        if self.mode is Mode.LOCKSTEP and cmd.fallback and cmd.stamp != self._last_stamp:
-            return self._ignore(Ignored.LATE, f'a fallback for step {cmd.step} answering a '
-                                              f'superseded copy of the state')
         self._answered = True
         if refused:
             if self.mode is Mode.REALTIME:
