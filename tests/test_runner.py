@@ -350,3 +350,45 @@ def test_with_period_keeps_the_time_limit_and_short_substeps():
     for _ in range(10):
         snap, *_ = env.step(0.0)
     assert snap.sim_time == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize('mode', [Mode.LOCKSTEP, Mode.REALTIME])
+def test_reset_after_the_last_episode_runs_it_again(mode):
+    """Found by tests/test_fuzz_core.py: a reset after the last episode ran nothing.
+
+    (sim_node with ``exit_on_finish:=false``: ``~/reset`` announced the restart, then every
+    command and tick was ignored as 'all episodes are done'.)
+    """
+    runner, d = started(mode)
+    while not runner.all_done:
+        runner.on_command(cmd(runner, 3.0))
+        if mode is Mode.REALTIME:
+            runner.on_tick()
+    first = runner.on_reset()
+    assert first.kind is Kind.START and first.start.state == d.start.state
+    assert not runner.all_done
+    runner.published((5, 0), now=10.0)
+    steps = 0
+    while True:
+        c = runner.on_command(cmd(runner, 3.0, stamp=(5, 0)))
+        step = runner.on_tick() if mode is Mode.REALTIME else c
+        assert step.kind is Kind.STEP
+        steps += 1
+        if step.ended is not None:
+            break
+    assert step.finished and runner.all_done and step.ended.steps == steps
+    assert runner.on_command(cmd(runner, 0.0)).reason == 'all episodes are done'
+
+
+def test_lockstep_a_refused_fallback_for_a_superseded_copy_is_counted_once():
+    """Found by tests/test_fuzz_core.py: it counted as rejected and as late."""
+    runner, _ = started()
+    runner.published((2, 0), now=1.0)                   # the state was sent again
+    d = runner.on_command(cmd(runner, math.nan, fallback=True, stamp=(1, 0)))
+    assert (d.kind, d.ignored) == (Kind.IGNORE, Ignored.LATE) and 'superseded' in d.reason
+    assert d.rejected == 'step 0: non-finite acceleration nan' and runner.snapshot.step == 0
+    assert _counts(runner.result) == (1, 0, 0, 0)
+    d = runner.on_command(cmd(runner, -1.0, fallback=True, stamp=(1, 0)))   # usable: late
+    assert d.ignored is Ignored.LATE and not d.rejected
+    assert _counts(runner.result) == (1, 0, 1, 0)
+    assert runner.on_command(cmd(runner, -1.0, fallback=True, stamp=(2, 0))).kind is Kind.STEP
