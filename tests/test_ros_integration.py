@@ -448,10 +448,13 @@ def test_realtime_sim_waits_for_a_planner_before_episode_0(bed: RosTestbed) -> N
                                  for r in events), 40.0, 'the end of episode 0')
     assert sim.wait(10.0) == 0, bed.logs()
     end = next(r.msg for r in events if r.msg.outcome != EpisodeEvent.OUTCOME_STARTED)
-    assert 'episode 0: a planner is connected' in bed.log_path('sim_node').read_text()
+    log = bed.log_path('sim_node').read_text()
+    assert 'episode 0: a planner is connected' in log
+    assert 'episode 0: the planner answered after' in log     # step 0 was the planner's
     assert states[0].msg.step == 0
-    # Not a single step waited for the planner to come up (a loaded machine may miss one).
-    assert end.fallback_steps <= 1, end
+    # No step waited for the planner to come up (a loaded machine may be late on a few
+    # later steps; before the first answer was awaited, the first 10 were lost here).
+    assert end.fallback_steps <= 3, end
     assert end.policy == 'rule_based' and end.outcome == EpisodeEvent.OUTCOME_PASSED
 
 

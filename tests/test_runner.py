@@ -310,16 +310,36 @@ def test_commands_for_an_ended_episode_are_late_in_the_next_one():
     assert d.ended is None and runner.snapshot.step == 0
 
 
-def test_realtime_waits_for_a_planner_then_starts_episode_0():
+def test_realtime_waits_for_a_planner_then_steps_from_its_first_answer():
     runner = SimRunner(SimConfig(), seed=0, num_episodes=1, mode=Mode.REALTIME,
-                       planner_wait_s=5.0)
+                       planner_wait_s=5.0, resend_s=0.5)
+    assert runner.waiting_for_planner
     assert runner.on_tick().kind is Kind.WAIT                 # no episode, nothing to step
     assert runner.on_planner_check(False, 100.0).kind is Kind.WAIT
-    assert runner.on_planner_check(False, 104.9).kind is Kind.WAIT
-    d = runner.on_planner_check(True, 105.0 - 2.0)
-    assert d.kind is Kind.START and 'a planner is connected' in d.reason
+    assert runner.on_planner_check(False, 102.0).kind is Kind.WAIT
+    d = runner.on_planner_check(True, 102.5)                  # connected: the first state
+    assert d.kind is Kind.START and 'a planner is connected after 2.5 s' in d.reason
     assert d.start.result.episode_id == 0 and d.start.state.step == 0
-    assert runner.on_planner_check(True, 106.0).kind is Kind.WAIT   # only once
+    runner.published((1, 0), 102.5)
+    assert runner.on_planner_check(True, 102.7).kind is Kind.WAIT    # no answer yet
+    d = runner.on_planner_check(True, 103.0)                  # its answer may have been lost
+    assert d.kind is Kind.RESEND and d.state.step == 0
+    runner.published((1, 1), 103.0)
+    assert runner.on_command(Command(0, 0, 2.0)).kind is Kind.HOLD
+    d = runner.on_planner_check(True, 103.1)                  # the first tick of the run
+    assert d.kind is Kind.STEP and d.state.step == 1 and 'the planner answered' in d.reason
+    assert d.state.ego.acceleration == pytest.approx(2.0)
+    assert not runner.waiting_for_planner and runner.result.fallback_steps == 0
+    assert runner.on_planner_check(True, 104.0).kind is Kind.WAIT    # only once
+
+
+def test_realtime_with_a_planner_that_never_answers_runs_after_the_wait():
+    runner = SimRunner(SimConfig(), seed=0, num_episodes=1, mode=Mode.REALTIME,
+                       planner_wait_s=2.0)
+    assert runner.on_planner_check(True, 10.0).kind is Kind.START
+    d = runner.on_planner_check(True, 12.0)
+    assert d.kind is Kind.STEP and 'no answer to the first state after 2.0 s' in d.reason
+    assert d.missed == 1 and runner.result.fallback_steps == 1
 
 
 def test_realtime_without_a_planner_starts_after_the_wait_and_counts_every_stop():

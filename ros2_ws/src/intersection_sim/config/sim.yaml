@@ -14,7 +14,8 @@
     max_vehicles: 5           # most oncoming vehicles
     seed: 0                   # seed of episode 0; episode i uses seed + i
     num_episodes: 0           # episodes to run, 0 = forever
-    lockstep_resend_s: 1.0    # s, lockstep: republish the state when no command came
+    lockstep_resend_s: 1.0    # s, lockstep (and realtime before the first answer of
+                              # episode 0): republish the state when no command came
     results_path: ''          # append one JSON line per finished episode ('' = off)
     exit_on_finish: true      # shut the node down after the last episode
     bag_path: ''              # record the run into this new rosbag2 MCAP bag directory ('' = off)

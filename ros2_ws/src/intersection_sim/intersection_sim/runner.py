@@ -26,7 +26,7 @@ yet, or another episode).
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from intersection_sim.conversions import check_acceleration
 from intersection_sim.engine import SimConfig
@@ -82,8 +82,8 @@ class Decision:
 
     Attributes:
         kind: what happened.
-        reason: IGNORE: why the command was ignored; START: why the episode started now
-            (realtime episode 0: a planner came, or the wait for one ended).
+        reason: IGNORE: why the command was ignored; START, or the first STEP of a realtime
+            run: why it started now (a planner came or answered, or the wait ended).
         ignored: IGNORE of a command: what kind of command it was.
         rejected: REJECT, STEP with a comfortable stop, or IGNORE of a command that also
             answers no open step: the refused command's step and why it was refused
@@ -133,6 +133,7 @@ class SimRunner:
         self._answered = False                    # the current step had a command
         self._commanded: set[int] = set()         # steps of this episode driven by a command
         self._wait_start: float | None = None     # realtime: when the wait for a planner began
+        self._running = mode is Mode.LOCKSTEP or self.planner_wait_s <= 0.0
         self._last_stamp: tuple[int, int] | None = None   # stamp of the last state published
         self._last_pub = -float('inf')                # monotonic time of that publish
 
@@ -299,8 +300,20 @@ class SimRunner:
             return self._step(None, missed=self.missed)
         return self._step(cmd)
 
+    @property
+    def waiting_for_planner(self) -> bool:
+        """Realtime, before episode 0 steps: :meth:`on_planner_check` runs the timer."""
+        return self.mode is Mode.REALTIME and not self._running
+
     def on_planner_check(self, present: bool, now: float) -> Decision:
-        """Realtime, before episode 0: start it once a planner is there, or after the wait.
+        """Realtime, before episode 0 steps: wait (bounded) for a planner that answers.
+
+        First, until a planner is connected (``present``), nothing is published. Then the
+        first state of episode 0 goes out, again every ``resend_s`` until the first command
+        for it arrives: discovery is not symmetric, so a planner the simulator sees may not
+        see the simulator yet, or its first answers may not reach it. The timer steps from
+        that first command on, or, when ``planner_wait_s`` has passed since the first check,
+        without one (comfortable stops, counted).
 
         Args:
             present: a planner is connected (it subscribes to the state and publishes
@@ -308,20 +321,33 @@ class SimRunner:
             now: monotonic time, s.
 
         Returns:
-            START (``reason`` says whether a planner came or the wait ended), or WAIT.
+            START (``reason`` says whether a planner came or the wait ended), RESEND of the
+            first state, STEP (the first tick of the run) or WAIT.
         """
-        if self.episode_index >= 0:
+        if self._running:
             return Decision(Kind.WAIT)
         if self._wait_start is None:
             self._wait_start = now
         waited = now - self._wait_start
-        if present:
-            return Decision(Kind.START, reason=f'a planner is connected after {waited:.1f} s',
-                            start=self._start())
-        if waited >= self.planner_wait_s:
-            return Decision(Kind.START, reason=(
-                f'no planner after {waited:.1f} s: starting anyway; steps without a command '
-                f'get a comfortable stop (counted in fallback_steps)'), start=self._start())
+        timed_out = waited >= self.planner_wait_s
+        if self.episode_index < 0:
+            if timed_out:
+                self._running = True
+                return Decision(Kind.START, reason=(
+                    f'no planner after {waited:.1f} s: starting anyway; steps without a '
+                    f'command get a comfortable stop (counted in fallback_steps)'),
+                    start=self._start())
+            if present:
+                return Decision(Kind.START, reason=f'a planner is connected after '
+                                                   f'{waited:.1f} s', start=self._start())
+            return Decision(Kind.WAIT)
+        if self._answered or timed_out:
+            self._running = True
+            why = (f'the planner answered after {waited:.1f} s' if self._answered else
+                   f'no answer to the first state after {waited:.1f} s: running anyway')
+            return replace(self.on_tick(), reason=f'episode 0: {why}')
+        if now - self._last_pub >= self.resend_s and self.snapshot is not None:
+            return Decision(Kind.RESEND, state=self.snapshot)
         return Decision(Kind.WAIT)
 
     def on_resend_check(self, now: float) -> Decision:

@@ -68,7 +68,8 @@ class SimNode(Node):
                                        True)).value
         self.resend_s = declare_number(
             self, 'lockstep_resend_s', 1.0,
-            'lockstep: republish the state when no command came for this long, s', 0.05, 60.0)
+            'lockstep (and realtime before the first command of episode 0): republish the '
+            'state when no command came for this long, s', 0.05, 60.0)
         self.results_path = p('results_path', '', describe(
             'append one JSON line per finished episode to this file ("" = off)')).value
         self.exit_on_finish = p('exit_on_finish', True, describe(
@@ -119,7 +120,7 @@ class SimNode(Node):
         if self.mode == 'realtime' and self.planner_wait_s > 0:
             log.info(f'waiting up to {self.planner_wait_s:g} s for a planner (a subscriber of '
                      f'{self.state_pub.topic_name} and a publisher of '
-                     f'{self.cmd_sub.topic_name}) before episode 0')
+                     f'{self.cmd_sub.topic_name}) to answer the first state of episode 0')
         else:
             self._apply(self.runner.on_start())
 
@@ -196,6 +197,8 @@ class SimNode(Node):
             self._finish(d.ended)
         if d.kind is Kind.START and d.reason:
             log.info(f'episode 0: {d.reason}')
+        elif d.kind is Kind.STEP and d.reason:
+            log.info(d.reason)
         if d.start is not None:
             self._publish_event(d.start.result)
             self._publish_state(d.start.state)
@@ -225,7 +228,7 @@ class SimNode(Node):
         self._apply(self.runner.on_command(command_from_msg(msg)))
 
     def _on_tick(self) -> None:
-        if self.runner.snapshot is None:         # realtime, before episode 0
+        if self.runner.waiting_for_planner:       # realtime, before episode 0 steps
             present = (self.state_pub.get_subscription_count() > 0
                        and self.cmd_sub.get_publisher_count() > 0)
             self._apply(self.runner.on_planner_check(present, time.monotonic()))
