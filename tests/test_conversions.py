@@ -210,3 +210,12 @@ def test_command_to_msg_and_back():
     assert back == Command(episode_id=2, step=6, acceleration=-1.0, source=SOURCE_FALLBACK,
                            policy='rule_based', reason='stale state', stamp=(8, 9))
     assert back.fallback is True and command_from_msg(AccelCommand()).fallback is False
+
+
+def test_a_refused_acceleration_is_named_briefly():
+    from intersection_sim.conversions import check_acceleration
+
+    assert check_acceleration(1.0) == ''
+    assert check_acceleration(1e308) == 'acceleration 1e+308 m/s^2 outside [-6.0, 3.0]'
+    assert check_acceleration(3.5) == 'acceleration 3.5 m/s^2 outside [-6.0, 3.0]'
+    assert check_acceleration(math.nan) == 'non-finite acceleration nan'

@@ -226,3 +226,15 @@ def test_merge_rule_in_closed_form():
     assert merged.tolist() == [True, False, False] and on_path == 32.0
     not_yet, _ = ego_on_merged_path(15.0, 17.25, shares, 20.0, 30.0)
     assert not not_yet.any()
+
+
+def test_integrate_is_silent_on_subnormal_accelerations():
+    """A tiny negative command (5e-324) overflows only in the unused branch: no warning."""
+    import warnings
+
+    from intersection_sim.rules import integrate
+
+    with warnings.catch_warnings():
+        warnings.simplefilter('error')
+        s, v = integrate(np.array([1.0]), np.array([2.0]), np.array([-5e-324]), 0.05)
+    assert np.isfinite(s).all() and v[0] == 2.0

@@ -169,5 +169,5 @@ def check_acceleration(value: float) -> str:
     if not math.isfinite(value):
         return f'non-finite acceleration {value}'
     if not ACTION_MIN - 1e-6 <= value <= ACTION_MAX + 1e-6:
-        return f'acceleration {value:.3f} m/s^2 outside [{ACTION_MIN}, {ACTION_MAX}]'
+        return f'acceleration {value:.6g} m/s^2 outside [{ACTION_MIN}, {ACTION_MAX}]'
     return ''

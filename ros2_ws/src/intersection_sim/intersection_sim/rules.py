@@ -30,7 +30,9 @@ def integrate(s: FloatArray, v: FloatArray, a: FloatArray,
         its speed reaches zero.
     """
     v_end = v + a * h
-    with np.errstate(divide='ignore', invalid='ignore'):
+    # -v / a is only used where a < 0; elsewhere (a = 0, or a subnormal) it may divide by
+    # zero or overflow, harmlessly.
+    with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
         t = np.where(v_end < 0.0, np.where(a < 0.0, -v / a, 0.0), h)
     return s + v * t + 0.5 * a * t * t, np.maximum(v_end, 0.0)
 
