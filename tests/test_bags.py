@@ -724,7 +724,7 @@ def test_sim_node_stopped_by_a_signal_leaves_a_bag(bed: RosTestbed, sig: int) ->
     bag_path = bed.tmp / 'bag'
     proc = bed.start('intersection_sim', 'sim_node',
                      {'mode': 'realtime', 'rate_hz': 100.0, 'num_episodes': 0,
-                      'bag_path': str(bag_path)}, 'sim_node')
+                      'planner_wait_s': 0.0, 'bag_path': str(bag_path)}, 'sim_node')
     storage = bag_path / 'bag_0.mcap'
     deadline = time.monotonic() + 40.0
     # Wait for a few chunks on disk (no planner: every step is a comfortable-stop fallback).

@@ -477,10 +477,9 @@ def test_realtime_simulated_time_follows_the_wall_clock(bed: RosTestbed) -> None
     """rate_hz 20 at time_scale 1: 0.05 s decision periods, simulated time never ahead."""
     probe = bed.make_probe()
     states = probe.subscribe('traffic_state', TrafficState)
-    probe.publisher('accel_cmd', AccelCommand)     # counts as a planner: no wait
     bed.start('intersection_sim', 'sim_node',
-              {'mode': 'realtime', 'rate_hz': 20.0, 'seed': 14, 'num_episodes': 0},
-              'sim_node')
+              {'mode': 'realtime', 'rate_hz': 20.0, 'seed': 14, 'num_episodes': 0,
+               'planner_wait_s': 0.0}, 'sim_node')
     probe.spin_until(lambda: len(states) >= 60, 20.0, '60 states')
     first, last = states[0].msg, states[-1].msg
     assert last.episode_id == first.episode_id, 'seed choice: one episode in the window'
