@@ -6,18 +6,25 @@
 
 Training runs are resumable: run the same command again after an interrupt and finished
 runs are skipped, interrupted ones resume from their last checkpoint.
+
+The grid runs as Ray tasks (requirements/experiments.txt): by default on a local Ray that the
+runner starts with this machine's cores; on a cluster with ``--address`` (or ``RAY_ADDRESS``),
+the same command. A training task asks for 1 CPU, an evaluation task for 1 CPU.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
+import logging
 import math
 import os
-import subprocess
+import socket
 import sys
 import time
-from concurrent.futures import ThreadPoolExecutor
+import traceback
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -38,8 +45,20 @@ from tmaml_planner.metrics import wilson_interval
 from tmaml_planner.rollout import FINAL_BANK_100_SEED, FINAL_BANK_1000_SEED
 
 ROOT = Path(__file__).resolve().parents[1]
+RUNS = ROOT / 'runs' / 'experiments'
+# Resources a Ray task asks for. A training run is one process with one torch thread
+# (TrainConfig.torch_threads, 1 by default); an evaluation of one policy on one bank too.
+TRAIN_TASK_CPUS = 1
+EVAL_TASK_CPUS = 1
 T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306,
         9: 2.262}
+
+
+def _name_value(value: Any) -> str:
+    """Write a value as it appears in a run's folder name: ``true``, ``0_01``, ``32x32``."""
+    if isinstance(value, tuple):
+        return 'x'.join(map(str, value))
+    return str(value).lower()
 
 
 @dataclass(frozen=True)
@@ -55,7 +74,7 @@ class Run:
     @property
     def name(self) -> str:
         """Folder name, e.g. ``t_maml_ddpg-episodes2000-maml_first_ordertrue-s0``."""
-        extra = ''.join(f'-{key}{str(value).lower()}'.replace('.', '_')
+        extra = ''.join(f'-{key}{_name_value(value)}'.replace('.', '_')
                         for key, value in self.overrides)
         return f'{self.algorithm}{extra}-s{self.seed}'
 
@@ -67,6 +86,8 @@ class Run:
             if isinstance(value, bool):
                 flag = field_name if value else 'no-' + field_name
                 flags.append(f'--{group}{dot}{flag.replace("_", "-")}')
+            elif isinstance(value, tuple):
+                flags += [f'--{key.replace("_", "-")}', *map(str, value)]
             else:
                 flags += [f'--{key.replace("_", "-")}', str(value)]
         return flags
@@ -113,35 +134,178 @@ def make_preset(name: str) -> Preset:
 
 def run_dir(preset: str, run: Run) -> Path:
     """Where a run writes its logs and checkpoints."""
-    return ROOT / 'runs' / 'experiments' / preset / run.name
+    return RUNS / preset / run.name
 
 
-def train_one(preset: str, run: Run) -> tuple[Run, float, int]:
-    """Train (or resume, or skip) one run in a subprocess; return its wall time."""
-    out = run_dir(preset, run)
+class RaySession:
+    """The Ray the grid runs on, started (or joined) on first use, shut down by ``close``.
+
+    ``address`` None: ``RAY_ADDRESS`` when set, else a new local Ray with ``num_cpus`` CPUs
+    (None: all of this machine's cores); never another local Ray that happens to run here.
+    """
+
+    def __init__(self, address: str | None = None, num_cpus: int | None = None) -> None:
+        """Remember where to run; nothing starts yet."""
+        self.address = address or os.environ.get('RAY_ADDRESS') or 'local'
+        self.num_cpus = num_cpus
+        self.started = False
+
+    def remote(self, fn: Callable[..., Any], **options: Any) -> Any:
+        """``fn`` as a Ray remote function with ``options`` (resources), Ray started first."""
+        ray = self._init()
+        return ray.remote(**options)(fn)
+
+    def _init(self) -> Any:
+        try:
+            import ray
+        except ImportError:
+            raise SystemExit('the experiment runner needs Ray: pip install -r '
+                             'requirements/experiments.txt (scripts/setup.sh does)') from None
+        if self.started:
+            return ray
+        module = sys.modules[__name__]
+        if __name__ != '__main__':
+            # Imported (by a test, by another script) under a name the workers cannot
+            # import: ship the task functions by value as for the __main__ script.
+            ray.cloudpickle.register_pickle_by_value(module)
+        # The workers import the same simulator and planner as this process.
+        import intersection_sim
+        import tmaml_planner
+        paths = [str(Path(m.__file__).resolve().parents[1])
+                 for m in (intersection_sim, tmaml_planner)]
+        old = os.environ.get('PYTHONPATH')
+        env_path = os.pathsep.join(paths + ([old] if old else []))
+        kw: dict[str, Any] = {}
+        if self.address == 'local':
+            kw['num_cpus'] = self.num_cpus or os.cpu_count() or 1
+        ray.init(address=self.address, include_dashboard=False, log_to_driver=False,
+                 logging_level=logging.WARNING,
+                 runtime_env={'env_vars': {'PYTHONPATH': env_path}}, **kw)
+        self.started = True
+        cpus = ray.cluster_resources().get('CPU', 0)
+        where = 'local Ray' if self.address == 'local' else f'Ray cluster {self.address}'
+        print(f'[ray] {where}: {cpus:g} CPUs', flush=True)
+        return ray
+
+    def wait_all(self, refs: list[Any]) -> Any:
+        """Yield ``(index, result)`` as the tasks of ``refs`` finish; a failure re-raises."""
+        import ray
+        index = {ref: i for i, ref in enumerate(refs)}
+        pending = list(refs)
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for ref in done:
+                yield index[ref], ray.get(ref)
+
+    def close(self) -> None:
+        """Shut Ray down (this process's part of it; a local Ray goes entirely)."""
+        if self.started:
+            import ray
+            ray.shutdown()
+            self.started = False
+
+
+@dataclass(frozen=True)
+class TrainOutcome:
+    """What one training run of a task did."""
+
+    name: str
+    wall_s: float
+    rc: int
+    resumed: bool = False
+    skipped: bool = False
+    torch_threads: int = 0
+    node: str = ''
+
+
+def train_one(run: Run, out: Path) -> TrainOutcome:
+    """Train (or resume, or skip) one run in this process; its output goes to train.log."""
+    import torch
+
+    from tmaml_planner.cli import train
     if (out / 'policy.pt').exists():
-        return run, 0.0, 0
-    cmd = [sys.executable, '-m', 'tmaml_planner.cli.train', '--algorithm', run.algorithm,
-           '--seed', str(run.seed), '--out', str(out), '--no-progress', *run.train_flags()]
+        return TrainOutcome(run.name, 0.0, 0, skipped=True)
+    argv = ['--algorithm', run.algorithm, '--seed', str(run.seed), '--out', str(out),
+            '--no-progress', *run.train_flags()]
     out.mkdir(parents=True, exist_ok=True)
+    resumed = (out / 'train_state.pt').exists()
     t0 = time.monotonic()
-    with (out / 'train.log').open('a') as log:
-        rc = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT)
-    return run, time.monotonic() - t0, rc
+    with (out / 'train.log').open('a') as log, contextlib.redirect_stdout(log), \
+            contextlib.redirect_stderr(log):
+        try:
+            rc = train.main(argv)
+        except Exception:           # logged with the run; the other runs go on
+            traceback.print_exc()
+            rc = 1
+    return TrainOutcome(run.name, time.monotonic() - t0, rc, resumed=resumed,
+                        torch_threads=torch.get_num_threads(), node=socket.gethostname())
 
 
-def cmd_train(preset_name: str, jobs: int) -> None:
-    """Train every run of the preset, ``jobs`` at a time."""
+def train_task(runs: Sequence[tuple[Run, str]], root: str) -> list[TrainOutcome]:
+    """Body of one Ray training task: its runs, one after the other, in this worker.
+
+    One run per task today (:func:`plan_tasks`); a population trainer would take the runs
+    of a task together. ``root`` is the checkout the folders belong to: a node that does not
+    see it (no shared filesystem) fails here instead of writing the results elsewhere.
+    """
+    import torch
+    if not (Path(root) / 'scripts' / 'experiments.py').is_file():
+        raise RuntimeError(f'node {socket.gethostname()} does not see the checkout {root}: '
+                           f'the runner needs it on a filesystem shared by every node at '
+                           f'the same path')
+    torch.set_num_threads(TRAIN_TASK_CPUS)
+    return [train_one(run, Path(out)) for run, out in runs]
+
+
+def plan_tasks(runs: Sequence[Run]) -> list[list[Run]]:
+    """Group the runs into Ray tasks: one run per task.
+
+    The grouping is where a population trainer (the seeds of one configuration in one
+    process) would plug in: one task per configuration, its seeds as the list.
+    """
+    return [[run] for run in runs]
+
+
+def train_grid(runs: Sequence[Run], root: Path, session: RaySession) -> list[TrainOutcome]:
+    """Train every run not finished yet under ``root``, as Ray tasks; report as they end.
+
+    Finished runs (a ``policy.pt``) are skipped here without starting Ray; the others start
+    or resume in a task (:data:`TRAIN_TASK_CPUS` CPUs each). Raises SystemExit naming the
+    failed runs once every task has ended.
+    """
+    outcomes = []
+    todo = []
+    for run in runs:
+        if (root / run.name / 'policy.pt').exists():
+            print(f'[train] {run.name}: skipped (done)', flush=True)
+            outcomes.append(TrainOutcome(run.name, 0.0, 0, skipped=True))
+        else:
+            todo.append(run)
+    failed = []
+    if todo:
+        task = session.remote(train_task, num_cpus=TRAIN_TASK_CPUS, max_calls=1)
+        refs = [task.remote([(r, str(root / r.name)) for r in group], str(ROOT))
+                for group in plan_tasks(todo)]
+        for _, results in session.wait_all(refs):
+            for o in results:
+                state = 'skipped (done)' if o.skipped else (
+                    f'{o.wall_s:.0f} s' + (', resumed' if o.resumed else ''))
+                print(f'[train] {o.name}: {state}' + (f' FAILED rc={o.rc}' if o.rc else ''),
+                      flush=True)
+                outcomes.append(o)
+                if o.rc:
+                    failed.append(o.name)
+    if failed:
+        raise SystemExit(f'training failed: {", ".join(failed)}; see train.log in '
+                         f'{root}/<run>')
+    return outcomes
+
+
+def cmd_train(preset_name: str, session: RaySession) -> None:
+    """Train every run of the preset as Ray tasks."""
     preset = make_preset(preset_name)
     t0 = time.monotonic()
-    with ThreadPoolExecutor(max_workers=jobs) as pool:
-        for run, wall, rc in pool.map(lambda r: train_one(preset_name, r), preset.runs):
-            state = 'skipped (done)' if wall == 0 and rc == 0 else f'{wall:.0f} s'
-            print(f'[train] {run.name}: {state}' + (f' FAILED rc={rc}' if rc else ''),
-                  flush=True)
-            if rc:
-                raise SystemExit(f'training {run.name} failed; see '
-                                 f'{run_dir(preset_name, run) / "train.log"}')
+    train_grid(preset.runs, RUNS / preset_name, session)
     print(f'[train] all runs done in {time.monotonic() - t0:.0f} s', flush=True)
 
 
@@ -162,7 +326,8 @@ def mean_ci(x: list[float]) -> tuple[float, float, float]:
     return m, m - h, m + h
 
 
-def cmd_report(preset_name: str, partial: bool = False) -> dict[str, Any]:
+def cmd_report(preset_name: str, session: RaySession,
+               partial: bool = False) -> dict[str, Any]:
     """Evaluate every run and the rule-based baseline; write the table, figures, JSON.
 
     With ``partial``, runs not trained yet are left out (and counted in the output)
@@ -179,6 +344,7 @@ def cmd_report(preset_name: str, partial: bool = False) -> dict[str, Any]:
     evals: dict[str, dict[int, list[dict[str, Any]]]] = {}
     curves: dict[str, list[dict[str, np.ndarray]]] = {}
     missing = []
+    jobs: list[EvalJob] = []
     for run in preset.runs:
         d = run_dir(preset_name, run)
         if not (d / 'policy.pt').exists():
@@ -189,14 +355,13 @@ def cmd_report(preset_name: str, partial: bool = False) -> dict[str, Any]:
             raise SystemExit(f'{run.name} is not trained; run `experiments.py train '
                              f'--preset {preset_name}` first (or report with --partial)')
         curves.setdefault(run.label, []).append(read_tests(d / 'tests.csv'))
-        for n, seeds in banks.items():
-            s = cached_summary(run.label, str(d / 'policy.pt'), seeds, d / f'eval_{n}.json')
-            evals.setdefault(run.label, {}).setdefault(n, []).append(s)
-        print(f'[report] evaluated {run.name}', flush=True)
-    for n, seeds in banks.items():
-        cache = ROOT / 'runs' / 'experiments' / preset_name / f'rule_based_{n}.json'
-        evals.setdefault('Rule-based', {})[n] = [cached_summary('Rule-based', 'rule_based',
-                                                               seeds, cache)]
+        jobs += [EvalJob(run.label, str(d / 'policy.pt'), tuple(seeds), d / f'eval_{n}.json')
+                 for n, seeds in banks.items()]
+    jobs += [EvalJob('Rule-based', 'rule_based', tuple(seeds),
+                     RUNS / preset_name / f'rule_based_{n}.json') for n, seeds in banks.items()]
+    # In the grid's order: per label and bank, the seeds' summaries as before.
+    for job, s in zip(jobs, evaluate_jobs(jobs, session), strict=True):
+        evals.setdefault(job.label, {}).setdefault(len(job.seeds), []).append(s)
     print(f'[report] evaluations done in {time.monotonic() - t0:.0f} s', flush=True)
     table = build_table(evals, preset)
     learning = learning_stats(curves)
@@ -232,21 +397,62 @@ def code_fingerprint() -> str:
     return h.hexdigest()
 
 
-def cached_summary(label: str, policy: str, seeds: list[int], cache: Path) -> dict[str, Any]:
-    """Evaluate ``policy`` on ``seeds``, or reuse the result cached for the same inputs.
+@dataclass(frozen=True)
+class EvalJob:
+    """One evaluation: ``policy`` (a policy.pt path or ``rule_based``) on a bank of seeds."""
 
-    The cache is valid for the same policy file (SHA-256), bank and code fingerprint.
-    """
+    label: str
+    policy: str
+    seeds: tuple[int, ...]
+    cache: Path
+
+
+def cache_key(job: EvalJob, code: str) -> dict[str, Any]:
+    """Return what a cached result is valid for: policy file (SHA-256), bank, code."""
     from tmaml_planner.checkpoint import file_sha256
-    key = {'policy': file_sha256(policy) if policy.endswith('.pt') else policy,
-           'seeds': [seeds[0], len(seeds)], 'code': code_fingerprint()}
-    if cache.exists():
-        stored = json.loads(cache.read_text())
-        if stored.get('key') == key:
-            return dict(stored['summary'], policy=label)
-    s = summary(label, evaluate(policy, seeds))
-    cache.write_text(json.dumps({'key': key, 'summary': s}) + '\n')
-    return s
+    return {'policy': file_sha256(job.policy) if job.policy.endswith('.pt') else job.policy,
+            'seeds': [job.seeds[0], len(job.seeds)], 'code': code}
+
+
+def eval_task(label: str, policy: str, seeds: Sequence[int]) -> dict[str, Any]:
+    """Body of one Ray evaluation task: the summary of ``policy`` on ``seeds``."""
+    import torch
+    torch.set_num_threads(EVAL_TASK_CPUS)
+    s = summary(label, evaluate(policy, list(seeds)))
+    return dict(s, torch_threads=torch.get_num_threads())
+
+
+def evaluate_jobs(jobs: Sequence[EvalJob], session: RaySession) -> list[dict[str, Any]]:
+    """Summaries of ``jobs``, in order: cached ones read here, the others as Ray tasks.
+
+    Each result is cached (next to the run, keyed by :func:`cache_key`) as soon as its task
+    ends, so that an interrupted report keeps what it finished. Ray starts only when some
+    evaluation is not cached.
+    """
+    code = code_fingerprint()
+    keys = [cache_key(job, code) for job in jobs]
+    out: list[dict[str, Any] | None] = [None] * len(jobs)
+    todo = []
+    for i, (job, key) in enumerate(zip(jobs, keys, strict=True)):
+        if job.cache.exists():
+            stored = json.loads(job.cache.read_text())
+            if stored.get('key') == key:
+                out[i] = dict(stored['summary'], policy=job.label)
+                continue
+        todo.append(i)
+    if todo:
+        task = session.remote(eval_task, num_cpus=EVAL_TASK_CPUS)
+        refs = [task.remote(jobs[i].label, jobs[i].policy, jobs[i].seeds) for i in todo]
+        for j, s in session.wait_all(refs):
+            i = todo[j]
+            s.pop('torch_threads', None)
+            jobs[i].cache.parent.mkdir(parents=True, exist_ok=True)
+            jobs[i].cache.write_text(json.dumps({'key': keys[i], 'summary': s}) + '\n')
+            out[i] = s
+            print(f'[report] evaluated {jobs[i].label} on {len(jobs[i].seeds)} scenarios '
+                  f'({jobs[i].cache.parent.name})', flush=True)
+    assert all(s is not None for s in out)
+    return [s for s in out if s is not None]
 
 
 def build_table(evals: dict[str, dict[int, list[dict[str, Any]]]],
@@ -480,23 +686,32 @@ class Command:
         command: train (the training runs), report (evaluation, table, figures) or all.
         preset: full (the protocol, DESIGN.md section 5) or quick (a smoke version).
         partial: report: leave out runs that are not trained yet.
-        jobs: training runs in parallel (one torch thread each).
+        address: Ray cluster to run the tasks on (e.g. 10.0.0.1:6379, or auto: the one
+            `ray start` runs on this machine); None: RAY_ADDRESS when set, else a local
+            Ray started here. A training task asks for 1 CPU, an evaluation task 1 CPU.
+        num_cpus: CPUs of the local Ray, so tasks at a time (None: all cores of this
+            machine); not used on a cluster.
     """
 
     command: tyro.conf.Positional[Literal['train', 'report', 'all']]
     preset: Literal['full', 'quick'] = 'full'
     partial: bool = False
-    jobs: int = max(1, (os.cpu_count() or 2))
+    address: str | None = None
+    num_cpus: int | None = None
 
 
 def main(argv: list[str] | None = None) -> None:
     """Parse the command line and run."""
     args = tyro.cli(Command, description=__doc__, args=argv)
     t0 = time.monotonic()
-    if args.command in ('train', 'all'):
-        cmd_train(args.preset, args.jobs)
-    if args.command in ('report', 'all'):
-        cmd_report(args.preset, partial=args.partial)
+    session = RaySession(args.address, args.num_cpus)
+    try:
+        if args.command in ('train', 'all'):
+            cmd_train(args.preset, session)
+        if args.command in ('report', 'all'):
+            cmd_report(args.preset, session, partial=args.partial)
+    finally:
+        session.close()
     print(f'[experiments] {args.command} --preset {args.preset}: '
           f'{time.monotonic() - t0:.0f} s wall time')
 

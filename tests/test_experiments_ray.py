@@ -1,0 +1,142 @@
+"""The experiment runner on a local Ray: a tiny grid trains, skips, resumes and evaluates.
+
+One local Ray (2 CPUs, a few seconds to start) serves the whole module; the test checks that
+its processes are gone after ``close``.
+"""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+pytestmark = pytest.mark.ray
+
+ROOT = Path(__file__).resolve().parents[1]
+# Scalar overrides only: each reaches train as a flag and the run's folder name.
+TINY = (('episodes', 8), ('warmup_steps', 200), ('eval_every', 4), ('test_bank_size', 2),
+        ('checkpoint_every', 2), ('parallel_episodes', 2), ('replay_size', 5000),
+        ('updates_per_step', 0.05), ('ddpg.hidden', (16, 16)), ('ddpg.batch_size', 16))
+
+
+def _experiments() -> ModuleType:
+    path = ROOT / 'scripts' / 'experiments.py'
+    spec = importlib.util.spec_from_file_location('script_experiments_ray', path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def _descendants(pid: int) -> set[int]:
+    """PIDs of every living process below ``pid`` (from /proc)."""
+    children: dict[int, list[int]] = {}
+    for entry in Path('/proc').iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / 'stat').read_text()
+        except OSError:
+            continue
+        ppid = int(stat.rpartition(')')[2].split()[1])
+        children.setdefault(ppid, []).append(int(entry.name))
+    out: set[int] = set()
+    todo = [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            out.add(child)
+            todo.append(child)
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f'/proc/{pid}/stat').read_text().rpartition(')')[2].split()[0]
+    except OSError:
+        return False
+    return state != 'Z'
+
+
+def _episodes(path: Path) -> list[int]:
+    with path.open() as f:
+        return [int(r['episode']) for r in csv.DictReader(f)]
+
+
+@pytest.mark.timeout(180)
+def test_tiny_grid_on_a_local_ray_trains_skips_resumes_and_evaluates(tmp_path):
+    pytest.importorskip('ray')
+    from tmaml_planner.cli import train
+    from tmaml_planner.evaluation import bank
+    from tmaml_planner.learning.sim_training import Trainer
+
+    ex = _experiments()
+    runs = [ex.Run('main', 'T-DDPG', 't_ddpg', 0, TINY), ex.Run('main', 'DDPG', 'ddpg', 1, TINY)]
+    # The second run was interrupted: a checkpoint at episode 4 and no policy.
+    interrupted = tmp_path / runs[1].name
+    cfg = train.parse_args(['--algorithm', 'ddpg', '--seed', '1', *runs[1].train_flags()]).train
+    Trainer(cfg, interrupted, tensorboard=False).train(progress=False, stop_after=4)
+    assert (interrupted / 'train_state.pt').exists()
+    assert not (interrupted / 'policy.pt').exists()
+
+    session = ex.RaySession(num_cpus=2)
+    before = _descendants(os.getpid())
+    ray_pids: set[int] = set()
+    try:
+        t0 = time.monotonic()
+        outcomes = {o.name: o for o in ex.train_grid(runs, tmp_path, session)}
+        first_s = time.monotonic() - t0
+        assert session.started
+        for run in runs:
+            d = tmp_path / run.name
+            o = outcomes[run.name]
+            assert o.rc == 0 and not o.skipped, (o, (d / 'train.log').read_text())
+            assert o.torch_threads == ex.TRAIN_TASK_CPUS == 1    # pinned inside the task
+            assert (d / 'policy.pt').exists() and (d / 'config.json').exists()
+            assert _episodes(d / 'progress.csv') == list(range(1, 9))
+            assert _episodes(d / 'tests.csv') == [0, 4, 8]
+        assert not outcomes[runs[0].name].resumed
+        assert outcomes[runs[1].name].resumed
+        assert 'resuming' in (interrupted / 'train.log').read_text()
+        assert 'at episode 4' in (interrupted / 'train.log').read_text()
+        assert json.loads((interrupted / 'config.json').read_text())['episodes'] == 8
+
+        # The evaluations of the banks: tasks, cached next to the run; the threads pinned.
+        seeds = tuple(bank(500000, 3))
+        jobs = [ex.EvalJob(r.label, str(tmp_path / r.name / 'policy.pt'), seeds,
+                           tmp_path / r.name / 'eval_3.json') for r in runs]
+        jobs.append(ex.EvalJob('Rule-based', 'rule_based', seeds, tmp_path / 'rule_based_3.json'))
+        summaries = ex.evaluate_jobs(jobs, session)
+        assert [s['policy'] for s in summaries] == ['T-DDPG', 'DDPG', 'Rule-based']
+        assert all(s['scenarios'] == 3 for s in summaries)
+        assert all(job.cache.exists() for job in jobs)
+        task = session.remote(ex.eval_task, num_cpus=ex.EVAL_TASK_CPUS)
+        import ray
+        assert ray.get(task.remote('Rule-based', 'rule_based', seeds[:1]))['torch_threads'] == 1
+        ray_pids = _descendants(os.getpid()) - before
+        assert ray_pids, 'a local Ray runs below this process'
+    finally:
+        session.close()
+    assert not session.started
+
+    # Ray leaves nothing behind.
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline and any(_alive(p) for p in ray_pids):
+        time.sleep(0.2)
+    assert not [p for p in ray_pids if _alive(p)]
+
+    # A second invocation skips every finished run and reuses every evaluation without Ray.
+    mtimes = [(tmp_path / r.name / 'policy.pt').stat().st_mtime_ns for r in runs]
+    again = ex.RaySession(num_cpus=2)
+    assert all(o.skipped for o in ex.train_grid(runs, tmp_path, again))
+    assert ex.evaluate_jobs(jobs, again) == [dict(s, policy=s['policy']) for s in summaries]
+    assert not again.started
+    assert mtimes == [(tmp_path / r.name / 'policy.pt').stat().st_mtime_ns for r in runs]
+    print(f'first invocation (Ray start, 2 runs): {first_s:.1f} s')
