@@ -178,6 +178,7 @@ class RaySession:
         kw: dict[str, Any] = {}
         if self.address == 'local':
             kw['num_cpus'] = self.num_cpus or os.cpu_count() or 1
+            os.environ.setdefault('RAY_USAGE_STATS_ENABLED', '0')
         ray.init(address=self.address, include_dashboard=False, log_to_driver=False,
                  logging_level=logging.WARNING,
                  runtime_env={'env_vars': {'PYTHONPATH': env_path}}, **kw)
@@ -710,6 +711,9 @@ def main(argv: list[str] | None = None) -> None:
             cmd_train(args.preset, session)
         if args.command in ('report', 'all'):
             cmd_report(args.preset, session, partial=args.partial)
+    except KeyboardInterrupt:
+        raise SystemExit('[experiments] interrupted: run the same command again to resume '
+                         '(finished runs and evaluations are kept)') from None
     finally:
         session.close()
     print(f'[experiments] {args.command} --preset {args.preset}: '

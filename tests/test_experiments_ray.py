@@ -10,6 +10,8 @@ import csv
 import importlib.util
 import json
 import os
+import signal
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -24,6 +26,23 @@ ROOT = Path(__file__).resolve().parents[1]
 TINY = (('episodes', 8), ('warmup_steps', 200), ('eval_every', 4), ('test_bank_size', 2),
         ('checkpoint_every', 2), ('parallel_episodes', 2), ('replay_size', 5000),
         ('updates_per_step', 0.05), ('ddpg.hidden', (16, 16)), ('ddpg.batch_size', 16))
+
+
+# A runner process training one run: argv script, source paths, repr of the run, root.
+RUNNER = """
+import ast, importlib.util, os, sys
+from pathlib import Path
+sys.path[:0] = sys.argv[2].split(os.pathsep)
+spec = importlib.util.spec_from_file_location('ex', sys.argv[1])
+ex = importlib.util.module_from_spec(spec)
+sys.modules['ex'] = ex
+spec.loader.exec_module(ex)
+session = ex.RaySession(num_cpus=1)
+try:
+    ex.train_grid([ex.Run(*ast.literal_eval(sys.argv[3]))], Path(sys.argv[4]), session)
+finally:
+    session.close()
+"""
 
 
 def _experiments() -> ModuleType:
@@ -70,19 +89,48 @@ def _episodes(path: Path) -> list[int]:
         return [int(r['episode']) for r in csv.DictReader(f)]
 
 
+def _interrupt_a_runner(run, root: Path) -> None:
+    """Train ``run`` under ``root`` in a runner process; Ctrl-C it after a checkpoint.
+
+    The runner and every process of its local Ray are gone afterwards.
+    """
+    argv = [sys.executable, '-c', RUNNER, str(ROOT / 'scripts' / 'experiments.py'),
+            os.pathsep.join(_src_paths()), repr((run.group, run.label, run.algorithm, run.seed,
+                                                 run.overrides)), str(root)]
+    state = root / run.name / 'train_state.pt'
+    # Python turns SIGINT into KeyboardInterrupt only where it is not ignored at start.
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline and proc.poll() is None and not state.exists():
+        time.sleep(0.05)
+    assert proc.poll() is None, proc.communicate()[0].decode()
+    below = _descendants(proc.pid)
+    assert below, 'the runner has its local Ray below it'
+    proc.send_signal(signal.SIGINT)
+    out = proc.communicate(timeout=60)[0].decode()
+    assert proc.returncode != 0 and 'KeyboardInterrupt' in out, out
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline and any(_alive(p) for p in below):
+        time.sleep(0.2)
+    assert not [p for p in below if _alive(p)], 'the interrupted runner left Ray processes'
+
+
+def _src_paths() -> list[str]:
+    return [str(ROOT / 'ros2_ws' / 'src' / p) for p in ('intersection_sim', 'tmaml_planner')]
+
+
 @pytest.mark.timeout(180)
 def test_tiny_grid_on_a_local_ray_trains_skips_resumes_and_evaluates(tmp_path):
     pytest.importorskip('ray')
-    from tmaml_planner.cli import train
     from tmaml_planner.evaluation import bank
-    from tmaml_planner.learning.sim_training import Trainer
 
     ex = _experiments()
-    runs = [ex.Run('main', 'T-DDPG', 't_ddpg', 0, TINY), ex.Run('main', 'DDPG', 'ddpg', 1, TINY)]
-    # The second run was interrupted: a checkpoint at episode 4 and no policy.
+    long = tuple((k, 30 if k == 'episodes' else v) for k, v in TINY)
+    runs = [ex.Run('main', 'T-DDPG', 't_ddpg', 0, TINY), ex.Run('main', 'DDPG', 'ddpg', 1, long)]
     interrupted = tmp_path / runs[1].name
-    cfg = train.parse_args(['--algorithm', 'ddpg', '--seed', '1', *runs[1].train_flags()]).train
-    Trainer(cfg, interrupted, tensorboard=False).train(progress=False, stop_after=4)
+    _interrupt_a_runner(runs[1], tmp_path)
     assert (interrupted / 'train_state.pt').exists()
     assert not (interrupted / 'policy.pt').exists()
 
@@ -100,13 +148,13 @@ def test_tiny_grid_on_a_local_ray_trains_skips_resumes_and_evaluates(tmp_path):
             assert o.rc == 0 and not o.skipped, (o, (d / 'train.log').read_text())
             assert o.torch_threads == ex.TRAIN_TASK_CPUS == 1    # pinned inside the task
             assert (d / 'policy.pt').exists() and (d / 'config.json').exists()
-            assert _episodes(d / 'progress.csv') == list(range(1, 9))
-            assert _episodes(d / 'tests.csv') == [0, 4, 8]
+            n = dict(run.overrides)['episodes']
+            assert _episodes(d / 'progress.csv') == list(range(1, n + 1))
+            assert _episodes(d / 'tests.csv') == list(range(0, n + 1, 4))
         assert not outcomes[runs[0].name].resumed
         assert outcomes[runs[1].name].resumed
         assert 'resuming' in (interrupted / 'train.log').read_text()
-        assert 'at episode 4' in (interrupted / 'train.log').read_text()
-        assert json.loads((interrupted / 'config.json').read_text())['episodes'] == 8
+        assert json.loads((interrupted / 'config.json').read_text())['episodes'] == 30
 
         # The evaluations of the banks: tasks, cached next to the run; the threads pinned.
         seeds = tuple(bank(500000, 3))
