@@ -141,7 +141,8 @@ class RaySession:
     """The Ray the grid runs on, started (or joined) on first use, shut down by ``close``.
 
     ``address`` None: ``RAY_ADDRESS`` when set, else a new local Ray with ``num_cpus`` CPUs
-    (None: all of this machine's cores); never another local Ray that happens to run here.
+    (None: the cores this process may run on); never another local Ray that happens to run
+    here.
     """
 
     def __init__(self, address: str | None = None, num_cpus: int | None = None) -> None:
@@ -177,7 +178,7 @@ class RaySession:
         env_path = os.pathsep.join(paths + ([old] if old else []))
         kw: dict[str, Any] = {}
         if self.address == 'local':
-            kw['num_cpus'] = self.num_cpus or os.cpu_count() or 1
+            kw['num_cpus'] = self.num_cpus or len(os.sched_getaffinity(0))
             os.environ.setdefault('RAY_USAGE_STATS_ENABLED', '0')
         ray.init(address=self.address, include_dashboard=False, log_to_driver=False,
                  logging_level=logging.WARNING,

@@ -156,6 +156,12 @@ def test_tiny_grid_on_a_local_ray_trains_skips_resumes_and_evaluates(tmp_path):
         assert 'resuming' in (interrupted / 'train.log').read_text()
         assert json.loads((interrupted / 'config.json').read_text())['episodes'] == 30
 
+        # A run that fails is named once the others are done; its log says why.
+        bad = ex.Run('main', 'DDPG', 'ddpg', 2, (('no_such_option', 1),))
+        with pytest.raises(SystemExit, match=bad.name):
+            ex.train_grid([bad], tmp_path, session)
+        assert 'no-such-option' in (tmp_path / bad.name / 'train.log').read_text()
+
         # The evaluations of the banks: tasks, cached next to the run; the threads pinned.
         seeds = tuple(bank(500000, 3))
         jobs = [ex.EvalJob(r.label, str(tmp_path / r.name / 'policy.pt'), seeds,
