@@ -691,8 +691,8 @@ class Command:
         address: Ray cluster to run the tasks on (e.g. 10.0.0.1:6379, or auto: the one
             `ray start` runs on this machine); None: RAY_ADDRESS when set, else a local
             Ray started here. A training task asks for 1 CPU, an evaluation task 1 CPU.
-        num_cpus: CPUs of the local Ray, so tasks at a time (None: all cores of this
-            machine); not used on a cluster.
+        num_cpus: CPUs of the local Ray, so tasks at a time (None: the cores this process
+            may run on); not used on a cluster.
     """
 
     command: tyro.conf.Positional[Literal['train', 'report', 'all']]
