@@ -47,7 +47,8 @@ from tmaml_planner.rollout import FINAL_BANK_100_SEED, FINAL_BANK_1000_SEED
 ROOT = Path(__file__).resolve().parents[1]
 RUNS = ROOT / 'runs' / 'experiments'
 # Resources a Ray task asks for. A training run is one process with one torch thread
-# (TrainConfig.torch_threads, 1 by default); an evaluation of one policy on one bank too.
+# (TrainConfig.torch_threads, 1 by default; a run overriding torch_threads asks for as many
+# CPUs); an evaluation of one policy on one bank is one process with one thread too.
 TRAIN_TASK_CPUS = 1
 EVAL_TASK_CPUS = 1
 T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306,
@@ -243,6 +244,11 @@ def train_one(run: Run, out: Path) -> TrainOutcome:
                         torch_threads=torch.get_num_threads(), node=socket.gethostname())
 
 
+def task_cpus(runs: Sequence[Run]) -> int:
+    """Return the CPUs a training task of ``runs`` asks for: their torch threads."""
+    return max(int(dict(r.overrides).get('torch_threads', TRAIN_TASK_CPUS)) for r in runs)
+
+
 def train_task(runs: Sequence[tuple[Run, str]], root: str) -> list[TrainOutcome]:
     """Body of one Ray training task: its runs, one after the other, in this worker.
 
@@ -255,7 +261,8 @@ def train_task(runs: Sequence[tuple[Run, str]], root: str) -> list[TrainOutcome]
         raise RuntimeError(f'node {socket.gethostname()} does not see the checkout {root}: '
                            f'the runner needs it on a filesystem shared by every node at '
                            f'the same path')
-    torch.set_num_threads(TRAIN_TASK_CPUS)
+    # As many threads as the task's CPUs (the trainer sets its config's, the same number).
+    torch.set_num_threads(task_cpus([run for run, _ in runs]))
     return [train_one(run, Path(out)) for run, out in runs]
 
 
@@ -272,7 +279,7 @@ def train_grid(runs: Sequence[Run], root: Path, session: RaySession) -> list[Tra
     """Train every run not finished yet under ``root``, as Ray tasks; report as they end.
 
     Finished runs (a ``policy.pt``) are skipped here without starting Ray; the others start
-    or resume in a task (:data:`TRAIN_TASK_CPUS` CPUs each). Raises SystemExit naming the
+    or resume in a task (:func:`task_cpus`: 1 CPU by default). Raises SystemExit naming the
     failed runs once every task has ended.
     """
     outcomes = []
@@ -285,8 +292,10 @@ def train_grid(runs: Sequence[Run], root: Path, session: RaySession) -> list[Tra
             todo.append(run)
     failed = []
     if todo:
+        # A fresh worker process per task: nothing of one run's torch state reaches the next.
         task = session.remote(train_task, num_cpus=TRAIN_TASK_CPUS, max_calls=1)
-        refs = [task.remote([(r, str(root / r.name)) for r in group], str(ROOT))
+        refs = [task.options(num_cpus=task_cpus(group)).remote(
+                    [(r, str(root / r.name)) for r in group], str(ROOT))
                 for group in plan_tasks(todo)]
         for _, results in session.wait_all(refs):
             for o in results:

@@ -146,7 +146,7 @@ def test_tiny_grid_on_a_local_ray_trains_skips_resumes_and_evaluates(tmp_path):
             d = tmp_path / run.name
             o = outcomes[run.name]
             assert o.rc == 0 and not o.skipped, (o, (d / 'train.log').read_text())
-            assert o.torch_threads == ex.TRAIN_TASK_CPUS == 1    # pinned inside the task
+            assert o.torch_threads == ex.task_cpus([run]) == 1    # pinned inside the task
             assert (d / 'policy.pt').exists() and (d / 'config.json').exists()
             n = dict(run.overrides)['episodes']
             assert _episodes(d / 'progress.csv') == list(range(1, n + 1))
@@ -155,6 +155,8 @@ def test_tiny_grid_on_a_local_ray_trains_skips_resumes_and_evaluates(tmp_path):
         assert outcomes[runs[1].name].resumed
         assert 'resuming' in (interrupted / 'train.log').read_text()
         assert json.loads((interrupted / 'config.json').read_text())['episodes'] == 30
+
+        assert ex.task_cpus([ex.Run('main', 'DDPG', 'ddpg', 0, (('torch_threads', 2),))]) == 2
 
         # A run that fails is named once the others are done; its log says why.
         bad = ex.Run('main', 'DDPG', 'ddpg', 2, (('no_such_option', 1),))
