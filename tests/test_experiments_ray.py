@@ -1,0 +1,198 @@
+"""The experiment runner on a local Ray: a tiny grid trains, skips, resumes and evaluates.
+
+One local Ray (2 CPUs, a few seconds to start) serves the whole module; the test checks that
+its processes are gone after ``close``.
+"""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+pytestmark = pytest.mark.ray
+
+ROOT = Path(__file__).resolve().parents[1]
+# Scalar overrides only: each reaches train as a flag and the run's folder name.
+TINY = (('episodes', 8), ('warmup_steps', 200), ('eval_every', 4), ('test_bank_size', 2),
+        ('checkpoint_every', 2), ('parallel_episodes', 2), ('replay_size', 5000),
+        ('updates_per_step', 0.05), ('ddpg.hidden', (16, 16)), ('ddpg.batch_size', 16))
+
+
+# A runner process training one run: argv script, source paths, repr of the run, root.
+RUNNER = """
+import ast, importlib.util, os, sys
+from pathlib import Path
+sys.path[:0] = sys.argv[2].split(os.pathsep)
+spec = importlib.util.spec_from_file_location('ex', sys.argv[1])
+ex = importlib.util.module_from_spec(spec)
+sys.modules['ex'] = ex
+spec.loader.exec_module(ex)
+session = ex.RaySession(num_cpus=1)
+try:
+    ex.train_grid([ex.Run(*ast.literal_eval(sys.argv[3]))], Path(sys.argv[4]), session)
+finally:
+    session.close()
+"""
+
+
+def _experiments() -> ModuleType:
+    path = ROOT / 'scripts' / 'experiments.py'
+    spec = importlib.util.spec_from_file_location('script_experiments_ray', path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def _descendants(pid: int) -> set[int]:
+    """PIDs of every living process below ``pid`` (from /proc)."""
+    children: dict[int, list[int]] = {}
+    for entry in Path('/proc').iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / 'stat').read_text()
+        except OSError:
+            continue
+        ppid = int(stat.rpartition(')')[2].split()[1])
+        children.setdefault(ppid, []).append(int(entry.name))
+    out: set[int] = set()
+    todo = [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            out.add(child)
+            todo.append(child)
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f'/proc/{pid}/stat').read_text().rpartition(')')[2].split()[0]
+    except OSError:
+        return False
+    return state != 'Z'
+
+
+def _episodes(path: Path) -> list[int]:
+    with path.open() as f:
+        return [int(r['episode']) for r in csv.DictReader(f)]
+
+
+def _interrupt_a_runner(run, root: Path) -> None:
+    """Train ``run`` under ``root`` in a runner process; Ctrl-C it after a checkpoint.
+
+    The runner and every process of its local Ray are gone afterwards.
+    """
+    argv = [sys.executable, '-c', RUNNER, str(ROOT / 'scripts' / 'experiments.py'),
+            os.pathsep.join(_src_paths()), repr((run.group, run.label, run.algorithm, run.seed,
+                                                 run.overrides)), str(root)]
+    state = root / run.name / 'train_state.pt'
+    # Python turns SIGINT into KeyboardInterrupt only where it is not ignored at start.
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline and proc.poll() is None and not state.exists():
+        time.sleep(0.05)
+    assert proc.poll() is None, proc.communicate()[0].decode()
+    below = _descendants(proc.pid)
+    assert below, 'the runner has its local Ray below it'
+    proc.send_signal(signal.SIGINT)
+    out = proc.communicate(timeout=60)[0].decode()
+    assert proc.returncode != 0 and 'KeyboardInterrupt' in out, out
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline and any(_alive(p) for p in below):
+        time.sleep(0.2)
+    assert not [p for p in below if _alive(p)], 'the interrupted runner left Ray processes'
+
+
+def _src_paths() -> list[str]:
+    return [str(ROOT / 'ros2_ws' / 'src' / p) for p in ('intersection_sim', 'tmaml_planner')]
+
+
+@pytest.mark.timeout(180)
+def test_tiny_grid_on_a_local_ray_trains_skips_resumes_and_evaluates(tmp_path):
+    pytest.importorskip('ray')
+    from tmaml_planner.evaluation import bank
+
+    ex = _experiments()
+    long = tuple((k, 30 if k == 'episodes' else v) for k, v in TINY)
+    runs = [ex.Run('main', 'T-DDPG', 't_ddpg', 0, TINY), ex.Run('main', 'DDPG', 'ddpg', 1, long)]
+    interrupted = tmp_path / runs[1].name
+    _interrupt_a_runner(runs[1], tmp_path)
+    assert (interrupted / 'train_state.pt').exists()
+    assert not (interrupted / 'policy.pt').exists()
+
+    session = ex.RaySession(num_cpus=2)
+    before = _descendants(os.getpid())
+    ray_pids: set[int] = set()
+    try:
+        t0 = time.monotonic()
+        outcomes = {o.name: o for o in ex.train_grid(runs, tmp_path, session)}
+        first_s = time.monotonic() - t0
+        assert session.started
+        for run in runs:
+            d = tmp_path / run.name
+            o = outcomes[run.name]
+            assert o.rc == 0 and not o.skipped, (o, (d / 'train.log').read_text())
+            assert o.torch_threads == ex.task_cpus([run]) == 1    # pinned inside the task
+            assert (d / 'policy.pt').exists() and (d / 'config.json').exists()
+            n = dict(run.overrides)['episodes']
+            assert _episodes(d / 'progress.csv') == list(range(1, n + 1))
+            assert _episodes(d / 'tests.csv') == list(range(0, n + 1, 4))
+        assert not outcomes[runs[0].name].resumed
+        assert outcomes[runs[1].name].resumed
+        assert 'resuming' in (interrupted / 'train.log').read_text()
+        assert json.loads((interrupted / 'config.json').read_text())['episodes'] == 30
+
+        assert ex.task_cpus([ex.Run('main', 'DDPG', 'ddpg', 0, (('torch_threads', 2),))]) == 2
+
+        # A run that fails is named once the others are done; its log says why.
+        bad = ex.Run('main', 'DDPG', 'ddpg', 2, (('no_such_option', 1),))
+        with pytest.raises(SystemExit, match=bad.name):
+            ex.train_grid([bad], tmp_path, session)
+        assert 'no-such-option' in (tmp_path / bad.name / 'train.log').read_text()
+
+        # The evaluations of the banks: tasks, cached next to the run; the threads pinned.
+        seeds = tuple(bank(500000, 3))
+        jobs = [ex.EvalJob(r.label, str(tmp_path / r.name / 'policy.pt'), seeds,
+                           tmp_path / r.name / 'eval_3.json') for r in runs]
+        jobs.append(ex.EvalJob('Rule-based', 'rule_based', seeds, tmp_path / 'rule_based_3.json'))
+        summaries = ex.evaluate_jobs(jobs, session)
+        assert [s['policy'] for s in summaries] == ['T-DDPG', 'DDPG', 'Rule-based']
+        assert all(s['scenarios'] == 3 for s in summaries)
+        assert all(job.cache.exists() for job in jobs)
+        task = session.remote(ex.eval_task, num_cpus=ex.EVAL_TASK_CPUS)
+        import ray
+        assert ray.get(task.remote('Rule-based', 'rule_based', seeds[:1]))['torch_threads'] == 1
+        ray_pids = _descendants(os.getpid()) - before
+        assert ray_pids, 'a local Ray runs below this process'
+    finally:
+        session.close()
+    assert not session.started
+
+    # Ray leaves nothing behind.
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline and any(_alive(p) for p in ray_pids):
+        time.sleep(0.2)
+    assert not [p for p in ray_pids if _alive(p)]
+
+    # A second invocation skips every finished run and reuses every evaluation without Ray.
+    mtimes = [(tmp_path / r.name / 'policy.pt').stat().st_mtime_ns for r in runs]
+    again = ex.RaySession(num_cpus=2)
+    assert all(o.skipped for o in ex.train_grid(runs, tmp_path, again))
+    assert ex.evaluate_jobs(jobs, again) == [dict(s, policy=s['policy']) for s in summaries]
+    assert not again.started
+    assert mtimes == [(tmp_path / r.name / 'policy.pt').stat().st_mtime_ns for r in runs]
+    print(f'first invocation (Ray start, 2 runs): {first_s:.1f} s')
