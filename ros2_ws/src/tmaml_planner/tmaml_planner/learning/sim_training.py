@@ -286,13 +286,8 @@ class Trainer:
             from tqdm import tqdm
             bar = tqdm(total=cfg.episodes, initial=self.state.episodes, unit='ep',
                        desc=f'{cfg.algorithm} seed {cfg.seed}', dynamic_ncols=True)
-        prog = _CsvLog(self.out / 'progress.csv',
-                       ['episode', 'env_steps', 'wall_time_s', 'seed', 'outcome', 'steps',
-                        'return', 'critic_updates', 'actor_updates'])
-        tests = _CsvLog(self.out / 'tests.csv',
-                        ['test_index', 'episode', 'env_steps', 'wall_time_s', 'mean_return',
-                         'pass_rate', 'collision_rate', 'timeout_rate', 'mean_time_to_pass_s',
-                         'first_scenario_return'])
+        prog = _CsvLog(self.out / 'progress.csv', PROGRESS_HEADER)
+        tests = _CsvLog(self.out / 'tests.csv', TESTS_HEADER)
         if self.state.episodes == 0 and self.state.tests == 0:
             self._test(tests, test_seeds)
         t_start = time.monotonic() - self.state.wall_time
@@ -331,24 +326,38 @@ class Trainer:
         return self.state
 
     def _test(self, log: _CsvLog, seeds: list[int]) -> None:
-        eps = self.evaluate(seeds)
-        n = len(eps)
-        row = {
-            'mean_return': float(np.mean([e.episode_return for e in eps])),
-            'pass_rate': sum(e.outcome == Outcome.PASSED for e in eps) / n,
-            'collision_rate': sum(e.outcome == Outcome.COLLISION for e in eps) / n,
-            'timeout_rate': sum(e.outcome == Outcome.TIMEOUT for e in eps) / n,
-        }
-        passed = [e.duration for e in eps if e.outcome == Outcome.PASSED]
-        row['mean_time_to_pass_s'] = float(np.mean(passed)) if passed else float('nan')
-        # The paper tests on a single episode; its analogue is the bank's first scenario.
-        row['first_scenario_return'] = eps[0].episode_return
+        row = bank_metrics(self.evaluate(seeds))
         log.write([self.state.tests, self.state.episodes, self.state.env_steps,
                    round(self.state.wall_time, 2)] + [round(v, 4) for v in row.values()])
         if self._writer is not None:
             for key, v in row.items():
                 self._writer.add_scalar(f'test/{key}', v, self.state.episodes)
         self.state.tests += 1
+
+
+PROGRESS_HEADER = ['episode', 'env_steps', 'wall_time_s', 'seed', 'outcome', 'steps',
+                   'return', 'critic_updates', 'actor_updates']
+"""Columns of ``progress.csv``, one row per training episode."""
+TESTS_HEADER = ['test_index', 'episode', 'env_steps', 'wall_time_s', 'mean_return',
+                'pass_rate', 'collision_rate', 'timeout_rate', 'mean_time_to_pass_s',
+                'first_scenario_return']
+"""Columns of ``tests.csv``, one row per deterministic test on the held-out bank."""
+
+
+def bank_metrics(eps: Sequence[Episode]) -> dict[str, float]:
+    """Return the metrics of one test on the bank (a ``tests.csv`` row's values, in order)."""
+    n = len(eps)
+    row = {
+        'mean_return': float(np.mean([e.episode_return for e in eps])),
+        'pass_rate': sum(e.outcome == Outcome.PASSED for e in eps) / n,
+        'collision_rate': sum(e.outcome == Outcome.COLLISION for e in eps) / n,
+        'timeout_rate': sum(e.outcome == Outcome.TIMEOUT for e in eps) / n,
+    }
+    passed = [e.duration for e in eps if e.outcome == Outcome.PASSED]
+    row['mean_time_to_pass_s'] = float(np.mean(passed)) if passed else float('nan')
+    # The paper tests on a single episode; its analogue is the bank's first scenario.
+    row['first_scenario_return'] = eps[0].episode_return
+    return row
 
 
 class _CsvLog:

@@ -1,0 +1,585 @@
+"""Population training: N seeds of one configuration trained as one vectorised model.
+
+Each member is the run :class:`~tmaml_planner.learning.sim_training.Trainer` would make of
+``replace(config, seed=s)``: its own networks (initialised exactly as the single run's),
+replay buffer, numpy generator (exploration, warm-up, replay draws), training scenarios,
+counters, checkpoint (``train_state.pt`` in the single trainer's format, so either trainer
+resumes it), planner policy, ``progress.csv`` and ``tests.csv``. What is shared is only the
+arithmetic:
+
+* parameters are stacked along a leading member axis and every layer is one batched matrix
+  product (``torch.baddbmm`` over ``(N, out, in)`` weights);
+* one optimiser (:class:`StackedAdam`) steps all members; Adam is element-wise, and its step
+  counts are kept per member, so this is N independent Adams;
+* a loss is the sum of the members' losses, so its gradient is each member's own gradient
+  (nothing couples two members);
+* one batched engine runs all N x B episodes of an iteration side by side; each member's
+  actions are drawn from its own generator in the order the single run draws them.
+
+Members buy different numbers of updates per iteration (their episodes differ in length);
+an update step masks the members that have none left: their parameters, Adam moments and
+step counts, and their replay generators, are untouched.
+
+The equality "a member trained in a population is the run trained alone" holds to float
+rounding: the population of one and the population of N run the same code; against the
+single :class:`Trainer` the batched products and Adam's per-member step size (a tensor,
+where ``torch.optim.Adam`` uses a Python scalar) round differently in the last bits.
+
+T-MAML-DDPG is not vectorised here yet (:class:`PopulationTrainer` refuses it).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from intersection_sim.engine import SimConfig
+from intersection_sim.reward import ACTION_MAX, ACTION_MIN
+from intersection_sim.state import Outcome
+from tmaml_planner.checkpoint import load_checkpoint, make_metadata, save_checkpoint
+from tmaml_planner.learning.agents import DDPG, Batch, DDPGConfig, ReplayBuffer, make_agent
+from tmaml_planner.learning.sim_training import (
+    PROGRESS_HEADER,
+    TESTS_HEADER,
+    TrainConfig,
+    TrainState,
+    _CsvLog,
+    _jsonable,
+    _truncate_csv,
+    bank_metrics,
+)
+from tmaml_planner.rollout import TEST_BANK_SEED, Episode, run_episodes, state_dim, training_seed
+
+Params = dict[str, torch.Tensor]
+_SCALE = (ACTION_MAX - ACTION_MIN) / 2.0
+_BIAS = (ACTION_MAX + ACTION_MIN) / 2.0
+_ACT = {'relu': torch.relu, 'silu': torch.nn.functional.silu, 'tanh': torch.tanh,
+        'elu': torch.nn.functional.elu}
+
+
+# ==== Stacked networks ======================================================================
+def stack_params(modules: Sequence[torch.nn.Module], device: torch.device) -> Params:
+    """``{name: (N, *shape)}`` leaves from N modules of one architecture."""
+    names = [n for n, _ in modules[0].named_parameters()]
+    out: Params = {}
+    for name in names:
+        t = torch.stack([dict(m.named_parameters())[name].detach() for m in modules])
+        out[name] = t.to(device).clone().requires_grad_(True)
+    return out
+
+
+def mlp_forward(params: Params, x: torch.Tensor, layers: int, activation: str) -> torch.Tensor:
+    """Run each member's ``networks.mlp`` on its slice of ``x`` ``(N, batch, in)``."""
+    act = _ACT[activation]
+    for i in range(layers):
+        w, b = params[f'net.{2 * i}.weight'], params[f'net.{2 * i}.bias']
+        if w.shape[1] == 1:
+            # A one-unit layer as a product and a sum: a batched matrix-vector product
+            # takes another kernel for one member than for several (it rounds differently).
+            x = (x * w).sum(dim=-1, keepdim=True) + b.unsqueeze(1)
+        else:
+            x = torch.baddbmm(b.unsqueeze(1), x, w.transpose(1, 2))
+        if i < layers - 1:
+            x = act(x)
+    return x
+
+
+class StackedAdam:
+    """Adam over stacked parameters with per-member step counts and a member mask.
+
+    The arithmetic of ``torch.optim.Adam`` (defaults: betas 0.9, 0.999, eps 1e-8, no
+    weight decay) on each member's slice; a member left out of ``mask`` is not touched.
+    """
+
+    def __init__(self, params: Sequence[torch.Tensor], lr: float,
+                 betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> None:
+        """Zero moments and step counts for the stacked ``params``."""
+        self.params = list(params)
+        self.lr, self.betas, self.eps = float(lr), betas, float(eps)
+        n = self.params[0].shape[0]
+        self.exp_avg = [torch.zeros_like(p) for p in self.params]
+        self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
+        self.steps = np.zeros(n, dtype=np.int64)
+
+    @torch.no_grad()
+    def step(self, grads: Sequence[torch.Tensor], mask: np.ndarray) -> None:
+        """One Adam step of the members in ``mask`` (bool, one per member)."""
+        b1, b2 = self.betas
+        self.steps = self.steps + mask.astype(np.int64)
+        steps = np.maximum(self.steps, 1).astype(np.float64)
+        bc1 = 1.0 - b1 ** steps
+        bc2_sqrt = np.sqrt(1.0 - b2 ** steps)
+        dev = self.params[0].device
+        size = torch.as_tensor(self.lr / bc1, dtype=torch.float32, device=dev)
+        bc2 = torch.as_tensor(bc2_sqrt, dtype=torch.float32, device=dev)
+        full = bool(mask.all())
+        keep = torch.as_tensor(mask, device=dev)
+        for p, g, m, v in zip(self.params, grads, self.exp_avg, self.exp_avg_sq, strict=True):
+            shape = (-1,) + (1,) * (p.dim() - 1)
+            m_new = torch.lerp(m, g, 1.0 - b1)
+            v_new = (v * b2).addcmul_(g, g, value=1.0 - b2)
+            denom = (v_new.sqrt() / bc2.view(shape)).add_(self.eps)
+            p_new = p - size.view(shape) * m_new / denom
+            if full:
+                m.copy_(m_new)
+                v.copy_(v_new)
+                p.copy_(p_new)
+            else:
+                k = keep.view(shape)
+                m.copy_(torch.where(k, m_new, m))
+                v.copy_(torch.where(k, v_new, v))
+                p.copy_(torch.where(k, p_new, p))
+
+    def member_state(self, i: int, params: Sequence[torch.nn.Parameter]) -> dict[Any, Any]:
+        """Member ``i``'s state in ``torch.optim.Adam``'s per-parameter layout."""
+        if self.steps[i] == 0:
+            return {}
+        return {p: {'step': torch.tensor(float(self.steps[i])),
+                    'exp_avg': m[i].detach().cpu().clone(),
+                    'exp_avg_sq': v[i].detach().cpu().clone()}
+                for p, m, v in zip(params, self.exp_avg, self.exp_avg_sq, strict=True)}
+
+    @torch.no_grad()
+    def load_member(self, i: int, opt: torch.optim.Optimizer) -> None:
+        """Copy member ``i``'s moments and step count from a single run's Adam."""
+        params = [p for g in opt.param_groups for p in g['params']]
+        st = [opt.state.get(p, {}) for p in params]
+        self.steps[i] = int(float(st[0]['step'])) if st and 'step' in st[0] else 0
+        for s, m, v in zip(st, self.exp_avg, self.exp_avg_sq, strict=True):
+            m[i] = s['exp_avg'].to(m.device) if s else 0.0
+            v[i] = s['exp_avg_sq'].to(v.device) if s else 0.0
+
+
+class PopulationAgent:
+    """N DDPG (or TD3+BC) agents of one configuration as stacked tensors.
+
+    ``shadows`` are the members as plain :class:`DDPG` agents (on the CPU): they give the
+    initialisation, the checkpoint layout and the policy networks; :meth:`to_shadows` and
+    :meth:`from_shadows` copy between them and the stacked tensors.
+    """
+
+    def __init__(self, algorithm: str, dim: int, config: DDPGConfig, seeds: Sequence[int],
+                 device: torch.device, bc_alpha: float = 0.0) -> None:
+        """Build each member as :func:`make_agent` builds it alone, then stack them."""
+        self.config, self.dim, self.device = config, dim, device
+        self.n = len(seeds)
+        self.layers = len(config.hidden) + 1
+        self.shadows: list[DDPG] = [make_agent(algorithm, dim, ddpg=config, seed=int(s),
+                                               bc_alpha=bc_alpha) for s in seeds]
+        self.bc_alpha = bc_alpha
+        self.actor = stack_params([a.actor for a in self.shadows], device)
+        self.critic = stack_params([a.critic for a in self.shadows], device)
+        self.actor_target = stack_params([a.actor_target for a in self.shadows], device)
+        self.critic_target = stack_params([a.critic_target for a in self.shadows], device)
+        for p in (*self.actor_target.values(), *self.critic_target.values()):
+            p.requires_grad_(False)
+        self.actor_opt = StackedAdam(list(self.actor.values()), config.actor_lr)
+        self.critic_opt = StackedAdam(list(self.critic.values()), config.critic_lr)
+        self.updates = np.zeros(self.n, dtype=np.int64)
+        self.actor_updates = np.zeros(self.n, dtype=np.int64)
+
+    # -- the networks ---------------------------------------------------------------------
+    def actor_pre(self, params: Params, state: torch.Tensor) -> torch.Tensor:
+        """Pre-tanh actor output, ``(N, batch, 1)``."""
+        return mlp_forward(params, state, self.layers, self.config.activation)
+
+    def act_fn(self, params: Params, state: torch.Tensor) -> torch.Tensor:
+        """Accelerations of each member's actor."""
+        return torch.tanh(self.actor_pre(params, state)) * _SCALE + _BIAS
+
+    def q_fn(self, params: Params, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Each member's Q(s, a), the action scaled to [-1, 1] first."""
+        a = (action - _BIAS) / _SCALE
+        return mlp_forward(params, torch.cat([state, a], dim=-1), self.layers,
+                           self.config.activation)
+
+    @torch.no_grad()
+    def act(self, states: torch.Tensor) -> np.ndarray:
+        """Deterministic actions ``(N, batch)`` for per-member states ``(N, batch, D)``."""
+        a = self.act_fn(self.actor, states.to(self.device))
+        return a[..., 0].cpu().numpy()
+
+    # -- one update of every member in ``mask`` -------------------------------------------
+    def update(self, batch: Batch, mask: np.ndarray, update_actor: bool = True) -> np.ndarray:
+        """:meth:`DDPG.update` of each member in ``mask`` on its slice of ``batch``.
+
+        Returns:
+            the members' critic losses (NaN for members not updated).
+        """
+        cfg = self.config
+        with torch.no_grad():
+            next_q = self.q_fn(self.critic_target, batch.next_state,
+                               self.act_fn(self.actor_target, batch.next_state))
+            y = batch.reward + cfg.gamma * (1.0 - batch.done) * next_q
+        q = self.q_fn(self.critic, batch.state, batch.action)
+        losses = ((q - y) ** 2).mean(dim=(1, 2))
+        grads = torch.autograd.grad(losses.sum(), list(self.critic.values()))
+        self.critic_opt.step(grads, mask)
+        self.updates = self.updates + mask
+        if update_actor:
+            amask = mask & (self.updates % cfg.policy_frequency == 0)
+            if amask.any():
+                loss = self.actor_losses(batch).sum()
+                agrads = torch.autograd.grad(loss, list(self.actor.values()))
+                self.actor_opt.step(agrads, amask)
+                self.actor_updates = self.actor_updates + amask
+        self._polyak(mask)
+        out = losses.detach().cpu().numpy().astype(np.float64)
+        out[~mask] = np.nan
+        return out
+
+    def saturation_losses(self, pre: torch.Tensor) -> torch.Tensor:
+        """:meth:`DDPG.saturation_loss` per member."""
+        cfg = self.config
+        excess = torch.relu(pre.abs() - cfg.saturation_margin)
+        return cfg.saturation_penalty * (excess ** 2).mean(dim=(1, 2))
+
+    def actor_losses(self, batch: Batch) -> torch.Tensor:
+        """Each member's actor loss (DDPG's, or TD3+BC's when ``bc_alpha > 0``)."""
+        critic = {k: v.detach() for k, v in self.critic.items()}
+        pre = self.actor_pre(self.actor, batch.state)
+        action = torch.tanh(pre) * _SCALE + _BIAS
+        q = self.q_fn(critic, batch.state, action)
+        if self.bc_alpha > 0:
+            lam = self.bc_alpha / (q.abs().mean(dim=(1, 2)).detach() + 1e-6)
+            bc = (((action - batch.action) / _SCALE) ** 2).mean(dim=(1, 2))
+            return -lam * q.mean(dim=(1, 2)) + bc + self.saturation_losses(pre)
+        return -q.mean(dim=(1, 2)) + self.saturation_losses(pre)
+
+    @torch.no_grad()
+    def _polyak(self, mask: np.ndarray) -> None:
+        tau = self.config.tau
+        full = bool(mask.all())
+        keep = torch.as_tensor(mask, device=self.device)
+        for target, source in ((self.actor_target, self.actor),
+                               (self.critic_target, self.critic)):
+            for name, tp in target.items():
+                new = (tp * (1.0 - tau)).add_(source[name], alpha=tau)
+                if full:
+                    tp.copy_(new)
+                else:
+                    tp.copy_(torch.where(keep.view((-1,) + (1,) * (tp.dim() - 1)), new, tp))
+
+    # -- the members as plain agents --------------------------------------------------------
+    @torch.no_grad()
+    def to_shadows(self) -> None:
+        """Copy the stacked state into the plain agents (networks, Adams, counters)."""
+        for i, ag in enumerate(self.shadows):
+            for module, stacked in ((ag.actor, self.actor), (ag.critic, self.critic),
+                                    (ag.actor_target, self.actor_target),
+                                    (ag.critic_target, self.critic_target)):
+                for name, p in module.named_parameters():
+                    p.copy_(stacked[name][i].cpu())
+            for opt, sopt in ((ag.actor_opt, self.actor_opt), (ag.critic_opt, self.critic_opt)):
+                params = [p for g in opt.param_groups for p in g['params']]
+                opt.state.clear()
+                opt.state.update(sopt.member_state(i, params))
+            ag.updates, ag.actor_updates = int(self.updates[i]), int(self.actor_updates[i])
+
+    @torch.no_grad()
+    def from_shadows(self) -> None:
+        """Copy the plain agents' state into the stacked tensors."""
+        for i, ag in enumerate(self.shadows):
+            for module, stacked in ((ag.actor, self.actor), (ag.critic, self.critic),
+                                    (ag.actor_target, self.actor_target),
+                                    (ag.critic_target, self.critic_target)):
+                for name, p in module.named_parameters():
+                    stacked[name][i] = p.detach().to(self.device)
+            self.actor_opt.load_member(i, ag.actor_opt)
+            self.critic_opt.load_member(i, ag.critic_opt)
+            self.updates[i], self.actor_updates[i] = ag.updates, ag.actor_updates
+
+
+# ==== The members' bookkeeping ==============================================================
+class _Member:
+    """One run of the population: its config, data, generator, counters and logs."""
+
+    def __init__(self, config: TrainConfig, out: Path, dim: int) -> None:
+        self.cfg = config
+        self.out = Path(out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.replay = ReplayBuffer(dim, config.replay_size, seed=config.seed)
+        self.rng = np.random.default_rng(config.seed)
+        self.state = TrainState()
+        self.prog: _CsvLog | None = None
+        self.tests: _CsvLog | None = None
+        self.writer: Any = None
+
+    @property
+    def state_path(self) -> Path:
+        return self.out / 'train_state.pt'
+
+    def updates_for(self, steps: int) -> int:
+        """:meth:`Trainer._updates_for`: the updates ``steps`` new steps buy."""
+        cfg = self.cfg
+        if self.state.env_steps < cfg.warmup_steps or self.replay.size < 2 * cfg.ddpg.batch_size:
+            return 0
+        return int(round(steps * cfg.updates_per_step))
+
+
+class PopulationTrainer:
+    """Train ``seeds`` of ``config`` together; member ``i`` writes into ``out_dirs[i]``.
+
+    Args:
+        config: the configuration (its ``seed`` is replaced by each member's).
+        seeds: the members' seeds (distinct).
+        out_dirs: one output folder per member (the single trainer's layout).
+        device: torch device of the networks and updates ('cpu' or 'cuda').
+        sim_config: simulator configuration.
+        bc_alpha: TD3+BC weight (ddpg and t_ddpg only).
+        tensorboard: write each member's TensorBoard events into its ``tb`` folder.
+
+    A folder holding a ``train_state.pt`` resumes that member (all members must then be
+    at the same episode, as a population checkpoints them together).
+    """
+
+    def __init__(self, config: TrainConfig, seeds: Sequence[int], out_dirs: Sequence[Path],
+                 device: str | torch.device = 'cpu', sim_config: SimConfig | None = None,
+                 bc_alpha: float = 0.0, tensorboard: bool = False) -> None:
+        """Build the members and the stacked agent; resume from the folders when possible."""
+        if config.algorithm == 't_maml_ddpg':
+            raise ValueError('the population trainer does not run t_maml_ddpg yet; '
+                             'train its seeds with the single trainer (train without --seeds)')
+        if len(seeds) < 1 or len(set(seeds)) != len(seeds) or len(out_dirs) != len(seeds):
+            raise ValueError(f'need distinct seeds and one output folder per seed, got '
+                             f'seeds {list(seeds)} and {len(out_dirs)} folders')
+        self.cfg = config
+        self.device = torch.device(device)
+        torch.set_num_threads(config.torch_threads)
+        self.sim_config = sim_config
+        dim = state_dim(config.frames)
+        self.members = [_Member(replace(config, seed=int(s)), Path(o), dim)
+                        for s, o in zip(seeds, out_dirs, strict=True)]
+        self.agent = PopulationAgent(config.algorithm, dim, config.ddpg, seeds, self.device,
+                                     bc_alpha=bc_alpha)
+        self.resumed = self._maybe_resume()
+        if tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+            for m in self.members:
+                m.writer = SummaryWriter(str(m.out / 'tb'))
+
+    @property
+    def n(self) -> int:
+        """Members."""
+        return len(self.members)
+
+    @property
+    def episodes(self) -> int:
+        """Episodes each member has trained (they advance together)."""
+        return self.members[0].state.episodes
+
+    # -- persistence ------------------------------------------------------------------------
+    def _maybe_resume(self) -> bool:
+        have = [m.state_path.exists() for m in self.members]
+        if not any(have):
+            for m in self.members:
+                for name in ('progress.csv', 'tests.csv'):
+                    (m.out / name).unlink(missing_ok=True)
+            return False
+        if not all(have):
+            missing = [str(m.out) for m, h in zip(self.members, have, strict=True) if not h]
+            raise ValueError(f'some members have no train_state.pt ({missing}); resume a '
+                             f'population with the seeds and folders it was started with')
+        for m, ag in zip(self.members, self.agent.shadows, strict=True):
+            data = load_checkpoint(m.state_path)
+            if data['metadata'].get('train_config') != _jsonable(asdict(m.cfg)):
+                raise ValueError(f'{m.state_path} was written by a run with another config; '
+                                 f'use new output folders or the same config to resume')
+            ag.load_state_dict(data['agent'])
+            m.replay.load_state_dict(data['replay'])
+            m.rng.bit_generator.state = data['rng']
+            m.state = TrainState(**data['counters'])
+            for name in ('progress.csv', 'tests.csv'):
+                _truncate_csv(m.out / name, 'episode', m.state.episodes)
+        counts = {m.state.episodes for m in self.members}
+        if len(counts) != 1:
+            raise ValueError(f'the members were checkpointed at different episodes '
+                             f'{sorted(counts)} (killed while saving); resume each with the '
+                             f'single trainer, or restart the population')
+        self.agent.from_shadows()
+        return True
+
+    def save_state(self) -> None:
+        """Write every member's resumable state (the single trainer's format)."""
+        self.agent.to_shadows()
+        for m, ag in zip(self.members, self.agent.shadows, strict=True):
+            meta = make_metadata(m.cfg.algorithm, m.cfg.frames, m.cfg.ddpg.hidden,
+                                 m.cfg.ddpg.activation, kind='train_state',
+                                 train_config=_jsonable(asdict(m.cfg)))
+            save_checkpoint(m.state_path, meta, {
+                'agent': ag.state_dict(), 'replay': m.replay.state_dict(),
+                'rng': m.rng.bit_generator.state, 'torch_rng': torch.get_rng_state(),
+                'counters': asdict(m.state), 'task_queue': []})
+
+    def save_policy(self, i: int, path: Path, name: str | None = None) -> Path:
+        """Write member ``i``'s actor as a planner checkpoint (as ``Trainer.save_policy``)."""
+        self.agent.to_shadows()
+        m = self.members[i]
+        meta = make_metadata(m.cfg.algorithm, m.cfg.frames, m.cfg.ddpg.hidden,
+                             m.cfg.ddpg.activation, name=name or m.cfg.algorithm,
+                             episodes=m.state.episodes, env_steps=m.state.env_steps,
+                             seed=m.cfg.seed, train_config=_jsonable(asdict(m.cfg)))
+        return save_checkpoint(path, meta, {'actor': self.agent.shadows[i].actor.state_dict()})
+
+    # -- acting -----------------------------------------------------------------------------
+    def _member_actions(self, states: np.ndarray, owner: np.ndarray,
+                        members: Sequence[int]) -> dict[int, np.ndarray]:
+        """Deterministic float32 actions of ``members`` for their rows of ``states``."""
+        if not members:
+            return {}
+        rows = {i: np.flatnonzero(owner == i) for i in members}
+        width = max(len(r) for r in rows.values())
+        pad = np.zeros((self.n, width, states.shape[1]), dtype=np.float32)
+        for i, r in rows.items():
+            pad[i, :len(r)] = states[r]
+        a = self.agent.act(torch.from_numpy(pad))
+        return {i: a[i, :len(r)].astype(np.float32) for i, r in rows.items()}
+
+    def _explore_policy(self, per_member: int) -> Any:
+        noise = _SCALE * self.cfg.ddpg.exploration_noise * 2.0     # as DDPG.act
+
+        def policy(states: np.ndarray, snaps: Any) -> np.ndarray:
+            owner = np.asarray(snaps.episode_indices) // per_member
+            learned = [i for i, m in enumerate(self.members)
+                       if m.state.env_steps >= m.cfg.warmup_steps and (owner == i).any()]
+            acts = self._member_actions(states, owner, learned)
+            out = np.empty(len(states))
+            for i, m in enumerate(self.members):
+                r = np.flatnonzero(owner == i)
+                if len(r) == 0:
+                    continue
+                if i not in acts:
+                    out[r] = m.rng.uniform(ACTION_MIN, ACTION_MAX, size=len(r))
+                    continue
+                a = acts[i] + m.rng.normal(0.0, noise, size=len(r))
+                out[r] = np.clip(a, _BIAS - _SCALE, _BIAS + _SCALE).astype(np.float32)
+            return out
+        return policy
+
+    def _greedy_policy(self, per_member: int) -> Any:
+        def policy(states: np.ndarray, snaps: Any) -> np.ndarray:
+            owner = np.asarray(snaps.episode_indices) // per_member
+            acts = self._member_actions(states, owner, sorted(set(owner.tolist())))
+            out = np.empty(len(states))
+            for i, a in acts.items():
+                out[owner == i] = a
+            return out
+        return policy
+
+    def evaluate(self, seeds: list[int]) -> list[list[Episode]]:
+        """Each member's deterministic episodes on ``seeds`` (nothing is learned)."""
+        eps = run_episodes([s for _ in self.members for s in seeds],
+                           self._greedy_policy(len(seeds)), self.cfg.frames,
+                           config=self.sim_config)
+        k = len(seeds)
+        return [eps[i * k:(i + 1) * k] for i in range(self.n)]
+
+    # -- learning ---------------------------------------------------------------------------
+    def _sample(self, mask: np.ndarray) -> Batch:
+        bs = self.cfg.ddpg.batch_size
+        empty = [np.zeros((bs, d), np.float32) for d in (self.agent.dim, 1, 1,
+                                                          self.agent.dim, 1)]
+        parts: list[list[np.ndarray]] = [[], [], [], [], []]
+        for m, use in zip(self.members, mask, strict=True):
+            b = m.replay.sample(bs) if use else None
+            for j in range(5):
+                parts[j].append(b[j].numpy() if b is not None else empty[j])
+        dev = self.device
+        return Batch(*(torch.from_numpy(np.stack(p)).to(dev) for p in parts))
+
+    def _iteration(self) -> list[list[Episode]]:
+        """Every member collects its next episodes and learns from them."""
+        cfg = self.cfg
+        n = min(cfg.parallel_episodes, cfg.episodes - self.episodes)
+        seeds = [training_seed(m.cfg.seed, m.state.episodes + j)
+                 for m in self.members for j in range(n)]
+        eps = run_episodes(seeds, self._explore_policy(n), cfg.frames,
+                           config=self.sim_config, record=True)
+        per = [eps[i * n:(i + 1) * n] for i in range(self.n)]
+        todo = []
+        for m, mine in zip(self.members, per, strict=True):
+            for ep in mine:
+                m.replay.add(ep.states, ep.actions, ep.rewards, ep.next_states, ep.terminals)
+                m.state.env_steps += ep.steps
+            todo.append(m.updates_for(sum(e.steps for e in mine)))
+        left = np.asarray(todo, dtype=np.int64)
+        for u in range(int(left.max(initial=0))):
+            mask = left > u
+            self.agent.update(self._sample(mask), mask)
+        return per
+
+    # -- the loop ---------------------------------------------------------------------------
+    def train(self, progress: bool = True, stop_after: int | None = None) -> list[TrainState]:
+        """Train every member to the budget (or ``stop_after`` episodes); log, test, save.
+
+        Returns:
+            each member's counters at the end.
+        """
+        cfg = self.cfg
+        test_seeds = [TEST_BANK_SEED + i for i in range(cfg.test_bank_size)]
+        bar = None
+        if progress:
+            from tqdm import tqdm
+            seeds = ','.join(str(m.cfg.seed) for m in self.members)
+            bar = tqdm(total=cfg.episodes, initial=self.episodes, unit='ep',
+                       desc=f'{cfg.algorithm} seeds {seeds}', dynamic_ncols=True)
+        for m in self.members:
+            m.prog = _CsvLog(m.out / 'progress.csv', PROGRESS_HEADER)
+            m.tests = _CsvLog(m.out / 'tests.csv', TESTS_HEADER)
+        if self.episodes == 0 and self.members[0].state.tests == 0:
+            self._test(test_seeds)
+        t_start = time.monotonic() - self.members[0].state.wall_time
+        last_ckpt = self.episodes
+        while self.episodes < cfg.episodes:
+            if stop_after is not None and self.episodes >= stop_after:
+                break
+            per = self._iteration()
+            for j in range(len(per[0])):
+                wall = time.monotonic() - t_start
+                for i, m in enumerate(self.members):
+                    ep = per[i][j]
+                    m.state.episodes += 1
+                    m.state.recent_outcomes = (m.state.recent_outcomes + [ep.outcome])[-50:]
+                    m.state.wall_time = wall
+                    assert m.prog is not None
+                    m.prog.write([m.state.episodes, m.state.env_steps, round(wall, 2),
+                                  ep.seed, ep.outcome, ep.steps, round(ep.episode_return, 3),
+                                  int(self.agent.updates[i]), int(self.agent.actor_updates[i])])
+                    if m.writer is not None:
+                        m.writer.add_scalar('train/return', ep.episode_return, m.state.episodes)
+                if self.episodes % cfg.eval_every == 0:
+                    self._test(test_seeds)
+            if bar is not None:
+                recent = [o for m in self.members for o in m.state.recent_outcomes]
+                rate = sum(o == Outcome.PASSED for o in recent) / max(len(recent), 1)
+                bar.n = self.episodes
+                bar.set_postfix(pass_rate=f'{rate:.2f}',
+                                steps=sum(m.state.env_steps for m in self.members))
+                bar.refresh()
+            if self.episodes - last_ckpt >= cfg.checkpoint_every:
+                self.save_state()
+                last_ckpt = self.episodes
+        self.save_state()
+        if bar is not None:
+            bar.close()
+        for m in self.members:
+            if m.writer is not None:
+                m.writer.flush()
+        return [m.state for m in self.members]
+
+    def _test(self, seeds: list[int]) -> None:
+        for m, eps in zip(self.members, self.evaluate(seeds), strict=True):
+            row = bank_metrics(eps)
+            assert m.tests is not None
+            m.tests.write([m.state.tests, m.state.episodes, m.state.env_steps,
+                           round(m.state.wall_time, 2)] + [round(v, 4) for v in row.values()])
+            if m.writer is not None:
+                for key, v in row.items():
+                    m.writer.add_scalar(f'test/{key}', v, m.state.episodes)
+            m.state.tests += 1

@@ -1,0 +1,158 @@
+"""The population trainer: a member trained among N is the run trained alone."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from tmaml_planner.learning.agents import DDPG, Batch, DDPGConfig
+from tmaml_planner.learning.population import PopulationAgent, PopulationTrainer, StackedAdam
+from tmaml_planner.learning.sim_training import TrainConfig, Trainer, config_from_dict
+from tmaml_planner.policies import ActorPolicy
+
+TINY = {'episodes': 12, 'warmup_steps': 300, 'eval_every': 6, 'test_bank_size': 2,
+        'checkpoint_every': 4, 'parallel_episodes': 2, 'replay_size': 20_000,
+        'updates_per_step': 0.5, 'ddpg': {'hidden': [32, 32], 'batch_size': 32}}
+NETS = ('actor', 'critic', 'actor_target', 'critic_target')
+TOL = 1e-5
+
+
+def tiny(algorithm: str, **kw) -> TrainConfig:
+    return config_from_dict({**TINY, 'algorithm': algorithm, **kw})
+
+
+def rows(path: Path) -> list[list[str]]:
+    """Read a CSV log without its wall-time column."""
+    lines = [line.split(',') for line in path.read_text().splitlines()]
+    i = lines[0].index('wall_time_s')
+    return [r[:i] + r[i + 1:] for r in lines]
+
+
+def member(pop: PopulationTrainer, i: int) -> dict[str, torch.Tensor]:
+    return {f'{net}.{k}': v[i].detach() for net in NETS
+            for k, v in getattr(pop.agent, net).items()}
+
+
+def close(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> float:
+    assert a.keys() == b.keys()
+    return max(float((a[k] - b[k]).abs().max()) for k in a)
+
+
+def run(cfg: TrainConfig, seeds: list[int], root: Path, **kw) -> PopulationTrainer:
+    pop = PopulationTrainer(cfg, seeds, [root / f's{s}' for s in seeds])
+    pop.train(progress=False, **kw)
+    return pop
+
+
+@pytest.mark.parametrize('algorithm,bc_alpha', [('t_ddpg', 0.0), ('ddpg', 2.5)])
+def test_member_of_a_population_is_the_same_run_as_alone(tmp_path, algorithm, bc_alpha):
+    cfg = tiny(algorithm)
+    alone = PopulationTrainer(cfg, [0], [tmp_path / 'alone'], bc_alpha=bc_alpha)
+    alone.train(progress=False)
+    pop = PopulationTrainer(cfg, [2, 0, 1], [tmp_path / f'p{s}' for s in (2, 0, 1)],
+                            bc_alpha=bc_alpha)
+    pop.train(progress=False)
+    assert alone.agent.updates[0] >= 1000 and alone.agent.actor_updates[0] >= 1000
+    if algorithm == 't_ddpg':   # members bought different update counts: masked steps ran
+        assert len(set(pop.agent.updates.tolist())) > 1
+    assert pop.agent.updates[1] == alone.agent.updates[0]
+    assert close(member(alone, 0), member(pop, 1)) <= TOL
+    for name in ('progress.csv', 'tests.csv'):             # the same episodes and tests
+        assert rows(tmp_path / 'alone' / name) == rows(tmp_path / 'p0' / name)
+    assert rows(tmp_path / 'p1' / 'progress.csv') != rows(tmp_path / 'p0' / 'progress.csv')
+
+
+def test_population_of_one_is_the_single_trainer_up_to_rounding(tmp_path):
+    """The same algorithm as DDPG.update; the same data, generators and first episodes."""
+    cfg = DDPGConfig(hidden=(32, 32), batch_size=32)
+    single = DDPG(48, cfg, seed=3)
+    pop = PopulationAgent('t_ddpg', 48, cfg, [3], torch.device('cpu'))
+    g = torch.Generator().manual_seed(0)
+    for _ in range(3):
+        b = Batch(torch.randn(32, 48, generator=g), torch.rand(32, 1, generator=g) * 9 - 6,
+                  torch.randn(32, 1, generator=g), torch.randn(32, 48, generator=g),
+                  (torch.rand(32, 1, generator=g) < 0.1).float())
+        single.update(b)
+        pop.update(Batch(*(t.unsqueeze(0) for t in b)), np.ones(1, bool))
+    for net in NETS:
+        for name, p in getattr(single, net).named_parameters():
+            assert torch.allclose(p, getattr(pop, net)[name][0], rtol=0, atol=1e-6), name
+    # A short run: warm-up, then an iteration after 30 updates: the same episodes. (After
+    # hundreds of updates the rounding differences show in the returns' third decimal:
+    # Adam's normalised step amplifies them where a gradient is near zero.)
+    short = tiny('t_ddpg', episodes=4, updates_per_step=0.05)
+    tr = Trainer(short, tmp_path / 'single', tensorboard=False)
+    tr.train(progress=False)
+    run(short, [0], tmp_path)
+    assert rows(tmp_path / 'single' / 'progress.csv') == rows(tmp_path / 's0' / 'progress.csv')
+
+
+def test_population_resumes_where_it_stopped(tmp_path):
+    cfg = tiny('t_ddpg')
+    ref = run(cfg, [0, 1], tmp_path / 'ref')
+    part = run(cfg, [0, 1], tmp_path / 'run', stop_after=6)     # checkpoint at 4, stop at 6
+    assert part.episodes == 6
+    resumed = PopulationTrainer(cfg, [0, 1], [tmp_path / 'run' / f's{s}' for s in (0, 1)])
+    assert resumed.resumed and resumed.episodes == 6
+    # A member's state is the single trainer's format: Trainer resumes it as well.
+    single = Trainer(TrainConfig(**{**cfg.__dict__, 'seed': 1}), tmp_path / 'run' / 's1',
+                     tensorboard=False)
+    assert single.resumed and single.state.episodes == 6
+    assert single.agent.updates == resumed.agent.updates[1]
+    for name, p in single.agent.critic.named_parameters():
+        assert torch.equal(p, resumed.agent.critic[name][1].detach())
+    resumed.train(progress=False)
+    for i in range(2):
+        assert close(member(ref, i), member(resumed, i)) <= TOL
+        for name in ('progress.csv', 'tests.csv'):
+            assert rows(tmp_path / 'ref' / f's{i}' / name) == \
+                rows(tmp_path / 'run' / f's{i}' / name)
+
+
+def test_member_policies_are_planner_checkpoints(tmp_path):
+    cfg = tiny('t_ddpg', episodes=4)
+    pop = run(cfg, [0, 1], tmp_path)
+    states = np.random.default_rng(0).normal(size=(5, pop.agent.dim)).astype(np.float32)
+    want = pop.agent.act(torch.from_numpy(np.stack([states, states])))
+    for i in range(2):
+        path = pop.save_policy(i, tmp_path / f'policy{i}.pt')
+        policy = ActorPolicy(path)
+        assert policy.k == 4 and policy.metadata['seed'] == i
+        assert policy.metadata['episodes'] == 4
+        with torch.no_grad():
+            got = policy.actor(torch.from_numpy(states))[:, 0].numpy()
+        np.testing.assert_allclose(got, want[i], atol=1e-5)
+
+
+def test_stacked_adam_is_one_adam_per_member_and_skips_masked_members():
+    torch.manual_seed(0)
+    ref = [torch.randn(4, 3, requires_grad=True) for _ in range(3)]
+    opts = [torch.optim.Adam([p], lr=1e-2) for p in ref]
+    stacked = torch.stack([p.detach() for p in ref]).clone()
+    adam = StackedAdam([stacked], lr=1e-2)
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        mask = rng.random(3) < 0.7
+        grads = torch.randn(3, 4, 3)
+        before = stacked.clone()
+        adam.step([grads], mask)
+        for i in range(3):
+            if mask[i]:
+                ref[i].grad = grads[i].clone()
+                opts[i].step()
+            else:
+                assert torch.equal(stacked[i], before[i])
+    for i in range(3):
+        assert torch.allclose(stacked[i], ref[i].detach(), rtol=0, atol=1e-6)
+        assert adam.steps[i] == opts[i].state[ref[i]]['step']
+
+
+def test_population_refuses_what_it_cannot_run(tmp_path):
+    with pytest.raises(ValueError, match='t_maml_ddpg'):
+        PopulationTrainer(tiny('t_maml_ddpg'), [0], [tmp_path])
+    with pytest.raises(ValueError, match='distinct seeds'):
+        PopulationTrainer(tiny('t_ddpg'), [0, 0], [tmp_path / 'a', tmp_path / 'b'])
+    run(tiny('t_ddpg', episodes=4), [0], tmp_path)
+    with pytest.raises(ValueError, match='no train_state'):
+        PopulationTrainer(tiny('t_ddpg', episodes=4), [0, 1], [tmp_path / 's0', tmp_path / 'x'])
