@@ -129,14 +129,14 @@ def test_stacked_adam_is_one_adam_per_member_and_skips_masked_members():
     torch.manual_seed(0)
     ref = [torch.randn(4, 3, requires_grad=True) for _ in range(3)]
     opts = [torch.optim.Adam([p], lr=1e-2) for p in ref]
-    stacked = torch.stack([p.detach() for p in ref]).clone()
-    adam = StackedAdam([stacked], lr=1e-2)
+    stacked = torch.stack([p.detach().reshape(-1) for p in ref]).clone()
+    adam = StackedAdam(stacked, lr=1e-2)
     rng = np.random.default_rng(0)
     for _ in range(50):
         mask = rng.random(3) < 0.7
         grads = torch.randn(3, 4, 3)
         before = stacked.clone()
-        adam.step([grads], mask)
+        adam.step(grads.reshape(3, -1), mask)
         for i in range(3):
             if mask[i]:
                 ref[i].grad = grads[i].clone()
@@ -144,7 +144,7 @@ def test_stacked_adam_is_one_adam_per_member_and_skips_masked_members():
             else:
                 assert torch.equal(stacked[i], before[i])
     for i in range(3):
-        assert torch.allclose(stacked[i], ref[i].detach(), rtol=0, atol=1e-6)
+        assert torch.allclose(stacked[i], ref[i].detach().reshape(-1), rtol=0, atol=1e-6)
         assert adam.steps[i] == opts[i].state[ref[i]]['step']
 
 

@@ -64,21 +64,51 @@ _ACT = {'relu': torch.relu, 'silu': torch.nn.functional.silu, 'tanh': torch.tanh
 
 
 # ==== Stacked networks ======================================================================
-def stack_params(modules: Sequence[torch.nn.Module], device: torch.device) -> Params:
-    """``{name: (N, *shape)}`` leaves from N modules of one architecture."""
-    names = [n for n, _ in modules[0].named_parameters()]
-    out: Params = {}
-    for name in names:
-        t = torch.stack([dict(m.named_parameters())[name].detach() for m in modules])
-        out[name] = t.to(device).clone().requires_grad_(True)
-    return out
+class Stacked:
+    """One network of N members: a flat ``(N, P)`` buffer and its named parameter views.
+
+    ``params[name]`` is the ``(N, *shape)`` view of the buffer for the module parameter
+    ``name`` (a leaf when ``grad``); optimiser and polyak steps work on :attr:`flat` in a
+    few element-wise operations instead of a few per parameter.
+    """
+
+    def __init__(self, modules: Sequence[torch.nn.Module], device: torch.device,
+                 grad: bool) -> None:
+        """Stack the parameters of ``modules`` (one architecture) onto ``device``."""
+        names = [n for n, _ in modules[0].named_parameters()]
+        self.shapes = [(n, tuple(dict(modules[0].named_parameters())[n].shape)) for n in names]
+        self.n = len(modules)
+        cols = [torch.stack([dict(m.named_parameters())[n].detach().reshape(-1)
+                             for m in modules]) for n in names]
+        self.flat = torch.cat(cols, dim=1).to(device).contiguous()
+        self.params = self.views(self.flat)
+        if grad:
+            for v in self.params.values():
+                v.requires_grad_(True)
+
+    def views(self, flat: torch.Tensor) -> Params:
+        """Named ``(N, *shape)`` views of a ``(N, P)`` buffer laid out as :attr:`flat`."""
+        out: Params = {}
+        off = 0
+        for name, shape in self.shapes:
+            size = int(np.prod(shape))
+            out[name] = flat[:, off:off + size].view(flat.shape[0], *shape)
+            off += size
+        return out
+
+    def flat_grad(self, grads: Sequence[torch.Tensor]) -> torch.Tensor:
+        """The gradients of :attr:`params` (in order) as one ``(N, P)`` tensor."""
+        return torch.cat([g.reshape(self.n, -1) for g in grads], dim=1)
 
 
 def mlp_forward(params: Params, x: torch.Tensor, layers: int, activation: str) -> torch.Tensor:
     """Run each member's ``networks.mlp`` on its slice of ``x`` ``(N, batch, in)``."""
     act = _ACT[activation]
     for i in range(layers):
-        w, b = params[f'net.{2 * i}.weight'], params[f'net.{2 * i}.bias']
+        # Contiguous copies: a member's row of the flat buffer is contiguous for N = 1
+        # only, and the kernels (and their rounding) follow the layout.
+        w = params[f'net.{2 * i}.weight'].contiguous()
+        b = params[f'net.{2 * i}.bias'].contiguous()
         if w.shape[1] == 1:
             # A one-unit layer as a product and a sum: a batched matrix-vector product
             # takes another kernel for one member than for several (it rounds differently).
@@ -91,69 +121,68 @@ def mlp_forward(params: Params, x: torch.Tensor, layers: int, activation: str) -
 
 
 class StackedAdam:
-    """Adam over stacked parameters with per-member step counts and a member mask.
+    """Adam over a ``(N, P)`` buffer with per-member step counts and a member mask.
 
     The arithmetic of ``torch.optim.Adam`` (defaults: betas 0.9, 0.999, eps 1e-8, no
-    weight decay) on each member's slice; a member left out of ``mask`` is not touched.
+    weight decay) on each member's row, to float rounding; a member left out of ``mask``
+    is not touched (its row, moments and step count are restored after the step).
     """
 
-    def __init__(self, params: Sequence[torch.Tensor], lr: float,
+    def __init__(self, flat: torch.Tensor, lr: float,
                  betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> None:
-        """Zero moments and step counts for the stacked ``params``."""
-        self.params = list(params)
+        """Zero moments and step counts for the members' rows of ``flat``."""
+        self.flat = flat
         self.lr, self.betas, self.eps = float(lr), betas, float(eps)
-        n = self.params[0].shape[0]
-        self.exp_avg = [torch.zeros_like(p) for p in self.params]
-        self.exp_avg_sq = [torch.zeros_like(p) for p in self.params]
-        self.steps = np.zeros(n, dtype=np.int64)
+        self.exp_avg = torch.zeros_like(flat)
+        self.exp_avg_sq = torch.zeros_like(flat)
+        self.steps = np.zeros(flat.shape[0], dtype=np.int64)
 
     @torch.no_grad()
-    def step(self, grads: Sequence[torch.Tensor], mask: np.ndarray) -> None:
+    def step(self, grad: torch.Tensor, mask: np.ndarray) -> None:
         """One Adam step of the members in ``mask`` (bool, one per member)."""
         b1, b2 = self.betas
+        p, m, v = self.flat, self.exp_avg, self.exp_avg_sq
+        skip = np.flatnonzero(~mask)
+        if skip.size == len(mask):
+            return
+        saved = [t[skip].clone() for t in (p, m, v)] if skip.size else []
         self.steps = self.steps + mask.astype(np.int64)
         steps = np.maximum(self.steps, 1).astype(np.float64)
-        bc1 = 1.0 - b1 ** steps
-        bc2_sqrt = np.sqrt(1.0 - b2 ** steps)
-        dev = self.params[0].device
-        size = torch.as_tensor(self.lr / bc1, dtype=torch.float32, device=dev)
-        bc2 = torch.as_tensor(bc2_sqrt, dtype=torch.float32, device=dev)
-        full = bool(mask.all())
-        keep = torch.as_tensor(mask, device=dev)
-        for p, g, m, v in zip(self.params, grads, self.exp_avg, self.exp_avg_sq, strict=True):
-            shape = (-1,) + (1,) * (p.dim() - 1)
-            m_new = torch.lerp(m, g, 1.0 - b1)
-            v_new = (v * b2).addcmul_(g, g, value=1.0 - b2)
-            denom = (v_new.sqrt() / bc2.view(shape)).add_(self.eps)
-            p_new = p - size.view(shape) * m_new / denom
-            if full:
-                m.copy_(m_new)
-                v.copy_(v_new)
-                p.copy_(p_new)
-            else:
-                k = keep.view(shape)
-                m.copy_(torch.where(k, m_new, m))
-                v.copy_(torch.where(k, v_new, v))
-                p.copy_(torch.where(k, p_new, p))
+        dev = p.device
+        size = torch.as_tensor(self.lr / (1.0 - b1 ** steps), dtype=torch.float32,
+                               device=dev).view(-1, 1)
+        bc2 = torch.as_tensor(np.sqrt(1.0 - b2 ** steps), dtype=torch.float32,
+                              device=dev).view(-1, 1)
+        m.mul_(b1).add_(grad, alpha=1.0 - b1)
+        v.mul_(b2).addcmul_(grad, grad, value=1.0 - b2)
+        denom = (v.sqrt() / bc2).add_(self.eps)
+        p.sub_(size * m / denom)
+        if skip.size:
+            idx = torch.as_tensor(skip, device=dev)
+            for t, old in zip((p, m, v), saved, strict=True):
+                t[idx] = old
 
-    def member_state(self, i: int, params: Sequence[torch.nn.Parameter]) -> dict[Any, Any]:
+    def member_state(self, i: int, stacked: Stacked,
+                     params: Sequence[torch.nn.Parameter]) -> dict[Any, Any]:
         """Member ``i``'s state in ``torch.optim.Adam``'s per-parameter layout."""
         if self.steps[i] == 0:
             return {}
+        m, v = stacked.views(self.exp_avg[i:i + 1]), stacked.views(self.exp_avg_sq[i:i + 1])
         return {p: {'step': torch.tensor(float(self.steps[i])),
-                    'exp_avg': m[i].detach().cpu().clone(),
-                    'exp_avg_sq': v[i].detach().cpu().clone()}
-                for p, m, v in zip(params, self.exp_avg, self.exp_avg_sq, strict=True)}
+                    'exp_avg': m[name][0].detach().cpu().clone(),
+                    'exp_avg_sq': v[name][0].detach().cpu().clone()}
+                for p, (name, _) in zip(params, stacked.shapes, strict=True)}
 
     @torch.no_grad()
-    def load_member(self, i: int, opt: torch.optim.Optimizer) -> None:
+    def load_member(self, i: int, stacked: Stacked, opt: torch.optim.Optimizer) -> None:
         """Copy member ``i``'s moments and step count from a single run's Adam."""
         params = [p for g in opt.param_groups for p in g['params']]
         st = [opt.state.get(p, {}) for p in params]
         self.steps[i] = int(float(st[0]['step'])) if st and 'step' in st[0] else 0
-        for s, m, v in zip(st, self.exp_avg, self.exp_avg_sq, strict=True):
-            m[i] = s['exp_avg'].to(m.device) if s else 0.0
-            v[i] = s['exp_avg_sq'].to(v.device) if s else 0.0
+        m, v = stacked.views(self.exp_avg[i:i + 1]), stacked.views(self.exp_avg_sq[i:i + 1])
+        for s, (name, _) in zip(st, stacked.shapes, strict=True):
+            m[name][0] = s['exp_avg'].to(m[name].device) if s else 0.0
+            v[name][0] = s['exp_avg_sq'].to(v[name].device) if s else 0.0
 
 
 class PopulationAgent:
@@ -173,18 +202,35 @@ class PopulationAgent:
         self.shadows: list[DDPG] = [make_agent(algorithm, dim, ddpg=config, seed=int(s),
                                                bc_alpha=bc_alpha) for s in seeds]
         self.bc_alpha = bc_alpha
-        self.actor = stack_params([a.actor for a in self.shadows], device)
-        self.critic = stack_params([a.critic for a in self.shadows], device)
-        self.actor_target = stack_params([a.actor_target for a in self.shadows], device)
-        self.critic_target = stack_params([a.critic_target for a in self.shadows], device)
-        for p in (*self.actor_target.values(), *self.critic_target.values()):
-            p.requires_grad_(False)
-        self.actor_opt = StackedAdam(list(self.actor.values()), config.actor_lr)
-        self.critic_opt = StackedAdam(list(self.critic.values()), config.critic_lr)
+        self.nets = {name: Stacked([getattr(a, name) for a in self.shadows], device,
+                                   grad=not name.endswith('_target'))
+                     for name in ('actor', 'critic', 'actor_target', 'critic_target')}
+        self.actor_opt = StackedAdam(self.nets['actor'].flat, config.actor_lr)
+        self.critic_opt = StackedAdam(self.nets['critic'].flat, config.critic_lr)
         self.updates = np.zeros(self.n, dtype=np.int64)
         self.actor_updates = np.zeros(self.n, dtype=np.int64)
 
     # -- the networks ---------------------------------------------------------------------
+    @property
+    def actor(self) -> Params:
+        """The members' actor parameters, ``(N, *shape)`` each."""
+        return self.nets['actor'].params
+
+    @property
+    def critic(self) -> Params:
+        """The members' critic parameters."""
+        return self.nets['critic'].params
+
+    @property
+    def actor_target(self) -> Params:
+        """The members' target actor parameters."""
+        return self.nets['actor_target'].params
+
+    @property
+    def critic_target(self) -> Params:
+        """The members' target critic parameters."""
+        return self.nets['critic_target'].params
+
     def actor_pre(self, params: Params, state: torch.Tensor) -> torch.Tensor:
         """Pre-tanh actor output, ``(N, batch, 1)``."""
         return mlp_forward(params, state, self.layers, self.config.activation)
@@ -220,14 +266,14 @@ class PopulationAgent:
         q = self.q_fn(self.critic, batch.state, batch.action)
         losses = ((q - y) ** 2).mean(dim=(1, 2))
         grads = torch.autograd.grad(losses.sum(), list(self.critic.values()))
-        self.critic_opt.step(grads, mask)
+        self.critic_opt.step(self.nets['critic'].flat_grad(grads), mask)
         self.updates = self.updates + mask
         if update_actor:
             amask = mask & (self.updates % cfg.policy_frequency == 0)
             if amask.any():
                 loss = self.actor_losses(batch).sum()
                 agrads = torch.autograd.grad(loss, list(self.actor.values()))
-                self.actor_opt.step(agrads, amask)
+                self.actor_opt.step(self.nets['actor'].flat_grad(agrads), amask)
                 self.actor_updates = self.actor_updates + amask
         self._polyak(mask)
         out = losses.detach().cpu().numpy().astype(np.float64)
@@ -255,16 +301,11 @@ class PopulationAgent:
     @torch.no_grad()
     def _polyak(self, mask: np.ndarray) -> None:
         tau = self.config.tau
-        full = bool(mask.all())
-        keep = torch.as_tensor(mask, device=self.device)
-        for target, source in ((self.actor_target, self.actor),
-                               (self.critic_target, self.critic)):
-            for name, tp in target.items():
-                new = (tp * (1.0 - tau)).add_(source[name], alpha=tau)
-                if full:
-                    tp.copy_(new)
-                else:
-                    tp.copy_(torch.where(keep.view((-1,) + (1,) * (tp.dim() - 1)), new, tp))
+        keep = torch.as_tensor(mask, device=self.device).view(-1, 1)
+        for name in ('actor', 'critic'):
+            tp, sp = self.nets[f'{name}_target'].flat, self.nets[name].flat
+            new = (tp * (1.0 - tau)).add_(sp, alpha=tau)
+            tp.copy_(new if mask.all() else torch.where(keep, new, tp))
 
     # -- the members as plain agents --------------------------------------------------------
     @torch.no_grad()
@@ -276,10 +317,11 @@ class PopulationAgent:
                                     (ag.critic_target, self.critic_target)):
                 for name, p in module.named_parameters():
                     p.copy_(stacked[name][i].cpu())
-            for opt, sopt in ((ag.actor_opt, self.actor_opt), (ag.critic_opt, self.critic_opt)):
+            for opt, sopt, net in ((ag.actor_opt, self.actor_opt, self.nets['actor']),
+                                   (ag.critic_opt, self.critic_opt, self.nets['critic'])):
                 params = [p for g in opt.param_groups for p in g['params']]
                 opt.state.clear()
-                opt.state.update(sopt.member_state(i, params))
+                opt.state.update(sopt.member_state(i, net, params))
             ag.updates, ag.actor_updates = int(self.updates[i]), int(self.actor_updates[i])
 
     @torch.no_grad()
@@ -291,8 +333,8 @@ class PopulationAgent:
                                     (ag.critic_target, self.critic_target)):
                 for name, p in module.named_parameters():
                     stacked[name][i] = p.detach().to(self.device)
-            self.actor_opt.load_member(i, ag.actor_opt)
-            self.critic_opt.load_member(i, ag.critic_opt)
+            self.actor_opt.load_member(i, self.nets['actor'], ag.actor_opt)
+            self.critic_opt.load_member(i, self.nets['critic'], ag.critic_opt)
             self.updates[i], self.actor_updates[i] = ag.updates, ag.actor_updates
 
 
@@ -429,12 +471,16 @@ class PopulationTrainer:
 
     # -- acting -----------------------------------------------------------------------------
     def _member_actions(self, states: np.ndarray, owner: np.ndarray,
-                        members: Sequence[int]) -> dict[int, np.ndarray]:
-        """Deterministic float32 actions of ``members`` for their rows of ``states``."""
+                        members: Sequence[int], width: int) -> dict[int, np.ndarray]:
+        """Deterministic float32 actions of ``members`` for their rows of ``states``.
+
+        Each member's rows are padded to ``width`` (its episodes in the batch): the batched
+        product's kernel, and so its rounding, depends on the row count, which must not
+        depend on how many episodes the other members still run.
+        """
         if not members:
             return {}
         rows = {i: np.flatnonzero(owner == i) for i in members}
-        width = max(len(r) for r in rows.values())
         pad = np.zeros((self.n, width, states.shape[1]), dtype=np.float32)
         for i, r in rows.items():
             pad[i, :len(r)] = states[r]
@@ -448,7 +494,7 @@ class PopulationTrainer:
             owner = np.asarray(snaps.episode_indices) // per_member
             learned = [i for i, m in enumerate(self.members)
                        if m.state.env_steps >= m.cfg.warmup_steps and (owner == i).any()]
-            acts = self._member_actions(states, owner, learned)
+            acts = self._member_actions(states, owner, learned, per_member)
             out = np.empty(len(states))
             for i, m in enumerate(self.members):
                 r = np.flatnonzero(owner == i)
@@ -465,7 +511,8 @@ class PopulationTrainer:
     def _greedy_policy(self, per_member: int) -> Any:
         def policy(states: np.ndarray, snaps: Any) -> np.ndarray:
             owner = np.asarray(snaps.episode_indices) // per_member
-            acts = self._member_actions(states, owner, sorted(set(owner.tolist())))
+            acts = self._member_actions(states, owner, sorted(set(owner.tolist())),
+                                        per_member)
             out = np.empty(len(states))
             for i, a in acts.items():
                 out[owner == i] = a

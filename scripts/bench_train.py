@@ -1,0 +1,116 @@
+"""Training throughput: one T-DDPG run against a population of N seeds in one process.
+
+A benchmark, not a test. In one process, one after another, each in a fresh temporary
+folder, all with the same configuration (TrainConfig's defaults, T-DDPG, 1 update per
+environment step, a short warm-up, tests only at the start):
+
+* single: today's :class:`~tmaml_planner.learning.sim_training.Trainer`, seed 0;
+* population 1: :class:`~tmaml_planner.learning.population.PopulationTrainer`, seed 0;
+* population N: the population trainer, seeds 0 .. N-1.
+
+Each trains ``--episodes`` episodes per seed (about 170 steps each once the policy passes;
+the environment steps done are printed). The figure is gradient updates per second of
+wall time, summed over the members; ``ratio`` is population N over single. The last line
+printed is a JSON object.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import tyro
+
+_ROOT = Path(__file__).resolve().parents[1]
+_SRC = _ROOT / 'ros2_ws' / 'src'
+sys.path[:0] = [str(_SRC / 'intersection_sim'), str(_SRC / 'tmaml_planner')]
+
+import torch  # noqa: E402
+
+from tmaml_planner.learning.population import PopulationTrainer  # noqa: E402
+from tmaml_planner.learning.sim_training import TrainConfig, Trainer  # noqa: E402
+
+
+@dataclass(frozen=True)
+class BenchOptions:
+    """Size of the benchmark.
+
+    Attributes:
+        seeds: members N of the population run.
+        episodes: training episodes per seed.
+        warmup_steps: random warm-up steps per seed (no updates during them).
+        updates_per_step: gradient updates per environment step.
+        threads: torch intra-op threads (pinned for every run).
+        device: torch device of the population runs ('cpu' or 'cuda'; single is on cpu).
+        skip_single_population: do not run the population of one.
+    """
+
+    seeds: int = 5
+    episodes: int = 24
+    warmup_steps: int = 500
+    updates_per_step: float = 1.0
+    threads: int = 1
+    device: str = 'cpu'
+    skip_single_population: bool = False
+
+
+def _timed(make: Any) -> tuple[Any, float]:
+    trainer = make()
+    start = time.perf_counter()
+    trainer.train(progress=False)
+    return trainer, time.perf_counter() - start
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """Run the three trainings and print a table and the JSON line."""
+    args = tyro.cli(BenchOptions, description=__doc__, args=argv)
+    torch.set_num_threads(args.threads)
+    cfg = TrainConfig(algorithm='t_ddpg', episodes=args.episodes,
+                      warmup_steps=args.warmup_steps, updates_per_step=args.updates_per_step,
+                      eval_every=10 * args.episodes, test_bank_size=2,
+                      checkpoint_every=10 * args.episodes, torch_threads=args.threads)
+    results: dict[str, dict[str, float]] = {}
+    with tempfile.TemporaryDirectory(prefix='bench-train-') as tmp:
+        root = Path(tmp)
+        single, wall = _timed(lambda: Trainer(replace(cfg, seed=0), root / 'single',
+                                              tensorboard=False))
+        results['single'] = {'updates': single.agent.updates,
+                             'env_steps': single.state.env_steps, 'wall_s': wall}
+        sizes = [args.seeds] if args.skip_single_population else [1, args.seeds]
+        for n in sizes:
+            seeds = list(range(n))
+            pop, wall = _timed(lambda seeds=seeds: PopulationTrainer(
+                cfg, seeds, [root / f'pop{len(seeds)}' / f's{s}' for s in seeds],
+                device=args.device))
+            results[f'population_{n}'] = {'updates': int(pop.agent.updates.sum()),
+                                          'env_steps': sum(m.state.env_steps
+                                                           for m in pop.members),
+                                          'wall_s': wall}
+    for r in results.values():
+        r['updates_per_s'] = r['updates'] / r['wall_s']
+    print(f'python {platform.python_version()}, torch {torch.__version__}, '
+          f'{os.cpu_count()} cores, {args.threads} torch thread(s), device {args.device}')
+    print(f'{"run":>14} {"env steps":>10} {"updates":>8} {"wall s":>8} {"updates/s":>10}')
+    for name, r in results.items():
+        print(f'{name:>14} {r["env_steps"]:>10} {r["updates"]:>8} {r["wall_s"]:>8.1f} '
+              f'{r["updates_per_s"]:>10.0f}')
+    single_ups = results['single']['updates_per_s']
+    pop_ups = results[f'population_{args.seeds}']['updates_per_s']
+    print(json.dumps({'seeds': args.seeds, 'updates_per_step': args.updates_per_step,
+                      'single_updates_per_s': round(single_ups, 1),
+                      'population_updates_per_s': round(pop_ups, 1),
+                      'ratio': round(pop_ups / single_ups, 2),
+                      'device': args.device, 'threads': args.threads,
+                      'episodes_per_seed': args.episodes, 'runs': results}))
+
+
+if __name__ == '__main__':
+    main()
