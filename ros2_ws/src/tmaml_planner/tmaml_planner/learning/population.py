@@ -97,7 +97,7 @@ class Stacked:
         return out
 
     def flat_grad(self, grads: Sequence[torch.Tensor]) -> torch.Tensor:
-        """The gradients of :attr:`params` (in order) as one ``(N, P)`` tensor."""
+        """Concatenate the gradients of :attr:`params` (in order) into one ``(N, P)``."""
         return torch.cat([g.reshape(self.n, -1) for g in grads], dim=1)
 
 
@@ -123,9 +123,10 @@ def mlp_forward(params: Params, x: torch.Tensor, layers: int, activation: str) -
 class StackedAdam:
     """Adam over a ``(N, P)`` buffer with per-member step counts and a member mask.
 
-    The arithmetic of ``torch.optim.Adam`` (defaults: betas 0.9, 0.999, eps 1e-8, no
-    weight decay) on each member's row, to float rounding; a member left out of ``mask``
-    is not touched (its row, moments and step count are restored after the step).
+    ``torch.optim.Adam``'s fused kernel (defaults: betas 0.9, 0.999, eps 1e-8, no weight
+    decay) on the members' rows, each row a tensor with its own step count: the same
+    arithmetic as N ``torch.optim.Adam`` (bit-equal to the default, single-tensor one in
+    the tests here). A member left out of ``mask`` is not passed to the kernel.
     """
 
     def __init__(self, flat: torch.Tensor, lr: float,
@@ -135,40 +136,36 @@ class StackedAdam:
         self.lr, self.betas, self.eps = float(lr), betas, float(eps)
         self.exp_avg = torch.zeros_like(flat)
         self.exp_avg_sq = torch.zeros_like(flat)
-        self.steps = np.zeros(flat.shape[0], dtype=np.int64)
+        self._rows = [list(t.unbind(0)) for t in (flat, self.exp_avg, self.exp_avg_sq)]
+        self._steps = [torch.zeros((), device=flat.device) for _ in range(flat.shape[0])]
+
+    @property
+    def steps(self) -> np.ndarray:
+        """Each member's step count."""
+        return np.array([int(t.item()) for t in self._steps], dtype=np.int64)
 
     @torch.no_grad()
     def step(self, grad: torch.Tensor, mask: np.ndarray) -> None:
         """One Adam step of the members in ``mask`` (bool, one per member)."""
-        b1, b2 = self.betas
-        p, m, v = self.flat, self.exp_avg, self.exp_avg_sq
-        skip = np.flatnonzero(~mask)
-        if skip.size == len(mask):
+        idx = np.flatnonzero(mask).tolist()
+        if not idx:
             return
-        saved = [t[skip].clone() for t in (p, m, v)] if skip.size else []
-        self.steps = self.steps + mask.astype(np.int64)
-        steps = np.maximum(self.steps, 1).astype(np.float64)
-        dev = p.device
-        size = torch.as_tensor(self.lr / (1.0 - b1 ** steps), dtype=torch.float32,
-                               device=dev).view(-1, 1)
-        bc2 = torch.as_tensor(np.sqrt(1.0 - b2 ** steps), dtype=torch.float32,
-                              device=dev).view(-1, 1)
-        m.mul_(b1).add_(grad, alpha=1.0 - b1)
-        v.mul_(b2).addcmul_(grad, grad, value=1.0 - b2)
-        denom = (v.sqrt() / bc2).add_(self.eps)
-        p.sub_(size * m / denom)
-        if skip.size:
-            idx = torch.as_tensor(skip, device=dev)
-            for t, old in zip((p, m, v), saved, strict=True):
-                t[idx] = old
+        grads = grad.contiguous().unbind(0)
+        p, m, v = ([rows[i] for i in idx] for rows in self._rows)
+        steps = [self._steps[i] for i in idx]
+        torch._foreach_add_(steps, 1.0)
+        torch._fused_adam_(p, [grads[i] for i in idx], m, v, [], steps, amsgrad=False,
+                           lr=self.lr, beta1=self.betas[0], beta2=self.betas[1],
+                           weight_decay=0.0, eps=self.eps, maximize=False)
 
     def member_state(self, i: int, stacked: Stacked,
                      params: Sequence[torch.nn.Parameter]) -> dict[Any, Any]:
         """Member ``i``'s state in ``torch.optim.Adam``'s per-parameter layout."""
-        if self.steps[i] == 0:
+        steps = int(self._steps[i].item())
+        if steps == 0:
             return {}
         m, v = stacked.views(self.exp_avg[i:i + 1]), stacked.views(self.exp_avg_sq[i:i + 1])
-        return {p: {'step': torch.tensor(float(self.steps[i])),
+        return {p: {'step': torch.tensor(float(steps)),
                     'exp_avg': m[name][0].detach().cpu().clone(),
                     'exp_avg_sq': v[name][0].detach().cpu().clone()}
                 for p, (name, _) in zip(params, stacked.shapes, strict=True)}
@@ -178,7 +175,7 @@ class StackedAdam:
         """Copy member ``i``'s moments and step count from a single run's Adam."""
         params = [p for g in opt.param_groups for p in g['params']]
         st = [opt.state.get(p, {}) for p in params]
-        self.steps[i] = int(float(st[0]['step'])) if st and 'step' in st[0] else 0
+        self._steps[i].fill_(float(st[0]['step']) if st and 'step' in st[0] else 0.0)
         m, v = stacked.views(self.exp_avg[i:i + 1]), stacked.views(self.exp_avg_sq[i:i + 1])
         for s, (name, _) in zip(st, stacked.shapes, strict=True):
             m[name][0] = s['exp_avg'].to(m[name].device) if s else 0.0
