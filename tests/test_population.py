@@ -1,12 +1,13 @@
 """The population trainer: a member trained among N is the run trained alone."""
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from tmaml_planner.learning.agents import DDPG, Batch, DDPGConfig
+from tmaml_planner.learning.agents import DDPG, MAMLDDPG, Batch, DDPGConfig, MAMLConfig
 from tmaml_planner.learning.population import PopulationAgent, PopulationTrainer, StackedAdam
 from tmaml_planner.learning.sim_training import TrainConfig, Trainer, config_from_dict
 from tmaml_planner.policies import ActorPolicy
@@ -45,17 +46,23 @@ def run(cfg: TrainConfig, seeds: list[int], root: Path, **kw) -> PopulationTrain
     return pop
 
 
-@pytest.mark.parametrize('algorithm,bc_alpha', [('t_ddpg', 0.0), ('ddpg', 2.5)])
+MAML = {'maml': {'tasks_per_meta_update': 2, 'task_states': 16}}
+
+
+@pytest.mark.parametrize('algorithm,bc_alpha', [('t_ddpg', 0.0), ('ddpg', 2.5),
+                                                ('t_maml_ddpg', 0.0)])
 def test_member_of_a_population_is_the_same_run_as_alone(tmp_path, algorithm, bc_alpha):
-    cfg = tiny(algorithm)
+    cfg = tiny(algorithm, **(MAML if algorithm == 't_maml_ddpg' else {}))
     alone = PopulationTrainer(cfg, [0], [tmp_path / 'alone'], bc_alpha=bc_alpha)
     alone.train(progress=False)
     pop = PopulationTrainer(cfg, [2, 0, 1], [tmp_path / f'p{s}' for s in (2, 0, 1)],
                             bc_alpha=bc_alpha)
     pop.train(progress=False)
     assert alone.agent.updates[0] >= 1000 and alone.agent.actor_updates[0] >= 1000
-    if algorithm == 't_ddpg':   # members bought different update counts: masked steps ran
+    if algorithm != 'ddpg':     # members bought different update counts: masked steps ran
         assert len(set(pop.agent.updates.tolist())) > 1
+    if algorithm == 't_maml_ddpg':
+        assert pop.agent.meta_updates[1] == alone.agent.meta_updates[0] >= 1000
     assert pop.agent.updates[1] == alone.agent.updates[0]
     assert close(member(alone, 0), member(pop, 1)) <= TOL
     for name in ('progress.csv', 'tests.csv'):             # the same episodes and tests
@@ -86,19 +93,54 @@ def test_population_of_one_is_the_single_trainer_up_to_rounding(tmp_path):
     tr.train(progress=False)
     run(short, [0], tmp_path)
     assert rows(tmp_path / 'single' / 'progress.csv') == rows(tmp_path / 's0' / 'progress.csv')
+    # T-MAML-DDPG: the same schedule (TD steps, meta-updates) and episodes.
+    short = tiny('t_maml_ddpg', episodes=8, updates_per_step=0.05, **MAML)
+    tr = Trainer(short, tmp_path / 'msingle', tensorboard=False)
+    tr.train(progress=False)
+    pop1 = run(short, [0], tmp_path / 'mpop')
+    assert isinstance(tr.agent, MAMLDDPG) and tr.agent.meta_updates > 1
+    assert pop1.agent.meta_updates[0] == tr.agent.meta_updates
+    assert rows(tmp_path / 'msingle' / 'progress.csv') == \
+        rows(tmp_path / 'mpop' / 's0' / 'progress.csv')
 
 
-def test_population_resumes_where_it_stopped(tmp_path):
-    cfg = tiny('t_ddpg')
+@pytest.mark.parametrize('first_order', [False, True])
+def test_meta_update_is_each_members_own_second_order_update(first_order):
+    """One meta-update of a population of 2 is MAMLDDPG.meta_update of each member."""
+    cfg, maml = DDPGConfig(hidden=(16, 16), activation='silu'), MAMLConfig(
+        task_states=8, first_order=first_order, inner_lr=0.5)
+    singles = [MAMLDDPG(48, cfg, maml, seed=s) for s in (4, 5)]
+    pop = PopulationAgent('t_maml_ddpg', 48, cfg, [4, 5], torch.device('cpu'), maml=maml)
+    g = torch.Generator().manual_seed(1)
+    sup, qry = torch.randn(2, 2, 8, 48, generator=g), torch.randn(2, 2, 8, 48, generator=g)
+    for i, ag in enumerate(singles):
+        ag.meta_update([(sup[i, t], qry[i, t]) for t in range(2)])
+    pop.meta_update(sup, qry, torch.ones(2, 2), np.ones(2, bool))
+    for i, ag in enumerate(singles):
+        for name, p in ag.actor.named_parameters():
+            assert torch.allclose(p, pop.actor[name][i], rtol=0, atol=1e-6), name
+    assert pop.meta_updates.tolist() == [1, 1]
+    # The second-order term matters here (smooth critic, large inner step): the orders differ.
+    other = PopulationAgent('t_maml_ddpg', 48, cfg, [4, 5], torch.device('cpu'),
+                            maml=MAMLConfig(task_states=8, first_order=not first_order,
+                                            inner_lr=0.5))
+    other.meta_update(sup, qry, torch.ones(2, 2), np.ones(2, bool))
+    assert close({k: v.detach() for k, v in pop.actor.items()},
+                 {k: v.detach() for k, v in other.actor.items()}) > 1e-6
+
+
+@pytest.mark.parametrize('algorithm', ['t_ddpg', 't_maml_ddpg'])
+def test_population_resumes_where_it_stopped(tmp_path, algorithm):
+    cfg = tiny(algorithm, **(MAML if algorithm == 't_maml_ddpg' else {}))
     ref = run(cfg, [0, 1], tmp_path / 'ref')
-    part = run(cfg, [0, 1], tmp_path / 'run', stop_after=6)     # checkpoint at 4, stop at 6
-    assert part.episodes == 6
+    part = run(cfg, [0, 1], tmp_path / 'run', stop_after=6)     # stops at 6 (MAML: 8)
+    at = 6 if algorithm == 't_ddpg' else 8
+    assert part.episodes == at
     resumed = PopulationTrainer(cfg, [0, 1], [tmp_path / 'run' / f's{s}' for s in (0, 1)])
-    assert resumed.resumed and resumed.episodes == 6
+    assert resumed.resumed and resumed.episodes == at
     # A member's state is the single trainer's format: Trainer resumes it as well.
-    single = Trainer(TrainConfig(**{**cfg.__dict__, 'seed': 1}), tmp_path / 'run' / 's1',
-                     tensorboard=False)
-    assert single.resumed and single.state.episodes == 6
+    single = Trainer(replace(cfg, seed=1), tmp_path / 'run' / 's1', tensorboard=False)
+    assert single.resumed and single.state.episodes == at
     assert single.agent.updates == resumed.agent.updates[1]
     for name, p in single.agent.critic.named_parameters():
         assert torch.equal(p, resumed.agent.critic[name][1].detach())
@@ -149,8 +191,6 @@ def test_stacked_adam_is_one_adam_per_member_and_skips_masked_members():
 
 
 def test_population_refuses_what_it_cannot_run(tmp_path):
-    with pytest.raises(ValueError, match='t_maml_ddpg'):
-        PopulationTrainer(tiny('t_maml_ddpg'), [0], [tmp_path])
     with pytest.raises(ValueError, match='distinct seeds'):
         PopulationTrainer(tiny('t_ddpg'), [0, 0], [tmp_path / 'a', tmp_path / 'b'])
     run(tiny('t_ddpg', episodes=4), [0], tmp_path)

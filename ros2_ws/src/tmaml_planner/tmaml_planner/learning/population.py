@@ -25,12 +25,17 @@ rounding: the population of one and the population of N run the same code; again
 single :class:`Trainer` the batched products and Adam's per-member step size (a tensor,
 where ``torch.optim.Adam`` uses a Python scalar) round differently in the last bits.
 
-T-MAML-DDPG is not vectorised here yet (:class:`PopulationTrainer` refuses it).
+T-MAML-DDPG runs the single trainer's schedule (:class:`MetaIteration`'s) member by member:
+the inner steps of all members are one batched step (their summed losses' gradient), the
+query episodes act with each member's adapted actor, and the meta-update differentiates
+through the inner step (second order unless ``first_order``) for every member at once;
+members with fewer tasks in a meta-update are padded with tasks of weight 0.
 """
 
 from __future__ import annotations
 
 import time
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -43,7 +48,16 @@ from intersection_sim.engine import SimConfig
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN
 from intersection_sim.state import Outcome
 from tmaml_planner.checkpoint import load_checkpoint, make_metadata, save_checkpoint
-from tmaml_planner.learning.agents import DDPG, Batch, DDPGConfig, ReplayBuffer, make_agent
+from tmaml_planner.learning.agents import (
+    DDPG,
+    MAMLDDPG,
+    Batch,
+    DDPGConfig,
+    MAMLConfig,
+    ReplayBuffer,
+    Task,
+    make_agent,
+)
 from tmaml_planner.learning.sim_training import (
     PROGRESS_HEADER,
     TESTS_HEADER,
@@ -110,9 +124,12 @@ def mlp_forward(params: Params, x: torch.Tensor, layers: int, activation: str) -
         w = params[f'net.{2 * i}.weight'].contiguous()
         b = params[f'net.{2 * i}.bias'].contiguous()
         if w.shape[1] == 1:
-            # A one-unit layer as a product and a sum: a batched matrix-vector product
-            # takes another kernel for one member than for several (it rounds differently).
-            x = (x * w).sum(dim=-1, keepdim=True) + b.unsqueeze(1)
+            # A one-unit layer padded with a zero unit: a batched matrix-vector product
+            # takes another kernel for one member than for several (it rounds differently,
+            # in the second-order meta-gradient too); a two-unit product does not.
+            w = torch.cat([w, torch.zeros_like(w)], dim=1)
+            b = torch.cat([b, torch.zeros_like(b)], dim=1)
+            x = torch.baddbmm(b.unsqueeze(1), x, w.transpose(1, 2))[..., :1]
         else:
             x = torch.baddbmm(b.unsqueeze(1), x, w.transpose(1, 2))
         if i < layers - 1:
@@ -191,13 +208,17 @@ class PopulationAgent:
     """
 
     def __init__(self, algorithm: str, dim: int, config: DDPGConfig, seeds: Sequence[int],
-                 device: torch.device, bc_alpha: float = 0.0) -> None:
+                 device: torch.device, bc_alpha: float = 0.0,
+                 maml: MAMLConfig | None = None) -> None:
         """Build each member as :func:`make_agent` builds it alone, then stack them."""
         self.config, self.dim, self.device = config, dim, device
         self.n = len(seeds)
         self.layers = len(config.hidden) + 1
-        self.shadows: list[DDPG] = [make_agent(algorithm, dim, ddpg=config, seed=int(s),
-                                               bc_alpha=bc_alpha) for s in seeds]
+        self.maml = maml or MAMLConfig()
+        self.shadows: list[DDPG] = [make_agent(algorithm, dim, ddpg=config, maml=maml,
+                                               seed=int(s), bc_alpha=bc_alpha)
+                                    for s in seeds]
+        self.meta_updates = np.zeros(self.n, dtype=np.int64)
         self.bc_alpha = bc_alpha
         self.nets = {name: Stacked([getattr(a, name) for a in self.shadows], device,
                                    grad=not name.endswith('_target'))
@@ -295,6 +316,53 @@ class PopulationAgent:
             return -lam * q.mean(dim=(1, 2)) + bc + self.saturation_losses(pre)
         return -q.mean(dim=(1, 2)) + self.saturation_losses(pre)
 
+    # -- T-MAML-DDPG: the inner step and the meta-update of every member ------------------
+    def inner_losses(self, params: Params, states: torch.Tensor,
+                     critic: Params) -> torch.Tensor:
+        """:meth:`MAMLDDPG.inner_loss` per member: ``-mean Q / mean|Q|``, critic frozen."""
+        q = self.q_fn(critic, states, self.act_fn(params, states))
+        return -q.mean(dim=(1, 2)) / (q.abs().mean(dim=(1, 2)).detach() + 1e-6)
+
+    def adapt(self, params: Params, support: torch.Tensor, critic: Params,
+              create_graph: bool) -> Params:
+        """:meth:`MAMLDDPG.adapt` per member.
+
+        The members' losses are summed: their gradients, and second derivatives, stay
+        each member's own.
+        """
+        loss = self.inner_losses(params, support, critic).sum()
+        grads = torch.autograd.grad(loss, list(params.values()), create_graph=create_graph)
+        return {k: p - self.maml.inner_lr * g
+                for (k, p), g in zip(params.items(), grads, strict=True)}
+
+    def adapted_params(self, support: torch.Tensor) -> Params:
+        """Each member's actor after one inner step on its ``(N, S, D)`` support."""
+        params = {k: v.detach().requires_grad_(True) for k, v in self.actor.items()}
+        critic = {k: v.detach() for k, v in self.critic.items()}
+        new = self.adapt(params, support.to(self.device), critic, create_graph=False)
+        return {k: v.detach() for k, v in new.items()}
+
+    def meta_update(self, support: torch.Tensor, query: torch.Tensor, weight: torch.Tensor,
+                    mask: np.ndarray) -> None:
+        """:meth:`MAMLDDPG.meta_update` of the members in ``mask``.
+
+        ``support`` and ``query`` are ``(N, T, S, D)``: member ``i``'s tasks ``t`` with
+        ``weight[i, t] = 1``; a task of weight 0 pads a member with fewer tasks (its loss,
+        and so its gradient, is multiplied by 0).
+        """
+        critic = {k: v.detach() for k, v in self.critic.items()}
+        params = self.actor
+        total = torch.zeros(self.n, device=self.device)
+        for t in range(support.shape[1]):
+            s, q, w = support[:, t], query[:, t], weight[:, t]
+            adapted = self.adapt(params, s, critic, create_graph=not self.maml.first_order)
+            total = total + w * self.inner_losses(adapted, q, critic)
+            total = total + w * self.saturation_losses(self.actor_pre(params, q))
+        grads = torch.autograd.grad(total.sum(), list(params.values()))
+        self.actor_opt.step(self.nets['actor'].flat_grad(grads), mask)
+        self.actor_updates = self.actor_updates + mask
+        self.meta_updates = self.meta_updates + mask
+
     @torch.no_grad()
     def _polyak(self, mask: np.ndarray) -> None:
         tau = self.config.tau
@@ -320,6 +388,8 @@ class PopulationAgent:
                 opt.state.clear()
                 opt.state.update(sopt.member_state(i, net, params))
             ag.updates, ag.actor_updates = int(self.updates[i]), int(self.actor_updates[i])
+            if isinstance(ag, MAMLDDPG):
+                ag.meta_updates = int(self.meta_updates[i])
 
     @torch.no_grad()
     def from_shadows(self) -> None:
@@ -333,6 +403,8 @@ class PopulationAgent:
             self.actor_opt.load_member(i, self.nets['actor'], ag.actor_opt)
             self.critic_opt.load_member(i, self.nets['critic'], ag.critic_opt)
             self.updates[i], self.actor_updates[i] = ag.updates, ag.actor_updates
+            if isinstance(ag, MAMLDDPG):
+                self.meta_updates[i] = ag.meta_updates
 
 
 # ==== The members' bookkeeping ==============================================================
@@ -349,6 +421,8 @@ class _Member:
         self.prog: _CsvLog | None = None
         self.tests: _CsvLog | None = None
         self.writer: Any = None
+        # T-MAML-DDPG's queue of recent tasks (MetaIteration.queue).
+        self.queue: deque[Task] = deque(maxlen=4 * config.maml.tasks_per_meta_update)
 
     @property
     def state_path(self) -> Path:
@@ -382,9 +456,6 @@ class PopulationTrainer:
                  device: str | torch.device = 'cpu', sim_config: SimConfig | None = None,
                  bc_alpha: float = 0.0, tensorboard: bool = False) -> None:
         """Build the members and the stacked agent; resume from the folders when possible."""
-        if config.algorithm == 't_maml_ddpg':
-            raise ValueError('the population trainer does not run t_maml_ddpg yet; '
-                             'train its seeds with the single trainer (train without --seeds)')
         if len(seeds) < 1 or len(set(seeds)) != len(seeds) or len(out_dirs) != len(seeds):
             raise ValueError(f'need distinct seeds and one output folder per seed, got '
                              f'seeds {list(seeds)} and {len(out_dirs)} folders')
@@ -396,7 +467,7 @@ class PopulationTrainer:
         self.members = [_Member(replace(config, seed=int(s)), Path(o), dim)
                         for s, o in zip(seeds, out_dirs, strict=True)]
         self.agent = PopulationAgent(config.algorithm, dim, config.ddpg, seeds, self.device,
-                                     bc_alpha=bc_alpha)
+                                     bc_alpha=bc_alpha, maml=config.maml)
         self.resumed = self._maybe_resume()
         if tensorboard:
             from torch.utils.tensorboard import SummaryWriter
@@ -434,6 +505,7 @@ class PopulationTrainer:
             m.replay.load_state_dict(data['replay'])
             m.rng.bit_generator.state = data['rng']
             m.state = TrainState(**data['counters'])
+            m.queue.extend((s, q) for s, q in data.get('task_queue', []))
             for name in ('progress.csv', 'tests.csv'):
                 _truncate_csv(m.out / name, 'episode', m.state.episodes)
         counts = {m.state.episodes for m in self.members}
@@ -454,7 +526,7 @@ class PopulationTrainer:
             save_checkpoint(m.state_path, meta, {
                 'agent': ag.state_dict(), 'replay': m.replay.state_dict(),
                 'rng': m.rng.bit_generator.state, 'torch_rng': torch.get_rng_state(),
-                'counters': asdict(m.state), 'task_queue': []})
+                'counters': asdict(m.state), 'task_queue': [list(t) for t in m.queue]})
 
     def save_policy(self, i: int, path: Path, name: str | None = None) -> Path:
         """Write member ``i``'s actor as a planner checkpoint (as ``Trainer.save_policy``)."""
@@ -537,26 +609,139 @@ class PopulationTrainer:
         dev = self.device
         return Batch(*(torch.from_numpy(np.stack(p)).to(dev) for p in parts))
 
-    def _iteration(self) -> list[list[Episode]]:
-        """Every member collects its next episodes and learns from them."""
-        cfg = self.cfg
-        n = min(cfg.parallel_episodes, cfg.episodes - self.episodes)
-        seeds = [training_seed(m.cfg.seed, m.state.episodes + j)
-                 for m in self.members for j in range(n)]
-        eps = run_episodes(seeds, self._explore_policy(n), cfg.frames,
+    def _collect(self, seeds: list[list[int]],
+                 adapted: list[Params] | None = None) -> list[list[Episode]]:
+        """Run member ``i``'s episodes ``seeds[i]``, all side by side; add them to its data.
+
+        ``adapted`` (T-MAML-DDPG's query episodes): one parameter set per task, episode
+        ``t`` of each member acting with its actor adapted to task ``t``.
+        """
+        per = len(seeds[0])
+        policy = (self._explore_policy(per) if adapted is None
+                  else self._query_policy(per, adapted))
+        eps = run_episodes([s for mine in seeds for s in mine], policy, self.cfg.frames,
                            config=self.sim_config, record=True)
-        per = [eps[i * n:(i + 1) * n] for i in range(self.n)]
-        todo = []
-        for m, mine in zip(self.members, per, strict=True):
+        out = [eps[i * per:(i + 1) * per] for i in range(self.n)]
+        for m, mine in zip(self.members, out, strict=True):
             for ep in mine:
                 m.replay.add(ep.states, ep.actions, ep.rewards, ep.next_states, ep.terminals)
                 m.state.env_steps += ep.steps
-            todo.append(m.updates_for(sum(e.steps for e in mine)))
-        left = np.asarray(todo, dtype=np.int64)
-        for u in range(int(left.max(initial=0))):
-            mask = left > u
-            self.agent.update(self._sample(mask), mask)
+        return out
+
+    def _td_updates(self, counts: np.ndarray, update_actor: bool) -> None:
+        """Member ``i``'s next ``counts[i]`` updates, masked side by side."""
+        for u in range(int(counts.max(initial=0))):
+            mask = counts > u
+            self.agent.update(self._sample(mask), mask, update_actor=update_actor)
+
+    def _iteration(self) -> list[list[Episode]]:
+        """Every member collects its next episodes and learns from them."""
+        if isinstance(self.agent.shadows[0], MAMLDDPG):
+            return self._meta_iteration()
+        cfg = self.cfg
+        n = min(cfg.parallel_episodes, cfg.episodes - self.episodes)
+        per = self._collect([[training_seed(m.cfg.seed, m.state.episodes + j)
+                              for j in range(n)] for m in self.members])
+        counts = [m.updates_for(sum(e.steps for e in mine))
+                  for m, mine in zip(self.members, per, strict=True)]
+        self._td_updates(np.asarray(counts, dtype=np.int64), update_actor=True)
         return per
+
+    # -- T-MAML-DDPG ------------------------------------------------------------------------
+    def _query_policy(self, per_member: int, adapted: list[Params]) -> Any:
+        """Trainer._explore_policy with each task's adapted actor (MAML's query episodes)."""
+        noise = self.cfg.ddpg.exploration_noise * (ACTION_MAX - ACTION_MIN)
+
+        def policy(states: np.ndarray, snaps: Any) -> np.ndarray:
+            idx = np.asarray(snaps.episode_indices)
+            owner, task = idx // per_member, idx % per_member
+            a = np.zeros(len(states))
+            for t, params in enumerate(adapted):
+                rows = np.flatnonzero(task == t)
+                if len(rows) == 0:
+                    continue
+                # One row per member and task, as the single trainer acts (batch of one).
+                pad = np.zeros((self.n, 1, states.shape[1]), dtype=np.float32)
+                pad[owner[rows], 0] = states[rows]
+                with torch.no_grad():
+                    acts = self.agent.act_fn(params, torch.from_numpy(pad).to(self.device))
+                a[rows] = acts[:, 0, 0].cpu().numpy()[owner[rows]]
+            out = np.empty(len(states))
+            for i, m in enumerate(self.members):
+                r = np.flatnonzero(owner == i)
+                if len(r) == 0:
+                    continue
+                if m.state.env_steps < m.cfg.warmup_steps:
+                    out[r] = m.rng.uniform(ACTION_MIN, ACTION_MAX, size=len(r))
+                    continue
+                out[r] = np.clip(a[r] + m.rng.normal(0.0, noise, size=len(r)),
+                                 ACTION_MIN, ACTION_MAX)
+            return out
+        return policy
+
+    def _draw(self, m: _Member, states: np.ndarray) -> torch.Tensor:
+        """:meth:`MetaIteration.draw_states` from the member's generator."""
+        idx = m.rng.integers(0, len(states), size=self.agent.maml.task_states)
+        return torch.from_numpy(states[idx])
+
+    def _stack_tasks(self, tasks: list[list[Task]], mask: np.ndarray
+                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(N, T, S, D)`` supports and queries and ``(N, T)`` weights (0: padding)."""
+        width = max(len(t) for t, use in zip(tasks, mask, strict=True) if use)
+        shape = (self.n, width, self.agent.maml.task_states, self.agent.dim)
+        sup, qry, w = torch.zeros(shape), torch.zeros(shape), torch.zeros(self.n, width)
+        for i, mine in enumerate(tasks):
+            if not mask[i]:
+                continue
+            for t, (su, qu) in enumerate(mine):
+                sup[i, t], qry[i, t], w[i, t] = su, qu, 1.0
+        dev = self.device
+        return sup.to(dev), qry.to(dev), w.to(dev)
+
+    def _meta_iteration(self) -> list[list[Episode]]:
+        """Trainer's T-MAML-DDPG iteration (MetaIteration's schedule) for every member."""
+        cfg, maml = self.cfg, self.agent.maml
+        ntask = max(1, min(maml.tasks_per_meta_update, (cfg.episodes - self.episodes) // 2))
+        # A task is a scenario: its support and its query episode share the seed.
+        seeds = [[training_seed(m.cfg.seed, m.state.episodes + 2 * t) for t in range(ntask)]
+                 for m in self.members]
+        supports = self._collect(seeds)
+        s_states = [[self._draw(m, ep.states) for ep in mine]
+                    for m, mine in zip(self.members, supports, strict=True)]
+        stacked = torch.stack([torch.stack(mine) for mine in s_states]).to(self.device)
+        adapted = [self.agent.adapted_params(stacked[:, t]) for t in range(ntask)]
+        queries = self._collect(seeds, adapted)
+        tasks = [[(s, self._draw(m, q.states)) for s, q in zip(ss, mine, strict=True)]
+                 for m, ss, mine in zip(self.members, s_states, queries, strict=True)]
+        eps = [[e for pair in zip(su, qu, strict=True) for e in pair]
+               for su, qu in zip(supports, queries, strict=True)]
+        counts = np.asarray([m.updates_for(sum(e.steps for e in mine))
+                             for m, mine in zip(self.members, eps, strict=True)],
+                            dtype=np.int64)
+        # MetaIteration.learn, member by member: TD steps, one meta-update on the new
+        # tasks, then (matched) counts - 1 more from each member's queue.
+        self._td_updates(counts, update_actor=False)
+        learn = counts >= 1
+        if not learn.any():
+            return eps
+        self.agent.meta_update(*self._stack_tasks(tasks, learn), learn)
+        for m, mine, use in zip(self.members, tasks, learn, strict=True):
+            if use:
+                m.queue.extend(mine)
+        if maml.matched_updates:
+            extra = np.maximum(counts - 1, 0)
+            for u in range(int(extra.max(initial=0))):
+                mask = extra > u
+                picked: list[list[Task]] = []
+                for m, use in zip(self.members, mask, strict=True):
+                    if not use:
+                        picked.append([])
+                        continue
+                    size = min(maml.tasks_per_meta_update, len(m.queue))
+                    pick = m.rng.choice(len(m.queue), size=size, replace=False)
+                    picked.append([m.queue[int(i)] for i in pick])
+                self.agent.meta_update(*self._stack_tasks(picked, mask), mask)
+        return eps
 
     # -- the loop ---------------------------------------------------------------------------
     def train(self, progress: bool = True, stop_after: int | None = None) -> list[TrainState]:
