@@ -27,6 +27,7 @@ bench: setup
 	$(IN_ENV) python scripts/bench.py
 	$(IN_ENV) python scripts/bench_batched.py
 	$(IN_ENV) python scripts/bench_bags.py
+	$(IN_ENV) python scripts/bench_train.py
 
 # Build outputs and caches; `distclean` also removes the virtual environment.
 clean:

@@ -25,8 +25,10 @@ from tmaml_planner.cli import bag_eval, bag_info, launcher, train
 
 ROOT = Path(__file__).resolve().parents[1]
 SRC = ROOT / 'ros2_ws' / 'src'
-# Wide enough that no option line wraps; the check below does not depend on it.
-COLUMNS = '200'
+# One column of options: at 200 columns tyro sets groups side by side and a default's text
+# can be split by the neighbouring column's lines (seen once train had --seeds). Wrapped
+# lines are fine: the check below collapses whitespace.
+COLUMNS = '100'
 
 
 def _script(name: str) -> ModuleType:

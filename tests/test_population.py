@@ -196,3 +196,19 @@ def test_population_refuses_what_it_cannot_run(tmp_path):
     run(tiny('t_ddpg', episodes=4), [0], tmp_path)
     with pytest.raises(ValueError, match='no train_state'):
         PopulationTrainer(tiny('t_ddpg', episodes=4), [0, 1], [tmp_path / 's0', tmp_path / 'x'])
+
+
+def test_train_cli_trains_a_population_into_one_folder_per_seed(tmp_path, capsys):
+    from tmaml_planner.cli.train import main
+    argv = ['--algorithm', 't_ddpg', '--episodes', '4', '--warmup-steps', '300',
+            '--parallel-episodes', '2', '--test-bank-size', '1', '--updates-per-step', '0.05',
+            '--ddpg.hidden', '16', '16', '--seeds', '3', '4', '--out', str(tmp_path),
+            '--no-progress', '--no-tensorboard']
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    for s in (3, 4):
+        assert f'seed {s}: 4 episodes' in out
+        policy = ActorPolicy(tmp_path / f's{s}' / 'policy.pt')
+        assert policy.metadata['seed'] == s
+        assert (tmp_path / f's{s}' / 'train_state.pt').exists()
+    assert main([*argv, '--policy-out', str(tmp_path / 'p.pt')]) == 2

@@ -5,6 +5,11 @@ TrainConfig with ``ddpg:`` and ``maml:`` sub-dicts), then the flags, one per fie
 (``--episodes 40 --maml.first-order --ddpg.hidden 64 64``). ``--help`` lists them all with
 their defaults (the file's values when ``--config`` is given). Interrupt it and run the same
 command again: it resumes from the last checkpoint in the output folder.
+
+``--seeds 0 1 2 3 4`` trains those seeds of the configuration together, as one vectorised
+population in one process (``--device cuda`` when a GPU is present); each seed is the same
+run as alone and writes its own folder: ``<out>/s<seed>``, or
+``runs/train/<algorithm>-k<frames>-s<seed>`` without ``--out``.
 """
 
 from __future__ import annotations
@@ -17,11 +22,13 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Annotated
 
+import torch
 import tyro
 import yaml
 
 from tmaml_planner.checkpoint import NonFiniteWeightsError
 from tmaml_planner.learning.bag_training import load_train_config
+from tmaml_planner.learning.population import PopulationTrainer
 from tmaml_planner.learning.sim_training import TrainConfig, Trainer
 
 PROG = 'train'
@@ -38,6 +45,9 @@ class TrainCommand:
         policy_out: also write the final actor here (None: only <out>/policy.pt).
         progress: show a progress bar.
         tensorboard: write TensorBoard events into <out>/tb.
+        seeds: train these seeds together as one population (in place of the run
+            seed); None: the single run.
+        device: torch device of a population ('cpu' or 'cuda').
     """
 
     train: Annotated[TrainConfig, tyro.conf.arg(name='')] = field(default_factory=TrainConfig)
@@ -46,6 +56,8 @@ class TrainCommand:
     policy_out: Path | None = None
     progress: bool = True
     tensorboard: bool = True
+    seeds: tuple[int, ...] | None = None
+    device: str = 'cpu'
 
 
 def parse_args(argv: Sequence[str] | None = None) -> TrainCommand:
@@ -77,6 +89,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f'{PROG}: bad configuration: {exc}', file=sys.stderr)
         return 2
     cfg = cmd.train
+    if cmd.seeds:
+        return _population(cmd, list(cmd.seeds))
     out = cmd.out or Path('runs') / 'train' / f'{cfg.algorithm}-k{cfg.frames}-s{cfg.seed}'
     trainer = Trainer(cfg, out, tensorboard=cmd.tensorboard)
     if trainer.resumed:
@@ -92,6 +106,40 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     print(f'{PROG}: {state.episodes} episodes, {state.env_steps} steps, '
           f'{state.wall_time:.0f} s; policy {policy}')
+    return 0
+
+
+def _population(cmd: TrainCommand, seeds: list[int]) -> int:
+    """Train ``seeds`` as one population; each member writes its own folder."""
+    cfg = cmd.train
+    outs = [cmd.out / f's{s}' if cmd.out else
+            Path('runs') / 'train' / f'{cfg.algorithm}-k{cfg.frames}-s{s}' for s in seeds]
+    if cmd.policy_out:
+        print(f'{PROG}: --policy-out names one file; a population writes <folder>/policy.pt '
+              f'per seed', file=sys.stderr)
+        return 2
+    if cmd.device.startswith('cuda') and not torch.cuda.is_available():
+        print(f'{PROG}: --device {cmd.device}: no CUDA device here', file=sys.stderr)
+        return 2
+    try:
+        pop = PopulationTrainer(cfg, seeds, outs, device=cmd.device,
+                                tensorboard=cmd.tensorboard)
+    except ValueError as exc:
+        print(f'{PROG}: bad configuration: {exc}', file=sys.stderr)
+        return 2
+    if pop.resumed:
+        print(f'{PROG}: resuming {len(outs)} seeds at episode {pop.episodes}', flush=True)
+    for m in pop.members:
+        (m.out / 'config.json').write_text(json.dumps(asdict(m.cfg), indent=2) + '\n')
+    try:
+        states = pop.train(progress=cmd.progress)
+        policies = [pop.save_policy(i, m.out / 'policy.pt') for i, m in enumerate(pop.members)]
+    except NonFiniteWeightsError as exc:
+        print(f'{PROG}: training diverged: {exc}', file=sys.stderr)
+        return 1
+    for s, st, policy in zip(seeds, states, policies, strict=True):
+        print(f'{PROG}: seed {s}: {st.episodes} episodes, {st.env_steps} steps, '
+              f'{st.wall_time:.0f} s; policy {policy}')
     return 0
 
 
