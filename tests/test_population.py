@@ -8,7 +8,12 @@ import pytest
 import torch
 
 from tmaml_planner.learning.agents import DDPG, MAMLDDPG, Batch, DDPGConfig, MAMLConfig
-from tmaml_planner.learning.population import PopulationAgent, PopulationTrainer, StackedAdam
+from tmaml_planner.learning.population import (
+    PopulationAgent,
+    PopulationTrainer,
+    Stacked,
+    StackedAdam,
+)
 from tmaml_planner.learning.sim_training import TrainConfig, Trainer, config_from_dict
 from tmaml_planner.policies import ActorPolicy
 
@@ -168,26 +173,29 @@ def test_member_policies_are_planner_checkpoints(tmp_path):
 
 
 def test_stacked_adam_is_one_adam_per_member_and_skips_masked_members():
-    torch.manual_seed(0)
-    ref = [torch.randn(4, 3, requires_grad=True) for _ in range(3)]
-    opts = [torch.optim.Adam([p], lr=1e-2) for p in ref]
-    stacked = torch.stack([p.detach().reshape(-1) for p in ref]).clone()
+    nets = [torch.nn.Linear(4, 3) for _ in range(3)]
+    stacked = Stacked(nets, torch.device('cpu'), grad=True)
+    opts = [torch.optim.Adam(n.parameters(), lr=1e-2) for n in nets]
     adam = StackedAdam(stacked, lr=1e-2)
     rng = np.random.default_rng(0)
+    g = torch.Generator().manual_seed(0)
     for _ in range(50):
         mask = rng.random(3) < 0.7
-        grads = torch.randn(3, 4, 3)
-        before = stacked.clone()
-        adam.step(grads.reshape(3, -1), mask)
+        grads = [torch.randn(p.shape, generator=g) for p in stacked.params.values()]
+        before = [p.detach().clone() for p in stacked.params.values()]
+        adam.step(grads, mask)
         for i in range(3):
             if mask[i]:
-                ref[i].grad = grads[i].clone()
+                for p, gr in zip(nets[i].parameters(), grads, strict=True):
+                    p.grad = gr[i].clone()
                 opts[i].step()
             else:
-                assert torch.equal(stacked[i], before[i])
+                for p, old in zip(stacked.params.values(), before, strict=True):
+                    assert torch.equal(p[i], old[i])
     for i in range(3):
-        assert torch.allclose(stacked[i], ref[i].detach().reshape(-1), rtol=0, atol=1e-6)
-        assert adam.steps[i] == opts[i].state[ref[i]]['step']
+        for name, p in nets[i].named_parameters():
+            assert torch.allclose(stacked.params[name][i], p, rtol=0, atol=1e-6)
+        assert adam.steps[i] == opts[i].state[nets[i].weight]['step']
 
 
 def test_population_refuses_what_it_cannot_run(tmp_path):

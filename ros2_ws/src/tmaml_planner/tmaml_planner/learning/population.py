@@ -8,7 +8,8 @@ resumes it), planner policy, ``progress.csv`` and ``tests.csv``. What is shared 
 arithmetic:
 
 * parameters are stacked along a leading member axis and every layer is one batched matrix
-  product (``torch.baddbmm`` over ``(N, out, in)`` weights);
+  product (``torch.baddbmm`` over ``(N, out, in)`` weights); optimiser and polyak steps are
+  multi-tensor kernels over the members' slices;
 * one optimiser (:class:`StackedAdam`) steps all members; Adam is element-wise, and its step
   counts are kept per member, so this is N independent Adams;
 * a loss is the sum of the members' losses, so its gradient is each member's own gradient
@@ -79,50 +80,30 @@ _ACT = {'relu': torch.relu, 'silu': torch.nn.functional.silu, 'tanh': torch.tanh
 
 # ==== Stacked networks ======================================================================
 class Stacked:
-    """One network of N members: a flat ``(N, P)`` buffer and its named parameter views.
+    """One network of N members, its parameters stacked along a leading member axis.
 
-    ``params[name]`` is the ``(N, *shape)`` view of the buffer for the module parameter
-    ``name`` (a leaf when ``grad``); optimiser and polyak steps work on :attr:`flat` in a
-    few element-wise operations instead of a few per parameter.
+    ``params[name]`` is the ``(N, *shape)`` stack of the module parameter ``name`` (a
+    contiguous leaf when ``grad``); ``rows[i]`` lists member ``i``'s slices of them
+    (contiguous views), for the optimiser's and the polyak update's multi-tensor kernels.
     """
 
     def __init__(self, modules: Sequence[torch.nn.Module], device: torch.device,
                  grad: bool) -> None:
         """Stack the parameters of ``modules`` (one architecture) onto ``device``."""
         names = [n for n, _ in modules[0].named_parameters()]
-        self.shapes = [(n, tuple(dict(modules[0].named_parameters())[n].shape)) for n in names]
         self.n = len(modules)
-        cols = [torch.stack([dict(m.named_parameters())[n].detach().reshape(-1)
-                             for m in modules]) for n in names]
-        self.flat = torch.cat(cols, dim=1).to(device).contiguous()
-        self.params = self.views(self.flat)
-        if grad:
-            for v in self.params.values():
-                v.requires_grad_(True)
-
-    def views(self, flat: torch.Tensor) -> Params:
-        """Named ``(N, *shape)`` views of a ``(N, P)`` buffer laid out as :attr:`flat`."""
-        out: Params = {}
-        off = 0
-        for name, shape in self.shapes:
-            size = int(np.prod(shape))
-            out[name] = flat[:, off:off + size].view(flat.shape[0], *shape)
-            off += size
-        return out
-
-    def flat_grad(self, grads: Sequence[torch.Tensor]) -> torch.Tensor:
-        """Concatenate the gradients of :attr:`params` (in order) into one ``(N, P)``."""
-        return torch.cat([g.reshape(self.n, -1) for g in grads], dim=1)
+        self.params: Params = {}
+        for name in names:
+            t = torch.stack([dict(m.named_parameters())[name].detach() for m in modules])
+            self.params[name] = t.to(device).contiguous().requires_grad_(grad)
+        self.rows = [[p[i] for p in self.params.values()] for i in range(self.n)]
 
 
 def mlp_forward(params: Params, x: torch.Tensor, layers: int, activation: str) -> torch.Tensor:
     """Run each member's ``networks.mlp`` on its slice of ``x`` ``(N, batch, in)``."""
     act = _ACT[activation]
     for i in range(layers):
-        # Contiguous copies: a member's row of the flat buffer is contiguous for N = 1
-        # only, and the kernels (and their rounding) follow the layout.
-        w = params[f'net.{2 * i}.weight'].contiguous()
-        b = params[f'net.{2 * i}.bias'].contiguous()
+        w, b = params[f'net.{2 * i}.weight'], params[f'net.{2 * i}.bias']
         if w.shape[1] == 1:
             # A one-unit layer padded with a zero unit: a batched matrix-vector product
             # takes another kernel for one member than for several (it rounds differently,
@@ -138,23 +119,23 @@ def mlp_forward(params: Params, x: torch.Tensor, layers: int, activation: str) -
 
 
 class StackedAdam:
-    """Adam over a ``(N, P)`` buffer with per-member step counts and a member mask.
+    """Adam over a :class:`Stacked` network with per-member step counts and a member mask.
 
     ``torch.optim.Adam``'s fused kernel (defaults: betas 0.9, 0.999, eps 1e-8, no weight
-    decay) on the members' rows, each row a tensor with its own step count: the same
+    decay) on the members' slices, each member's with its own step count: the same
     arithmetic as N ``torch.optim.Adam`` (bit-equal to the default, single-tensor one in
     the tests here). A member left out of ``mask`` is not passed to the kernel.
     """
 
-    def __init__(self, flat: torch.Tensor, lr: float,
+    def __init__(self, net: Stacked, lr: float,
                  betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> None:
-        """Zero moments and step counts for the members' rows of ``flat``."""
-        self.flat = flat
+        """Zero moments and step counts for the members of ``net``."""
+        self.net = net
         self.lr, self.betas, self.eps = float(lr), betas, float(eps)
-        self.exp_avg = torch.zeros_like(flat)
-        self.exp_avg_sq = torch.zeros_like(flat)
-        self._rows = [list(t.unbind(0)) for t in (flat, self.exp_avg, self.exp_avg_sq)]
-        self._steps = [torch.zeros((), device=flat.device) for _ in range(flat.shape[0])]
+        self.exp_avg = [torch.zeros_like(p) for p in net.params.values()]
+        self.exp_avg_sq = [torch.zeros_like(p) for p in net.params.values()]
+        dev = self.exp_avg[0].device
+        self._steps = [torch.zeros((), device=dev) for _ in range(net.n)]
 
     @property
     def steps(self) -> np.ndarray:
@@ -162,41 +143,43 @@ class StackedAdam:
         return np.array([int(t.item()) for t in self._steps], dtype=np.int64)
 
     @torch.no_grad()
-    def step(self, grad: torch.Tensor, mask: np.ndarray) -> None:
-        """One Adam step of the members in ``mask`` (bool, one per member)."""
+    def step(self, grads: Sequence[torch.Tensor], mask: np.ndarray) -> None:
+        """One Adam step of the members in ``mask`` on the stacked ``grads``."""
         idx = np.flatnonzero(mask).tolist()
         if not idx:
             return
-        grads = grad.contiguous().unbind(0)
-        p, m, v = ([rows[i] for i in idx] for rows in self._rows)
-        steps = [self._steps[i] for i in idx]
-        torch._foreach_add_(steps, 1.0)
-        torch._fused_adam_(p, [grads[i] for i in idx], m, v, [], steps, amsgrad=False,
-                           lr=self.lr, beta1=self.betas[0], beta2=self.betas[1],
-                           weight_decay=0.0, eps=self.eps, maximize=False)
+        grads = [g.contiguous() for g in grads]
+        p, g, m, v, steps = [], [], [], [], []
+        for i in idx:
+            p += self.net.rows[i]
+            g += [t[i] for t in grads]
+            m += [t[i] for t in self.exp_avg]
+            v += [t[i] for t in self.exp_avg_sq]
+            steps += [self._steps[i]] * len(grads)
+        torch._foreach_add_([self._steps[i] for i in idx], 1.0)
+        torch._fused_adam_(p, g, m, v, [], steps, amsgrad=False, lr=self.lr,
+                           beta1=self.betas[0], beta2=self.betas[1], weight_decay=0.0,
+                           eps=self.eps, maximize=False)
 
-    def member_state(self, i: int, stacked: Stacked,
-                     params: Sequence[torch.nn.Parameter]) -> dict[Any, Any]:
+    def member_state(self, i: int, params: Sequence[torch.nn.Parameter]) -> dict[Any, Any]:
         """Member ``i``'s state in ``torch.optim.Adam``'s per-parameter layout."""
         steps = int(self._steps[i].item())
         if steps == 0:
             return {}
-        m, v = stacked.views(self.exp_avg[i:i + 1]), stacked.views(self.exp_avg_sq[i:i + 1])
         return {p: {'step': torch.tensor(float(steps)),
-                    'exp_avg': m[name][0].detach().cpu().clone(),
-                    'exp_avg_sq': v[name][0].detach().cpu().clone()}
-                for p, (name, _) in zip(params, stacked.shapes, strict=True)}
+                    'exp_avg': m[i].detach().cpu().clone(),
+                    'exp_avg_sq': v[i].detach().cpu().clone()}
+                for p, m, v in zip(params, self.exp_avg, self.exp_avg_sq, strict=True)}
 
     @torch.no_grad()
-    def load_member(self, i: int, stacked: Stacked, opt: torch.optim.Optimizer) -> None:
+    def load_member(self, i: int, opt: torch.optim.Optimizer) -> None:
         """Copy member ``i``'s moments and step count from a single run's Adam."""
         params = [p for g in opt.param_groups for p in g['params']]
         st = [opt.state.get(p, {}) for p in params]
         self._steps[i].fill_(float(st[0]['step']) if st and 'step' in st[0] else 0.0)
-        m, v = stacked.views(self.exp_avg[i:i + 1]), stacked.views(self.exp_avg_sq[i:i + 1])
-        for s, (name, _) in zip(st, stacked.shapes, strict=True):
-            m[name][0] = s['exp_avg'].to(m[name].device) if s else 0.0
-            v[name][0] = s['exp_avg_sq'].to(v[name].device) if s else 0.0
+        for s, m, v in zip(st, self.exp_avg, self.exp_avg_sq, strict=True):
+            m[i] = s['exp_avg'].to(m.device) if s else 0.0
+            v[i] = s['exp_avg_sq'].to(v.device) if s else 0.0
 
 
 class PopulationAgent:
@@ -223,8 +206,8 @@ class PopulationAgent:
         self.nets = {name: Stacked([getattr(a, name) for a in self.shadows], device,
                                    grad=not name.endswith('_target'))
                      for name in ('actor', 'critic', 'actor_target', 'critic_target')}
-        self.actor_opt = StackedAdam(self.nets['actor'].flat, config.actor_lr)
-        self.critic_opt = StackedAdam(self.nets['critic'].flat, config.critic_lr)
+        self.actor_opt = StackedAdam(self.nets['actor'], config.actor_lr)
+        self.critic_opt = StackedAdam(self.nets['critic'], config.critic_lr)
         self.updates = np.zeros(self.n, dtype=np.int64)
         self.actor_updates = np.zeros(self.n, dtype=np.int64)
 
@@ -284,14 +267,14 @@ class PopulationAgent:
         q = self.q_fn(self.critic, batch.state, batch.action)
         losses = ((q - y) ** 2).mean(dim=(1, 2))
         grads = torch.autograd.grad(losses.sum(), list(self.critic.values()))
-        self.critic_opt.step(self.nets['critic'].flat_grad(grads), mask)
+        self.critic_opt.step(grads, mask)
         self.updates = self.updates + mask
         if update_actor:
             amask = mask & (self.updates % cfg.policy_frequency == 0)
             if amask.any():
                 loss = self.actor_losses(batch).sum()
                 agrads = torch.autograd.grad(loss, list(self.actor.values()))
-                self.actor_opt.step(self.nets['actor'].flat_grad(agrads), amask)
+                self.actor_opt.step(agrads, amask)
                 self.actor_updates = self.actor_updates + amask
         self._polyak(mask)
         out = losses.detach().cpu().numpy().astype(np.float64)
@@ -359,18 +342,19 @@ class PopulationAgent:
             total = total + w * self.inner_losses(adapted, q, critic)
             total = total + w * self.saturation_losses(self.actor_pre(params, q))
         grads = torch.autograd.grad(total.sum(), list(params.values()))
-        self.actor_opt.step(self.nets['actor'].flat_grad(grads), mask)
+        self.actor_opt.step(grads, mask)
         self.actor_updates = self.actor_updates + mask
         self.meta_updates = self.meta_updates + mask
 
     @torch.no_grad()
     def _polyak(self, mask: np.ndarray) -> None:
         tau = self.config.tau
-        keep = torch.as_tensor(mask, device=self.device).view(-1, 1)
+        idx = np.flatnonzero(mask).tolist()
         for name in ('actor', 'critic'):
-            tp, sp = self.nets[f'{name}_target'].flat, self.nets[name].flat
-            new = (tp * (1.0 - tau)).add_(sp, alpha=tau)
-            tp.copy_(new if mask.all() else torch.where(keep, new, tp))
+            target, source = self.nets[f'{name}_target'], self.nets[name]
+            tp = [t for i in idx for t in target.rows[i]]
+            torch._foreach_mul_(tp, 1.0 - tau)
+            torch._foreach_add_(tp, [t for i in idx for t in source.rows[i]], alpha=tau)
 
     # -- the members as plain agents --------------------------------------------------------
     @torch.no_grad()
@@ -382,11 +366,10 @@ class PopulationAgent:
                                     (ag.critic_target, self.critic_target)):
                 for name, p in module.named_parameters():
                     p.copy_(stacked[name][i].cpu())
-            for opt, sopt, net in ((ag.actor_opt, self.actor_opt, self.nets['actor']),
-                                   (ag.critic_opt, self.critic_opt, self.nets['critic'])):
+            for opt, sopt in ((ag.actor_opt, self.actor_opt), (ag.critic_opt, self.critic_opt)):
                 params = [p for g in opt.param_groups for p in g['params']]
                 opt.state.clear()
-                opt.state.update(sopt.member_state(i, net, params))
+                opt.state.update(sopt.member_state(i, params))
             ag.updates, ag.actor_updates = int(self.updates[i]), int(self.actor_updates[i])
             if isinstance(ag, MAMLDDPG):
                 ag.meta_updates = int(self.meta_updates[i])
@@ -400,8 +383,8 @@ class PopulationAgent:
                                     (ag.critic_target, self.critic_target)):
                 for name, p in module.named_parameters():
                     stacked[name][i] = p.detach().to(self.device)
-            self.actor_opt.load_member(i, self.nets['actor'], ag.actor_opt)
-            self.critic_opt.load_member(i, self.nets['critic'], ag.critic_opt)
+            self.actor_opt.load_member(i, ag.actor_opt)
+            self.critic_opt.load_member(i, ag.critic_opt)
             self.updates[i], self.actor_updates[i] = ag.updates, ag.actor_updates
             if isinstance(ag, MAMLDDPG):
                 self.meta_updates[i] = ag.meta_updates
