@@ -166,7 +166,7 @@ def test_experiments_help(capsys) -> None:
     assert '{train,report,all}' in text
 
 
-@pytest.mark.parametrize('name', ['bench', 'bench_batched', 'bench_bags'])
+@pytest.mark.parametrize('name', ['bench', 'bench_batched', 'bench_bags', 'bench_train'])
 def test_bench_help(name, capsys) -> None:
     if name == 'bench_bags':
         pytest.importorskip('rclpy')
