@@ -21,10 +21,14 @@ Members buy different numbers of updates per iteration (their episodes differ in
 an update step masks the members that have none left: their parameters, Adam moments and
 step counts, and their replay generators, are untouched.
 
-The equality "a member trained in a population is the run trained alone" holds to float
-rounding: the population of one and the population of N run the same code; against the
-single :class:`Trainer` the batched products and Adam's per-member step size (a tensor,
-where ``torch.optim.Adam`` uses a Python scalar) round differently in the last bits.
+The equality "a member trained in a population is the run trained alone" is exact here (the
+tests allow 1e-5): the population of one and the population of N run the same kernels on
+the same shapes per member (the one-unit output layer is padded to two units and acting
+pads each member to its B episodes, because the batched product's kernel, and rounding,
+changes with those sizes). Against the single :class:`Trainer` it holds to rounding only:
+``nn.Linear``'s 2-D ``addmm`` and the batched ``baddbmm`` differ in the last bits, and Adam
+turns such differences on near-zero gradients into full-size steps, so after hundreds of
+updates the runs visibly part (the same schedule, counters and first episodes).
 
 T-MAML-DDPG runs the single trainer's schedule (:class:`MetaIteration`'s) member by member:
 the inner steps of all members are one batched step (their summed losses' gradient), the
