@@ -1,0 +1,222 @@
+"""The population trainer: a member trained among N is the run trained alone."""
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from tmaml_planner.learning.agents import DDPG, MAMLDDPG, Batch, DDPGConfig, MAMLConfig
+from tmaml_planner.learning.population import (
+    PopulationAgent,
+    PopulationTrainer,
+    Stacked,
+    StackedAdam,
+)
+from tmaml_planner.learning.sim_training import TrainConfig, Trainer, config_from_dict
+from tmaml_planner.policies import ActorPolicy
+
+TINY = {'episodes': 12, 'warmup_steps': 300, 'eval_every': 6, 'test_bank_size': 2,
+        'checkpoint_every': 4, 'parallel_episodes': 2, 'replay_size': 20_000,
+        'updates_per_step': 0.5, 'ddpg': {'hidden': [32, 32], 'batch_size': 32}}
+NETS = ('actor', 'critic', 'actor_target', 'critic_target')
+TOL = 1e-5
+
+
+def tiny(algorithm: str, **kw) -> TrainConfig:
+    return config_from_dict({**TINY, 'algorithm': algorithm, **kw})
+
+
+def rows(path: Path) -> list[list[str]]:
+    """Read a CSV log without its wall-time column."""
+    lines = [line.split(',') for line in path.read_text().splitlines()]
+    i = lines[0].index('wall_time_s')
+    return [r[:i] + r[i + 1:] for r in lines]
+
+
+def member(pop: PopulationTrainer, i: int) -> dict[str, torch.Tensor]:
+    return {f'{net}.{k}': v[i].detach() for net in NETS
+            for k, v in getattr(pop.agent, net).items()}
+
+
+def close(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> float:
+    assert a.keys() == b.keys()
+    return max(float((a[k] - b[k]).abs().max()) for k in a)
+
+
+def run(cfg: TrainConfig, seeds: list[int], root: Path, **kw) -> PopulationTrainer:
+    pop = PopulationTrainer(cfg, seeds, [root / f's{s}' for s in seeds])
+    pop.train(progress=False, **kw)
+    return pop
+
+
+MAML = {'maml': {'tasks_per_meta_update': 2, 'task_states': 16}}
+
+
+@pytest.mark.parametrize('algorithm,bc_alpha', [('t_ddpg', 0.0), ('ddpg', 2.5),
+                                                ('t_maml_ddpg', 0.0)])
+def test_member_of_a_population_is_the_same_run_as_alone(tmp_path, algorithm, bc_alpha):
+    cfg = tiny(algorithm, **(MAML if algorithm == 't_maml_ddpg' else {}))
+    alone = PopulationTrainer(cfg, [0], [tmp_path / 'alone'], bc_alpha=bc_alpha)
+    alone.train(progress=False)
+    pop = PopulationTrainer(cfg, [2, 0, 1], [tmp_path / f'p{s}' for s in (2, 0, 1)],
+                            bc_alpha=bc_alpha)
+    pop.train(progress=False)
+    assert alone.agent.updates[0] >= 1000 and alone.agent.actor_updates[0] >= 1000
+    if algorithm != 'ddpg':     # members bought different update counts: masked steps ran
+        assert len(set(pop.agent.updates.tolist())) > 1
+    if algorithm == 't_maml_ddpg':
+        assert pop.agent.meta_updates[1] == alone.agent.meta_updates[0] >= 1000
+    assert pop.agent.updates[1] == alone.agent.updates[0]
+    assert close(member(alone, 0), member(pop, 1)) <= TOL
+    for name in ('progress.csv', 'tests.csv'):             # the same episodes and tests
+        assert rows(tmp_path / 'alone' / name) == rows(tmp_path / 'p0' / name)
+    assert rows(tmp_path / 'p1' / 'progress.csv') != rows(tmp_path / 'p0' / 'progress.csv')
+
+
+def test_population_of_one_is_the_single_trainer_up_to_rounding(tmp_path):
+    """The same algorithm as DDPG.update; the same data, generators and first episodes."""
+    cfg = DDPGConfig(hidden=(32, 32), batch_size=32)
+    single = DDPG(48, cfg, seed=3)
+    pop = PopulationAgent('t_ddpg', 48, cfg, [3], torch.device('cpu'))
+    g = torch.Generator().manual_seed(0)
+    for _ in range(3):
+        b = Batch(torch.randn(32, 48, generator=g), torch.rand(32, 1, generator=g) * 9 - 6,
+                  torch.randn(32, 1, generator=g), torch.randn(32, 48, generator=g),
+                  (torch.rand(32, 1, generator=g) < 0.1).float())
+        single.update(b)
+        pop.update(Batch(*(t.unsqueeze(0) for t in b)), np.ones(1, bool))
+    for net in NETS:
+        for name, p in getattr(single, net).named_parameters():
+            assert torch.allclose(p, getattr(pop, net)[name][0], rtol=0, atol=1e-6), name
+    # A short run: warm-up, then an iteration after 30 updates: the same episodes. (After
+    # hundreds of updates the rounding differences show in the returns' third decimal:
+    # Adam's normalised step amplifies them where a gradient is near zero.)
+    short = tiny('t_ddpg', episodes=4, updates_per_step=0.05)
+    tr = Trainer(short, tmp_path / 'single', tensorboard=False)
+    tr.train(progress=False)
+    run(short, [0], tmp_path)
+    assert rows(tmp_path / 'single' / 'progress.csv') == rows(tmp_path / 's0' / 'progress.csv')
+    # T-MAML-DDPG: the same schedule (TD steps, meta-updates) and episodes.
+    short = tiny('t_maml_ddpg', episodes=8, updates_per_step=0.05, **MAML)
+    tr = Trainer(short, tmp_path / 'msingle', tensorboard=False)
+    tr.train(progress=False)
+    pop1 = run(short, [0], tmp_path / 'mpop')
+    assert isinstance(tr.agent, MAMLDDPG) and tr.agent.meta_updates > 1
+    assert pop1.agent.meta_updates[0] == tr.agent.meta_updates
+    assert rows(tmp_path / 'msingle' / 'progress.csv') == \
+        rows(tmp_path / 'mpop' / 's0' / 'progress.csv')
+
+
+@pytest.mark.parametrize('first_order', [False, True])
+def test_meta_update_is_each_members_own_second_order_update(first_order):
+    """One meta-update of a population of 2 is MAMLDDPG.meta_update of each member."""
+    cfg, maml = DDPGConfig(hidden=(16, 16), activation='silu'), MAMLConfig(
+        task_states=8, first_order=first_order, inner_lr=0.5)
+    singles = [MAMLDDPG(48, cfg, maml, seed=s) for s in (4, 5)]
+    pop = PopulationAgent('t_maml_ddpg', 48, cfg, [4, 5], torch.device('cpu'), maml=maml)
+    g = torch.Generator().manual_seed(1)
+    sup, qry = torch.randn(2, 2, 8, 48, generator=g), torch.randn(2, 2, 8, 48, generator=g)
+    for i, ag in enumerate(singles):
+        ag.meta_update([(sup[i, t], qry[i, t]) for t in range(2)])
+    pop.meta_update(sup, qry, torch.ones(2, 2), np.ones(2, bool))
+    for i, ag in enumerate(singles):
+        for name, p in ag.actor.named_parameters():
+            assert torch.allclose(p, pop.actor[name][i], rtol=0, atol=1e-6), name
+    assert pop.meta_updates.tolist() == [1, 1]
+    # The second-order term matters here (smooth critic, large inner step): the orders differ.
+    other = PopulationAgent('t_maml_ddpg', 48, cfg, [4, 5], torch.device('cpu'),
+                            maml=MAMLConfig(task_states=8, first_order=not first_order,
+                                            inner_lr=0.5))
+    other.meta_update(sup, qry, torch.ones(2, 2), np.ones(2, bool))
+    assert close({k: v.detach() for k, v in pop.actor.items()},
+                 {k: v.detach() for k, v in other.actor.items()}) > 1e-6
+
+
+@pytest.mark.parametrize('algorithm', ['t_ddpg', 't_maml_ddpg'])
+def test_population_resumes_where_it_stopped(tmp_path, algorithm):
+    cfg = tiny(algorithm, **(MAML if algorithm == 't_maml_ddpg' else {}))
+    ref = run(cfg, [0, 1], tmp_path / 'ref')
+    part = run(cfg, [0, 1], tmp_path / 'run', stop_after=6)     # stops at 6 (MAML: 8)
+    at = 6 if algorithm == 't_ddpg' else 8
+    assert part.episodes == at
+    resumed = PopulationTrainer(cfg, [0, 1], [tmp_path / 'run' / f's{s}' for s in (0, 1)])
+    assert resumed.resumed and resumed.episodes == at
+    # A member's state is the single trainer's format: Trainer resumes it as well.
+    single = Trainer(replace(cfg, seed=1), tmp_path / 'run' / 's1', tensorboard=False)
+    assert single.resumed and single.state.episodes == at
+    assert single.agent.updates == resumed.agent.updates[1]
+    for name, p in single.agent.critic.named_parameters():
+        assert torch.equal(p, resumed.agent.critic[name][1].detach())
+    resumed.train(progress=False)
+    for i in range(2):
+        assert close(member(ref, i), member(resumed, i)) <= TOL
+        for name in ('progress.csv', 'tests.csv'):
+            assert rows(tmp_path / 'ref' / f's{i}' / name) == \
+                rows(tmp_path / 'run' / f's{i}' / name)
+
+
+def test_member_policies_are_planner_checkpoints(tmp_path):
+    cfg = tiny('t_ddpg', episodes=4)
+    pop = run(cfg, [0, 1], tmp_path)
+    states = np.random.default_rng(0).normal(size=(5, pop.agent.dim)).astype(np.float32)
+    want = pop.agent.act(torch.from_numpy(np.stack([states, states])))
+    for i in range(2):
+        path = pop.save_policy(i, tmp_path / f'policy{i}.pt')
+        policy = ActorPolicy(path)
+        assert policy.k == 4 and policy.metadata['seed'] == i
+        assert policy.metadata['episodes'] == 4
+        with torch.no_grad():
+            got = policy.actor(torch.from_numpy(states))[:, 0].numpy()
+        np.testing.assert_allclose(got, want[i], atol=1e-5)
+
+
+def test_stacked_adam_is_one_adam_per_member_and_skips_masked_members():
+    nets = [torch.nn.Linear(4, 3) for _ in range(3)]
+    stacked = Stacked(nets, torch.device('cpu'), grad=True)
+    opts = [torch.optim.Adam(n.parameters(), lr=1e-2) for n in nets]
+    adam = StackedAdam(stacked, lr=1e-2)
+    rng = np.random.default_rng(0)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(50):
+        mask = rng.random(3) < 0.7
+        grads = [torch.randn(p.shape, generator=g) for p in stacked.params.values()]
+        before = [p.detach().clone() for p in stacked.params.values()]
+        adam.step(grads, mask)
+        for i in range(3):
+            if mask[i]:
+                for p, gr in zip(nets[i].parameters(), grads, strict=True):
+                    p.grad = gr[i].clone()
+                opts[i].step()
+            else:
+                for p, old in zip(stacked.params.values(), before, strict=True):
+                    assert torch.equal(p[i], old[i])
+    for i in range(3):
+        for name, p in nets[i].named_parameters():
+            assert torch.allclose(stacked.params[name][i], p, rtol=0, atol=1e-6)
+        assert adam.steps[i] == opts[i].state[nets[i].weight]['step']
+
+
+def test_population_refuses_what_it_cannot_run(tmp_path):
+    with pytest.raises(ValueError, match='distinct seeds'):
+        PopulationTrainer(tiny('t_ddpg'), [0, 0], [tmp_path / 'a', tmp_path / 'b'])
+    run(tiny('t_ddpg', episodes=4), [0], tmp_path)
+    with pytest.raises(ValueError, match='no train_state'):
+        PopulationTrainer(tiny('t_ddpg', episodes=4), [0, 1], [tmp_path / 's0', tmp_path / 'x'])
+
+
+def test_train_cli_trains_a_population_into_one_folder_per_seed(tmp_path, capsys):
+    from tmaml_planner.cli.train import main
+    argv = ['--algorithm', 't_ddpg', '--episodes', '4', '--warmup-steps', '300',
+            '--parallel-episodes', '2', '--test-bank-size', '1', '--updates-per-step', '0.05',
+            '--ddpg.hidden', '16', '16', '--seeds', '3', '4', '--out', str(tmp_path),
+            '--no-progress', '--no-tensorboard']
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    for s in (3, 4):
+        assert f'seed {s}: 4 episodes' in out
+        policy = ActorPolicy(tmp_path / f's{s}' / 'policy.pt')
+        assert policy.metadata['seed'] == s
+        assert (tmp_path / f's{s}' / 'train_state.pt').exists()
+    assert main([*argv, '--policy-out', str(tmp_path / 'p.pt')]) == 2
