@@ -48,7 +48,9 @@ class BenchOptions:
         episodes: training episodes per seed.
         warmup_steps: random warm-up steps per seed (no updates during them).
         updates_per_step: gradient updates per environment step.
-        threads: torch intra-op threads (pinned for every run).
+        threads: torch intra-op threads of the population runs.
+        single_threads: torch intra-op threads of the single run (0: as ``threads``).
+        flush_denormal: TrainConfig.flush_denormal for every run.
         device: torch device of the population runs ('cpu' or 'cuda'; single is on cpu).
         skip_single_population: do not run the population of one.
     """
@@ -58,6 +60,8 @@ class BenchOptions:
     warmup_steps: int = 500
     updates_per_step: float = 1.0
     threads: int = 1
+    single_threads: int = 0
+    flush_denormal: bool = True
     device: str = 'cpu'
     skip_single_population: bool = False
 
@@ -72,16 +76,18 @@ def _timed(make: Any) -> tuple[Any, float]:
 def main(argv: Sequence[str] | None = None) -> None:
     """Run the three trainings and print a table and the JSON line."""
     args = tyro.cli(BenchOptions, description=__doc__, args=argv)
-    torch.set_num_threads(args.threads)
+    single_threads = args.single_threads or args.threads
     cfg = TrainConfig(algorithm='t_ddpg', episodes=args.episodes,
                       warmup_steps=args.warmup_steps, updates_per_step=args.updates_per_step,
                       eval_every=10 * args.episodes, test_bank_size=2,
-                      checkpoint_every=10 * args.episodes, torch_threads=args.threads)
+                      checkpoint_every=10 * args.episodes, torch_threads=args.threads,
+                      flush_denormal=args.flush_denormal)
     results: dict[str, dict[str, float]] = {}
     with tempfile.TemporaryDirectory(prefix='bench-train-') as tmp:
         root = Path(tmp)
-        single, wall = _timed(lambda: Trainer(replace(cfg, seed=0), root / 'single',
-                                              tensorboard=False))
+        single, wall = _timed(lambda: Trainer(replace(cfg, seed=0,
+                                                      torch_threads=single_threads),
+                                              root / 'single', tensorboard=False))
         results['single'] = {'updates': single.agent.updates,
                              'env_steps': single.state.env_steps, 'wall_s': wall}
         sizes = [args.seeds] if args.skip_single_population else [1, args.seeds]
@@ -97,7 +103,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     for r in results.values():
         r['updates_per_s'] = r['updates'] / r['wall_s']
     print(f'python {platform.python_version()}, torch {torch.__version__}, '
-          f'{os.cpu_count()} cores, {args.threads} torch thread(s), device {args.device}')
+          f'{os.cpu_count()} cores, torch threads {single_threads} (single) / '
+          f'{args.threads} (population), flush_denormal {args.flush_denormal}, '
+          f'device {args.device}')
     print(f'{"run":>14} {"env steps":>10} {"updates":>8} {"wall s":>8} {"updates/s":>10}')
     for name, r in results.items():
         print(f'{name:>14} {r["env_steps"]:>10} {r["updates"]:>8} {r["wall_s"]:>8.1f} '
@@ -109,6 +117,8 @@ def main(argv: Sequence[str] | None = None) -> None:
                       'population_updates_per_s': round(pop_ups, 1),
                       'ratio': round(pop_ups / single_ups, 2),
                       'device': args.device, 'threads': args.threads,
+                      'single_threads': single_threads,
+                      'flush_denormal': args.flush_denormal,
                       'episodes_per_seed': args.episodes, 'runs': results}))
 
 

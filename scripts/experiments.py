@@ -96,40 +96,64 @@ class Run:
 
 @dataclass(frozen=True)
 class Preset:
-    """Size of the experiment."""
+    """Size of the experiment.
+
+    ``base``: overrides every run of the preset carries (after ``episodes``);
+    ``population``: train the seeds of one configuration together in one task (the
+    population trainer) rather than one task per run.
+    """
 
     episodes: int
     seeds: tuple[int, ...]
     ablation_seeds: tuple[int, ...]
     bank_sizes: tuple[int, ...]
     runs: list[Run] = field(default_factory=list)
+    base: tuple[tuple[str, Any], ...] = ()
+    population: bool = True
+
+
+# CleanRL's DDPG/TD3 (ddpg_continuous_action.py, td3_continuous_action.py): one update per
+# environment step after learning_starts = 25,000 random steps of a 1,000,000-step budget,
+# i.e. 2.5 % of it. Our budget is 2000 episodes of about 170 steps (about 340,000 steps), so
+# the same share is about 8,500 steps; rounded up to 10,000 (about 60 episodes of random
+# driving, against 2,000 steps at the paper's ratio).
+CLEANRL = (('updates_per_step', 1.0), ('warmup_steps', 10_000), ('flush_denormal', True))
 
 
 def make_preset(name: str) -> Preset:
-    """Build the ``full`` protocol (DESIGN.md section 5) or a ``quick`` smoke version."""
+    """Build a preset: ``full``, ``cleanrl`` or ``quick``.
+
+    ``full`` is the protocol (DESIGN.md section 5) at the paper-era ratio of 0.25 updates per
+    step, ``cleanrl`` the same grid at CleanRL's ratio (ablations with 3 seeds), ``quick``
+    a smoke version. ``full`` trains one run per task with the single trainer, as its
+    committed results were made (the population trainer equals it only to rounding); the
+    others train populations.
+    """
     if name == 'full':
-        p = Preset(2000, (0, 1, 2, 3, 4), (0, 1), (100, 1000))
+        p = Preset(2000, (0, 1, 2, 3, 4), (0, 1), (100, 1000), population=False)
+    elif name == 'cleanrl':
+        p = Preset(2000, (0, 1, 2, 3, 4), (0, 1, 2), (100, 1000), base=CLEANRL)
     elif name == 'quick':
         p = Preset(200, (0, 1), (0,), (100,))
     else:
-        raise SystemExit(f'unknown preset {name!r}: full or quick')
-    ep = ('episodes', p.episodes)
+        raise SystemExit(f'unknown preset {name!r}: full, cleanrl or quick')
+    ep = (('episodes', p.episodes), *p.base)
     for s in p.seeds:   # the longest run of a seed first, so that two jobs finish together
-        p.runs.append(Run('main', 'T-MAML-DDPG', 't_maml_ddpg', s, (ep,)))
-        p.runs.append(Run('main', 'T-DDPG', 't_ddpg', s, (ep,)))
-        p.runs.append(Run('main', 'DDPG', 'ddpg', s, (ep,)))
+        p.runs.append(Run('main', 'T-MAML-DDPG', 't_maml_ddpg', s, ep))
+        p.runs.append(Run('main', 'T-DDPG', 't_ddpg', s, ep))
+        p.runs.append(Run('main', 'DDPG', 'ddpg', s, ep))
     for s in p.ablation_seeds:
         for k in (2, 8):
-            p.runs.append(Run('k', f'T-DDPG k={k}', 't_ddpg', s, (ep, ('k', k))))
+            p.runs.append(Run('k', f'T-DDPG k={k}', 't_ddpg', s, (*ep, ('k', k))))
         p.runs.append(Run('order', 'T-MAML-DDPG first order', 't_maml_ddpg', s,
-                          (ep, ('maml.first_order', True))))
+                          (*ep, ('maml.first_order', True))))
         p.runs.append(Run('matched', 'T-MAML-DDPG unmatched updates', 't_maml_ddpg', s,
-                          (ep, ('maml.matched_updates', False))))
+                          (*ep, ('maml.matched_updates', False))))
         # The inner step at lr 0.05 moves the actions by 0.35-2.35 m/s^2 (scripts/
         # maml_inner_step.py on the seed-0 run): the deployed initial actor is far from the
         # adapted ones MAML optimises.
         p.runs.append(Run('inner_lr', 'T-MAML-DDPG inner lr 0.01', 't_maml_ddpg', s,
-                          (ep, ('maml.inner_lr', 0.01))))
+                          (*ep, ('maml.inner_lr', 0.01))))
     return p
 
 
@@ -219,6 +243,7 @@ class TrainOutcome:
     skipped: bool = False
     torch_threads: int = 0
     node: str = ''
+    members: int = 1            # runs trained together in one population
 
 
 def train_one(run: Run, out: Path) -> TrainOutcome:
@@ -244,17 +269,69 @@ def train_one(run: Run, out: Path) -> TrainOutcome:
                         torch_threads=torch.get_num_threads(), node=socket.gethostname())
 
 
+class _Tee:
+    """Write to several text files at once (a population's log goes to each member's)."""
+
+    def __init__(self, files: Sequence[Any]) -> None:
+        self.files = files
+
+    def write(self, text: str) -> int:
+        for f in self.files:
+            f.write(text)
+        return len(text)
+
+    def flush(self) -> None:
+        for f in self.files:
+            f.flush()
+
+
+def train_population(runs: Sequence[Run], outs: Sequence[Path]) -> list[TrainOutcome]:
+    """Train ``runs`` (the seeds of one configuration) as one population in this process.
+
+    Each writes its own folder, as alone; the log goes to every member's train.log. Folders
+    that a single trainer left at different points (some resumable, some not) are trained
+    one by one instead, since a population resumes only members checkpointed together.
+    """
+    import torch
+
+    from tmaml_planner.cli import train
+    if all((o / 'policy.pt').exists() for o in outs):
+        return [TrainOutcome(r.name, 0.0, 0, skipped=True) for r in runs]
+    have = [(o / 'train_state.pt').exists() for o in outs]
+    if any(have) and not all(have):
+        return [train_one(r, o) for r, o in zip(runs, outs, strict=True)]
+    first = runs[0]
+    argv = ['--algorithm', first.algorithm, '--seeds', *[str(r.seed) for r in runs],
+            '--outs', *map(str, outs), '--no-progress', *first.train_flags()]
+    for o in outs:
+        o.mkdir(parents=True, exist_ok=True)
+    t0 = time.monotonic()
+    with contextlib.ExitStack() as stack:
+        logs = [stack.enter_context((o / 'train.log').open('a')) for o in outs]
+        tee = _Tee(logs)
+        with contextlib.redirect_stdout(tee), contextlib.redirect_stderr(tee):  # type: ignore[type-var]
+            try:
+                rc = train.main(argv)
+            except Exception:
+                traceback.print_exc()
+                rc = 1
+    wall = time.monotonic() - t0
+    return [TrainOutcome(r.name, wall, rc, resumed=all(have),
+                         torch_threads=torch.get_num_threads(), node=socket.gethostname(),
+                         members=len(runs)) for r in runs]
+
+
 def task_cpus(runs: Sequence[Run]) -> int:
     """Return the CPUs a training task of ``runs`` asks for: their torch threads."""
     return max(int(dict(r.overrides).get('torch_threads', TRAIN_TASK_CPUS)) for r in runs)
 
 
 def train_task(runs: Sequence[tuple[Run, str]], root: str) -> list[TrainOutcome]:
-    """Body of one Ray training task: its runs, one after the other, in this worker.
+    """Run the body of one Ray training task.
 
-    One run per task today (:func:`plan_tasks`); a population trainer would take the runs
-    of a task together. ``root`` is the checkout the folders belong to: a node that does not
-    see it (no shared filesystem) fails here instead of writing the results elsewhere.
+    One run, or the seeds of one configuration as one population (:func:`plan_tasks`).
+    ``root`` is the checkout the folders belong to: a node that does not see it (no shared
+    filesystem) fails here instead of writing the results elsewhere.
     """
     import torch
     if not (Path(root) / 'scripts' / 'experiments.py').is_file():
@@ -263,24 +340,33 @@ def train_task(runs: Sequence[tuple[Run, str]], root: str) -> list[TrainOutcome]
                            f'the same path')
     # As many threads as the task's CPUs (the trainer sets its config's, the same number).
     torch.set_num_threads(task_cpus([run for run, _ in runs]))
+    if len(runs) > 1:
+        return train_population([r for r, _ in runs], [Path(o) for _, o in runs])
     return [train_one(run, Path(out)) for run, out in runs]
 
 
-def plan_tasks(runs: Sequence[Run]) -> list[list[Run]]:
-    """Group the runs into Ray tasks: one run per task.
+def plan_tasks(runs: Sequence[Run], population: bool = True) -> list[list[Run]]:
+    """Group the runs into Ray tasks, in the grid's order.
 
-    The grouping is where a population trainer (the seeds of one configuration in one
-    process) would plug in: one task per configuration, its seeds as the list.
+    With ``population``, one task per configuration (group, label, algorithm, overrides)
+    with its seeds, trained together by the population trainer; else one run per task.
     """
-    return [[run] for run in runs]
+    if not population:
+        return [[run] for run in runs]
+    groups: dict[tuple[Any, ...], list[Run]] = {}
+    for run in runs:
+        groups.setdefault((run.group, run.label, run.algorithm, run.overrides), []).append(run)
+    return list(groups.values())
 
 
-def train_grid(runs: Sequence[Run], root: Path, session: RaySession) -> list[TrainOutcome]:
+def train_grid(runs: Sequence[Run], root: Path, session: RaySession,
+               population: bool = True) -> list[TrainOutcome]:
     """Train every run not finished yet under ``root``, as Ray tasks; report as they end.
 
     Finished runs (a ``policy.pt``) are skipped here without starting Ray; the others start
-    or resume in a task (:func:`task_cpus`: 1 CPU by default). Raises SystemExit naming the
-    failed runs once every task has ended.
+    or resume in a task (:func:`plan_tasks`: with ``population`` the unfinished seeds of a
+    configuration together; :func:`task_cpus`: 1 CPU by default). Raises SystemExit naming
+    the failed runs once every task has ended.
     """
     outcomes = []
     todo = []
@@ -296,11 +382,12 @@ def train_grid(runs: Sequence[Run], root: Path, session: RaySession) -> list[Tra
         task = session.remote(train_task, num_cpus=TRAIN_TASK_CPUS, max_calls=1)
         refs = [task.options(num_cpus=task_cpus(group)).remote(
                     [(r, str(root / r.name)) for r in group], str(ROOT))
-                for group in plan_tasks(todo)]
+                for group in plan_tasks(todo, population)]
         for _, results in session.wait_all(refs):
             for o in results:
                 state = 'skipped (done)' if o.skipped else (
-                    f'{o.wall_s:.0f} s' + (', resumed' if o.resumed else ''))
+                    f'{o.wall_s:.0f} s' + (', resumed' if o.resumed else '')
+                    + (f', in a population of {o.members}' if o.members > 1 else ''))
                 print(f'[train] {o.name}: {state}' + (f' FAILED rc={o.rc}' if o.rc else ''),
                       flush=True)
                 outcomes.append(o)
@@ -316,7 +403,7 @@ def cmd_train(preset_name: str, session: RaySession) -> None:
     """Train every run of the preset as Ray tasks."""
     preset = make_preset(preset_name)
     t0 = time.monotonic()
-    train_grid(preset.runs, RUNS / preset_name, session)
+    train_grid(preset.runs, RUNS / preset_name, session, population=preset.population)
     print(f'[train] all runs done in {time.monotonic() - t0:.0f} s', flush=True)
 
 
@@ -695,7 +782,9 @@ class Command:
 
     Attributes:
         command: train (the training runs), report (evaluation, table, figures) or all.
-        preset: full (the protocol, DESIGN.md section 5) or quick (a smoke version).
+        preset: full (the protocol, DESIGN.md section 5, 0.25 updates per step), cleanrl
+            (the same grid at 1 update per step with CleanRL's warm-up share, ablations
+            with 3 seeds; populations) or quick (a smoke version).
         partial: report: leave out runs that are not trained yet.
         address: Ray cluster to run the tasks on (e.g. 10.0.0.1:6379, or auto: the one
             `ray start` runs on this machine); None: RAY_ADDRESS when set, else a local
@@ -705,7 +794,7 @@ class Command:
     """
 
     command: tyro.conf.Positional[Literal['train', 'report', 'all']]
-    preset: Literal['full', 'quick'] = 'full'
+    preset: Literal['full', 'cleanrl', 'quick'] = 'full'
     partial: bool = False
     address: str | None = None
     num_cpus: int | None = None

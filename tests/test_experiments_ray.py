@@ -158,6 +158,21 @@ def test_tiny_grid_on_a_local_ray_trains_skips_resumes_and_evaluates(tmp_path):
 
         assert ex.task_cpus([ex.Run('main', 'DDPG', 'ddpg', 0, (('torch_threads', 2),))]) == 2
 
+        # Two seeds of one configuration: one task, one population, a folder per seed.
+        pop = [ex.Run('main', 'T-DDPG', 't_ddpg', s, TINY) for s in (3, 4)]
+        assert ex.plan_tasks(pop + runs) == [[*pop, runs[0]], [runs[1]]]   # same config: one
+        assert ex.plan_tasks(pop, population=False) == [[pop[0]], [pop[1]]]
+        pop_out = {o.name: o for o in ex.train_grid(pop, tmp_path, session)}
+        for run in pop:
+            d = tmp_path / run.name
+            o = pop_out[run.name]
+            assert o.rc == 0 and o.members == 2, (o, (d / 'train.log').read_text())
+            assert (d / 'policy.pt').exists()
+            assert _episodes(d / 'progress.csv') == list(range(1, 9))
+            assert json.loads((d / 'config.json').read_text())['seed'] == run.seed
+            assert f'seed {run.seed}: 8 episodes' in (d / 'train.log').read_text()
+        assert all(o.skipped for o in ex.train_grid(pop, tmp_path, session))
+
         # A run that fails is named once the others are done; its log says why.
         bad = ex.Run('main', 'DDPG', 'ddpg', 2, (('no_such_option', 1),))
         with pytest.raises(SystemExit, match=bad.name):

@@ -13,6 +13,7 @@ from tmaml_planner.learning.population import (
     PopulationTrainer,
     Stacked,
     StackedAdam,
+    stack_layout,
 )
 from tmaml_planner.learning.sim_training import TrainConfig, Trainer, config_from_dict
 from tmaml_planner.policies import ActorPolicy
@@ -36,8 +37,8 @@ def rows(path: Path) -> list[list[str]]:
 
 
 def member(pop: PopulationTrainer, i: int) -> dict[str, torch.Tensor]:
-    return {f'{net}.{k}': v[i].detach() for net in NETS
-            for k, v in getattr(pop.agent, net).items()}
+    return {f'{net}.{k}': v.detach() for net in NETS
+            for k, v in pop.agent.nets[net].member(i).items()}
 
 
 def close(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> float:
@@ -89,7 +90,7 @@ def test_population_of_one_is_the_single_trainer_up_to_rounding(tmp_path):
         pop.update(Batch(*(t.unsqueeze(0) for t in b)), np.ones(1, bool))
     for net in NETS:
         for name, p in getattr(single, net).named_parameters():
-            assert torch.allclose(p, getattr(pop, net)[name][0], rtol=0, atol=1e-6), name
+            assert torch.allclose(p, pop.nets[net].member(0)[name], rtol=0, atol=1e-6), name
     # A short run: warm-up, then an iteration after 30 updates: the same episodes. (After
     # hundreds of updates the rounding differences show in the returns' third decimal:
     # Adam's normalised step amplifies them where a gradient is near zero.)
@@ -123,7 +124,7 @@ def test_meta_update_is_each_members_own_second_order_update(first_order):
     pop.meta_update(sup, qry, torch.ones(2, 2), np.ones(2, bool))
     for i, ag in enumerate(singles):
         for name, p in ag.actor.named_parameters():
-            assert torch.allclose(p, pop.actor[name][i], rtol=0, atol=1e-6), name
+            assert torch.allclose(p, pop.nets['actor'].member(i)[name], rtol=0, atol=1e-6), name
     assert pop.meta_updates.tolist() == [1, 1]
     # The second-order term matters here (smooth critic, large inner step): the orders differ.
     other = PopulationAgent('t_maml_ddpg', 48, cfg, [4, 5], torch.device('cpu'),
@@ -148,7 +149,7 @@ def test_population_resumes_where_it_stopped(tmp_path, algorithm):
     assert single.resumed and single.state.episodes == at
     assert single.agent.updates == resumed.agent.updates[1]
     for name, p in single.agent.critic.named_parameters():
-        assert torch.equal(p, resumed.agent.critic[name][1].detach())
+        assert torch.equal(p, resumed.agent.nets['critic'].member(1)[name].detach())
     resumed.train(progress=False)
     for i in range(2):
         assert close(member(ref, i), member(resumed, i)) <= TOL
@@ -187,14 +188,14 @@ def test_stacked_adam_is_one_adam_per_member_and_skips_masked_members():
         for i in range(3):
             if mask[i]:
                 for p, gr in zip(nets[i].parameters(), grads, strict=True):
-                    p.grad = gr[i].clone()
+                    p.grad = stack_layout(gr[i]).clone()
                 opts[i].step()
             else:
                 for p, old in zip(stacked.params.values(), before, strict=True):
                     assert torch.equal(p[i], old[i])
     for i in range(3):
         for name, p in nets[i].named_parameters():
-            assert torch.allclose(stacked.params[name][i], p, rtol=0, atol=1e-6)
+            assert torch.allclose(stacked.member(i)[name], p, rtol=0, atol=1e-6)
         assert adam.steps[i] == opts[i].state[nets[i].weight]['step']
 
 
@@ -220,3 +221,92 @@ def test_train_cli_trains_a_population_into_one_folder_per_seed(tmp_path, capsys
         assert policy.metadata['seed'] == s
         assert (tmp_path / f's{s}' / 'train_state.pt').exists()
     assert main([*argv, '--policy-out', str(tmp_path / 'p.pt')]) == 2
+
+
+def _kill_after_first_checkpoint(cfg_path: Path, out: Path) -> None:
+    """Run `train --seeds 0 1` in a subprocess and SIGKILL it once both members saved."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    env = {**os.environ, 'PYTHONUNBUFFERED': '1'}
+    proc = subprocess.Popen([sys.executable, '-m', 'tmaml_planner.cli.train', '--config',
+                             str(cfg_path), '--seeds', '0', '1', '--out', str(out),
+                             '--no-progress', '--no-tensorboard'], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    try:
+        while not all((out / f's{s}' / 'train_state.pt').exists() for s in (0, 1)):
+            assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ''
+            assert time.monotonic() < deadline, 'no checkpoint within 120 s'
+            time.sleep(0.02)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+
+
+def test_population_resumes_after_a_kill(tmp_path):
+    """SIGKILL after the first checkpoint; the resumed run is the uninterrupted one."""
+    import yaml
+    cfg = tiny('t_ddpg')
+    cfg_path = tmp_path / 'cfg.yaml'
+    cfg_path.write_text(yaml.safe_dump({**TINY, 'algorithm': 't_ddpg'}))
+    _kill_after_first_checkpoint(cfg_path, tmp_path / 'run')
+    assert not (tmp_path / 'run' / 's0' / 'policy.pt').exists(), 'finished before the kill'
+    resumed = PopulationTrainer(cfg, [0, 1], [tmp_path / 'run' / f's{s}' for s in (0, 1)])
+    assert resumed.resumed and 0 < resumed.episodes < cfg.episodes
+    resumed.train(progress=False)
+    ref = run(cfg, [0, 1], tmp_path / 'ref')
+    for i in range(2):
+        assert close(member(ref, i), member(resumed, i)) <= TOL
+        for name in ('progress.csv', 'tests.csv'):
+            assert rows(tmp_path / 'ref' / f's{i}' / name) == \
+                rows(tmp_path / 'run' / f's{i}' / name)
+
+
+@pytest.mark.parametrize('phase', ['writing', 'renaming'])
+def test_a_save_killed_midway_leaves_the_members_at_one_episode(tmp_path, monkeypatch,
+                                                                 phase):
+    """A kill while the states are written (or renamed) resumes at the old (new) episode."""
+    import tmaml_planner.learning.population as population
+    cfg = tiny('t_ddpg', episodes=8)
+    ref = run(cfg, [0, 1, 2], tmp_path / 'ref')
+    dirs = [tmp_path / 'run' / f's{s}' for s in (0, 1, 2)]
+    pop = PopulationTrainer(cfg, [0, 1, 2], dirs)
+    pop.train(progress=False, stop_after=4)         # saved at 4 (checkpoint_every)
+    calls = {'n': 0}
+
+    class Killed(BaseException):
+        pass
+
+    if phase == 'writing':
+        real = population.save_checkpoint
+
+        def dying(*a, **kw):
+            calls['n'] += 1
+            if calls['n'] == 2:
+                raise Killed
+            return real(*a, **kw)
+        monkeypatch.setattr(population, 'save_checkpoint', dying)
+    else:
+        real_replace = Path.replace
+
+        def dying_replace(self, target):
+            if self.name == 'train_state.next.pt':
+                calls['n'] += 1
+                if calls['n'] == 2:
+                    raise Killed
+            return real_replace(self, target)
+        monkeypatch.setattr(Path, 'replace', dying_replace)
+    with pytest.raises(Killed):
+        pop.train(progress=False)                   # the next save, at 8, dies midway
+    monkeypatch.undo()
+    resumed = PopulationTrainer(cfg, [0, 1, 2], dirs)
+    assert resumed.episodes == (4 if phase == 'writing' else 8)
+    assert not any((d / 'train_state.next.pt').exists() for d in dirs)
+    resumed.train(progress=False)
+    for i in range(3):
+        assert close(member(ref, i), member(resumed, i)) <= TOL
+        assert rows(tmp_path / 'ref' / f's{i}' / 'progress.csv') == \
+            rows(dirs[i] / 'progress.csv')

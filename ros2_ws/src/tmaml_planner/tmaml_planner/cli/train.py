@@ -48,6 +48,8 @@ class TrainCommand:
         seeds: train these seeds together as one population (in place of the run
             seed); None: the single run.
         device: torch device of a population ('cpu' or 'cuda').
+        outs: with --seeds, one output folder per seed, in their order (in place of
+            <out>/s<seed>).
     """
 
     train: Annotated[TrainConfig, tyro.conf.arg(name='')] = field(default_factory=TrainConfig)
@@ -58,6 +60,7 @@ class TrainCommand:
     tensorboard: bool = True
     seeds: tuple[int, ...] | None = None
     device: str = 'cpu'
+    outs: tuple[Path, ...] | None = None
 
 
 def parse_args(argv: Sequence[str] | None = None) -> TrainCommand:
@@ -91,6 +94,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     cfg = cmd.train
     if cmd.seeds:
         return _population(cmd, list(cmd.seeds))
+    if cmd.outs:
+        print(f'{PROG}: --outs goes with --seeds; one run takes --out', file=sys.stderr)
+        return 2
     out = cmd.out or Path('runs') / 'train' / f'{cfg.algorithm}-k{cfg.frames}-s{cfg.seed}'
     trainer = Trainer(cfg, out, tensorboard=cmd.tensorboard)
     if trainer.resumed:
@@ -112,8 +118,13 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _population(cmd: TrainCommand, seeds: list[int]) -> int:
     """Train ``seeds`` as one population; each member writes its own folder."""
     cfg = cmd.train
-    outs = [cmd.out / f's{s}' if cmd.out else
-            Path('runs') / 'train' / f'{cfg.algorithm}-k{cfg.frames}-s{s}' for s in seeds]
+    if cmd.outs is not None and len(cmd.outs) != len(seeds):
+        print(f'{PROG}: --outs names {len(cmd.outs)} folders for {len(seeds)} seeds; give one '
+              f'per seed', file=sys.stderr)
+        return 2
+    outs = list(cmd.outs) if cmd.outs else [
+        cmd.out / f's{s}' if cmd.out else
+        Path('runs') / 'train' / f'{cfg.algorithm}-k{cfg.frames}-s{s}' for s in seeds]
     if cmd.policy_out:
         print(f'{PROG}: --policy-out names one file; a population writes <folder>/policy.pt '
               f'per seed', file=sys.stderr)

@@ -71,7 +71,9 @@ from tmaml_planner.learning.sim_training import (
     _CsvLog,
     _jsonable,
     _truncate_csv,
+    apply_torch_settings,
     bank_metrics,
+    config_matches,
 )
 from tmaml_planner.rollout import TEST_BANK_SEED, Episode, run_episodes, state_dim, training_seed
 
@@ -83,12 +85,24 @@ _ACT = {'relu': torch.relu, 'silu': torch.nn.functional.silu, 'tanh': torch.tanh
 
 
 # ==== Stacked networks ======================================================================
+def _is_weight(t: torch.Tensor) -> bool:
+    return t.dim() == 2
+
+
+def stack_layout(t: torch.Tensor) -> torch.Tensor:
+    """Return a module tensor in the stacked layout (a ``(out, in)`` weight as ``(in, out)``)."""
+    return t.t() if _is_weight(t) else t
+
+
 class Stacked:
     """One network of N members, its parameters stacked along a leading member axis.
 
     ``params[name]`` is the ``(N, *shape)`` stack of the module parameter ``name`` (a
-    contiguous leaf when ``grad``); ``rows[i]`` lists member ``i``'s slices of them
-    (contiguous views), for the optimiser's and the polyak update's multi-tensor kernels.
+    contiguous leaf when ``grad``), a ``nn.Linear`` weight stored transposed, ``(N, in,
+    out)``: the batched product then reads both operands in order and its weight gradient
+    comes out contiguous (about a quarter faster than the ``(out, in)`` layout here).
+    ``rows[i]`` lists member ``i``'s slices (contiguous views), for the optimiser's and the
+    polyak update's multi-tensor kernels; :meth:`member` gives them in the module's layout.
     """
 
     def __init__(self, modules: Sequence[torch.nn.Module], device: torch.device,
@@ -98,25 +112,33 @@ class Stacked:
         self.n = len(modules)
         self.params: Params = {}
         for name in names:
-            t = torch.stack([dict(m.named_parameters())[name].detach() for m in modules])
+            t = torch.stack([stack_layout(dict(m.named_parameters())[name].detach())
+                             for m in modules])
             self.params[name] = t.to(device).contiguous().requires_grad_(grad)
         self.rows = [[p[i] for p in self.params.values()] for i in range(self.n)]
 
+    def member(self, i: int) -> Params:
+        """Member ``i``'s parameters in the module's layout (views)."""
+        return {k: stack_layout(v[i]) for k, v in self.params.items()}
+
 
 def mlp_forward(params: Params, x: torch.Tensor, layers: int, activation: str) -> torch.Tensor:
-    """Run each member's ``networks.mlp`` on its slice of ``x`` ``(N, batch, in)``."""
+    """Run each member's ``networks.mlp`` on its slice of ``x`` ``(N, batch, in)``.
+
+    ``params`` are in the stacked layout (weights ``(N, in, out)``).
+    """
     act = _ACT[activation]
     for i in range(layers):
         w, b = params[f'net.{2 * i}.weight'], params[f'net.{2 * i}.bias']
-        if w.shape[1] == 1:
+        if w.shape[2] == 1:
             # A one-unit layer padded with a zero unit: a batched matrix-vector product
             # takes another kernel for one member than for several (it rounds differently,
             # in the second-order meta-gradient too); a two-unit product does not.
-            w = torch.cat([w, torch.zeros_like(w)], dim=1)
+            w = torch.cat([w, torch.zeros_like(w)], dim=2)
             b = torch.cat([b, torch.zeros_like(b)], dim=1)
-            x = torch.baddbmm(b.unsqueeze(1), x, w.transpose(1, 2))[..., :1]
+            x = torch.baddbmm(b.unsqueeze(1), x, w)[..., :1]
         else:
-            x = torch.baddbmm(b.unsqueeze(1), x, w.transpose(1, 2))
+            x = torch.baddbmm(b.unsqueeze(1), x, w)
         if i < layers - 1:
             x = act(x)
     return x
@@ -148,15 +170,20 @@ class StackedAdam:
 
     @torch.no_grad()
     def step(self, grads: Sequence[torch.Tensor], mask: np.ndarray) -> None:
-        """One Adam step of the members in ``mask`` on the stacked ``grads``."""
+        """One Adam step of the members in ``mask`` on the stacked ``(N, ...)`` ``grads``."""
         idx = np.flatnonzero(mask).tolist()
+        self.step_rows([g[idx] for g in grads] if len(idx) < self.net.n else grads, idx)
+
+    @torch.no_grad()
+    def step_rows(self, grads: Sequence[torch.Tensor], idx: Sequence[int]) -> None:
+        """One Adam step of members ``idx``; ``grads[k][j]`` is member ``idx[j]``'s."""
         if not idx:
             return
         grads = [g.contiguous() for g in grads]
         p, g, m, v, steps = [], [], [], [], []
-        for i in idx:
+        for j, i in enumerate(idx):
             p += self.net.rows[i]
-            g += [t[i] for t in grads]
+            g += [t[j] for t in grads]
             m += [t[i] for t in self.exp_avg]
             v += [t[i] for t in self.exp_avg_sq]
             steps += [self._steps[i]] * len(grads)
@@ -171,8 +198,8 @@ class StackedAdam:
         if steps == 0:
             return {}
         return {p: {'step': torch.tensor(float(steps)),
-                    'exp_avg': m[i].detach().cpu().clone(),
-                    'exp_avg_sq': v[i].detach().cpu().clone()}
+                    'exp_avg': stack_layout(m[i].detach().cpu()).clone(),
+                    'exp_avg_sq': stack_layout(v[i].detach().cpu()).clone()}
                 for p, m, v in zip(params, self.exp_avg, self.exp_avg_sq, strict=True)}
 
     @torch.no_grad()
@@ -182,8 +209,8 @@ class StackedAdam:
         st = [opt.state.get(p, {}) for p in params]
         self._steps[i].fill_(float(st[0]['step']) if st and 'step' in st[0] else 0.0)
         for s, m, v in zip(st, self.exp_avg, self.exp_avg_sq, strict=True):
-            m[i] = s['exp_avg'].to(m.device) if s else 0.0
-            v[i] = s['exp_avg_sq'].to(v.device) if s else 0.0
+            m[i] = stack_layout(s['exp_avg']).to(m.device) if s else 0.0
+            v[i] = stack_layout(s['exp_avg_sq']).to(v.device) if s else 0.0
 
 
 class PopulationAgent:
@@ -257,32 +284,59 @@ class PopulationAgent:
         return a[..., 0].cpu().numpy()
 
     # -- one update of every member in ``mask`` -------------------------------------------
+    def rows_of(self, params: Params, idx: Sequence[int], grad: bool = False) -> Params:
+        """Return members ``idx``'s rows of ``params``.
+
+        The stacked tensors themselves when that is every member, else a copy (detached
+        leaves when ``grad``). Computing on the active members only is what makes an
+        update cost what its members need: the batched product rounds each member's
+        matrices alike whatever the others.
+        """
+        if len(idx) == self.n:
+            return params
+        at = torch.as_tensor(list(idx), device=self.device)
+        return {k: (v.detach()[at].requires_grad_(True) if grad else v.detach()[at])
+                for k, v in params.items()}
+
     def update(self, batch: Batch, mask: np.ndarray, update_actor: bool = True) -> np.ndarray:
-        """:meth:`DDPG.update` of each member in ``mask`` on its slice of ``batch``.
+        """:meth:`DDPG.update` of each member in ``mask``.
+
+        ``batch`` holds the members in ``mask`` only, in member order: ``(M, batch, ...)``
+        tensors for the ``M`` members updated; nothing is computed for the others.
 
         Returns:
             the members' critic losses (NaN for members not updated).
         """
         cfg = self.config
+        idx = np.flatnonzero(mask).tolist()
+        out = np.full(self.n, np.nan)
+        if not idx:
+            return out
         with torch.no_grad():
-            next_q = self.q_fn(self.critic_target, batch.next_state,
-                               self.act_fn(self.actor_target, batch.next_state))
+            actor_t, critic_t = (self.rows_of(self.actor_target, idx),
+                                 self.rows_of(self.critic_target, idx))
+            next_q = self.q_fn(critic_t, batch.next_state,
+                               self.act_fn(actor_t, batch.next_state))
             y = batch.reward + cfg.gamma * (1.0 - batch.done) * next_q
-        q = self.q_fn(self.critic, batch.state, batch.action)
+        critic = self.rows_of(self.critic, idx, grad=True)
+        q = self.q_fn(critic, batch.state, batch.action)
         losses = ((q - y) ** 2).mean(dim=(1, 2))
-        grads = torch.autograd.grad(losses.sum(), list(self.critic.values()))
-        self.critic_opt.step(grads, mask)
+        grads = torch.autograd.grad(losses.sum(), list(critic.values()))
+        self.critic_opt.step_rows(grads, idx)
         self.updates = self.updates + mask
         if update_actor:
             amask = mask & (self.updates % cfg.policy_frequency == 0)
-            if amask.any():
-                loss = self.actor_losses(batch).sum()
-                agrads = torch.autograd.grad(loss, list(self.actor.values()))
-                self.actor_opt.step(agrads, amask)
+            aidx = np.flatnonzero(amask).tolist()
+            if aidx:
+                pos = [idx.index(i) for i in aidx]
+                sub = batch if len(pos) == len(idx) else Batch(*(t[pos] for t in batch))
+                actor = self.rows_of(self.actor, aidx, grad=True)
+                loss = self.actor_losses(sub, actor, self.rows_of(self.critic, aidx)).sum()
+                self.actor_opt.step_rows(torch.autograd.grad(loss, list(actor.values())),
+                                         aidx)
                 self.actor_updates = self.actor_updates + amask
-        self._polyak(mask)
-        out = losses.detach().cpu().numpy().astype(np.float64)
-        out[~mask] = np.nan
+        self._polyak(idx)
+        out[idx] = losses.detach().cpu().numpy().astype(np.float64)
         return out
 
     def saturation_losses(self, pre: torch.Tensor) -> torch.Tensor:
@@ -291,10 +345,13 @@ class PopulationAgent:
         excess = torch.relu(pre.abs() - cfg.saturation_margin)
         return cfg.saturation_penalty * (excess ** 2).mean(dim=(1, 2))
 
-    def actor_losses(self, batch: Batch) -> torch.Tensor:
-        """Each member's actor loss (DDPG's, or TD3+BC's when ``bc_alpha > 0``)."""
-        critic = {k: v.detach() for k, v in self.critic.items()}
-        pre = self.actor_pre(self.actor, batch.state)
+    def actor_losses(self, batch: Batch, actor: Params, critic: Params) -> torch.Tensor:
+        """Return the actor losses (DDPG's, or TD3+BC's when ``bc_alpha > 0``).
+
+        For the members whose rows ``actor`` and ``critic`` are; the critic is held fixed.
+        """
+        critic = {k: v.detach() for k, v in critic.items()}
+        pre = self.actor_pre(actor, batch.state)
         action = torch.tanh(pre) * _SCALE + _BIAS
         q = self.q_fn(critic, batch.state, action)
         if self.bc_alpha > 0:
@@ -351,9 +408,8 @@ class PopulationAgent:
         self.meta_updates = self.meta_updates + mask
 
     @torch.no_grad()
-    def _polyak(self, mask: np.ndarray) -> None:
+    def _polyak(self, idx: Sequence[int]) -> None:
         tau = self.config.tau
-        idx = np.flatnonzero(mask).tolist()
         for name in ('actor', 'critic'):
             target, source = self.nets[f'{name}_target'], self.nets[name]
             tp = [t for i in idx for t in target.rows[i]]
@@ -369,7 +425,7 @@ class PopulationAgent:
                                     (ag.actor_target, self.actor_target),
                                     (ag.critic_target, self.critic_target)):
                 for name, p in module.named_parameters():
-                    p.copy_(stacked[name][i].cpu())
+                    p.copy_(stack_layout(stacked[name][i]).cpu())
             for opt, sopt in ((ag.actor_opt, self.actor_opt), (ag.critic_opt, self.critic_opt)):
                 params = [p for g in opt.param_groups for p in g['params']]
                 opt.state.clear()
@@ -386,7 +442,7 @@ class PopulationAgent:
                                     (ag.actor_target, self.actor_target),
                                     (ag.critic_target, self.critic_target)):
                 for name, p in module.named_parameters():
-                    stacked[name][i] = p.detach().to(self.device)
+                    stacked[name][i] = stack_layout(p.detach()).to(self.device)
             self.actor_opt.load_member(i, ag.actor_opt)
             self.critic_opt.load_member(i, ag.critic_opt)
             self.updates[i], self.actor_updates[i] = ag.updates, ag.actor_updates
@@ -414,6 +470,11 @@ class _Member:
     @property
     def state_path(self) -> Path:
         return self.out / 'train_state.pt'
+
+    @property
+    def next_path(self) -> Path:
+        """A state written by the first phase of :meth:`PopulationTrainer.save_state`."""
+        return self.out / 'train_state.next.pt'
 
     def updates_for(self, steps: int) -> int:
         """:meth:`Trainer._updates_for`: the updates ``steps`` new steps buy."""
@@ -448,7 +509,7 @@ class PopulationTrainer:
                              f'seeds {list(seeds)} and {len(out_dirs)} folders')
         self.cfg = config
         self.device = torch.device(device)
-        torch.set_num_threads(config.torch_threads)
+        apply_torch_settings(config)
         self.sim_config = sim_config
         dim = state_dim(config.frames)
         self.members = [_Member(replace(config, seed=int(s)), Path(o), dim)
@@ -472,7 +533,34 @@ class PopulationTrainer:
         return self.members[0].state.episodes
 
     # -- persistence ------------------------------------------------------------------------
+    def _finish_interrupted_save(self) -> None:
+        """Complete or undo a :meth:`save_state` that a kill interrupted.
+
+        Its first phase writes every member's ``train_state.next.pt``, its second renames
+        them over ``train_state.pt``. If some member's ``train_state.pt`` is already at the
+        new episode, the second phase was under way: finish it. Otherwise the first phase
+        did not end: drop what it wrote, every member still has the previous state.
+        """
+        pending = [m for m in self.members if m.next_path.exists()]
+        if not pending:
+            return
+
+        def episode(path: Path) -> int | None:
+            if not path.exists():
+                return None
+            return int(load_checkpoint(path)['counters']['episodes'])
+
+        new = episode(pending[0].next_path)
+        renamed = any(episode(m.state_path) == new for m in self.members
+                      if not m.next_path.exists())
+        for m in pending:
+            if renamed:
+                m.next_path.replace(m.state_path)
+            else:
+                m.next_path.unlink()
+
     def _maybe_resume(self) -> bool:
+        self._finish_interrupted_save()
         have = [m.state_path.exists() for m in self.members]
         if not any(have):
             for m in self.members:
@@ -485,7 +573,7 @@ class PopulationTrainer:
                              f'population with the seeds and folders it was started with')
         for m, ag in zip(self.members, self.agent.shadows, strict=True):
             data = load_checkpoint(m.state_path)
-            if data['metadata'].get('train_config') != _jsonable(asdict(m.cfg)):
+            if not config_matches(data['metadata'].get('train_config'), m.cfg):
                 raise ValueError(f'{m.state_path} was written by a run with another config; '
                                  f'use new output folders or the same config to resume')
             ag.load_state_dict(data['agent'])
@@ -498,22 +586,31 @@ class PopulationTrainer:
         counts = {m.state.episodes for m in self.members}
         if len(counts) != 1:
             raise ValueError(f'the members were checkpointed at different episodes '
-                             f'{sorted(counts)} (killed while saving); resume each with the '
-                             f'single trainer, or restart the population')
+                             f'{sorted(counts)}: these folders were not written by one '
+                             f'population; resume each with the single trainer, or use new '
+                             f'folders')
         self.agent.from_shadows()
         return True
 
     def save_state(self) -> None:
-        """Write every member's resumable state (the single trainer's format)."""
+        """Write every member's resumable state (the single trainer's format).
+
+        In two phases, so that a kill at any point leaves the members resumable at one
+        episode: every member's state is written (atomically) to ``train_state.next.pt``
+        first, then each is renamed over ``train_state.pt``
+        (:meth:`_finish_interrupted_save` completes or undoes an interrupted save).
+        """
         self.agent.to_shadows()
         for m, ag in zip(self.members, self.agent.shadows, strict=True):
             meta = make_metadata(m.cfg.algorithm, m.cfg.frames, m.cfg.ddpg.hidden,
                                  m.cfg.ddpg.activation, kind='train_state',
                                  train_config=_jsonable(asdict(m.cfg)))
-            save_checkpoint(m.state_path, meta, {
+            save_checkpoint(m.next_path, meta, {
                 'agent': ag.state_dict(), 'replay': m.replay.state_dict(),
                 'rng': m.rng.bit_generator.state, 'torch_rng': torch.get_rng_state(),
                 'counters': asdict(m.state), 'task_queue': [list(t) for t in m.queue]})
+        for m in self.members:
+            m.next_path.replace(m.state_path)
 
     def save_policy(self, i: int, path: Path, name: str | None = None) -> Path:
         """Write member ``i``'s actor as a planner checkpoint (as ``Trainer.save_policy``)."""
@@ -585,14 +682,13 @@ class PopulationTrainer:
 
     # -- learning ---------------------------------------------------------------------------
     def _sample(self, mask: np.ndarray) -> Batch:
+        """One minibatch from each member in ``mask``'s own replay, ``(M, batch, ...)``."""
         bs = self.cfg.ddpg.batch_size
-        empty = [np.zeros((bs, d), np.float32) for d in (self.agent.dim, 1, 1,
-                                                          self.agent.dim, 1)]
         parts: list[list[np.ndarray]] = [[], [], [], [], []]
         for m, use in zip(self.members, mask, strict=True):
-            b = m.replay.sample(bs) if use else None
-            for j in range(5):
-                parts[j].append(b[j].numpy() if b is not None else empty[j])
+            if use:
+                for j, t in enumerate(m.replay.sample(bs)):
+                    parts[j].append(t.numpy())
         dev = self.device
         return Batch(*(torch.from_numpy(np.stack(p)).to(dev) for p in parts))
 

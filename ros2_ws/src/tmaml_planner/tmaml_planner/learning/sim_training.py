@@ -58,6 +58,12 @@ class TrainConfig:
         test_bank_size: scenarios in the held-out test bank.
         checkpoint_every: training episodes between resumable checkpoints.
         torch_threads: torch intra-op threads.
+        flush_denormal: flush subnormal floats to zero on the CPU
+            (``torch.set_flush_denormal``). Adam's second moments of near-zero gradients
+            fall into that range and make its step several times slower (about 7x in
+            ``scripts/bench_train.py``'s population run); the arithmetic changes only for
+            values below about 1e-38. Off by default so that runs made before it repeat bit
+            for bit.
         ddpg: actor-critic settings.
         maml: meta-learning settings (t_maml_ddpg only).
     """
@@ -74,6 +80,7 @@ class TrainConfig:
     test_bank_size: int = 10
     checkpoint_every: int = 100
     torch_threads: int = 1
+    flush_denormal: bool = False
     ddpg: DDPGConfig = field(default_factory=DDPGConfig)
     maml: MAMLConfig = field(default_factory=MAMLConfig)
 
@@ -113,6 +120,25 @@ def config_from_dict(d: dict[str, Any], base: TrainConfig | None = None) -> Trai
     return replace(base, **kw)
 
 
+def apply_torch_settings(config: TrainConfig) -> None:
+    """Set this process's torch threads and subnormal handling from ``config``."""
+    torch.set_num_threads(config.torch_threads)
+    torch.set_flush_denormal(config.flush_denormal)
+
+
+def config_matches(saved: Any, config: TrainConfig) -> bool:
+    """Whether a checkpoint's ``train_config`` is ``config``.
+
+    A key the checkpoint lacks (a field added since it was written) matches when
+    ``config`` has that field's default, so older runs still resume.
+    """
+    if not isinstance(saved, dict):
+        return False
+    now, default = _jsonable(asdict(config)), _jsonable(asdict(TrainConfig()))
+    added = {k: v for k, v in now.items() if k not in saved and v == default[k]}
+    return {**added, **saved} == now
+
+
 @dataclass
 class TrainState:
     """Counters that go into every checkpoint."""
@@ -134,7 +160,7 @@ class Trainer:
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
         self.sim_config = sim_config
-        torch.set_num_threads(config.torch_threads)
+        apply_torch_settings(config)
         dim = state_dim(config.frames)
         self.agent = make_agent(config.algorithm, dim, ddpg=config.ddpg, maml=config.maml,
                                 seed=config.seed)
@@ -162,8 +188,7 @@ class Trainer:
                 (self.out / name).unlink(missing_ok=True)
             return False
         data = load_checkpoint(self.state_path)
-        saved = data['metadata'].get('train_config')
-        if saved != _jsonable(asdict(self.cfg)):
+        if not config_matches(data['metadata'].get('train_config'), self.cfg):
             raise ValueError(f'{self.state_path} was written by a run with another config; '
                              f'use a new output folder or the same config to resume')
         self.agent.load_state_dict(data['agent'])
