@@ -399,11 +399,19 @@ def train_grid(runs: Sequence[Run], root: Path, session: RaySession,
     return outcomes
 
 
-def cmd_train(preset_name: str, session: RaySession) -> None:
-    """Train every run of the preset as Ray tasks."""
+def cmd_train(preset_name: str, session: RaySession,
+              labels: Sequence[str] | None = None) -> None:
+    """Train every run of the preset (or those with ``labels``) as Ray tasks."""
     preset = make_preset(preset_name)
+    runs = preset.runs
+    if labels:
+        known = sorted({r.label for r in runs})
+        bad = [label for label in labels if label not in known]
+        if bad:
+            raise SystemExit(f'unknown labels {bad}; the preset has {known}')
+        runs = [r for r in runs if r.label in labels]
     t0 = time.monotonic()
-    train_grid(preset.runs, RUNS / preset_name, session, population=preset.population)
+    train_grid(runs, RUNS / preset_name, session, population=preset.population)
     print(f'[train] all runs done in {time.monotonic() - t0:.0f} s', flush=True)
 
 
@@ -791,6 +799,8 @@ class Command:
             Ray started here. A training task asks for 1 CPU, an evaluation task 1 CPU.
         num_cpus: CPUs of the local Ray, so tasks at a time (None: the cores this process
             may run on); not used on a cluster.
+        labels: train: only the runs with these legend labels (e.g. T-DDPG DDPG), the
+            others later with the same command; None: every run.
     """
 
     command: tyro.conf.Positional[Literal['train', 'report', 'all']]
@@ -798,6 +808,7 @@ class Command:
     partial: bool = False
     address: str | None = None
     num_cpus: int | None = None
+    labels: tuple[str, ...] | None = None
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -807,7 +818,7 @@ def main(argv: list[str] | None = None) -> None:
     session = RaySession(args.address, args.num_cpus)
     try:
         if args.command in ('train', 'all'):
-            cmd_train(args.preset, session)
+            cmd_train(args.preset, session, args.labels)
         if args.command in ('report', 'all'):
             cmd_report(args.preset, session, partial=args.partial)
     except KeyboardInterrupt:
