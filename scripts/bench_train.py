@@ -53,6 +53,8 @@ class BenchOptions:
         flush_denormal: TrainConfig.flush_denormal for every run.
         device: torch device of the population runs ('cpu' or 'cuda'; single is on cpu).
         skip_single_population: do not run the population of one.
+        profile: also profile the population-N run (cProfile) and print where its time
+            goes (the functions with the most own time, as shares of the run).
     """
 
     seeds: int = 5
@@ -64,13 +66,31 @@ class BenchOptions:
     flush_denormal: bool = True
     device: str = 'cpu'
     skip_single_population: bool = False
+    profile: bool = False
 
 
-def _timed(make: Any) -> tuple[Any, float]:
+def _timed(make: Any, profile: Any = None) -> tuple[Any, float]:
     trainer = make()
     start = time.perf_counter()
+    if profile is not None:
+        profile.enable()
     trainer.train(progress=False)
+    if profile is not None:
+        profile.disable()
     return trainer, time.perf_counter() - start
+
+
+def _print_profile(profile: Any, wall: float, calls: int, top: int = 12) -> None:
+    """Print the functions with the most own time: share of the run, ms per update step."""
+    import pstats
+    stats = pstats.Stats(profile).stats        # type: ignore[attr-defined]
+    rows = sorted(((tt, nc, f) for f, (_, nc, tt, _, _) in stats.items()), reverse=True)
+    print(f'profile of the population run: {wall:.1f} s, {calls} update steps '
+          f'(own time per function)')
+    for tt, nc, (file, line, name) in rows[:top]:
+        where = name if file == '~' else f'{Path(file).name}:{line}({name})'
+        print(f'  {100 * tt / wall:5.1f} %  {1e3 * tt / max(calls, 1):6.2f} ms/step  '
+              f'{nc:>8} calls  {where}')
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -91,14 +111,19 @@ def main(argv: Sequence[str] | None = None) -> None:
         results['single'] = {'updates': single.agent.updates,
                              'env_steps': single.state.env_steps, 'wall_s': wall}
         sizes = [args.seeds] if args.skip_single_population else [1, args.seeds]
+        profile = None
         for n in sizes:
             seeds = list(range(n))
+            if args.profile and n == args.seeds:
+                import cProfile
+                profile = cProfile.Profile()
             pop, wall = _timed(lambda seeds=seeds: PopulationTrainer(
                 cfg, seeds, [root / f'pop{len(seeds)}' / f's{s}' for s in seeds],
-                device=args.device))
+                device=args.device), profile)
             results[f'population_{n}'] = {'updates': int(pop.agent.updates.sum()),
                                           'env_steps': sum(m.state.env_steps
                                                            for m in pop.members),
+                                          'update_steps': int(pop.agent.update_steps),
                                           'wall_s': wall}
     for r in results.values():
         r['updates_per_s'] = r['updates'] / r['wall_s']
@@ -110,6 +135,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     for name, r in results.items():
         print(f'{name:>14} {r["env_steps"]:>10} {r["updates"]:>8} {r["wall_s"]:>8.1f} '
               f'{r["updates_per_s"]:>10.0f}')
+    if profile is not None:
+        pop_run = results[f'population_{args.seeds}']
+        _print_profile(profile, pop_run['wall_s'], int(pop_run['update_steps']))
     single_ups = results['single']['updates_per_s']
     pop_ups = results[f'population_{args.seeds}']['updates_per_s']
     print(json.dumps({'seeds': args.seeds, 'updates_per_step': args.updates_per_step,

@@ -188,8 +188,9 @@ def test_other_script_help(name, options, capsys, monkeypatch) -> None:
 def test_experiment_runs_reach_train_as_their_overrides() -> None:
     """Each run of the grid hands its overrides to ``train`` as flags it parses."""
     experiments = _script('experiments')
-    runs = experiments.make_preset('full').runs
+    runs = experiments.make_preset('full').runs + experiments.make_preset('cleanrl').runs
     assert any(isinstance(v, bool) and not v for r in runs for _, v in r.overrides)
+    assert any(k == 'flush_denormal' and v is True for r in runs for k, v in r.overrides)
     for run in runs:
         cmd = train.parse_args(['--algorithm', run.algorithm, '--seed', str(run.seed),
                                 *run.train_flags()])
@@ -199,6 +200,22 @@ def test_experiment_runs_reach_train_as_their_overrides() -> None:
             for part in key.split('.'):
                 got = getattr(got, part)
             assert got == value, (run.name, key)
+
+
+def test_experiment_presets_and_labels() -> None:
+    """The cleanrl preset: 1 update per step, ablations on 3 seeds, populations."""
+    experiments = _script('experiments')
+    full, cleanrl = experiments.make_preset('full'), experiments.make_preset('cleanrl')
+    assert not full.population and cleanrl.population
+    assert [r.name for r in full.runs if r.label == 'T-DDPG'][0] == 't_ddpg-episodes2000-s0'
+    for run in cleanrl.runs:
+        assert dict(run.overrides)['updates_per_step'] == 1.0
+    ablation_seeds = {r.seed for r in cleanrl.runs if r.group != 'main'}
+    assert ablation_seeds == {0, 1, 2}
+    tasks = experiments.plan_tasks(cleanrl.runs, cleanrl.population)
+    assert len(tasks) == 8 and [len(t) for t in tasks[:3]] == [5, 5, 5]
+    with pytest.raises(SystemExit, match='unknown labels'):
+        experiments.cmd_train('quick', experiments.RaySession(), ['No such label'])
 
 
 PYTHON_M_HELP = [

@@ -174,3 +174,28 @@ def test_resuming_with_another_config_is_refused(tmp_path):
     tr.train(progress=False, stop_after=4)
     with pytest.raises(ValueError, match='another config'):
         Trainer(tiny('t_ddpg', seed=3), tmp_path, tensorboard=False)
+
+
+def test_a_checkpoint_older_than_a_config_field_still_resumes(tmp_path):
+    """A field added since (flush_denormal) matches when the run keeps its default."""
+    from tmaml_planner.checkpoint import load_checkpoint, save_checkpoint
+    from tmaml_planner.learning.sim_training import config_matches
+    tr = Trainer(tiny('t_ddpg'), tmp_path, tensorboard=False)
+    tr.train(progress=False, stop_after=4)
+    data = load_checkpoint(tr.state_path)
+    meta = dict(data.pop('metadata'))
+    meta['train_config'] = {k: v for k, v in meta['train_config'].items()
+                            if k != 'flush_denormal'}
+    save_checkpoint(tr.state_path, meta, data)
+    assert Trainer(tiny('t_ddpg'), tmp_path, tensorboard=False).resumed
+    assert not config_matches(meta['train_config'], tiny('t_ddpg', flush_denormal=True))
+    assert not config_matches(None, tiny('t_ddpg'))
+    with pytest.raises(ValueError, match='another config'):
+        Trainer(tiny('t_ddpg', flush_denormal=True), tmp_path, tensorboard=False)
+
+
+def test_outs_must_name_one_folder_per_seed(tmp_path, capsys):
+    assert train_main(['--seeds', '0', '1', '--outs', str(tmp_path / 'a')]) == 2
+    assert 'one per seed' in capsys.readouterr().err
+    assert train_main(['--outs', str(tmp_path / 'a')]) == 2
+    assert '--outs goes with --seeds' in capsys.readouterr().err

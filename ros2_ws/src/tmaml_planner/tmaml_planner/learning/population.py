@@ -241,6 +241,7 @@ class PopulationAgent:
         self.critic_opt = StackedAdam(self.nets['critic'], config.critic_lr)
         self.updates = np.zeros(self.n, dtype=np.int64)
         self.actor_updates = np.zeros(self.n, dtype=np.int64)
+        self.update_steps = 0           # calls of update(): batched steps of the members
 
     # -- the networks ---------------------------------------------------------------------
     @property
@@ -312,6 +313,7 @@ class PopulationAgent:
         out = np.full(self.n, np.nan)
         if not idx:
             return out
+        self.update_steps += 1
         with torch.no_grad():
             actor_t, critic_t = (self.rows_of(self.actor_target, idx),
                                  self.rows_of(self.critic_target, idx))
