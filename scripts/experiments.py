@@ -41,7 +41,7 @@ from tmaml_planner.evaluation import (
     relative_improvement,
     summary,
 )
-from tmaml_planner.metrics import wilson_interval
+from tmaml_planner.metrics import binomial_upper_bound, wilson_interval
 from tmaml_planner.rollout import FINAL_BANK_100_SEED, FINAL_BANK_1000_SEED
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,6 +49,7 @@ RUNS = ROOT / 'runs' / 'experiments'
 # Resources a Ray task asks for. A training run is one process with one torch thread
 # (TrainConfig.torch_threads, 1 by default; a run overriding torch_threads asks for as many
 # CPUs); an evaluation of one policy on one bank is one process with one thread too.
+RULES = (('Rule-based', 'rule_based'), ('Rule-based (tuned)', 'rule_tuned'))
 TRAIN_TASK_CPUS = 1
 EVAL_TASK_CPUS = 1
 T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306,
@@ -463,8 +464,10 @@ def cmd_report(preset_name: str, session: RaySession,
         curves.setdefault(run.label, []).append(read_tests(d / 'tests.csv'))
         jobs += [EvalJob(run.label, str(d / 'policy.pt'), tuple(seeds), d / f'eval_{n}.json')
                  for n, seeds in banks.items()]
-    jobs += [EvalJob('Rule-based', 'rule_based', tuple(seeds),
-                     RUNS / preset_name / f'rule_based_{n}.json') for n, seeds in banks.items()]
+    # Both rules in every table: Autoware's margins and the parameters tuned on the
+    # validation bank (scripts/tune_rule.py).
+    jobs += [EvalJob(label, spec, tuple(seeds), RUNS / preset_name / f'{spec}_{n}.json')
+             for label, spec in RULES for n, seeds in banks.items()]
     # In the grid's order: per label and bank, the seeds' summaries as before.
     for job, s in zip(jobs, evaluate_jobs(jobs, session), strict=True):
         evals.setdefault(job.label, {}).setdefault(len(job.seeds), []).append(s)
@@ -505,7 +508,7 @@ def code_fingerprint() -> str:
 
 @dataclass(frozen=True)
 class EvalJob:
-    """One evaluation: ``policy`` (a policy.pt path or ``rule_based``) on a bank of seeds."""
+    """One evaluation: ``policy`` (a policy.pt path or a rule) on a bank of seeds."""
 
     label: str
     policy: str
@@ -572,8 +575,12 @@ def build_table(evals: dict[str, dict[int, list[dict[str, Any]]]],
                 row[key] = mean_ci([s[key] for s in summaries])
                 hits = sum(round(s[key] * s['scenarios']) for s in summaries)
                 row[key + '_pooled_wilson'] = wilson_interval(hits, n * len(summaries))
-            for key in ('mean_time_to_pass_s', 'mean_min_ttc_s', 'mean_max_abs_jerk'):
-                vals = [s[key] for s in summaries if s[key] is not None]
+            collisions = sum(round(s['collision_rate'] * s['scenarios']) for s in summaries)
+            row['collision_rate_upper95_pooled'] = binomial_upper_bound(
+                collisions, n * len(summaries))
+            for key in ('mean_time_to_pass_s', 'mean_episode_time_s', 'mean_min_ttc_s',
+                        'mean_max_abs_jerk'):
+                vals = [s[key] for s in summaries if s.get(key) is not None]
                 row[key] = mean_ci(vals) if vals else None
             rows.append(row)
     return rows
@@ -757,14 +764,18 @@ def markdown(results: dict[str, Any]) -> str:
                 f'{", ".join(results["runs_missing"])})' if results['runs_missing'] else '')
              + '.',
              '', '| policy | bank | seeds | pass % (seed mean, 95 % t-CI) | pass % pooled Wilson '
-             '| collision % | timeout % | time to pass (s) | min TTC (s) | max jerk (m/s^3) |',
-             '|---|---|---|---|---|---|---|---|---|---|']
+             '| collision % | collision % exact 95 % upper bound, pooled | timeout % '
+             '| time to pass (s) | mean episode time (s) | min TTC (s) | max jerk (m/s^3) |',
+             '|---|---|---|---|---|---|---|---|---|---|---|---|']
     for r in results['table']:
         lo, hi = r['pass_rate_pooled_wilson']
         lines.append(f'| {r["policy"]} | {r["bank"]} | {r["seeds"]} | '
                      f'{_fmt_ci(r["pass_rate"], True)} | [{100 * lo:.1f}, {100 * hi:.1f}] | '
-                     f'{_fmt_ci(r["collision_rate"], True)} | {_fmt_ci(r["timeout_rate"], True)} '
-                     f'| {_fmt_ci(r["mean_time_to_pass_s"])} | {_fmt_ci(r["mean_min_ttc_s"])} | '
+                     f'{_fmt_ci(r["collision_rate"], True)} | '
+                     f'{100 * r.get("collision_rate_upper95_pooled", math.nan):.2f} | '
+                     f'{_fmt_ci(r["timeout_rate"], True)} '
+                     f'| {_fmt_ci(r["mean_time_to_pass_s"])} | '
+                     f'{_fmt_ci(r.get("mean_episode_time_s"))} | {_fmt_ci(r["mean_min_ttc_s"])} | '
                      f'{_fmt_ci(r["mean_max_abs_jerk"])} |')
     lines += ['', '| model | early test return | convergence test index per seed | '
               'final test return | training wall time (s) | environment steps |',

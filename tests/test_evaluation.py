@@ -50,3 +50,34 @@ def test_rule_based_bank_evaluation_matches_a_plain_loop():
         assert ep.outcome == info['outcome']
         assert ep.steps == info['metrics']['steps']
         assert math.isclose(ep.episode_return, total, rel_tol=1e-12)
+
+
+def test_rule_episodes_side_by_side_are_the_episodes_one_after_the_other():
+    """Each episode of a chunk has its own rule instance: chunking changes nothing."""
+    seeds = [600_000 + i for i in range(24)]
+    alone = [e.as_dict() for e in evaluate('rule_based', seeds, chunk=1)]
+    assert [e.as_dict() for e in evaluate('rule_based', seeds, chunk=7)] == alone
+    assert [e.as_dict() for e in evaluate('rule_based', seeds)] == alone
+
+
+def test_the_tuned_rule_is_the_validation_search_choice(tmp_path, monkeypatch):
+    """rule_tuned reads the parameters tune_rule.py wrote; a bad file says how to fix it."""
+    import json
+
+    import tmaml_planner.rule_based as rb
+    from tmaml_planner.checkpoint import CheckpointError
+    from tmaml_planner.policies import make_policy
+    data = json.loads(rb.TUNED_RULE_FILE.read_text())
+    assert data['written_by'] == 'scripts/tune_rule.py'
+    assert data['validation']['collisions'] == 0
+    tuned = make_policy('rule_tuned')
+    assert tuned.name == 'rule_tuned'
+    assert rb.rule_params(tuned.config) == data['params']
+    assert tuned.config != rb.GapAcceptanceConfig()
+    bad = tmp_path / 'rule_tuned.json'
+    bad.write_text('{"params": {"margin_before": 1.0, "no_such": 2}}')
+    monkeypatch.setattr(rb, 'TUNED_RULE_FILE', bad)
+    with pytest.raises(CheckpointError, match='no_such.*tune_rule.py'):
+        make_policy('rule_tuned')
+    with pytest.raises(CheckpointError, match='no rule policy'):
+        rb.rule_config('rule_fast')

@@ -5,7 +5,7 @@ import math
 import pytest
 
 from intersection_sim.state import Outcome
-from tmaml_planner.metrics import format_table, summarize, wilson_interval
+from tmaml_planner.metrics import binomial_upper_bound, format_table, summarize, wilson_interval
 
 
 @pytest.mark.parametrize(('k', 'n', 'lo', 'hi'), [
@@ -77,3 +77,31 @@ def test_format_table_keeps_columns_apart_at_100_percent():
     line = format_table([crash]).splitlines()[2]
     assert line.split()[:3] == ['crash', '30', '0.0%']
     assert ' 100.0% [ 89,100]' in line and ']100' not in line
+
+
+def _binomial_cdf(k: int, n: int, p: float) -> float:
+    return sum(math.comb(n, i) * p ** i * (1 - p) ** (n - i) for i in range(k + 1))
+
+
+@pytest.mark.parametrize('k,n', [(0, 10), (0, 1000), (0, 4000), (1, 10), (3, 1000),
+                                 (25, 100), (9, 10)])
+def test_collision_upper_bound_is_the_exact_one_sided_95_bound(k, n):
+    """Clopper-Pearson: P(X <= k | n, upper) = 5 %; with 0 of n about 3 / n."""
+    upper = binomial_upper_bound(k, n)
+    assert abs(_binomial_cdf(k, n, upper) - 0.05) < 1e-9
+    assert upper > k / n
+    if k == 0:
+        assert upper == pytest.approx(1 - 0.05 ** (1 / n))
+        if n >= 1000:
+            assert upper == pytest.approx(3 / n, rel=0.01)
+    assert binomial_upper_bound(n, n) == 1.0 and binomial_upper_bound(0, 0) == 1.0
+
+
+def test_summary_counts_a_timeout_at_the_time_limit_in_the_mean_episode_time():
+    rows = [{'outcome': Outcome.PASSED, 'duration': 12.0},
+            {'outcome': Outcome.TIMEOUT, 'duration': 30.0},
+            {'outcome': Outcome.COLLISION, 'duration': 6.0}]
+    s = summarize(rows, policy='p')
+    assert s['mean_time_to_pass_s'] == 12.0
+    assert s['mean_episode_time_s'] == pytest.approx(16.0)
+    assert s['collision_rate_upper95'] == pytest.approx(binomial_upper_bound(1, 3))

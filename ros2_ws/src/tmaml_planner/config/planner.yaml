@@ -4,7 +4,8 @@
 # `/**` applies the file to the node under any name and namespace (-r __ns:=/car1).
 /**:
   ros__parameters:
-    policy: t_maml_ddpg       # 'rule_based', a shipped checkpoint name, or a .pt path
+    policy: t_maml_ddpg       # 'rule_based', 'rule_tuned', a shipped checkpoint name, or a .pt path
     max_state_age_s: 0.5      # s, a state older than this (stamp vs clock) gets a fallback
     max_state_lead_s: 0.5     # s, a state stamped further ahead of the clock gets a fallback
     torch_threads: 1          # torch intra-op threads (1 avoids contention on small machines)
+    safety_gate: true         # run every policy command through the safety gate

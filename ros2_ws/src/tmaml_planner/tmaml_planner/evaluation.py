@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -13,6 +13,8 @@ from intersection_sim.engine import SimConfig
 from tmaml_planner.metrics import summarize
 from tmaml_planner.policies import ActorPolicy, RuleBasedPolicy, make_policy
 from tmaml_planner.rollout import Episode, run_episodes
+from tmaml_planner.rule_based import GapAcceptanceConfig, GapAcceptancePolicy
+from tmaml_planner.safety_gate import SafetyGate
 
 EARLY_TESTS = (1, 5)          # inclusive test indices of the "early test return"
 CONVERGENCE_WINDOW = 5        # tests in the moving average
@@ -25,39 +27,78 @@ def bank(first_seed: int, size: int) -> list[int]:
 
 
 def evaluate(policy_spec: str, seeds: Sequence[int], config: SimConfig | None = None,
-             chunk: int = 64) -> list[Episode]:
-    """Run the policy deterministically on every seed.
+             chunk: int = 64, gate: SafetyGate | None = None) -> list[Episode]:
+    """Run the policy deterministically on every seed, ``chunk`` episodes side by side.
 
-    A checkpointed actor runs ``chunk`` episodes side by side; the stateful rule-based
-    policy runs them one after the other, reset at every start.
+    With ``gate``, every action goes through the safety gate first, as in the planner
+    node; each episode's ``vetoes`` counts the actions it changed.
     """
     policy = make_policy(policy_spec, threads=None)
+    if isinstance(policy, RuleBasedPolicy):
+        return evaluate_rule(policy.config, seeds, config=config, chunk=chunk, gate=gate)
+    assert isinstance(policy, ActorPolicy)
+    actor = policy.actor
+
+    def act(states: np.ndarray, snaps: Any) -> np.ndarray:
+        with torch.no_grad():
+            return actor(torch.as_tensor(states)).numpy()[:, 0]
+
+    return _run_banked(seeds, lambda n: act, policy.k, config, chunk, gate)
+
+
+def evaluate_rule(params: GapAcceptanceConfig, seeds: Sequence[int],
+                  config: SimConfig | None = None, chunk: int = 64,
+                  gate: SafetyGate | None = None) -> list[Episode]:
+    """Run the gap-acceptance rule with ``params`` on every seed, ``chunk`` side by side.
+
+    The rule is stateful: each episode gets its own instance, so the episodes are those of
+    running them one after the other, reset at every start (tested).
+    """
+    def make(n: int) -> Callable[[np.ndarray, Any], np.ndarray]:
+        rules = [GapAcceptancePolicy(params) for _ in range(n)]
+
+        def act(states: np.ndarray, snaps: Any) -> np.ndarray:
+            return np.array([rules[e].act(snaps[j]) for j, e in enumerate(snaps.episode_indices)])
+        return act
+
+    return _run_banked(seeds, make, 1, config, chunk, gate)
+
+
+def _run_banked(seeds: Sequence[int], make: Callable[[int], Callable[[np.ndarray, Any],
+                                                                      np.ndarray]],
+                k: int, config: SimConfig | None, chunk: int,
+                gate: SafetyGate | None) -> list[Episode]:
+    """Run ``seeds`` in chunks with the policy ``make(chunk size)``, gated if asked."""
     out: list[Episode] = []
-    if isinstance(policy, ActorPolicy):
-        actor = policy.actor
-
-        def act(states: np.ndarray, snaps: object) -> np.ndarray:
-            with torch.no_grad():
-                return actor(torch.as_tensor(states)).numpy()[:, 0]
-
-        for i in range(0, len(seeds), chunk):
-            out += run_episodes(list(seeds[i:i + chunk]), act, policy.k, config=config)
-        return out
-    assert isinstance(policy, RuleBasedPolicy)
-    rules = policy
-
-    def act_rules(states: np.ndarray, snaps: Sequence[Any]) -> np.ndarray:
-        return np.array([rules.act(snaps[0], states[0])])
-
-    for seed in seeds:
-        rules.reset()
-        out += run_episodes([seed], act_rules, 1, config=config)
+    for i in range(0, len(seeds), chunk):
+        part = list(seeds[i:i + chunk])
+        act = make(len(part))
+        vetoes = [0] * len(part)
+        if gate is not None:
+            def gated(states: np.ndarray, snaps: Any, act: Any = act,
+                      vetoes: list[int] = vetoes) -> np.ndarray:
+                a = np.asarray(act(states, snaps), dtype=np.float64).copy()
+                for j, e in enumerate(snaps.episode_indices):
+                    d = gate.filter(snaps[j], float(a[j]))
+                    a[j] = d.acceleration
+                    vetoes[e] += d.vetoed
+                return a
+            eps = run_episodes(part, gated, k, config=config)
+        else:
+            eps = run_episodes(part, act, k, config=config)
+        for ep, v in zip(eps, vetoes, strict=True):
+            ep.vetoes = v
+        out += eps
     return out
 
 
 def summary(policy_name: str, episodes: Sequence[Episode]) -> dict[str, Any]:
-    """:func:`tmaml_planner.metrics.summarize` of evaluated episodes."""
-    return summarize([e.as_dict() for e in episodes], policy=policy_name)
+    """:func:`tmaml_planner.metrics.summarize` of evaluated episodes, with the gate's vetoes."""
+    out = summarize([e.as_dict() for e in episodes], policy=policy_name)
+    n = len(episodes)
+    out['vetoes_per_episode'] = sum(e.vetoes for e in episodes) / n if n else 0.0
+    out['vetoed_episode_share'] = sum(e.vetoes > 0 for e in episodes) / n if n else 0.0
+    return out
 
 
 def early_test_return(test_returns: Sequence[float]) -> float:

@@ -22,6 +22,37 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
+def binomial_upper_bound(k: int, n: int, confidence: float = 0.95) -> float:
+    """Exact (Clopper-Pearson) one-sided upper confidence bound of a binomial rate.
+
+    The largest rate p with P(X <= k | n, p) >= 1 - confidence; with ``k = 0`` it is
+    ``1 - (1 - confidence) ** (1 / n)``, about 3 / n at 95 % (the rule of three).
+    """
+    if n <= 0:
+        return 1.0
+    if k >= n:
+        return 1.0
+    alpha = 1.0 - confidence
+    if k == 0:
+        return 1.0 - alpha ** (1.0 / n)
+
+    def cdf(p: float) -> float:
+        # P(X <= k) for X ~ Binomial(n, p), summed in log space.
+        logs = [math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1)
+                + i * math.log(p) + (n - i) * math.log1p(-p) for i in range(k + 1)]
+        top = max(logs)
+        return math.exp(top) * sum(math.exp(v - top) for v in logs)
+
+    lo, hi = k / n, 1.0
+    for _ in range(100):                 # cdf falls with p: bisect cdf(p) = alpha
+        mid = 0.5 * (lo + hi)
+        if cdf(mid) > alpha:
+            lo = mid
+        else:
+            hi = mid
+    return hi
+
+
 def summarize(results: Iterable[Mapping[str, Any]], policy: str) -> dict[str, Any]:
     """Rates, intervals and means over finished episodes.
 
@@ -33,6 +64,8 @@ def summarize(results: Iterable[Mapping[str, Any]], policy: str) -> dict[str, An
     counts = {k: sum(1 for r in rs if r['outcome'] == k)
               for k in (Outcome.PASSED, Outcome.COLLISION, Outcome.TIMEOUT)}
     passed = [float(r['duration']) for r in rs if r['outcome'] == Outcome.PASSED]
+    # Every episode's time; a timeout ends at the time limit, so it counts as the limit.
+    durations = [float(r['duration']) for r in rs]
     ttcs = [float(r['min_ttc']) for r in rs if r.get('min_ttc') is not None
             and math.isfinite(float(r['min_ttc']))]
     jerks = [float(r['max_abs_jerk']) for r in rs if 'max_abs_jerk' in r]
@@ -49,7 +82,9 @@ def summarize(results: Iterable[Mapping[str, Any]], policy: str) -> dict[str, An
         'pass_rate_ci95': list(wilson_interval(counts[Outcome.PASSED], n)),
         'collision_rate_ci95': list(wilson_interval(counts[Outcome.COLLISION], n)),
         'timeout_rate_ci95': list(wilson_interval(counts[Outcome.TIMEOUT], n)),
+        'collision_rate_upper95': binomial_upper_bound(counts[Outcome.COLLISION], n),
         'mean_time_to_pass_s': sum(passed) / len(passed) if passed else None,
+        'mean_episode_time_s': sum(durations) / n if n else None,
         'mean_min_ttc_s': sum(ttcs) / len(ttcs) if ttcs else None,
         'mean_max_abs_jerk': sum(jerks) / len(jerks) if jerks else None,
         'fallback_steps': sum(int(r.get('fallback_steps', 0)) for r in rs),

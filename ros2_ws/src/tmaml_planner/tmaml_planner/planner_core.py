@@ -2,7 +2,10 @@
 
 Defined behaviour for every input (DESIGN.md section 9):
 
-* valid state, new step: frame pushed, policy run, ``SOURCE_POLICY`` command;
+* valid state, new step: frame pushed, policy run, ``SOURCE_POLICY`` command; with a
+  :class:`~tmaml_planner.safety_gate.SafetyGate`, the policy's proposal goes through it
+  first, and a vetoed one is sent as the gate's command with the gate's ``reason``
+  (counted in ``vetoes``);
 * new episode id, or step 0 of the current id (a restarted simulator): buffer and policy
   reset first;
 * the same (episode, step) again: the command already sent is sent again, unchanged;
@@ -34,6 +37,7 @@ from intersection_sim.state import (
 )
 from tmaml_planner.features import FrameBuffer, make_frame
 from tmaml_planner.policies import Policy
+from tmaml_planner.safety_gate import SafetyGate
 
 
 def stamp_age(now_ns: int, sec: int, nanosec: int) -> float:
@@ -55,6 +59,7 @@ class PlannerStats:
     duplicates: int = 0
     out_of_order: int = 0
     resets: int = 0
+    vetoes: int = 0
     reasons: dict[str, int] = field(default_factory=dict)
 
 
@@ -63,7 +68,7 @@ class PlannerCore:
 
     def __init__(self, policy: Policy, max_state_age: float = 0.5,
                  fallback_accel: float = COMFORTABLE_STOP,
-                 max_state_lead: float = 0.5) -> None:
+                 max_state_lead: float = 0.5, gate: SafetyGate | None = None) -> None:
         """Create the core around ``policy``.
 
         Args:
@@ -72,11 +77,13 @@ class PlannerCore:
             fallback_accel: m/s^2, the comfortable-stop command.
             max_state_lead: s, a state stamped further than this ahead of the clock is
                 suspect (a clock that jumped) and gets a fallback too.
+            gate: the safety gate around the policy (None: the policy's output as it is).
         """
         self.policy = policy
         self.max_state_age = max_state_age
         self.max_state_lead = max_state_lead
         self.fallback_accel = fallback_accel
+        self.gate = gate
         self.buffer = FrameBuffer(policy.k)
         self.stats = PlannerStats()
         self._last: Command | None = None
@@ -170,8 +177,14 @@ class PlannerCore:
         if not math.isfinite(accel):
             return self._fallback(snap.episode_id, snap.step,
                                   f'policy: non-finite output {accel!r}', current=True)
+        reason = ''
+        if self.gate is not None:
+            decision = self.gate.filter(snap, float(accel))
+            if decision.vetoed:
+                accel, reason = decision.acceleration, decision.reason
+                self.stats.vetoes += 1
         cmd = Command(snap.episode_id, snap.step, float(accel), SOURCE_POLICY,
-                      self.policy.name)
+                      self.policy.name, reason)
         self.stats.policy_commands += 1
         self._last = cmd
         return cmd

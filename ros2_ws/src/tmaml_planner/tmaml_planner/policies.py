@@ -19,7 +19,12 @@ from tmaml_planner.checkpoint import (
 )
 from tmaml_planner.features import FRAME_SIZE
 from tmaml_planner.learning.networks import Actor
-from tmaml_planner.rule_based import GapAcceptancePolicy
+from tmaml_planner.rule_based import (
+    RULE_POLICIES,
+    GapAcceptanceConfig,
+    GapAcceptancePolicy,
+    rule_config,
+)
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / 'checkpoints'
 DEFAULT_POLICY = 't_maml_ddpg'   # the shipped T-MAML-DDPG checkpoint
@@ -39,14 +44,31 @@ class Policy(Protocol):
 
 
 class RuleBasedPolicy:
-    """Adapter of :class:`GapAcceptancePolicy` to the policy interface."""
+    """Adapter of :class:`GapAcceptancePolicy` to the policy interface.
 
-    name = 'rule_based'
+    ``name`` is one of :data:`~tmaml_planner.rule_based.RULE_POLICIES`: ``rule_based``
+    (Autoware's margins) or ``rule_tuned`` (the parameters tuned on the validation bank).
+    """
+
     k = 1
 
-    def __init__(self) -> None:
-        """Create the rule-based policy."""
-        self._impl = GapAcceptancePolicy()
+    def __init__(self, name: str = 'rule_based') -> None:
+        """Create the rule policy ``name``.
+
+        Raises:
+            CheckpointError: an unknown name or an unreadable tuned-rule file.
+        """
+        try:
+            config = rule_config(name)
+        except ValueError as exc:
+            raise CheckpointError(str(exc)) from None
+        self.name = name
+        self._impl = GapAcceptancePolicy(config)
+
+    @property
+    def config(self) -> GapAcceptanceConfig:
+        """The gap-acceptance parameters."""
+        return self._impl.config
 
     def reset(self) -> None:
         """Reset the gap-acceptance timers."""
@@ -123,9 +145,9 @@ def resolve_checkpoint(spec: str) -> Path:
 
 
 def make_policy(spec: str, threads: int | None = None) -> Policy:
-    """``'rule_based'``, a shipped checkpoint name, or a path to a .pt checkpoint."""
-    if spec == 'rule_based':
-        return RuleBasedPolicy()
+    """Make a rule policy (``'rule_based'``, ``'rule_tuned'``), a shipped checkpoint, or a .pt."""
+    if spec in RULE_POLICIES:
+        return RuleBasedPolicy(spec)
     return ActorPolicy(resolve_checkpoint(spec), threads=threads)
 
 
@@ -152,8 +174,8 @@ def load_policy(spec: str, threads: int | None = None) -> LoadedPolicy:
     Raises:
         CheckpointError: as :func:`make_policy`.
     """
-    if spec == 'rule_based':
-        return LoadedPolicy(spec, RuleBasedPolicy())
+    if spec in RULE_POLICIES:
+        return LoadedPolicy(spec, RuleBasedPolicy(spec))
     path = resolve_checkpoint(spec)
     digest = file_sha256(path)
     return LoadedPolicy(spec, ActorPolicy(path, threads=threads), path, digest)

@@ -23,6 +23,8 @@ DEMO_BANK_SEED = 10_000
 FINAL_BANK_100_SEED = 500_000
 FINAL_BANK_1000_SEED = 600_000
 TEST_BANK_SEED = 700_000
+VALIDATION_BANK_SEED = 800_000      # tuning the rule (scripts/tune_rule.py); no test bank
+FINAL_BANK_3000_SEED = 900_000      # the fresh 3000-scenario test bank
 
 
 def training_seed(run_seed: int, episode: int) -> int:
@@ -76,6 +78,8 @@ class Episode(EpisodeResult):
     ``outcome`` is a plain int (an :class:`~intersection_sim.state.Outcome` value): the
     trainers keep outcomes in states that ``torch.load(weights_only=True)`` reads back.
     """
+
+    vetoes: int = 0       # actions the safety gate changed (evaluation with a gate)
 
     states: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
     actions: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))

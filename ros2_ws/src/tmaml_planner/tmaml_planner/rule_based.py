@@ -10,8 +10,10 @@ the pass-judge line (where stopping would need more than ``judge_decel``) it com
 
 from __future__ import annotations
 
+import json
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
 
 from intersection_sim.layout import get_layout
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN
@@ -33,6 +35,41 @@ class GapAcceptanceConfig:
     min_speed: float = 0.5        # m/s, floor for arrival-time estimates
     gain: float = 1.5             # 1/s, speed-tracking gain
     dt: float = 0.1               # s, decision period
+
+
+# The rule's variants by policy name: the defaults above (Autoware's margins), and the
+# parameters scripts/tune_rule.py chose on the validation bank (written next to the shipped
+# checkpoints).
+RULE_POLICIES = ('rule_based', 'rule_tuned')
+TUNED_RULE_FILE = Path(__file__).resolve().parent / 'checkpoints' / 'rule_tuned.json'
+
+
+def rule_config(name: str) -> GapAcceptanceConfig:
+    """Return the parameters of the rule policy ``name`` (one of :data:`RULE_POLICIES`).
+
+    Raises:
+        ValueError: an unknown name, or a tuned-rule file that is missing or malformed.
+    """
+    if name == 'rule_based':
+        return GapAcceptanceConfig()
+    if name != 'rule_tuned':
+        raise ValueError(f'no rule policy {name!r}; rule policies: {", ".join(RULE_POLICIES)}')
+    try:
+        data = json.loads(TUNED_RULE_FILE.read_text())
+        params = data['params']
+        known = {f.name for f in fields(GapAcceptanceConfig)}
+        bad = sorted(set(params) - known)
+        if bad:
+            raise ValueError(f'unknown parameters {bad}')
+        return GapAcceptanceConfig(**{k: float(v) for k, v in params.items()})
+    except (OSError, KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f'{TUNED_RULE_FILE.name} does not hold the tuned rule ({exc}); '
+                         f'write it with scripts/tune_rule.py') from exc
+
+
+def rule_params(config: GapAcceptanceConfig) -> dict[str, float]:
+    """Return the parameters as a plain dict (for JSON)."""
+    return {k: float(v) for k, v in asdict(config).items()}
 
 
 def _time_to_cover(d: float, v: float, a: float, v_max: float) -> float:

@@ -16,6 +16,7 @@ from tmaml_msgs.msg import AccelCommand, TrafficState
 from tmaml_planner.checkpoint import CheckpointError
 from tmaml_planner.planner_core import PlannerCore
 from tmaml_planner.policies import DEFAULT_POLICY, LoadedPolicy, load_policy, reload_policy
+from tmaml_planner.safety_gate import SafetyGate
 
 AGE_RANGE = (0.01, 60.0)     # s, max_state_age_s
 LEAD_RANGE = (0.0, 3600.0)   # s, max_state_lead_s
@@ -44,15 +45,19 @@ class PlannerNode(Node):
                               *LEAD_RANGE)
         self.threads = p('torch_threads', 1, ParameterDescriptor(
             description='torch intra-op threads (1 avoids contention on small machines)')).value
+        gated = p('safety_gate', True, ParameterDescriptor(
+            description='run every policy command through the safety gate')).value
         self.loaded = load_policy(spec, threads=self.threads)
-        self.core = PlannerCore(self.loaded.policy, max_state_age=age, max_state_lead=lead)
+        self.core = PlannerCore(self.loaded.policy, max_state_age=age, max_state_lead=lead,
+                                gate=SafetyGate() if gated else None)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.create_service(Trigger, '~/reload', self._on_reload)
         self.pub = self.create_publisher(AccelCommand, 'accel_cmd', RELIABLE)
         self.create_subscription(TrafficState, 'traffic_state', self._on_state, RELIABLE,
                                  raw=True)
         self.get_logger().info(f'policy {self.core.policy.name!r} (k={self.core.policy.k}), '
-                               f'max state age {age:.2f} s, lead {lead:.2f} s')
+                               f'max state age {age:.2f} s, lead {lead:.2f} s, safety gate '
+                               f'{"on" if gated else "off"}')
 
     def _on_set_parameters(self, params: list) -> SetParametersResult:
         for prm in params:
@@ -71,6 +76,12 @@ class PlannerNode(Node):
                     self.core.max_state_age = float(prm.value)
                 else:
                     self.core.max_state_lead = float(prm.value)
+            elif prm.name == 'safety_gate':
+                if not isinstance(prm.value, bool):
+                    return SetParametersResult(successful=False,
+                                               reason='safety_gate must be true or false')
+                self.core.gate = SafetyGate() if prm.value else None
+                self.get_logger().info(f'safety gate {"on" if prm.value else "off"}')
         return SetParametersResult(successful=True)
 
     def _use(self, loaded: LoadedPolicy) -> None:
@@ -103,7 +114,10 @@ class PlannerNode(Node):
 
     def _publish(self, cmd: Command, header: object | None) -> None:
         self.pub.publish(command_to_msg(cmd, AccelCommand, header))
-        if cmd.reason:
+        if cmd.reason.startswith('gate:'):
+            self.get_logger().info(f'vetoed for episode {cmd.episode_id} step {cmd.step}: '
+                                   f'{cmd.reason}', throttle_duration_sec=1.0)
+        elif cmd.reason:
             self.get_logger().warning(f'fallback for episode {cmd.episode_id} step '
                                       f'{cmd.step}: {cmd.reason}', throttle_duration_sec=1.0)
 

@@ -1,0 +1,183 @@
+"""A safety gate around any policy, built on the rule's conflict-zone occupancy prediction.
+
+The policy proposes an acceleration; the gate checks it against a prediction of when each
+environmental vehicle occupies its conflict zone with the ego path (the gap-acceptance
+rule's: constant speed, a vehicle stopped short of its zone never arrives), widened by
+``margin_before`` / ``margin_after``: the *unsafe window* of that zone.
+
+* **Speed cap.** The gate's predictions assume the ego never drives faster than
+  ``speed_cap`` while a conflict is pending, so a proposal that would exceed it is capped.
+* **Entering.** The ego's occupancy of each pending zone under the proposal is predicted
+  with the proposal held (accelerating up to the cap, or braking to a stop). If it would be
+  in a zone inside that zone's unsafe window, the proposal is vetoed: when the ego is not
+  inside a pending zone and can still stop before the first one ahead (no harder than
+  ``max_brake``), it gets the rule's stop command there, or the proposal if that brakes
+  harder.
+* **Never held inside.** Otherwise (the ego is inside a zone, or too fast to stop before
+  it) the vetoed proposal is replaced by accelerating out of the conflict, up to the cap:
+  the gate never keeps a stopped ego in a conflict zone.
+
+A clear road (no pending conflict) is never vetoed. Every veto carries a one-line reason.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from intersection_sim.layout import ConflictZone, get_layout
+from intersection_sim.reward import ACTION_MAX, ACTION_MIN
+from intersection_sim.state import TrafficSnapshot
+
+
+@dataclass(frozen=True)
+class GateConfig:
+    """Parameters of the gate (SI units).
+
+    Attributes:
+        margin_before: s the ego must be clear of a zone before a vehicle enters it.
+        margin_after: s after the vehicle has left it.
+        speed_cap: m/s the ego may reach while a conflict is pending.
+        clear_accel: m/s^2 towards the cap when the ego must clear a zone.
+        max_brake: m/s^2, the hardest braking the gate plans with to stop before a zone.
+        stop_margin: m between the ego's front and the zone where it stops.
+        min_speed: m/s, a vehicle slower than this short of its zone is taken as waiting.
+        dt: s, decision period (for the cap).
+    """
+
+    margin_before: float = 1.0
+    margin_after: float = 0.5
+    speed_cap: float = 10.0
+    clear_accel: float = ACTION_MAX
+    max_brake: float = -ACTION_MIN
+    stop_margin: float = 1.0
+    min_speed: float = 0.5
+    dt: float = 0.1
+
+
+@dataclass(frozen=True)
+class GateDecision:
+    """What the gate did with one proposal.
+
+    Attributes:
+        acceleration: the command to send, m/s^2.
+        vetoed: whether it differs from the proposal.
+        reason: one line on why (empty when not vetoed).
+    """
+
+    acceleration: float
+    vetoed: bool = False
+    reason: str = ''
+
+
+def arrival_time(d: float, v: float, a: float, v_cap: float) -> float:
+    """Return the time to travel ``d`` m from speed ``v`` holding acceleration ``a``.
+
+    Speed rises to at most ``v_cap`` (or stays at ``v`` when already above it) and falls to
+    at most 0: ``inf`` when the ego stops first.
+    """
+    if d <= 0.0:
+        return 0.0
+    v = max(v, 0.0)
+    if a > 1e-9 and v < v_cap:
+        t_acc = (v_cap - v) / a
+        d_acc = v * t_acc + 0.5 * a * t_acc * t_acc
+        if d <= d_acc:
+            return (-v + math.sqrt(v * v + 2.0 * a * d)) / a
+        return t_acc + (d - d_acc) / v_cap
+    if a < -1e-9:
+        b = -a
+        if d >= v * v / (2.0 * b):
+            return math.inf
+        return (v - math.sqrt(max(v * v - 2.0 * b * d, 0.0))) / b
+    return d / v if v > 1e-9 else math.inf
+
+
+@dataclass(frozen=True)
+class _Conflict:
+    vehicle_id: int
+    zone: ConflictZone
+    window: tuple[float, float]        # s from now: the zone's unsafe window
+
+
+class SafetyGate:
+    """Vetoes proposals that enter or stay in a conflict zone inside its unsafe window."""
+
+    def __init__(self, config: GateConfig | None = None) -> None:
+        """Create the gate (stateless: one instance serves every episode)."""
+        self.config = config or GateConfig()
+
+    def conflicts(self, snap: TrafficSnapshot) -> list[_Conflict]:
+        """Return the pending conflicts (neither side has cleared) with unsafe windows."""
+        cfg = self.config
+        lay = get_layout(snap.layout)
+        ego_rear = snap.ego.path_s - 0.5 * snap.ego.length
+        out = []
+        for o in snap.others:
+            zone = lay.conflicts.get((o.lane, o.route))
+            if zone is None:
+                continue
+            rear, front = o.path_s - 0.5 * o.length, o.path_s + 0.5 * o.length
+            if rear >= zone.other_out or ego_rear >= zone.ego_out:
+                continue
+            if o.speed < cfg.min_speed and front < zone.other_in:
+                continue                                  # waiting short of its zone
+            v = max(o.speed, cfg.min_speed)
+            t_in = max(zone.other_in - front, 0.0) / v
+            t_out = (zone.other_out - rear) / v
+            out.append(_Conflict(o.id, zone, (t_in - cfg.margin_before,
+                                              t_out + cfg.margin_after)))
+        return out
+
+    def _violations(self, snap: TrafficSnapshot, conflicts: list[_Conflict],
+                    accel: float) -> list[tuple[_Conflict, float, float]]:
+        ego = snap.ego
+        front, rear = ego.path_s + 0.5 * ego.length, ego.path_s - 0.5 * ego.length
+        cap = max(self.config.speed_cap, ego.speed)
+        bad = []
+        for c in conflicts:
+            e_in = arrival_time(c.zone.ego_in - front, ego.speed, accel, cap)
+            e_out = arrival_time(c.zone.ego_out - rear, ego.speed, accel, cap)
+            start, end = c.window
+            if e_in < end and start < e_out:
+                bad.append((c, e_in, e_out))
+        return bad
+
+    def filter(self, snap: TrafficSnapshot, proposal: float) -> GateDecision:
+        """Return the command for ``proposal`` (m/s^2) in the state ``snap``."""
+        cfg = self.config
+        ego = snap.ego
+        conflicts = self.conflicts(snap)
+        if not conflicts or not math.isfinite(proposal):
+            return GateDecision(proposal)
+        a = min(max(proposal, ACTION_MIN), ACTION_MAX)
+        cap_accel = (cfg.speed_cap - ego.speed) / cfg.dt
+        reason = ''
+        if a > cap_accel:
+            a = max(cap_accel, ACTION_MIN)
+            reason = f'gate: speed capped at {cfg.speed_cap:g} m/s (a conflict is pending)'
+        bad = self._violations(snap, conflicts, a)
+        if not bad:
+            return GateDecision(a, a != proposal, reason)
+        c, e_in, e_out = bad[0]
+        what = (f'vehicle {c.vehicle_id} holds its zone from {c.window[0]:.1f} s to '
+                f'{c.window[1]:.1f} s; the proposal {proposal:.2f} m/s^2 would be in it from '
+                f'{e_in:.1f} s to {e_out:.1f} s')
+        front, rear = ego.path_s + 0.5 * ego.length, ego.path_s - 0.5 * ego.length
+        inside = any(front > k.zone.ego_in and rear < k.zone.ego_out for k in conflicts)
+        ahead = [k.zone.ego_in for k in conflicts if k.zone.ego_in >= front]
+        if not inside and ahead:
+            to_zone = min(ahead) - front
+            if ego.speed < 0.05 or ego.speed ** 2 <= 2.0 * cfg.max_brake * to_zone:
+                stop = self._stop_command(ego.speed, max(to_zone - cfg.stop_margin, 0.0))
+                return GateDecision(min(a, stop), True, f'gate: stop before the zone: {what}')
+        go = max(a, min(cfg.clear_accel, max(cap_accel, 0.0), ACTION_MAX))
+        return GateDecision(go, go != proposal, f'gate: clear the zone: {what}')
+
+    def _stop_command(self, v: float, gap: float) -> float:
+        """Return the rule's braking towards a stop ``gap`` m ahead (never accelerating)."""
+        if v <= 1e-3:
+            return 0.0
+        target = min(v, math.sqrt(2.0 * 1.5 * gap))
+        accel = min(1.5 * (target - v), -v * v / (2.0 * max(gap, 0.2)))
+        return max(min(accel, 0.0), ACTION_MIN)

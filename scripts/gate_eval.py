@@ -1,0 +1,147 @@
+"""Every policy with and without the safety gate, on the 1000 bank and the fresh 3000 bank.
+
+Policies: the rule with Autoware's margins (``rule_based``), the rule tuned on the
+validation bank (``rule_tuned``, scripts/tune_rule.py) and the shipped seed-0 actors
+(``ddpg``, ``t_ddpg``, ``t_maml_ddpg``); each deterministic, ungated and gated
+(:class:`~tmaml_planner.safety_gate.SafetyGate` with its default parameters, as the planner
+node runs it). Reported per policy and bank: pass, collision (with the exact 95 % upper
+bound) and timeout rates, time to pass, mean episode time (timeouts at the limit), min TTC,
+max jerk, vetoes per episode and the share of episodes with a veto, and the time the gate
+costs (gated minus ungated mean episode time). Writes ``docs/results/gate/``; evaluations
+are cached under ``runs/gate_eval/`` (keyed by policy file, seeds and sources).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import tyro
+
+ROOT = Path(__file__).resolve().parents[1]
+_SRC = ROOT / 'ros2_ws' / 'src'
+sys.path[:0] = [str(_SRC / 'intersection_sim'), str(_SRC / 'tmaml_planner')]
+
+from tmaml_planner.evaluation import bank, evaluate, summary  # noqa: E402
+from tmaml_planner.policies import resolve_checkpoint  # noqa: E402
+from tmaml_planner.rollout import FINAL_BANK_1000_SEED, FINAL_BANK_3000_SEED  # noqa: E402
+from tmaml_planner.rule_based import RULE_POLICIES, TUNED_RULE_FILE  # noqa: E402
+from tmaml_planner.safety_gate import GateConfig, SafetyGate  # noqa: E402
+
+POLICIES = ('rule_based', 'rule_tuned', 'ddpg', 't_ddpg', 't_maml_ddpg')
+BANKS = {'1000': (FINAL_BANK_1000_SEED, 1000), '3000 (fresh)': (FINAL_BANK_3000_SEED, 3000)}
+CACHE = ROOT / 'runs' / 'gate_eval'
+OUT = ROOT / 'docs' / 'results' / 'gate'
+KEYS = ('scenarios', 'pass_rate', 'collision_rate', 'timeout_rate', 'collision_rate_upper95',
+        'mean_time_to_pass_s', 'mean_episode_time_s', 'mean_min_ttc_s', 'mean_max_abs_jerk',
+        'vetoes_per_episode', 'vetoed_episode_share')
+
+
+@dataclass(frozen=True)
+class GateEvalOptions:
+    """What to evaluate.
+
+    Attributes:
+        policies: policy specs (rules, shipped checkpoint names or .pt paths).
+        banks: bank names to run ('1000', '3000 (fresh)').
+        write: write docs/results/gate/ (else only print).
+    """
+
+    policies: tuple[str, ...] = POLICIES
+    banks: tuple[str, ...] = tuple(BANKS)
+    write: bool = True
+
+
+def _fingerprint(spec: str) -> str:
+    h = hashlib.sha256()
+    for pkg in ('intersection_sim/intersection_sim', 'tmaml_planner/tmaml_planner'):
+        for f in sorted((_SRC / pkg).rglob('*.py')):
+            h.update(f.read_bytes())
+    if spec == 'rule_tuned':
+        h.update(TUNED_RULE_FILE.read_bytes())
+    elif spec not in RULE_POLICIES:
+        h.update(resolve_checkpoint(spec).read_bytes())
+    h.update(spec.encode())
+    return h.hexdigest()[:16]
+
+
+def measure(spec: str, seeds: Sequence[int], gated: bool) -> dict[str, Any]:
+    """Evaluate ``spec`` on ``seeds``, gated or not (cached)."""
+    key = hashlib.sha256(json.dumps([spec, list(seeds), gated, _fingerprint(spec)]).encode())
+    path = CACHE / f'{key.hexdigest()[:20]}.json'
+    if path.exists():
+        return dict(json.loads(path.read_text()))
+    s = summary(spec, evaluate(spec, seeds, gate=SafetyGate() if gated else None))
+    out = {k: s[k] for k in KEYS}
+    out['collisions'] = round(s['collision_rate'] * s['scenarios'])
+    CACHE.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out) + '\n')
+    return out
+
+
+def _row(name: str, bank_name: str, r: dict[str, Any], lost: float | None) -> str:
+    def pct(k: str) -> str:
+        return f'{100 * r[k]:.1f}'
+
+    def num(k: str, fmt: str = '.2f') -> str:
+        return '-' if r[k] is None else format(r[k], fmt)
+    return (f'| {name} | {bank_name} | {pct("pass_rate")} | {r["collisions"]} '
+            f'({pct("collision_rate")} %, upper {100 * r["collision_rate_upper95"]:.2f} %) | '
+            f'{pct("timeout_rate")} | {num("mean_time_to_pass_s")} | '
+            f'{num("mean_episode_time_s")} | {num("mean_min_ttc_s")} | '
+            f'{num("mean_max_abs_jerk", ".1f")} | {r["vetoes_per_episode"]:.1f} | '
+            f'{100 * r["vetoed_episode_share"]:.1f} | '
+            f'{"-" if lost is None else f"{lost:+.2f}"} |')
+
+
+def markdown(results: dict[str, Any]) -> str:
+    """Return the table as Markdown."""
+    lines = ['# The safety gate on the test banks', '',
+             f'Gate parameters: {results["gate"]}.', '',
+             '| policy | bank | pass % | collisions (rate, exact 95 % upper bound) | '
+             'timeout % | time to pass (s) | mean episode time (s) | min TTC (s) | '
+             'max jerk (m/s^3) | vetoes per episode | episodes with a veto % | '
+             'time the gate costs (s) |', '|---' * 12 + '|']
+    for row in results['rows']:
+        lines.append(_row(row['policy'], row['bank'], row['result'], row.get('time_lost_s')))
+    return '\n'.join(lines) + '\n'
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Evaluate, print and write."""
+    args = tyro.cli(GateEvalOptions, description=__doc__, args=argv)
+    t0 = time.monotonic()
+    rows = []
+    for spec in args.policies:
+        for bank_name in args.banks:
+            first, size = BANKS[bank_name]
+            seeds = bank(first, size)
+            plain = measure(spec, seeds, gated=False)
+            gated = measure(spec, seeds, gated=True)
+            rows.append({'policy': spec, 'bank': bank_name, 'result': plain})
+            rows.append({'policy': f'{spec} + gate', 'bank': bank_name, 'result': gated,
+                         'time_lost_s': gated['mean_episode_time_s']
+                         - plain['mean_episode_time_s']})
+            print(_row(spec, bank_name, plain, None), flush=True)
+            print(_row(f'{spec} + gate', bank_name, gated, rows[-1]['time_lost_s']),
+                  flush=True)
+    results = {'gate': asdict(GateConfig()), 'rows': rows,
+               'wall_time_s': round(time.monotonic() - t0, 1)}
+    text = markdown(results)
+    print(text)
+    if args.write:
+        OUT.mkdir(parents=True, exist_ok=True)
+        (OUT / 'results.json').write_text(json.dumps(results, indent=2) + '\n')
+        (OUT / 'results.md').write_text(text)
+        print((OUT / 'results.md').relative_to(ROOT))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
