@@ -35,7 +35,7 @@ from tmaml_planner.rule_based import RULE_POLICIES, TUNED_RULE_FILE  # noqa: E40
 from tmaml_planner.safety_gate import GateConfig, SafetyGate  # noqa: E402
 
 POLICIES = ('rule_based', 'rule_tuned', 'ddpg', 't_ddpg', 't_maml_ddpg')
-BANKS = {'1000': (FINAL_BANK_1000_SEED, 1000), '3000 (fresh)': (FINAL_BANK_3000_SEED, 3000)}
+BANKS = {'1000': (FINAL_BANK_1000_SEED, 1000), '3000': (FINAL_BANK_3000_SEED, 3000)}
 CACHE = ROOT / 'runs' / 'gate_eval'
 OUT = ROOT / 'docs' / 'results' / 'gate'
 KEYS = ('scenarios', 'pass_rate', 'collision_rate', 'timeout_rate', 'collision_rate_upper95',
@@ -49,7 +49,8 @@ class GateEvalOptions:
 
     Attributes:
         policies: policy specs (rules, shipped checkpoint names or .pt paths).
-        banks: bank names to run ('1000', '3000 (fresh)').
+        banks: banks to run: '1000' (seeds 600000-600999), '3000' (the fresh bank,
+            900000-902999).
         write: write docs/results/gate/ (else only print).
     """
 
