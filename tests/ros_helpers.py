@@ -33,6 +33,7 @@ from tmaml_msgs.msg import TrafficState, VehicleState
 from tmaml_planner.cli.launcher import isolated_env, run_closed_loop, start_node, stop_node
 from tmaml_planner.planner_core import PlannerCore
 from tmaml_planner.policies import RuleBasedPolicy
+from tmaml_planner.safety_gate import SafetyGate
 
 # Deep enough that the probe never drops a message of a test (they publish a few hundred).
 PROBE_QOS = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
@@ -204,11 +205,12 @@ def roundtrip(snap: Any) -> Any:
 def reference_episodes(seed: int, episodes: int) -> list[dict[str, Any]]:
     """Outcome, steps and return of the rule-based policy in-process, as the nodes run it.
 
-    One :class:`PlannerCore` for all episodes (as in one planner process), fed the
-    simulator's snapshots through the message conversion; episode ``i`` uses ``seed + i``.
+    One :class:`PlannerCore` for all episodes (as in one planner process), with the safety
+    gate on (planner_node's default), fed the simulator's snapshots through the message
+    conversion; episode ``i`` uses ``seed + i``.
     """
     env = IntersectionEnv(sim_config())
-    core = PlannerCore(RuleBasedPolicy())
+    core = PlannerCore(RuleBasedPolicy(), gate=SafetyGate())
     out = []
     for i in range(episodes):
         snap, _ = env.reset(seed=seed + i, options={'episode_id': i})

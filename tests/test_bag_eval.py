@@ -25,6 +25,7 @@ from tmaml_planner.features import FRAME_SIZE  # noqa: E402
 from tmaml_planner.learning.networks import Actor  # noqa: E402
 from tmaml_planner.policies import make_policy  # noqa: E402
 from tmaml_planner.recorded.replay import closed_loop, load_replay  # noqa: E402
+from tmaml_planner.safety_gate import SafetyGate  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(180)]
 SEED = 31_000
@@ -48,7 +49,8 @@ def test_closed_loop_replay_reproduces_the_simulators_results(recorded) -> None:
     bag, results = recorded
     data = load_replay([bag])
     assert [e.seed for e in data.logged] == [SEED + i for i in range(EPISODES)]
-    replayed = closed_loop(data, make_policy('rule_based'))
+    # The recording's planner_node ran the safety gate (its default): so does the replay.
+    replayed = closed_loop(data, make_policy('rule_based'), gate=SafetyGate())
     for r, sim, ep in zip(replayed, results, data.episodes, strict=True):
         assert (r.outcome, r.steps, r.seed) == (sim['outcome'], sim['steps'], sim['seed'])
         assert r.episode_return == pytest.approx(sim['episode_return'], abs=1e-9)

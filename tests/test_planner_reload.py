@@ -152,7 +152,9 @@ def test_policy_parameter_and_reload_swap_without_a_gap(tmp_path: Path) -> None:
         nxt = (key[0], key[1] + 1)
         assert key in answers, f'no command for {key} in the bag'
         t, source, name, reason = answers[key]
-        assert source == SOURCE_POLICY and not reason, (key, source, reason)
+        # A policy answer (the safety gate's vetoes are policy answers with a reason).
+        assert source == SOURCE_POLICY and (not reason or reason.startswith('gate: ')), \
+            (key, source, reason)
         if nxt in state_time and t > state_time[nxt]:
             late.append(key)
         names.append(name)

@@ -232,7 +232,8 @@ def test_planner_faults_fallback_and_recovery(bed: RosTestbed) -> None:
     assert first is not None, f'no answer to the first state{bed.logs()}'
     probe.spin_for(0.3)   # answers to the repeats, if any, arrive now
     assert all(c.msg == first for c in cmds)
-    assert first.source == AccelCommand.SOURCE_POLICY and first.reason == ''
+    assert first.source == AccelCommand.SOURCE_POLICY and not first.reason.startswith(
+        ('stale', 'future', 'invalid', 'malformed', 'policy'))      # a gate veto may say why
     assert (first.episode_id, first.step, first.policy) == (0, 0, 'rule_based')
 
     # A non-finite field: comfortable stop, naming the field.
@@ -263,7 +264,8 @@ def test_planner_faults_fallback_and_recovery(bed: RosTestbed) -> None:
     # Recovery: the next good state gets a policy command.
     good = state(4)
     c = ask(good)
-    assert (c.episode_id, c.step, c.source, c.reason) == (0, 4, AccelCommand.SOURCE_POLICY, '')
+    assert (c.episode_id, c.step, c.source) == (0, 4, AccelCommand.SOURCE_POLICY)
+    assert c.reason == '' or c.reason.startswith('gate: ')
     assert math.isfinite(c.acceleration)
 
     # A duplicate gets the same command again.

@@ -43,6 +43,7 @@ from tmaml_planner.recorded.replay import (
     summarize_open_loop,
 )
 from tmaml_planner.recorded.transitions import RecordingError
+from tmaml_planner.safety_gate import SafetyGate
 
 PROG = 'bag_eval'
 EXIT_BAD_INPUT = 2
@@ -81,9 +82,13 @@ class ClosedLoopCommand(_Common):
     """Replay the logged vehicles as recorded; each policy drives the ego from its logged start.
 
     The ego moves with the simulator kinematics; the traffic does not react to it.
+
+    Attributes:
+        safety_gate: drive through the safety gate, as planner_node does by default.
     """
 
     name: ClassVar[str] = 'closed-loop'
+    safety_gate: bool = True
 
 
 @dataclass(frozen=True)
@@ -162,7 +167,7 @@ def _closed_loop(args: ClosedLoopCommand, data: ReplayData,
     episodes: dict[str, list[dict[str, Any]]] = {'log': [r.as_dict() for r in logged]}
     runs: dict[str, list[ClosedLoopResult]] = {}
     for spec, policy in zip(specs, policies, strict=True):
-        results = closed_loop(data, policy)
+        results = closed_loop(data, policy, gate=SafetyGate() if args.safety_gate else None)
         label = _label(spec)
         rows.append(summarize_closed_loop(results, label))
         episodes[label] = [r.as_dict() for r in results]

@@ -196,6 +196,7 @@ class LaunchOptions:
             launch_stack, in the repository for make demo).
         bag: record the run into <out>/bag.
         timeout_s: give up when the run takes longer than this.
+        safety_gate: the planner's safety gate (planner_node's safety_gate parameter).
     """
 
     policy: str = DEFAULT_POLICY
@@ -208,6 +209,7 @@ class LaunchOptions:
     out: Path | None = None
     bag: bool = True
     timeout_s: float = 600.0
+    safety_gate: bool = True
 
 
 def _shown(path: Path) -> Path:
@@ -246,14 +248,16 @@ def launch(opts: LaunchOptions, prog: str = PROG, runs_dir: Path = Path('runs'))
     t0 = time.monotonic()
     where = f' in namespace {namespace}' if namespace else ''
     print(f'{prog}: {opts.episodes} scenarios (seeds {opts.seed}..'
-          f'{opts.seed + opts.episodes - 1}), layouts {opts.layouts}, policy {opts.policy}, '
+          f'{opts.seed + opts.episodes - 1}), layouts {opts.layouts}, policy {opts.policy}'
+          f'{" with the safety gate" if opts.safety_gate else " without the safety gate"}, '
           f'sim_node + planner_node over DDS in {opts.mode}{where}, ROS domain {domain}',
           flush=True)
     try:
         results = run_closed_loop(out, policy=opts.policy, episodes=opts.episodes,
                                   seed=opts.seed, layouts=opts.layouts, mode=opts.mode,
                                   namespace=namespace, timeout=opts.timeout_s, env=env,
-                                  extra_sim_params={'bag_path': str(bag)} if opts.bag else None)
+                                  extra_sim_params={'bag_path': str(bag)} if opts.bag else None,
+                                  extra_planner_params={'safety_gate': opts.safety_gate})
     except LaunchError as exc:
         print(f'{prog} failed: {exc}', file=sys.stderr)
         return 1
@@ -268,6 +272,7 @@ def launch(opts: LaunchOptions, prog: str = PROG, runs_dir: Path = Path('runs'))
     summary['layouts'] = opts.layouts
     summary['bag'] = str(_shown(bag)) if opts.bag else None
     summary['ros_domain_id'] = domain
+    summary['safety_gate'] = opts.safety_gate
     print(format_table([summary]))
     print(f'wall time {summary["wall_time_s"]:.1f} s; ROS domain {domain}; '
           f'logs in {_shown(out)}')

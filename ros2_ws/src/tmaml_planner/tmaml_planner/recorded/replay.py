@@ -57,6 +57,7 @@ from tmaml_planner.planner_core import PlannerCore
 from tmaml_planner.policies import Policy
 from tmaml_planner.recorded.episodes import BagEpisodes, episodes_from_contents
 from tmaml_planner.recorded.transitions import RecordedEpisode
+from tmaml_planner.safety_gate import SafetyGate
 
 FOLLOW_RANGE_M = 50.0
 """m, a logged vehicle this close behind the logged ego on a shared path may have followed it."""
@@ -250,10 +251,13 @@ def replay_episode(ep: RecordedEpisode, core: PlannerCore, config: SimConfig | N
     return res
 
 
-def closed_loop(data: ReplayData, policy: Policy,
-                config: SimConfig | None = None) -> list[ClosedLoopResult]:
-    """Replay every episode of ``data`` with ``policy`` (one planner core for all, in order)."""
-    core = PlannerCore(policy)
+def closed_loop(data: ReplayData, policy: Policy, config: SimConfig | None = None,
+                gate: SafetyGate | None = None) -> list[ClosedLoopResult]:
+    """Replay every episode of ``data`` with ``policy`` (one planner core for all, in order).
+
+    ``gate``: the planner core's safety gate (planner_node runs one by default).
+    """
+    core = PlannerCore(policy, gate=gate)
     seeds = [None if e is None else e.seed for e in data.logged]
     return [replay_episode(ep, core, config, seed)
             for ep, seed in zip(data.episodes, seeds, strict=True)]
