@@ -79,5 +79,5 @@ def test_the_tuned_rule_is_the_validation_search_choice(tmp_path, monkeypatch):
     monkeypatch.setattr(rb, 'TUNED_RULE_FILE', bad)
     with pytest.raises(CheckpointError, match='no_such.*tune_rule.py'):
         make_policy('rule_tuned')
-    with pytest.raises(CheckpointError, match='no rule policy'):
+    with pytest.raises(ValueError, match='no rule policy'):
         rb.rule_config('rule_fast')
