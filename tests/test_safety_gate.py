@@ -148,3 +148,15 @@ def test_gated_bank_evaluation_counts_vetoes_and_removes_the_rushers_collisions(
     assert plain['collision_rate'] > 0 and plain['vetoes_per_episode'] == 0
     assert gated['collision_rate'] < plain['collision_rate']
     assert gated['vetoes_per_episode'] > 0 and 0 < gated['vetoed_episode_share'] <= 1
+
+
+@pytest.mark.parametrize('seed', [900309, 901459])
+def test_regression_the_gated_tuned_rule_does_not_creep_into_the_zone(seed):
+    """Found by scripts/gate_eval.py: the ego no longer creeps into the zone.
+
+    The stop command's braking faded near the stop point, the ego crept into the zone and
+    the gate then made it clear the zone into oncoming traffic.
+    """
+    from tmaml_planner.evaluation import evaluate
+    ep, = evaluate('rule_tuned', [seed], gate=SafetyGate())
+    assert ep.outcome == Outcome.PASSED and ep.vetoes > 0

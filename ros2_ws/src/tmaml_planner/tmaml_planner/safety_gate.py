@@ -175,9 +175,15 @@ class SafetyGate:
         return GateDecision(go, go != proposal, f'gate: clear the zone: {what}')
 
     def _stop_command(self, v: float, gap: float) -> float:
-        """Return the rule's braking towards a stop ``gap`` m ahead (never accelerating)."""
+        """Return the rule's braking towards a stop ``gap`` m ahead (never accelerating).
+
+        At the stop point (``gap`` about 0) it stops within one period: the rule's own
+        braking fades with the speed there and would let the ego creep into the zone.
+        """
         if v <= 1e-3:
             return 0.0
+        if gap <= 0.05:
+            return max(-v / self.config.dt, ACTION_MIN)
         target = min(v, math.sqrt(2.0 * 1.5 * gap))
         accel = min(1.5 * (target - v), -v * v / (2.0 * max(gap, 0.2)))
         return max(min(accel, 0.0), ACTION_MIN)
