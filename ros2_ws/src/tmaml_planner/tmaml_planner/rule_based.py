@@ -15,7 +15,7 @@ import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
-from intersection_sim.layout import get_layout
+from intersection_sim.layout import ConflictZone, get_layout
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN
 from intersection_sim.state import TrafficSnapshot
 
@@ -72,6 +72,50 @@ def rule_params(config: GapAcceptanceConfig) -> dict[str, float]:
     return {k: float(v) for k, v in asdict(config).items()}
 
 
+@dataclass(frozen=True)
+class Occupancy:
+    """When a vehicle with a pending conflict is predicted to hold its conflict zone.
+
+    Attributes:
+        vehicle_id: the vehicle.
+        zone: its conflict zone with the ego path.
+        t_in, t_out: s from now until its front enters and its rear leaves the zone, at
+            constant speed (``inf`` for a vehicle waiting short of its zone).
+    """
+
+    vehicle_id: int
+    zone: ConflictZone
+    t_in: float
+    t_out: float
+
+
+def occupancy(snap: TrafficSnapshot, min_speed: float) -> list[Occupancy]:
+    """Return the predicted zone occupancy of every vehicle whose conflict is pending.
+
+    Pending: neither the vehicle nor the ego has left their common zone. The prediction
+    is constant speed (at least ``min_speed``); a vehicle slower than ``min_speed`` short
+    of its zone is taken as waiting and never arrives. The rule and the safety gate both
+    decide on it.
+    """
+    lay = get_layout(snap.layout)
+    ego_rear = snap.ego.path_s - 0.5 * snap.ego.length
+    out = []
+    for o in snap.others:
+        zone = lay.conflicts.get((o.lane, o.route))
+        if zone is None:
+            continue
+        rear, front = o.path_s - 0.5 * o.length, o.path_s + 0.5 * o.length
+        if rear >= zone.other_out or ego_rear >= zone.ego_out:
+            continue                                       # one of the two has cleared
+        v = max(o.speed, min_speed)
+        t_in = max(zone.other_in - front, 0.0) / v
+        t_out = (zone.other_out - rear) / v
+        if o.speed < min_speed and front < zone.other_in:
+            t_in, t_out = math.inf, math.inf               # stopped short of the zone
+        out.append(Occupancy(o.id, zone, t_in, t_out))
+    return out
+
+
 def _time_to_cover(d: float, v: float, a: float, v_max: float) -> float:
     """Time to travel ``d`` from speed ``v`` accelerating at ``a`` up to ``v_max``."""
     if d <= 0.0:
@@ -103,32 +147,21 @@ class GapAcceptancePolicy:
     def _conflicting(self, snap: TrafficSnapshot) -> tuple[bool, float]:
         """Whether any vehicle's window overlaps the ego's, and the nearest stop point."""
         cfg = self.config
-        lay = get_layout(snap.layout)
         ego = snap.ego
         ego_front = ego.path_s + 0.5 * ego.length
         ego_rear = ego.path_s - 0.5 * ego.length
         unsafe = False
         stop_at = math.inf
         first_zone_ahead = math.inf      # of the pending zones the ego has not entered
-        for o in snap.others:
-            zone = lay.conflicts.get((o.lane, o.route))
-            if zone is None:
-                continue
-            rear, front = o.path_s - 0.5 * o.length, o.path_s + 0.5 * o.length
-            if rear >= zone.other_out or ego_rear >= zone.ego_out:
-                continue                                   # one of the two has cleared
+        for occ in occupancy(snap, cfg.min_speed):
+            zone = occ.zone
             if ego_front < zone.ego_in:
                 first_zone_ahead = min(first_zone_ahead, zone.ego_in)
-            v = max(o.speed, cfg.min_speed)
-            t_in = max(zone.other_in - front, 0.0) / v
-            t_out = (zone.other_out - rear) / v
-            if o.speed < cfg.min_speed and front < zone.other_in:
-                t_in, t_out = math.inf, math.inf           # stopped short of the zone
             e_in = _time_to_cover(zone.ego_in - ego_front, ego.speed, cfg.go_accel,
                                   cfg.go_speed)
             e_out = _time_to_cover(zone.ego_out - ego_rear, ego.speed, cfg.go_accel,
                                    cfg.go_speed)
-            if e_in < t_out + cfg.margin_after and t_in - cfg.margin_before < e_out:
+            if e_in < occ.t_out + cfg.margin_after and occ.t_in - cfg.margin_before < e_out:
                 unsafe = True
                 stop_at = min(stop_at, zone.ego_in - cfg.stop_margin)
         if unsafe:

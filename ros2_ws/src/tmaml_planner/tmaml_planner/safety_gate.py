@@ -25,9 +25,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from intersection_sim.layout import ConflictZone, get_layout
+from intersection_sim.layout import ConflictZone
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN
 from intersection_sim.state import TrafficSnapshot
+from tmaml_planner.rule_based import occupancy
 
 
 @dataclass(frozen=True)
@@ -108,26 +109,15 @@ class SafetyGate:
         self.config = config or GateConfig()
 
     def conflicts(self, snap: TrafficSnapshot) -> list[_Conflict]:
-        """Return the pending conflicts (neither side has cleared) with unsafe windows."""
+        """Return the pending conflicts with their unsafe windows.
+
+        The rule's occupancy prediction (:func:`~tmaml_planner.rule_based.occupancy`),
+        widened by the margins; a vehicle waiting short of its zone holds none.
+        """
         cfg = self.config
-        lay = get_layout(snap.layout)
-        ego_rear = snap.ego.path_s - 0.5 * snap.ego.length
-        out = []
-        for o in snap.others:
-            zone = lay.conflicts.get((o.lane, o.route))
-            if zone is None:
-                continue
-            rear, front = o.path_s - 0.5 * o.length, o.path_s + 0.5 * o.length
-            if rear >= zone.other_out or ego_rear >= zone.ego_out:
-                continue
-            if o.speed < cfg.min_speed and front < zone.other_in:
-                continue                                  # waiting short of its zone
-            v = max(o.speed, cfg.min_speed)
-            t_in = max(zone.other_in - front, 0.0) / v
-            t_out = (zone.other_out - rear) / v
-            out.append(_Conflict(o.id, zone, (t_in - cfg.margin_before,
-                                              t_out + cfg.margin_after)))
-        return out
+        return [_Conflict(occ.vehicle_id, occ.zone, (occ.t_in - cfg.margin_before,
+                                                     occ.t_out + cfg.margin_after))
+                for occ in occupancy(snap, cfg.min_speed) if math.isfinite(occ.t_in)]
 
     def _violations(self, snap: TrafficSnapshot, conflicts: list[_Conflict],
                     accel: float) -> list[tuple[_Conflict, float, float]]:
