@@ -15,6 +15,7 @@ eval_every: 20              # training episodes between deterministic tests
 test_bank_size: 10          # scenarios of the held-out test bank
 checkpoint_every: 100       # training episodes between resumable checkpoints
 torch_threads: 1
+flush_denormal: false       # true: flush subnormal floats to zero (faster Adam; see TrainConfig)
 ddpg:
   hidden: [128, 128]
   activation: relu
