@@ -9,9 +9,10 @@ The search and its selection rule are fixed here, before any test bank is looked
   window must stay clear before another vehicle enters the conflict zone), ``margin_after``
   (s after it left), and ``go_speed`` (m/s the ego's window assumes and drives at); the
   other parameters keep their defaults. 7 x 5 x 3 = 105 configurations, the default
-  (3 s, 2 s, 6 m/s) among them; the margins go down to 0 so that the choice does not sit
-  on the grid's edge by construction. ``go_speed`` stops at 10 m/s (36 km/h), already
-  fast for a left turn.
+  (3 s, 2 s, 6 m/s) among them. The margins go down to 0, where they end; a first grid
+  that stopped at 0.5 s / 0.25 s was widened to 0 after its first three configurations
+  (its tightest, all collision-free) showed the choice would sit on its edge.
+  ``go_speed`` stops at 10 m/s (36 km/h), already fast for a left turn.
 * **Selection.** Among configurations with no collision on the validation bank, the one
   with the lowest mean episode time (timeouts counted at the time limit); a tie goes to
   the larger margins. If none is collision-free, the search stops with an error.
