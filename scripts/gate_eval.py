@@ -1,13 +1,16 @@
-"""Every policy with and without the safety gate, on the 1000 bank and the fresh 3000 bank.
+"""Every policy with and without the safety gate, on the test banks and on stress banks.
 
 Policies: the rule with Autoware's margins (``rule_based``), the rule tuned on the
 validation bank (``rule_tuned``, scripts/tune_rule.py) and the shipped seed-0 actors
 (``ddpg``, ``t_ddpg``, ``t_maml_ddpg``); each deterministic, ungated and gated
 (:class:`~tmaml_planner.safety_gate.SafetyGate` with its default parameters, as the planner
-node runs it). Reported per policy and bank: pass, collision (with the exact 95 % upper
-bound) and timeout rates, time to pass, mean episode time (timeouts at the limit), min TTC,
-max jerk, vetoes per episode and the share of episodes with a veto, and the time the gate
-costs (gated minus ungated mean episode time). Writes ``docs/results/gate/``; evaluations
+node runs it). Banks: the 1000-scenario test bank, the fresh 3000-scenario bank, and three
+stress banks of 1000 scenarios each with traffic the policies were not trained on
+(``STRESS``): no driver yields, the ego starts faster (5-10 m/s instead of 0-5), slower
+traffic (desired speeds 6-8 m/s instead of 8-13.9). Reported per policy and bank: pass,
+collision (with the exact 95 % upper bound) and timeout rates, time to pass, mean episode
+time (timeouts at the limit), min TTC, max jerk, vetoes per episode and the share of
+episodes with a veto, and the time the gate costs (gated minus ungated mean episode time). Writes ``docs/results/gate/``; evaluations
 are cached under ``runs/gate_eval/`` (keyed by policy file, seeds and sources).
 """
 
@@ -18,7 +21,7 @@ import json
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -28,14 +31,26 @@ ROOT = Path(__file__).resolve().parents[1]
 _SRC = ROOT / 'ros2_ws' / 'src'
 sys.path[:0] = [str(_SRC / 'intersection_sim'), str(_SRC / 'tmaml_planner')]
 
+from intersection_sim.engine import SimConfig  # noqa: E402
+from intersection_sim.scenario import ScenarioConfig  # noqa: E402
 from tmaml_planner.evaluation import bank, evaluate, summary  # noqa: E402
 from tmaml_planner.policies import resolve_checkpoint  # noqa: E402
-from tmaml_planner.rollout import FINAL_BANK_1000_SEED, FINAL_BANK_3000_SEED  # noqa: E402
+from tmaml_planner.rollout import (  # noqa: E402
+    FINAL_BANK_1000_SEED,
+    FINAL_BANK_3000_SEED,
+    STRESS_BANK_SEED,
+)
 from tmaml_planner.rule_based import RULE_POLICIES, TUNED_RULE_FILE  # noqa: E402
 from tmaml_planner.safety_gate import GateConfig, SafetyGate  # noqa: E402
 
 POLICIES = ('rule_based', 'rule_tuned', 'ddpg', 't_ddpg', 't_maml_ddpg')
-BANKS = {'1000': (FINAL_BANK_1000_SEED, 1000), '3000': (FINAL_BANK_3000_SEED, 3000)}
+BANKS = {'1000': (FINAL_BANK_1000_SEED, 1000), '3000': (FINAL_BANK_3000_SEED, 3000),
+         'no-yield': (STRESS_BANK_SEED, 1000), 'fast-ego': (STRESS_BANK_SEED + 10_000, 1000),
+         'slow-traffic': (STRESS_BANK_SEED + 20_000, 1000)}
+# The stress banks' scenario distributions: the default one with these fields replaced.
+STRESS = {'no-yield': {'yield_probability': 0.0},
+          'fast-ego': {'ego_speed': (5.0, 10.0)},
+          'slow-traffic': {'desired_speed': (6.0, 8.0)}}
 CACHE = ROOT / 'runs' / 'gate_eval'
 OUT = ROOT / 'docs' / 'results' / 'gate'
 KEYS = ('scenarios', 'pass_rate', 'collision_rate', 'timeout_rate', 'collision_rate_upper95',
@@ -50,7 +65,8 @@ class GateEvalOptions:
     Attributes:
         policies: policy specs (rules, shipped checkpoint names or .pt paths).
         banks: banks to run: '1000' (seeds 600000-600999), '3000' (the fresh bank,
-            900000-902999).
+            900000-902999), and the stress banks 'no-yield' (seeds 950000-), 'fast-ego'
+            (960000-), 'slow-traffic' (970000-).
         write: write docs/results/gate/ (else only print).
     """
 
@@ -72,13 +88,25 @@ def _fingerprint(spec: str) -> str:
     return h.hexdigest()[:16]
 
 
-def measure(spec: str, seeds: Sequence[int], gated: bool) -> dict[str, Any]:
-    """Evaluate ``spec`` on ``seeds``, gated or not (cached)."""
-    key = hashlib.sha256(json.dumps([spec, list(seeds), gated, _fingerprint(spec)]).encode())
+def sim_config(bank_name: str) -> SimConfig:
+    """Return the simulator configuration of a bank (a stress bank's scenario changes)."""
+    return SimConfig(scenario=replace(ScenarioConfig(), **STRESS.get(bank_name, {})))
+
+
+def measure(spec: str, seeds: Sequence[int], gated: bool,
+            bank_name: str = '1000') -> dict[str, Any]:
+    """Evaluate ``spec`` on ``seeds`` of ``bank_name``'s distribution, gated or not (cached)."""
+    changes = {k: list(v) if isinstance(v, tuple) else v
+               for k, v in STRESS.get(bank_name, {}).items()}
+    parts: list[Any] = [spec, list(seeds), gated, _fingerprint(spec)]
+    if changes:
+        parts.append(changes)
+    key = hashlib.sha256(json.dumps(parts).encode())
     path = CACHE / f'{key.hexdigest()[:20]}.json'
     if path.exists():
         return dict(json.loads(path.read_text()))
-    s = summary(spec, evaluate(spec, seeds, gate=SafetyGate() if gated else None))
+    s = summary(spec, evaluate(spec, seeds, config=sim_config(bank_name),
+                               gate=SafetyGate() if gated else None))
     out = {k: s[k] for k in KEYS}
     out['collisions'] = round(s['collision_rate'] * s['scenarios'])
     CACHE.mkdir(parents=True, exist_ok=True)
@@ -123,8 +151,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         for bank_name in args.banks:
             first, size = BANKS[bank_name]
             seeds = bank(first, size)
-            plain = measure(spec, seeds, gated=False)
-            gated = measure(spec, seeds, gated=True)
+            plain = measure(spec, seeds, gated=False, bank_name=bank_name)
+            gated = measure(spec, seeds, gated=True, bank_name=bank_name)
             rows.append({'policy': spec, 'bank': bank_name, 'result': plain})
             rows.append({'policy': f'{spec} + gate', 'bank': bank_name, 'result': gated,
                          'time_lost_s': gated['mean_episode_time_s']

@@ -25,6 +25,7 @@ FINAL_BANK_1000_SEED = 600_000
 TEST_BANK_SEED = 700_000
 VALIDATION_BANK_SEED = 800_000      # tuning the rule (scripts/tune_rule.py); no test bank
 FINAL_BANK_3000_SEED = 900_000      # the fresh 3000-scenario test bank
+STRESS_BANK_SEED = 950_000          # stress banks (scripts/gate_eval.py), 10000 apart
 
 
 def training_seed(run_seed: int, episode: int) -> int:
