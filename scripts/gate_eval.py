@@ -10,8 +10,9 @@ stress banks of 1000 scenarios each with traffic the policies were not trained o
 traffic (desired speeds 6-8 m/s instead of 8-13.9). Reported per policy and bank: pass,
 collision (with the exact 95 % upper bound) and timeout rates, time to pass, mean episode
 time (timeouts at the limit), min TTC, max jerk, vetoes per episode and the share of
-episodes with a veto, and the time the gate costs (gated minus ungated mean episode time). Writes ``docs/results/gate/``; evaluations
-are cached under ``runs/gate_eval/`` (keyed by policy file, seeds and sources).
+episodes with a veto, and the time the gate costs (gated minus ungated mean episode time).
+Writes ``docs/results/gate/``; evaluations are cached under ``runs/gate_eval/`` (keyed by
+policy file, seeds, the bank's scenario changes and the sources).
 """
 
 from __future__ import annotations
