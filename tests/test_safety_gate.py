@@ -150,6 +150,22 @@ def test_gated_bank_evaluation_counts_vetoes_and_removes_the_rushers_collisions(
     assert gated['vetoes_per_episode'] > 0 and 0 < gated['vetoed_episode_share'] <= 1
 
 
+def test_regression_a_fast_ego_is_not_braked_into_the_zone():
+    """Found on the fast-ego stress bank (seed 960174): no overshoot into the zone.
+
+    A stop planned to the last centimetre overshot into the zone, and the gate then
+    cleared it into the oncoming car.
+    """
+    from dataclasses import replace
+
+    from intersection_sim.engine import SimConfig
+    from intersection_sim.scenario import ScenarioConfig
+    from tmaml_planner.evaluation import evaluate
+    fast = SimConfig(scenario=replace(ScenarioConfig(), ego_speed=(5.0, 10.0)))  # gate_eval's
+    ep, = evaluate('rule_tuned', [960174], config=fast, gate=SafetyGate())
+    assert ep.outcome == Outcome.PASSED
+
+
 @pytest.mark.parametrize('seed', [900309, 901459])
 def test_regression_the_gated_tuned_rule_does_not_creep_into_the_zone(seed):
     """Found by scripts/gate_eval.py: the ego no longer creeps into the zone.

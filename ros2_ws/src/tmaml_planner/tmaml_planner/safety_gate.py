@@ -11,8 +11,8 @@ rule's: constant speed, a vehicle stopped short of its zone never arrives), wide
   with the proposal held (accelerating up to the cap, or braking to a stop). If it would be
   in a zone inside that zone's unsafe window, the proposal is vetoed: when the ego is not
   inside a pending zone and can still stop before the first one ahead (no harder than
-  ``max_brake``), it gets the rule's stop command there, or the proposal if that brakes
-  harder.
+  ``max_brake``, with a period's travel to spare), it gets the rule's stop command there,
+  or the proposal if that brakes harder.
 * **Never held inside.** Otherwise (the ego is inside a zone, or too fast to stop before
   it) the vetoed proposal is replaced by accelerating out of the conflict, up to the cap:
   the gate never keeps a stopped ego in a conflict zone.
@@ -158,7 +158,10 @@ class SafetyGate:
         ahead = [k.zone.ego_in for k in conflicts if k.zone.ego_in >= front]
         if not inside and ahead:
             to_zone = min(ahead) - front
-            if ego.speed < 0.05 or ego.speed ** 2 <= 2.0 * cfg.max_brake * to_zone:
+            # Stopping must leave a period's travel to spare: a stop planned to the last
+            # centimetre overshoots into the zone, and a stopped ego inside must clear it.
+            room = max(to_zone - ego.speed * cfg.dt, 0.0)
+            if ego.speed < 0.05 or ego.speed ** 2 <= 2.0 * cfg.max_brake * room:
                 stop = self._stop_command(ego.speed, max(to_zone - cfg.stop_margin, 0.0))
                 return GateDecision(min(a, stop), True, f'gate: stop before the zone: {what}')
         go = max(a, min(cfg.clear_accel, max(cap_accel, 0.0), ACTION_MAX))
