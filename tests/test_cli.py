@@ -380,3 +380,26 @@ def test_pip_only_tool_help(capsys) -> None:
     text = _help_of(trigger.main, ['--help'], capsys)
     assert_lists_options(text, expected_options(trigger.TriggerOptions))
     assert 'ros2 service call' in text
+
+
+def test_experiment_table_has_the_fair_bar_columns() -> None:
+    """Tab. 1 rows: pooled exact collision bound and mean episode time, rendered."""
+    from intersection_sim.state import Outcome
+    from tmaml_planner.metrics import binomial_upper_bound, summarize
+    experiments = _script('experiments')
+    rows = [{'outcome': Outcome.PASSED, 'duration': 10.0},
+            {'outcome': Outcome.COLLISION, 'duration': 4.0},
+            {'outcome': Outcome.TIMEOUT, 'duration': 30.0},
+            {'outcome': Outcome.PASSED, 'duration': 12.0}]
+    summaries = [summarize(rows, 'p'), summarize(rows[:2] + rows[3:] + rows[3:], 'p')]
+    evals = {'Rule-based (tuned)': {4: summaries}}
+    table = experiments.build_table(evals, experiments.make_preset('quick'))
+    row, = table
+    assert row['collision_rate_upper95_pooled'] == pytest.approx(binomial_upper_bound(2, 8))
+    assert row['mean_episode_time_s'][0] == pytest.approx((14.0 + 9.5) / 2)
+    text = experiments.markdown({'preset': 'quick', 'episodes': 200, 'runs_trained': 0,
+                                 'runs_missing': [], 'table': table, 'learning': {},
+                                 'figures': []})
+    line = next(x for x in text.splitlines() if x.startswith('| Rule-based (tuned)'))
+    assert f'{100 * binomial_upper_bound(2, 8):.2f}' in line and '11.75' in line
+    assert 'mean episode time' in text
