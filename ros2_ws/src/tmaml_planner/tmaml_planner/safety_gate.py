@@ -71,6 +71,12 @@ class GateDecision:
     reason: str = ''
 
 
+def _decision(proposal: float, accel: float, reason: str) -> GateDecision:
+    """Return ``accel`` as the decision: a veto (with ``reason``) only if it differs."""
+    vetoed = accel != proposal
+    return GateDecision(accel, vetoed, reason if vetoed else '')
+
+
 def arrival_time(d: float, v: float, a: float, v_cap: float) -> float:
     """Return the time to travel ``d`` m from speed ``v`` holding acceleration ``a``.
 
@@ -148,7 +154,7 @@ class SafetyGate:
             reason = f'gate: speed capped at {cfg.speed_cap:g} m/s (a conflict is pending)'
         bad = self._violations(snap, conflicts, a)
         if not bad:
-            return GateDecision(a, a != proposal, reason)
+            return _decision(proposal, a, reason)
         c, e_in, e_out = bad[0]
         what = (f'vehicle {c.vehicle_id} holds its zone from {c.window[0]:.1f} s to '
                 f'{c.window[1]:.1f} s; the proposal {proposal:.2f} m/s^2 would be in it from '
@@ -162,10 +168,11 @@ class SafetyGate:
             # centimetre overshoots into the zone, and a stopped ego inside must clear it.
             room = max(to_zone - ego.speed * cfg.dt, 0.0)
             if ego.speed < 0.05 or ego.speed ** 2 <= 2.0 * cfg.max_brake * room:
-                stop = self._stop_command(ego.speed, max(to_zone - cfg.stop_margin, 0.0))
-                return GateDecision(min(a, stop), True, f'gate: stop before the zone: {what}')
+                stop = min(a, self._stop_command(ego.speed, max(to_zone - cfg.stop_margin,
+                                                             0.0)))
+                return _decision(proposal, stop, f'gate: stop before the zone: {what}')
         go = max(a, min(cfg.clear_accel, max(cap_accel, 0.0), ACTION_MAX))
-        return GateDecision(go, go != proposal, f'gate: clear the zone: {what}')
+        return _decision(proposal, go, f'gate: clear the zone: {what}')
 
     def _stop_command(self, v: float, gap: float) -> float:
         """Return the rule's braking towards a stop ``gap`` m ahead (never accelerating).
