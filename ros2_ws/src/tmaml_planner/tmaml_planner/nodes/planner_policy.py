@@ -97,7 +97,7 @@ def run(cmd: GetCommand | SetCommand | ReloadCommand, node: Node) -> int:
     target = full_name(cmd.node)
     if isinstance(cmd, GetCommand):
         got = call_service(node, GetParameters, f'{target}/get_parameters',
-                    GetParameters.Request(names=['policy']), cmd.wait_s, WHO)
+                    GetParameters.Request(names=['policy']), cmd.wait_s, WHO, resend=True)
         if not got.values or got.values[0].type != ParameterType.PARAMETER_STRING:
             print(f'{PROG}: {target} has no policy parameter: is it a planner_node?',
                   file=sys.stderr)
@@ -108,7 +108,7 @@ def run(cmd: GetCommand | SetCommand | ReloadCommand, node: Node) -> int:
         value = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=cmd.policy)
         res = call_service(node, SetParameters, f'{target}/set_parameters',
                     SetParameters.Request(parameters=[Parameter(name='policy', value=value)]),
-                    cmd.wait_s, WHO)
+                    cmd.wait_s, WHO, resend=True)
         result = res.results[0]
         if not result.successful:
             print(f'{PROG}: {target} refused policy {cmd.policy!r} and keeps its policy: '
@@ -117,7 +117,7 @@ def run(cmd: GetCommand | SetCommand | ReloadCommand, node: Node) -> int:
         print(f'{PROG}: {target} now runs policy {cmd.policy!r}')
         return 0
     answer = call_service(node, Trigger, f'{target}/reload', Trigger.Request(), cmd.wait_s,
-                          WHO)
+                          WHO, resend=True)
     print(f'{PROG}: {target}: {answer.message}',
           file=sys.stdout if answer.success else sys.stderr)
     return 0 if answer.success else 1

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import sys
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -20,9 +21,18 @@ class UnansweredError(Exception):
     """A service or topic did not answer within the wait: exit code 2."""
 
 
+RESEND_S = 2.0     # s without an answer before the request is sent again
+
+
 def call_service(node: Node, srv_type: Any, name: str, request: Any, wait_s: float,
-                 who: str = 'its node') -> Any:
+                 who: str = 'its node', resend: bool = False) -> Any:
     """Call service ``name``: wait up to ``wait_s`` for it, then as long for the answer.
+
+    With ``resend`` (for idempotent requests only: a get, a set to a value, a reload of a
+    file) the request is sent again every :data:`RESEND_S` seconds without an answer: a
+    server that has not yet discovered this client's response reader drops its response
+    ("failed to send response (timeout)" in its log), which happens on a loaded machine
+    right after the service appears.
 
     Raises:
         UnansweredError: no such service, or no answer, in time (``who`` names the server
@@ -32,11 +42,17 @@ def call_service(node: Node, srv_type: Any, name: str, request: Any, wait_s: flo
     if not client.wait_for_service(timeout_sec=wait_s):
         raise UnansweredError(f'no service {name} after {wait_s:g} s: is {who} running, on '
                               f'this ROS_DOMAIN_ID, under this name?')
-    future = client.call_async(request)
-    rclpy.spin_until_future_complete(node, future, timeout_sec=wait_s)
-    if not future.done() or future.result() is None:
-        raise UnansweredError(f'{name} did not answer within {wait_s:g} s')
-    return future.result()
+    deadline = time.monotonic() + wait_s
+    while True:
+        future = client.call_async(request)
+        left = deadline - time.monotonic()
+        step = min(left, RESEND_S) if resend else left
+        rclpy.spin_until_future_complete(node, future, timeout_sec=max(step, 0.0))
+        if future.done() and future.result() is not None:
+            return future.result()
+        client.remove_pending_request(future)
+        if time.monotonic() >= deadline:
+            raise UnansweredError(f'{name} did not answer within {wait_s:g} s')
 
 
 def run_tool(prog: str, body: Callable[[Node], int]) -> int:
