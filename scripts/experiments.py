@@ -39,6 +39,7 @@ from tmaml_planner.evaluation import (
     early_test_return,
     evaluate,
     relative_improvement,
+    source_fingerprint,
     summary,
 )
 from tmaml_planner.metrics import binomial_upper_bound, wilson_interval
@@ -493,19 +494,6 @@ def cmd_report(preset_name: str, session: RaySession,
     return results
 
 
-def code_fingerprint() -> str:
-    """SHA-256 of the simulator's and the planner's installed sources (for caches)."""
-    import hashlib
-
-    import intersection_sim
-    import tmaml_planner
-    h = hashlib.sha256()
-    for pkg in (intersection_sim, tmaml_planner):
-        for path in sorted(Path(pkg.__file__).parent.glob('*.py')):
-            h.update(path.name.encode() + path.read_bytes())
-    return h.hexdigest()
-
-
 @dataclass(frozen=True)
 class EvalJob:
     """One evaluation: ``policy`` (a policy.pt path or a rule) on a bank of seeds."""
@@ -538,7 +526,7 @@ def evaluate_jobs(jobs: Sequence[EvalJob], session: RaySession) -> list[dict[str
     ends, so that an interrupted report keeps what it finished. Ray starts only when some
     evaluation is not cached.
     """
-    code = code_fingerprint()
+    code = source_fingerprint()
     keys = [cache_key(job, code) for job in jobs]
     out: list[dict[str, Any] | None] = [None] * len(jobs)
     todo = []

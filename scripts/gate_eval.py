@@ -34,7 +34,8 @@ sys.path[:0] = [str(_SRC / 'intersection_sim'), str(_SRC / 'tmaml_planner')]
 
 from intersection_sim.engine import SimConfig  # noqa: E402
 from intersection_sim.scenario import ScenarioConfig  # noqa: E402
-from tmaml_planner.evaluation import bank, evaluate, summary  # noqa: E402
+from tmaml_planner.checkpoint import file_sha256  # noqa: E402
+from tmaml_planner.evaluation import bank, evaluate, source_fingerprint, summary  # noqa: E402
 from tmaml_planner.policies import resolve_checkpoint  # noqa: E402
 from tmaml_planner.rollout import (  # noqa: E402
     FINAL_BANK_1000_SEED,
@@ -76,17 +77,11 @@ class GateEvalOptions:
     write: bool = True
 
 
-def _fingerprint(spec: str) -> str:
-    h = hashlib.sha256()
-    for pkg in ('intersection_sim/intersection_sim', 'tmaml_planner/tmaml_planner'):
-        for f in sorted((_SRC / pkg).rglob('*.py')):
-            h.update(f.read_bytes())
+def policy_digest(spec: str) -> str:
+    """Return the SHA-256 of the file behind ``spec`` (none for the default rule)."""
     if spec == 'rule_tuned':
-        h.update(TUNED_RULE_FILE.read_bytes())
-    elif spec not in RULE_POLICIES:
-        h.update(resolve_checkpoint(spec).read_bytes())
-    h.update(spec.encode())
-    return h.hexdigest()[:16]
+        return file_sha256(TUNED_RULE_FILE)
+    return '' if spec in RULE_POLICIES else file_sha256(resolve_checkpoint(spec))
 
 
 def sim_config(bank_name: str) -> SimConfig:
@@ -94,12 +89,16 @@ def sim_config(bank_name: str) -> SimConfig:
     return SimConfig(scenario=replace(ScenarioConfig(), **STRESS.get(bank_name, {})))
 
 
-def measure(spec: str, seeds: Sequence[int], gated: bool,
+def measure(spec: str, seeds: Sequence[int], gated: bool, code: str,
             bank_name: str = '1000') -> dict[str, Any]:
-    """Evaluate ``spec`` on ``seeds`` of ``bank_name``'s distribution, gated or not (cached)."""
+    """Evaluate ``spec`` on ``seeds`` of ``bank_name``'s distribution, gated or not.
+
+    Cached under the policy's file, the seeds, the bank's changes and ``code``
+    (:func:`~tmaml_planner.evaluation.source_fingerprint`).
+    """
     changes = {k: list(v) if isinstance(v, tuple) else v
                for k, v in STRESS.get(bank_name, {}).items()}
-    parts: list[Any] = [spec, list(seeds), gated, _fingerprint(spec)]
+    parts: list[Any] = [spec, list(seeds), gated, policy_digest(spec), code]
     if changes:
         parts.append(changes)
     key = hashlib.sha256(json.dumps(parts).encode())
@@ -147,13 +146,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Evaluate, print and write."""
     args = tyro.cli(GateEvalOptions, description=__doc__, args=argv)
     t0 = time.monotonic()
+    code = source_fingerprint()
     rows = []
     for spec in args.policies:
         for bank_name in args.banks:
             first, size = BANKS[bank_name]
             seeds = bank(first, size)
-            plain = measure(spec, seeds, gated=False, bank_name=bank_name)
-            gated = measure(spec, seeds, gated=True, bank_name=bank_name)
+            plain = measure(spec, seeds, False, code, bank_name)
+            gated = measure(spec, seeds, True, code, bank_name)
             rows.append({'policy': spec, 'bank': bank_name, 'result': plain})
             rows.append({'policy': f'{spec} + gate', 'bank': bank_name, 'result': gated,
                          'time_lost_s': gated['mean_episode_time_s']

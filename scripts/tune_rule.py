@@ -43,7 +43,12 @@ ROOT = Path(__file__).resolve().parents[1]
 _SRC = ROOT / 'ros2_ws' / 'src'
 sys.path[:0] = [str(_SRC / 'intersection_sim'), str(_SRC / 'tmaml_planner')]
 
-from tmaml_planner.evaluation import bank, evaluate_rule, summary  # noqa: E402
+from tmaml_planner.evaluation import (  # noqa: E402
+    bank,
+    evaluate_rule,
+    source_fingerprint,
+    summary,
+)
 from tmaml_planner.rollout import (  # noqa: E402
     FINAL_BANK_1000_SEED,
     FINAL_BANK_3000_SEED,
@@ -84,14 +89,6 @@ def grid() -> list[GapAcceptanceConfig]:
     base = GapAcceptanceConfig()
     return [replace(base, margin_before=b, margin_after=a, go_speed=v)
             for b, a, v in itertools.product(MARGIN_BEFORE, MARGIN_AFTER, GO_SPEED)]
-
-
-def _fingerprint() -> str:
-    h = hashlib.sha256()
-    for pkg in ('intersection_sim/intersection_sim', 'tmaml_planner/tmaml_planner'):
-        for f in sorted((_SRC / pkg).rglob('*.py')):
-            h.update(f.read_bytes())
-    return h.hexdigest()[:16]
 
 
 def measure(params: GapAcceptanceConfig, seeds: Sequence[int], code: str) -> dict[str, Any]:
@@ -156,7 +153,7 @@ def markdown(results: dict[str, Any]) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the search, print and write the results."""
     args = tyro.cli(TuneOptions, description=__doc__, args=argv)
-    code = _fingerprint()
+    code = source_fingerprint()
     t0 = time.monotonic()
     val = bank(VALIDATION_BANK_SEED, args.validation_size)
     results: list[tuple[GapAcceptanceConfig, dict[str, Any]]] = []

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import hashlib
 import math
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -19,6 +21,22 @@ from tmaml_planner.safety_gate import SafetyGate
 EARLY_TESTS = (1, 5)          # inclusive test indices of the "early test return"
 CONVERGENCE_WINDOW = 5        # tests in the moving average
 CONVERGENCE_TAIL = 10         # last tests that define the final level
+
+
+def source_fingerprint() -> str:
+    """Return a SHA-256 of every module of the simulator and the planner (cache keys).
+
+    Cached evaluations keyed by it are recomputed after any change to the code that made
+    them, subpackages (the actor's network, the engine's rules) included.
+    """
+    import intersection_sim
+    import tmaml_planner
+    h = hashlib.sha256()
+    for pkg in (intersection_sim, tmaml_planner):
+        root = Path(str(pkg.__file__)).resolve().parent
+        for path in sorted(root.rglob('*.py')):
+            h.update(str(path.relative_to(root)).encode() + path.read_bytes())
+    return h.hexdigest()
 
 
 def bank(first_seed: int, size: int) -> list[int]:
