@@ -221,8 +221,10 @@ def test_planner_faults_fallback_and_recovery(bed: RosTestbed) -> None:
     # Handshake: the planner's writer may match the probe's reader a little later than the
     # probe sees it; a repeated state is a duplicate and gets the same answer, so repeat.
     first = None
+    sent = []
     for _ in range(30):
-        pub.publish(state(0))
+        sent.append(state(0))
+        pub.publish(sent[-1])
         try:
             probe.spin_until(lambda: len(cmds) > 0, 0.5, 'the first answer')
         except AssertionError:
@@ -231,7 +233,14 @@ def test_planner_faults_fallback_and_recovery(bed: RosTestbed) -> None:
         break
     assert first is not None, f'no answer to the first state{bed.logs()}'
     probe.spin_for(0.3)   # answers to the repeats, if any, arrive now
-    assert all(c.msg == first for c in cmds)
+
+    def body(c: AccelCommand) -> tuple:
+        return (c.episode_id, c.step, c.acceleration, c.source, c.policy, c.reason)
+
+    # Each repeat is a duplicate: the same command, echoing that repeat's own header (on a
+    # loaded machine the answer to one repeat may arrive after the next was sent).
+    assert all(body(c.msg) == body(first) for c in cmds), [c.msg for c in cmds]
+    assert all(c.msg.header in [m.header for m in sent] for c in cmds)
     assert first.source == AccelCommand.SOURCE_POLICY and not first.reason.startswith(
         ('stale', 'future', 'invalid', 'malformed', 'policy'))      # a gate veto may say why
     assert (first.episode_id, first.step, first.policy) == (0, 0, 'rule_based')
