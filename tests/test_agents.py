@@ -1,6 +1,7 @@
 """Algorithm tests of DDPG, T-DDPG and T-MAML-DDPG: what must hold, checked directly."""
 
 import copy
+import dataclasses
 from collections import deque
 from types import SimpleNamespace
 
@@ -337,3 +338,87 @@ def test_support_and_query_runs_each_query_with_the_actor_adapted_on_its_support
         assert torch.equal(query, torch.from_numpy(drawn[2 + i]))
         assert torch.equal(actors[i](x), meta.agent.adapted_actor(support)(x))
         assert not torch.equal(actors[i](x), meta.agent.actor(x))
+
+
+# ==== TD3's base ===========================================================================
+TD3 = dataclasses.replace(SMALL, td3=True, policy_frequency=2)
+
+
+def test_td3_leaves_actor_and_critic_initialisation_and_plain_ddpg_unchanged():
+    plain, td3 = DDPG(DIM, SMALL, seed=5), DDPG(DIM, TD3, seed=5)
+    assert plain.critic2 is None and 'critic2' not in plain.state_dict()
+    assert td3.critic2 is not None and td3.critic2_target is not None
+    for net in ('actor', 'critic'):
+        for a, b in zip(getattr(plain, net).parameters(), getattr(td3, net).parameters(),
+                        strict=True):
+            assert torch.equal(a, b)
+    # The second critic is another network, its target a copy of it.
+    assert not torch.equal(next(td3.critic.parameters()), next(td3.critic2.parameters()))
+    for a, b in zip(td3.critic2.parameters(), td3.critic2_target.parameters(), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_td3_target_is_the_smaller_target_q_of_a_smoothed_target_action():
+    agent = DDPG(DIM, TD3, seed=0)
+    b = fixed_batch()
+    gen_state = agent.noise_gen.get_state()
+    y = agent.td_target(b)
+    # By hand: the same noise draw, clipped, the action range, the minimum of both Qs.
+    agent.noise_gen.set_state(gen_state)
+    a = agent.actor_target(b.next_state)
+    scale = agent.actor.action_scale
+    noise = (torch.randn(a.shape, generator=agent.noise_gen) * 0.2 * scale).clamp(
+        -0.5 * scale, 0.5 * scale)
+    a = (a + noise).clamp(agent.actor.action_bias - scale, agent.actor.action_bias + scale)
+    q = torch.min(agent.critic_target(b.next_state, a), agent.critic2_target(b.next_state, a))
+    assert torch.allclose(y, b.reward + 0.99 * (1 - b.done) * q)
+    assert not torch.allclose(y, DDPG(DIM, SMALL, seed=0).td_target(b))
+    # The noise is clipped: a huge std still moves the action by at most the clip.
+    wide = DDPG(DIM, dataclasses.replace(TD3, target_noise=100.0), seed=0)
+    a0 = wide.actor_target(b.next_state).detach()
+    moved = (wide.smoothed(a0) - a0).abs()
+    assert float(moved.max()) <= 0.5 * scale + 1e-5 and float(moved.min()) > 0
+
+
+def test_td3_updates_actor_and_targets_every_policy_frequency_critic_updates():
+    agent = DDPG(DIM, TD3, seed=0)
+
+    def snapshot():
+        return [p.detach().clone() for net in ('actor', 'actor_target', 'critic_target',
+                                                'critic2_target')
+                for p in getattr(agent, net).parameters()]
+
+    before = snapshot()
+    c1 = next(agent.critic.parameters()).detach().clone()
+    c2 = next(agent.critic2.parameters()).detach().clone()
+    m = agent.update(fixed_batch(seed=1))
+    assert 'actor_loss' not in m
+    assert all(torch.equal(x, y) for x, y in zip(before, snapshot(), strict=True))
+    # Both critics stepped on the first update.
+    assert not torch.equal(c1, next(agent.critic.parameters()))
+    assert not torch.equal(c2, next(agent.critic2.parameters()))
+    m = agent.update(fixed_batch(seed=2))
+    assert 'actor_loss' in m and agent.actor_updates == 1
+    assert all(not torch.equal(x, y) for x, y in zip(before, snapshot(), strict=True))
+
+
+def test_td3_state_round_trips_and_refuses_a_state_without_its_second_critic():
+    a = DDPG(DIM, TD3, seed=0)
+    for i in range(3):
+        a.update(fixed_batch(seed=i))
+    b = DDPG(DIM, TD3, seed=9)
+    b.load_state_dict(copy.deepcopy(a.state_dict()))
+    for i in range(3, 6):
+        ma, mb = a.update(fixed_batch(seed=i)), b.update(fixed_batch(seed=i))
+        assert ma == mb      # the same second critic, Adams and target noise draws
+    with pytest.raises(ValueError, match='no second critic.*ddpg.td3'):
+        DDPG(DIM, TD3, seed=0).load_state_dict(DDPG(DIM, SMALL, seed=0).state_dict())
+
+
+def test_td3_delays_t_maml_ddpgs_matched_meta_updates():
+    agent = MAMLDDPG(DIM, TD3, MAMLConfig(task_states=8), seed=0)
+    it = MetaIteration(agent, np.random.default_rng(0))
+    assert [it.meta_updates_for(n) for n in (1, 2, 5, 8)] == [1, 1, 2, 4]
+    assert it.critic_updates_per_iteration(50.0, 0.25) == 2
+    plain = MetaIteration(MAMLDDPG(DIM, SMALL, seed=0), np.random.default_rng(0))
+    assert [plain.meta_updates_for(n) for n in (1, 2, 5)] == [1, 2, 5]

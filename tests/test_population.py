@@ -21,7 +21,6 @@ from tmaml_planner.policies import ActorPolicy
 TINY = {'episodes': 12, 'warmup_steps': 300, 'eval_every': 6, 'test_bank_size': 2,
         'checkpoint_every': 4, 'parallel_episodes': 2, 'replay_size': 20_000,
         'updates_per_step': 0.5, 'ddpg': {'hidden': [32, 32], 'batch_size': 32}}
-NETS = ('actor', 'critic', 'actor_target', 'critic_target')
 TOL = 1e-5
 
 
@@ -37,7 +36,7 @@ def rows(path: Path) -> list[list[str]]:
 
 
 def member(pop: PopulationTrainer, i: int) -> dict[str, torch.Tensor]:
-    return {f'{net}.{k}': v.detach() for net in NETS
+    return {f'{net}.{k}': v.detach() for net in pop.agent.net_names
             for k, v in pop.agent.nets[net].member(i).items()}
 
 
@@ -53,22 +52,31 @@ def run(cfg: TrainConfig, seeds: list[int], root: Path, **kw) -> PopulationTrain
 
 
 MAML = {'maml': {'tasks_per_meta_update': 2, 'task_states': 16}}
+TD3 = {'td3': True, 'policy_frequency': 2}
 
 
-@pytest.mark.parametrize('algorithm,bc_alpha', [('t_ddpg', 0.0), ('ddpg', 2.5),
-                                                ('t_maml_ddpg', 0.0)])
-def test_member_of_a_population_is_the_same_run_as_alone(tmp_path, algorithm, bc_alpha):
-    cfg = tiny(algorithm, **(MAML if algorithm == 't_maml_ddpg' else {}))
+@pytest.mark.parametrize('algorithm,bc_alpha,td3', [('t_ddpg', 0.0, False), ('ddpg', 2.5, False),
+                                                    ('t_maml_ddpg', 0.0, False),
+                                                    ('t_ddpg', 0.0, True),
+                                                    ('t_maml_ddpg', 0.0, True)])
+def test_member_of_a_population_is_the_same_run_as_alone(tmp_path, algorithm, bc_alpha, td3):
+    kw = dict(MAML if algorithm == 't_maml_ddpg' else {})
+    if td3:
+        kw['ddpg'] = {**TINY['ddpg'], **TD3}
+    cfg = tiny(algorithm, **kw)
     alone = PopulationTrainer(cfg, [0], [tmp_path / 'alone'], bc_alpha=bc_alpha)
     alone.train(progress=False)
     pop = PopulationTrainer(cfg, [2, 0, 1], [tmp_path / f'p{s}' for s in (2, 0, 1)],
                             bc_alpha=bc_alpha)
     pop.train(progress=False)
-    assert alone.agent.updates[0] >= 1000 and alone.agent.actor_updates[0] >= 1000
+    assert alone.agent.updates[0] >= 1000
+    # TD3 delays the actor (and T-MAML-DDPG's meta-updates) to every second critic update.
+    assert alone.agent.actor_updates[0] >= (500 if td3 else 1000)
     if algorithm != 'ddpg':     # members bought different update counts: masked steps ran
         assert len(set(pop.agent.updates.tolist())) > 1
     if algorithm == 't_maml_ddpg':
-        assert pop.agent.meta_updates[1] == alone.agent.meta_updates[0] >= 1000
+        assert pop.agent.meta_updates[1] == alone.agent.meta_updates[0] >= (500 if td3
+                                                                             else 1000)
     assert pop.agent.updates[1] == alone.agent.updates[0]
     assert close(member(alone, 0), member(pop, 1)) <= TOL
     for name in ('progress.csv', 'tests.csv'):             # the same episodes and tests
@@ -78,19 +86,22 @@ def test_member_of_a_population_is_the_same_run_as_alone(tmp_path, algorithm, bc
 
 def test_population_of_one_is_the_single_trainer_up_to_rounding(tmp_path):
     """The same algorithm as DDPG.update; the same data, generators and first episodes."""
-    cfg = DDPGConfig(hidden=(32, 32), batch_size=32)
-    single = DDPG(48, cfg, seed=3)
-    pop = PopulationAgent('t_ddpg', 48, cfg, [3], torch.device('cpu'))
-    g = torch.Generator().manual_seed(0)
-    for _ in range(3):
-        b = Batch(torch.randn(32, 48, generator=g), torch.rand(32, 1, generator=g) * 9 - 6,
-                  torch.randn(32, 1, generator=g), torch.randn(32, 48, generator=g),
-                  (torch.rand(32, 1, generator=g) < 0.1).float())
-        single.update(b)
-        pop.update(Batch(*(t.unsqueeze(0) for t in b)), np.ones(1, bool))
-    for net in NETS:
-        for name, p in getattr(single, net).named_parameters():
-            assert torch.allclose(p, pop.nets[net].member(0)[name], rtol=0, atol=1e-6), name
+    for cfg in (DDPGConfig(hidden=(32, 32), batch_size=32),
+                DDPGConfig(hidden=(32, 32), batch_size=32, td3=True, policy_frequency=2)):
+        single = DDPG(48, cfg, seed=3)
+        pop = PopulationAgent('t_ddpg', 48, cfg, [3], torch.device('cpu'))
+        g = torch.Generator().manual_seed(0)
+        for _ in range(3):
+            b = Batch(torch.randn(32, 48, generator=g), torch.rand(32, 1, generator=g) * 9 - 6,
+                      torch.randn(32, 1, generator=g), torch.randn(32, 48, generator=g),
+                      (torch.rand(32, 1, generator=g) < 0.1).float())
+            single.update(b)
+            pop.update(Batch(*(t.unsqueeze(0) for t in b)), np.ones(1, bool))
+        assert pop.actor_updates[0] == single.actor_updates == (1 if cfg.td3 else 3)
+        for net in pop.net_names:
+            for name, p in getattr(single, net).named_parameters():
+                assert torch.allclose(p, pop.nets[net].member(0)[name], rtol=0,
+                                      atol=1e-6), (net, name)
     # A short run: warm-up, then an iteration after 30 updates: the same episodes. (After
     # hundreds of updates the rounding differences show in the returns' third decimal:
     # Adam's normalised step amplifies them where a gradient is near zero.)
@@ -135,9 +146,13 @@ def test_meta_update_is_each_members_own_second_order_update(first_order):
                  {k: v.detach() for k, v in other.actor.items()}) > 1e-6
 
 
-@pytest.mark.parametrize('algorithm', ['t_ddpg', 't_maml_ddpg'])
-def test_population_resumes_where_it_stopped(tmp_path, algorithm):
-    cfg = tiny(algorithm, **(MAML if algorithm == 't_maml_ddpg' else {}))
+@pytest.mark.parametrize('algorithm,td3', [('t_ddpg', False), ('t_maml_ddpg', False),
+                                           ('t_ddpg', True)])
+def test_population_resumes_where_it_stopped(tmp_path, algorithm, td3):
+    kw = dict(MAML if algorithm == 't_maml_ddpg' else {})
+    if td3:     # the second critic, its Adam and the target-noise generator resume too
+        kw['ddpg'] = {**TINY['ddpg'], **TD3}
+    cfg = tiny(algorithm, **kw)
     ref = run(cfg, [0, 1], tmp_path / 'ref')
     part = run(cfg, [0, 1], tmp_path / 'run', stop_after=6)     # stops at 6 (MAML: 8)
     at = 6 if algorithm == 't_ddpg' else 8

@@ -7,6 +7,7 @@ import subprocess
 import sys
 import time
 from collections import deque
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -186,9 +187,16 @@ def test_a_checkpoint_older_than_a_config_field_still_resumes(tmp_path):
     meta = dict(data.pop('metadata'))
     meta['train_config'] = {k: v for k, v in meta['train_config'].items()
                             if k != 'flush_denormal'}
+    # A nested field added since (ddpg.td3) as well.
+    meta['train_config']['ddpg'] = {k: v for k, v in meta['train_config']['ddpg'].items()
+                                    if k != 'td3'}
     save_checkpoint(tr.state_path, meta, data)
     assert Trainer(tiny('t_ddpg'), tmp_path, tensorboard=False).resumed
     assert not config_matches(meta['train_config'], tiny('t_ddpg', flush_denormal=True))
+    td3 = tiny('t_ddpg')
+    td3 = replace(td3, ddpg=replace(td3.ddpg, td3=True))
+    assert not config_matches(meta['train_config'], td3)
+    assert not config_matches({**meta['train_config'], 'gone': 1}, tiny('t_ddpg'))
     assert not config_matches(None, tiny('t_ddpg'))
     with pytest.raises(ValueError, match='another config'):
         Trainer(tiny('t_ddpg', flush_denormal=True), tmp_path, tensorboard=False)

@@ -25,9 +25,12 @@ ddpg:
   tau: 0.005
   batch_size: 128
   exploration_noise: 0.1    # Gaussian std, fraction of the action range
-  policy_frequency: 1
+  policy_frequency: 1       # actor update every this many critic updates (TD3: 2)
   saturation_penalty: 1.0   # on the actor's pre-tanh output beyond the margin
   saturation_margin: 2.0
+  td3: false                # TD3's base: twin critics, target smoothing, delayed targets
+  target_noise: 0.2         # TD3's target smoothing std, fraction of the half range
+  target_noise_clip: 0.5    # ... clipped to this fraction of the half range
 maml:
   inner_lr: 0.05
   first_order: false

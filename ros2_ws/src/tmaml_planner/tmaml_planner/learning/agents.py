@@ -8,6 +8,11 @@ Read top to bottom; the sections are marked with ``# ====`` comments.
   actor's deterministic policy-gradient loss ``-mean Q(s, pi(s))`` (plus a saturation
   penalty) and the polyak update of both targets. The actor is updated every step (no TD3
   delay unless ``policy_frequency > 1``).
+* TD3's base (``DDPGConfig.td3``, Fujimoto et al., 2018), an option of every model: twin
+  critics with the smaller target Q in the TD target, target policy smoothing (clipped
+  Gaussian noise on the target action) and the target networks updated with the actor,
+  every ``policy_frequency`` critic updates. The deltas are in :meth:`DDPG.td_target`,
+  :meth:`DDPG.critic_loss` and :meth:`DDPG.update`.
 * TD3+BC's actor loss (:class:`DDPGBC`, for learning from bags): DDPG with one method
   replaced, :meth:`DDPGBC.actor_loss`; the batch's recorded actions come in with the batch.
 * T-DDPG: DDPG on a state of ``k`` stacked frames. No line of this module changes: the
@@ -134,13 +139,21 @@ class DDPGConfig:
         tau: polyak factor of the target networks.
         batch_size: minibatch size.
         exploration_noise: std of the Gaussian exploration noise, fraction of the range.
-        policy_frequency: actor (and target) update every this many critic updates.
+        policy_frequency: actor update every this many critic updates (with ``td3``,
+            the target networks' too; T-MAML-DDPG then takes one meta-update per this
+            many critic updates).
         saturation_penalty: weight of ``mean(relu(|z| - saturation_margin)^2)`` on the
             actor's pre-tanh output ``z``, added to every actor loss. Zero while
             ``|z| <= saturation_margin``; it only pulls a saturated actor back, where the
             critic's gradient no longer passes the tanh (seen here: a T-MAML-DDPG actor
             stuck at z of about 20, full acceleration in every state).
         saturation_margin: ``|z|`` from which the penalty applies (tanh(2) = 0.96).
+        td3: TD3's base: a second critic (``critic2``) and the smaller of the two target
+            Qs in the TD target, target policy smoothing, the targets updated with the
+            actor. Off: DDPG as before, bit for bit.
+        target_noise: std of TD3's target policy smoothing noise, fraction of the half
+            range (TD3's 0.2 on actions in [-1, 1]).
+        target_noise_clip: that noise is clipped to this fraction of the half range.
     """
 
     hidden: tuple[int, ...] = (128, 128)
@@ -154,6 +167,9 @@ class DDPGConfig:
     policy_frequency: int = 1
     saturation_penalty: float = 1.0
     saturation_margin: float = 2.0
+    td3: bool = False
+    target_noise: float = 0.2
+    target_noise_clip: float = 0.5
 
 
 def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:
@@ -179,6 +195,18 @@ class DDPG:
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
+        # TD3's second critic, built after the others: actor and critic are initialised
+        # as without it. Its target smoothing noise has a generator of its own, so the
+        # run's other random streams do not move.
+        self.critic2: Critic | None = None
+        self.critic2_target: Critic | None = None
+        self.critic2_opt: torch.optim.Optimizer | None = None
+        self.noise_gen = torch.Generator().manual_seed(seed)
+        if cfg.td3:
+            self.critic2 = Critic(state_dim, cfg.hidden, cfg.activation)
+            self.critic2_target = Critic(state_dim, cfg.hidden, cfg.activation)
+            self.critic2_target.load_state_dict(self.critic2.state_dict())
+            self.critic2_opt = torch.optim.Adam(self.critic2.parameters(), lr=cfg.critic_lr)
         self.updates = 0
         self.actor_updates = 0
 
@@ -204,35 +232,62 @@ class DDPG:
         2. actor (every ``policy_frequency`` critic steps, unless ``update_actor`` is
            false, as in T-MAML-DDPG whose actor learns by meta-updates): Adam step on
            :meth:`actor_loss` of the batch, ``-mean Q(s, pi(s))`` plus the saturation term;
-        3. targets: ``theta' <- tau * theta + (1 - tau) * theta'`` for actor and critic.
+        3. targets: ``theta' <- tau * theta + (1 - tau) * theta'`` for actor and critic
+           (with ``td3``, only on the critic updates where the actor is due).
 
         Returns:
             ``critic_loss`` and, when the actor stepped, ``actor_loss``.
         """
         metrics = {'critic_loss': self.update_critic(batch)}
         self.updates += 1
-        if update_actor and self.updates % self.config.policy_frequency == 0:
+        due = self.updates % self.config.policy_frequency == 0
+        if update_actor and due:
             metrics['actor_loss'] = self.update_actor(batch)
-        self.soft_update_targets()
+        if due or not self.config.td3:
+            self.soft_update_targets()
         return metrics
 
+    def smoothed(self, action: torch.Tensor) -> torch.Tensor:
+        """TD3's target policy smoothing: clipped Gaussian noise, then the action range."""
+        cfg, scale = self.config, self.actor.action_scale
+        noise = torch.randn(action.shape, generator=self.noise_gen) * (cfg.target_noise * scale)
+        noise = noise.clamp(-cfg.target_noise_clip * scale, cfg.target_noise_clip * scale)
+        lo, hi = self.actor.action_bias - scale, self.actor.action_bias + scale
+        return (action + noise).clamp(lo, hi)
+
     def td_target(self, batch: Batch) -> torch.Tensor:
-        """``r + gamma * (1 - done) * Q'(s', pi'(s'))``."""
+        """``r + gamma * (1 - done) * Q'(s', pi'(s'))``.
+
+        With ``td3``: ``Q'`` is the smaller of the two target critics and ``pi'(s')`` is
+        :meth:`smoothed`.
+        """
         with torch.no_grad():
-            next_q = self.critic_target(batch.next_state, self.actor_target(batch.next_state))
+            next_a = self.actor_target(batch.next_state)
+            if self.critic2_target is None:
+                next_q = self.critic_target(batch.next_state, next_a)
+            else:
+                next_a = self.smoothed(next_a)
+                next_q = torch.min(self.critic_target(batch.next_state, next_a),
+                                   self.critic2_target(batch.next_state, next_a))
             return batch.reward + self.config.gamma * (1.0 - batch.done) * next_q
 
     def critic_loss(self, batch: Batch) -> torch.Tensor:
-        """Mean squared TD error."""
-        q = self.critic(batch.state, batch.action)
-        return torch.mean((q - self.td_target(batch)) ** 2)
+        """Mean squared TD error (with ``td3``: the sum over both critics, one target)."""
+        y = self.td_target(batch)
+        loss = torch.mean((self.critic(batch.state, batch.action) - y) ** 2)
+        if self.critic2 is not None:
+            loss = loss + torch.mean((self.critic2(batch.state, batch.action) - y) ** 2)
+        return loss
 
     def update_critic(self, batch: Batch) -> float:
-        """One Adam step on the critic."""
+        """One Adam step on the critic (both critics with ``td3``)."""
         loss = self.critic_loss(batch)
-        self.critic_opt.zero_grad()
+        opts = [self.critic_opt] + ([self.critic2_opt] if self.critic2_opt else [])
+        for opt in opts:
+            opt.zero_grad()
         loss.backward()
-        self.critic_opt.step()
+        for opt in opts:
+            opt.step()
         return float(loss.detach())
 
     def saturation_loss(self, pre_tanh: torch.Tensor) -> torch.Tensor:
@@ -260,16 +315,26 @@ class DDPG:
         """Polyak-average both target networks."""
         polyak_update(self.actor_target, self.actor, self.config.tau)
         polyak_update(self.critic_target, self.critic, self.config.tau)
+        if self.critic2 is not None and self.critic2_target is not None:
+            polyak_update(self.critic2_target, self.critic2, self.config.tau)
 
     # -- persistence ---------------------------------------------------------------------
     def state_dict(self) -> dict[str, object]:
-        """Networks, targets, optimisers and counters."""
-        return {'actor': self.actor.state_dict(), 'critic': self.critic.state_dict(),
-                'actor_target': self.actor_target.state_dict(),
-                'critic_target': self.critic_target.state_dict(),
-                'actor_opt': self.actor_opt.state_dict(),
-                'critic_opt': self.critic_opt.state_dict(),
-                'updates': self.updates, 'actor_updates': self.actor_updates}
+        """Networks, targets, optimisers and counters (and TD3's second critic)."""
+        d: dict[str, object] = {
+            'actor': self.actor.state_dict(), 'critic': self.critic.state_dict(),
+            'actor_target': self.actor_target.state_dict(),
+            'critic_target': self.critic_target.state_dict(),
+            'actor_opt': self.actor_opt.state_dict(),
+            'critic_opt': self.critic_opt.state_dict(),
+            'updates': self.updates, 'actor_updates': self.actor_updates}
+        if self.critic2 is not None and self.critic2_target is not None \
+                and self.critic2_opt is not None:
+            d.update(critic2=self.critic2.state_dict(),
+                     critic2_target=self.critic2_target.state_dict(),
+                     critic2_opt=self.critic2_opt.state_dict(),
+                     noise_gen=self.noise_gen.get_state())
+        return d
 
     def load_state_dict(self, d: dict) -> None:
         """Restore from :meth:`state_dict`."""
@@ -279,6 +344,15 @@ class DDPG:
         self.critic_target.load_state_dict(d['critic_target'])
         self.actor_opt.load_state_dict(d['actor_opt'])
         self.critic_opt.load_state_dict(d['critic_opt'])
+        if self.critic2 is not None and self.critic2_target is not None \
+                and self.critic2_opt is not None:
+            if 'critic2' not in d:
+                raise ValueError('the state has no second critic, but this agent is TD3 '
+                                 '(ddpg.td3); resume it with the config it was written with')
+            self.critic2.load_state_dict(d['critic2'])
+            self.critic2_target.load_state_dict(d['critic2_target'])
+            self.critic2_opt.load_state_dict(d['critic2_opt'])
+            self.noise_gen.set_state(d['noise_gen'])
         self.updates = int(d['updates'])
         self.actor_updates = int(d['actor_updates'])
 
@@ -435,7 +509,8 @@ class MetaIteration:
     updates their data bought. It runs the ``n`` TD steps of the critic (actor frozen),
     one meta-update on the new tasks, and with ``matched_updates`` ``n - 1`` more, each on
     ``tasks_per_meta_update`` tasks drawn without replacement from a queue of the
-    ``4 * tasks_per_meta_update`` most recent ones: as many actor updates as T-DDPG's.
+    ``4 * tasks_per_meta_update`` most recent ones: as many actor updates as T-DDPG's
+    (:meth:`meta_updates_for`: ``max(1, n // policy_frequency)`` in all, TD3's delay).
 
     The trainers only supply the tasks; both draw a task's states with :meth:`draw_states`:
 
@@ -513,24 +588,32 @@ class MetaIteration:
         losses['meta_loss'].append(agent.meta_update(tasks))
         self.queue.extend(tasks)
         if maml.matched_updates:
-            for _ in range(critic_updates - 1):
+            for _ in range(self.meta_updates_for(critic_updates) - 1):
                 size = min(maml.tasks_per_meta_update, len(self.queue))
                 pick = self.rng.choice(len(self.queue), size=size, replace=False)
                 losses['meta_loss'].append(agent.meta_update([self.queue[int(i)]
                                                               for i in pick]))
         return losses
 
+    def meta_updates_for(self, critic_updates: int) -> int:
+        """Meta-updates of a matched iteration of ``critic_updates`` (>= 1) TD steps.
+
+        One per ``policy_frequency`` critic updates, as T-DDPG's actor, and at least one.
+        """
+        return max(1, critic_updates // self.agent.config.policy_frequency)
+
     def critic_updates_per_iteration(self, mean_episode_steps: float,
                                      updates_per_step: float) -> int:
         """Critic updates between meta-iterations when tasks can be drawn at will.
 
-        1 with ``matched_updates`` (one meta-update per critic update, as online);
-        otherwise what an online meta-iteration buys: ``2 * tasks_per_meta_update``
-        episodes of ``mean_episode_steps`` steps at ``updates_per_step``.
+        ``policy_frequency`` with ``matched_updates`` (one meta-update per that many
+        critic updates, as online: 1 unless TD3 delays the actor); otherwise what an
+        online meta-iteration buys: ``2 * tasks_per_meta_update`` episodes of
+        ``mean_episode_steps`` steps at ``updates_per_step``.
         """
         maml = self.agent.maml
         if maml.matched_updates:
-            return 1
+            return self.agent.config.policy_frequency
         return max(1, round(2 * maml.tasks_per_meta_update * mean_episode_steps
                             * updates_per_step))
 

@@ -214,7 +214,7 @@ class StackedAdam:
 
 
 class PopulationAgent:
-    """N DDPG (or TD3+BC) agents of one configuration as stacked tensors.
+    """N DDPG (TD3 with ``td3``, TD3+BC with ``bc_alpha``) agents of one configuration, stacked.
 
     ``shadows`` are the members as plain :class:`DDPG` agents (on the CPU): they give the
     initialisation, the checkpoint layout and the policy networks; :meth:`to_shadows` and
@@ -236,14 +236,30 @@ class PopulationAgent:
         self.bc_alpha = bc_alpha
         self.nets = {name: Stacked([getattr(a, name) for a in self.shadows], device,
                                    grad=not name.endswith('_target'))
-                     for name in ('actor', 'critic', 'actor_target', 'critic_target')}
+                     for name in self.net_names}
         self.actor_opt = StackedAdam(self.nets['actor'], config.actor_lr)
         self.critic_opt = StackedAdam(self.nets['critic'], config.critic_lr)
+        self.critic2_opt = (StackedAdam(self.nets['critic2'], config.critic_lr)
+                            if config.td3 else None)
         self.updates = np.zeros(self.n, dtype=np.int64)
         self.actor_updates = np.zeros(self.n, dtype=np.int64)
         self.update_steps = 0           # calls of update(): batched steps of the members
 
     # -- the networks ---------------------------------------------------------------------
+    @property
+    def net_names(self) -> tuple[str, ...]:
+        """The networks of each member (TD3 adds the second critic and its target)."""
+        names = ('actor', 'critic', 'actor_target', 'critic_target')
+        return names + (('critic2', 'critic2_target') if self.config.td3 else ())
+
+    def _optimisers(self, agent: DDPG) -> list[tuple[torch.optim.Optimizer, StackedAdam]]:
+        """Pairs (a member's Adam, the stacked Adam it is a slice of)."""
+        pairs: list[tuple[torch.optim.Optimizer, StackedAdam]] = [
+            (agent.actor_opt, self.actor_opt), (agent.critic_opt, self.critic_opt)]
+        if agent.critic2_opt is not None and self.critic2_opt is not None:
+            pairs.append((agent.critic2_opt, self.critic2_opt))
+        return pairs
+
     @property
     def actor(self) -> Params:
         """The members' actor parameters, ``(N, *shape)`` each."""
@@ -314,20 +330,39 @@ class PopulationAgent:
         if not idx:
             return out
         self.update_steps += 1
+        nets = self.nets
         with torch.no_grad():
             actor_t, critic_t = (self.rows_of(self.actor_target, idx),
                                  self.rows_of(self.critic_target, idx))
-            next_q = self.q_fn(critic_t, batch.next_state,
-                               self.act_fn(actor_t, batch.next_state))
+            next_a = self.act_fn(actor_t, batch.next_state)
+            if cfg.td3:
+                next_a = self.smoothed(next_a, idx)
+                next_q = torch.min(
+                    self.q_fn(critic_t, batch.next_state, next_a),
+                    self.q_fn(self.rows_of(nets['critic2_target'].params, idx),
+                              batch.next_state, next_a))
+            else:
+                next_q = self.q_fn(critic_t, batch.next_state, next_a)
             y = batch.reward + cfg.gamma * (1.0 - batch.done) * next_q
         critic = self.rows_of(self.critic, idx, grad=True)
         q = self.q_fn(critic, batch.state, batch.action)
         losses = ((q - y) ** 2).mean(dim=(1, 2))
-        grads = torch.autograd.grad(losses.sum(), list(critic.values()))
-        self.critic_opt.step_rows(grads, idx)
+        if self.critic2_opt is None:
+            grads = torch.autograd.grad(losses.sum(), list(critic.values()))
+            self.critic_opt.step_rows(grads, idx)
+        else:
+            # DDPG.critic_loss with td3: the sum of both critics' losses, one backward.
+            critic2 = self.rows_of(nets['critic2'].params, idx, grad=True)
+            q2 = self.q_fn(critic2, batch.state, batch.action)
+            losses = losses + ((q2 - y) ** 2).mean(dim=(1, 2))
+            grads = torch.autograd.grad(losses.sum(),
+                                        list(critic.values()) + list(critic2.values()))
+            self.critic_opt.step_rows(grads[:len(critic)], idx)
+            self.critic2_opt.step_rows(grads[len(critic):], idx)
         self.updates = self.updates + mask
+        due = mask & (self.updates % cfg.policy_frequency == 0)
         if update_actor:
-            amask = mask & (self.updates % cfg.policy_frequency == 0)
+            amask = due
             aidx = np.flatnonzero(amask).tolist()
             if aidx:
                 pos = [idx.index(i) for i in aidx]
@@ -337,9 +372,20 @@ class PopulationAgent:
                 self.actor_opt.step_rows(torch.autograd.grad(loss, list(actor.values())),
                                          aidx)
                 self.actor_updates = self.actor_updates + amask
-        self._polyak(idx)
+        self._polyak(np.flatnonzero(due).tolist() if cfg.td3 else idx)
         out[idx] = losses.detach().cpu().numpy().astype(np.float64)
         return out
+
+    def smoothed(self, action: torch.Tensor, idx: Sequence[int]) -> torch.Tensor:
+        """:meth:`DDPG.smoothed` of members ``idx`` (``action`` holds their rows).
+
+        Each member's noise comes from its own generator (its shadow's), as alone.
+        """
+        cfg = self.config
+        noise = torch.stack([torch.randn(action.shape[1:], generator=self.shadows[i].noise_gen)
+                             for i in idx]).to(action.device) * (cfg.target_noise * _SCALE)
+        clip = cfg.target_noise_clip * _SCALE
+        return (action + noise.clamp(-clip, clip)).clamp(_BIAS - _SCALE, _BIAS + _SCALE)
 
     def saturation_losses(self, pre: torch.Tensor) -> torch.Tensor:
         """:meth:`DDPG.saturation_loss` per member."""
@@ -412,7 +458,9 @@ class PopulationAgent:
     @torch.no_grad()
     def _polyak(self, idx: Sequence[int]) -> None:
         tau = self.config.tau
-        for name in ('actor', 'critic'):
+        if not idx:
+            return
+        for name in ('actor', 'critic', 'critic2')[:3 if self.config.td3 else 2]:
             target, source = self.nets[f'{name}_target'], self.nets[name]
             tp = [t for i in idx for t in target.rows[i]]
             torch._foreach_mul_(tp, 1.0 - tau)
@@ -423,12 +471,11 @@ class PopulationAgent:
     def to_shadows(self) -> None:
         """Copy the stacked state into the plain agents (networks, Adams, counters)."""
         for i, ag in enumerate(self.shadows):
-            for module, stacked in ((ag.actor, self.actor), (ag.critic, self.critic),
-                                    (ag.actor_target, self.actor_target),
-                                    (ag.critic_target, self.critic_target)):
-                for name, p in module.named_parameters():
+            for net in self.net_names:
+                stacked = self.nets[net].params
+                for name, p in getattr(ag, net).named_parameters():
                     p.copy_(stack_layout(stacked[name][i]).cpu())
-            for opt, sopt in ((ag.actor_opt, self.actor_opt), (ag.critic_opt, self.critic_opt)):
+            for opt, sopt in self._optimisers(ag):
                 params = [p for g in opt.param_groups for p in g['params']]
                 opt.state.clear()
                 opt.state.update(sopt.member_state(i, params))
@@ -440,13 +487,12 @@ class PopulationAgent:
     def from_shadows(self) -> None:
         """Copy the plain agents' state into the stacked tensors."""
         for i, ag in enumerate(self.shadows):
-            for module, stacked in ((ag.actor, self.actor), (ag.critic, self.critic),
-                                    (ag.actor_target, self.actor_target),
-                                    (ag.critic_target, self.critic_target)):
-                for name, p in module.named_parameters():
+            for net in self.net_names:
+                stacked = self.nets[net].params
+                for name, p in getattr(ag, net).named_parameters():
                     stacked[name][i] = stack_layout(p.detach()).to(self.device)
-            self.actor_opt.load_member(i, ag.actor_opt)
-            self.critic_opt.load_member(i, ag.critic_opt)
+            for opt, sopt in self._optimisers(ag):
+                sopt.load_member(i, opt)
             self.updates[i], self.actor_updates[i] = ag.updates, ag.actor_updates
             if isinstance(ag, MAMLDDPG):
                 self.meta_updates[i] = ag.meta_updates
@@ -814,7 +860,8 @@ class PopulationTrainer:
             if use:
                 m.queue.extend(mine)
         if maml.matched_updates:
-            extra = np.maximum(counts - 1, 0)
+            # MetaIteration.meta_updates_for: one per policy_frequency TD steps, >= 1.
+            extra = np.where(learn, np.maximum(counts // cfg.ddpg.policy_frequency, 1) - 1, 0)
             for u in range(int(extra.max(initial=0))):
                 mask = extra > u
                 picked: list[list[Task]] = []

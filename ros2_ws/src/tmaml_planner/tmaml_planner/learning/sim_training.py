@@ -129,14 +129,26 @@ def apply_torch_settings(config: TrainConfig) -> None:
 def config_matches(saved: Any, config: TrainConfig) -> bool:
     """Whether a checkpoint's ``train_config`` is ``config``.
 
-    A key the checkpoint lacks (a field added since it was written) matches when
-    ``config`` has that field's default, so older runs still resume.
+    A key the checkpoint lacks (a field added since it was written, at the top or in
+    ``ddpg`` / ``maml``) matches when ``config`` has that field's default, so older runs
+    still resume.
     """
-    if not isinstance(saved, dict):
+    return _matches(saved, _jsonable(asdict(config)), _jsonable(asdict(TrainConfig())))
+
+
+def _matches(saved: Any, now: dict[str, Any], default: dict[str, Any]) -> bool:
+    if not isinstance(saved, dict) or set(saved) - set(now):
         return False
-    now, default = _jsonable(asdict(config)), _jsonable(asdict(TrainConfig()))
-    added = {k: v for k, v in now.items() if k not in saved and v == default[k]}
-    return {**added, **saved} == now
+    for key, value in now.items():
+        if key not in saved:
+            if value != default[key]:
+                return False
+        elif isinstance(value, dict):
+            if not _matches(saved[key], value, default[key]):
+                return False
+        elif saved[key] != value:
+            return False
+    return True
 
 
 @dataclass
