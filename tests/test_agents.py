@@ -16,6 +16,7 @@ from tmaml_planner.learning.agents import (
     MAMLDDPG,
     Batch,
     DDPGConfig,
+    Exploration,
     MAMLConfig,
     MetaIteration,
     ReplayBuffer,
@@ -422,3 +423,52 @@ def test_td3_delays_t_maml_ddpgs_matched_meta_updates():
     assert it.critic_updates_per_iteration(50.0, 0.25) == 2
     plain = MetaIteration(MAMLDDPG(DIM, SMALL, seed=0), np.random.default_rng(0))
     assert [plain.meta_updates_for(n) for n in (1, 2, 5)] == [1, 2, 5]
+
+
+# ==== Exploration: white or Ornstein-Uhlenbeck =============================================
+def test_white_exploration_is_ddpg_acts_noise_bit_for_bit():
+    agent = DDPG(DIM, SMALL, seed=0)
+    s = np.random.default_rng(0).normal(size=(50, DIM)).astype(np.float32)
+    noise = Exploration.of(SMALL, dt=0.1)
+    assert noise.c == 0.0
+    mine = noise.noisy(agent.act(s), np.arange(50), np.random.default_rng(7))
+    assert np.array_equal(mine.astype(np.float32), agent.act(s, np.random.default_rng(7)))
+
+
+def test_ou_exploration_is_the_exact_ar1_per_episode_and_restarts_per_episode():
+    std, tau, dt = 0.9, 2.0, 0.1
+    noise, rng = Exploration(std, tau, dt), np.random.default_rng(3)
+    c = np.exp(-dt / tau)
+    e = np.random.default_rng(3)
+    # Two episodes interleaved, then a third that starts later: each its own process.
+    x = {0: None, 1: None, 2: None}
+    for keys in ([0, 1], [0, 1], [1, 0, 2], [2]):
+        got = noise.noise(keys, rng)
+        draws = e.normal(0.0, std, size=len(keys))
+        for j, k in enumerate(keys):
+            x[k] = draws[j] if x[k] is None else c * x[k] + np.sqrt(1 - c * c) * draws[j]
+            assert got[j] == pytest.approx(x[k], abs=1e-12)
+    # Stationary std and the correlation of the process (long sample, one episode).
+    long = Exploration(std, tau, dt)
+    r = np.random.default_rng(0)
+    xs = np.array([long.noise([0], r)[0] for _ in range(40_000)])
+    assert xs.std() == pytest.approx(std, rel=0.05)
+    lag = int(round(tau / dt))      # one correlation time: corr = 1/e
+    assert np.corrcoef(xs[:-lag], xs[lag:])[0, 1] == pytest.approx(np.exp(-1), abs=0.05)
+    # What the option buys: the speed change over 3 s grows from ~0.5 m/s to ~2 m/s.
+    def speed_change(ex: Exploration) -> float:
+        r, n = np.random.default_rng(1), 2000
+        return float(np.std([ex_sum(ex, k, r) for k in range(n)]))
+
+    def ex_sum(ex: Exploration, key: int, r: np.random.Generator) -> float:
+        return sum(ex.noise([key], r)[0] * dt for _ in range(30))
+    assert speed_change(Exploration(std, 0.0, dt)) == pytest.approx(0.49, rel=0.1)
+    assert speed_change(Exploration(std, tau, dt)) == pytest.approx(2.16, rel=0.1)
+    with pytest.raises(ValueError, match='correlation_s >= 0'):
+        Exploration(std, -1.0, dt)
+
+
+def test_exploration_actions_stay_in_the_range():
+    noise = Exploration(50.0, 2.0, 0.1)
+    a = noise.noisy(np.zeros(1000), np.arange(1000), np.random.default_rng(0))
+    assert a.min() == -6.0 and a.max() == 3.0

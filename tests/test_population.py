@@ -52,7 +52,8 @@ def run(cfg: TrainConfig, seeds: list[int], root: Path, **kw) -> PopulationTrain
 
 
 MAML = {'maml': {'tasks_per_meta_update': 2, 'task_states': 16}}
-TD3 = {'td3': True, 'policy_frequency': 2}
+# Issue 10's learning options together: TD3's base and correlated exploration.
+TD3 = {'td3': True, 'policy_frequency': 2, 'exploration_correlation_s': 2.0}
 
 
 @pytest.mark.parametrize('algorithm,bc_alpha,td3', [('t_ddpg', 0.0, False), ('ddpg', 2.5, False),
@@ -110,6 +111,17 @@ def test_population_of_one_is_the_single_trainer_up_to_rounding(tmp_path):
     tr.train(progress=False)
     run(short, [0], tmp_path)
     assert rows(tmp_path / 'single' / 'progress.csv') == rows(tmp_path / 's0' / 'progress.csv')
+    # With correlated exploration (warm-up short enough to explore): the same episodes too.
+    ou = tiny('t_ddpg', episodes=4, updates_per_step=0.05, warmup_steps=100,
+              ddpg={**TINY['ddpg'], 'exploration_correlation_s': 2.0})
+    Trainer(ou, tmp_path / 'ou_single', tensorboard=False).train(progress=False)
+    run(ou, [0], tmp_path / 'ou')
+    assert rows(tmp_path / 'ou_single' / 'progress.csv') == \
+        rows(tmp_path / 'ou' / 's0' / 'progress.csv')
+    white = replace(ou, ddpg=replace(ou.ddpg, exploration_correlation_s=0.0))
+    Trainer(white, tmp_path / 'white', tensorboard=False).train(progress=False)
+    assert rows(tmp_path / 'ou_single' / 'progress.csv') != \
+        rows(tmp_path / 'white' / 'progress.csv')
     # T-MAML-DDPG: the same schedule (TD steps, meta-updates) and episodes.
     short = tiny('t_maml_ddpg', episodes=8, updates_per_step=0.05, **MAML)
     tr = Trainer(short, tmp_path / 'msingle', tensorboard=False)

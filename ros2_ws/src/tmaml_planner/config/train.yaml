@@ -25,6 +25,7 @@ ddpg:
   tau: 0.005
   batch_size: 128
   exploration_noise: 0.1    # Gaussian std, fraction of the action range
+  exploration_correlation_s: 0.0  # s; > 0: Ornstein-Uhlenbeck noise over that time, 0: white
   policy_frequency: 1       # actor update every this many critic updates (TD3: 2)
   saturation_penalty: 1.0   # on the actor's pre-tanh output beyond the margin
   saturation_margin: 2.0

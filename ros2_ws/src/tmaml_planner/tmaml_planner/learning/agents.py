@@ -36,7 +36,7 @@ Read top to bottom; the sections are marked with ``# ====`` comments.
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import NamedTuple, Protocol, TypeVar
 
@@ -45,6 +45,7 @@ import torch
 from torch import nn
 from torch.func import functional_call
 
+from intersection_sim.reward import ACTION_MAX, ACTION_MIN
 from tmaml_planner.learning.networks import Actor, Critic
 
 Params = dict[str, torch.Tensor]
@@ -139,6 +140,12 @@ class DDPGConfig:
         tau: polyak factor of the target networks.
         batch_size: minibatch size.
         exploration_noise: std of the Gaussian exploration noise, fraction of the range.
+        exploration_correlation_s: s, correlation time of that noise within an episode
+            (an Ornstein-Uhlenbeck process, :class:`Exploration`); 0 is white noise, the
+            paper's, drawn as before. A correlated push lasts long enough to try "go now"
+            against "wait": over 3 s, white noise of 0.9 m/s^2 std changes the ego's
+            speed by about 0.5 m/s (std), the same std correlated over 2 s by about
+            2.2 m/s.
         policy_frequency: actor update every this many critic updates (with ``td3``,
             the target networks' too; T-MAML-DDPG then takes one meta-update per this
             many critic updates).
@@ -164,12 +171,61 @@ class DDPGConfig:
     tau: float = 0.005
     batch_size: int = 128
     exploration_noise: float = 0.1
+    exploration_correlation_s: float = 0.0
     policy_frequency: int = 1
     saturation_penalty: float = 1.0
     saturation_margin: float = 2.0
     td3: bool = False
     target_noise: float = 0.2
     target_noise_clip: float = 0.5
+
+
+class Exploration:
+    """Exploration noise of one batch of episodes, white or Ornstein-Uhlenbeck.
+
+    ``noisy(actions, episodes, rng)`` adds to each action the noise of its episode and
+    clips to the action range. The noise is the exact discretisation of an OU process of
+    stationary std ``std`` and correlation time ``correlation_s`` at period ``dt``:
+    ``x_0 = std * e_0``, ``x_t = c * x_{t-1} + sqrt(1 - c^2) * std * e_t``,
+    ``c = exp(-dt / correlation_s)``, with ``e`` the standard normals that ``rng`` draws, one
+    per action in order: the same draws as white noise, which ``correlation_s = 0`` is
+    (bit for bit :meth:`DDPG.act`'s, cast to float32). Each episode's process starts
+    afresh the first time its key is seen, so use one object per batch of episodes.
+    """
+
+    def __init__(self, std: float, correlation_s: float, dt: float) -> None:
+        """Noise of std ``std`` (m/s^2) correlated over ``correlation_s`` s at period ``dt``."""
+        if std < 0 or correlation_s < 0 or dt <= 0:
+            raise ValueError(f'exploration needs std >= 0, correlation_s >= 0 and dt > 0, got '
+                             f'{std}, {correlation_s} and {dt}')
+        self.std = float(std)
+        self.c = float(np.exp(-dt / correlation_s)) if correlation_s > 0 else 0.0
+        self._x: dict[int, float] = {}
+
+    @classmethod
+    def of(cls, config: DDPGConfig, dt: float) -> Exploration:
+        """Build the exploration ``config`` asks for (its std in m/s^2 as :meth:`DDPG.act`'s)."""
+        std = (ACTION_MAX - ACTION_MIN) / 2.0 * config.exploration_noise * 2.0
+        return cls(std, config.exploration_correlation_s, dt)
+
+    def noise(self, episodes: Sequence[int] | np.ndarray,
+              rng: np.random.Generator) -> np.ndarray:
+        """Return the next noise value of each of ``episodes`` (one draw of ``rng`` each)."""
+        e = rng.normal(0.0, self.std, size=len(episodes))
+        if self.c == 0.0:
+            return e
+        keep = float(np.sqrt(1.0 - self.c ** 2))
+        out = np.empty(len(episodes))
+        for j, key in enumerate(episodes):
+            prev = self._x.get(int(key))
+            out[j] = e[j] if prev is None else self.c * prev + keep * e[j]
+            self._x[int(key)] = float(out[j])
+        return out
+
+    def noisy(self, actions: np.ndarray, episodes: Sequence[int] | np.ndarray,
+              rng: np.random.Generator) -> np.ndarray:
+        """``actions`` plus their episodes' noise, clipped to the action range."""
+        return np.clip(actions + self.noise(episodes, rng), ACTION_MIN, ACTION_MAX)
 
 
 def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:

@@ -58,6 +58,7 @@ from tmaml_planner.learning.agents import (
     MAMLDDPG,
     Batch,
     DDPGConfig,
+    Exploration,
     MAMLConfig,
     ReplayBuffer,
     Task,
@@ -688,11 +689,17 @@ class PopulationTrainer:
         a = self.agent.act(torch.from_numpy(pad))
         return {i: a[i, :len(r)].astype(np.float32) for i, r in rows.items()}
 
+    def _exploration(self) -> list[Exploration]:
+        """One :class:`Exploration` per member for a batch of episodes (as the single run)."""
+        dt = (self.sim_config or SimConfig()).limits.dt
+        return [Exploration.of(self.cfg.ddpg, dt) for _ in self.members]
+
     def _explore_policy(self, per_member: int) -> Any:
-        noise = _SCALE * self.cfg.ddpg.exploration_noise * 2.0     # as DDPG.act
+        noise = self._exploration()
 
         def policy(states: np.ndarray, snaps: Any) -> np.ndarray:
-            owner = np.asarray(snaps.episode_indices) // per_member
+            episode = np.asarray(snaps.episode_indices)
+            owner = episode // per_member
             learned = [i for i, m in enumerate(self.members)
                        if m.state.env_steps >= m.cfg.warmup_steps and (owner == i).any()]
             acts = self._member_actions(states, owner, learned, per_member)
@@ -704,8 +711,7 @@ class PopulationTrainer:
                 if i not in acts:
                     out[r] = m.rng.uniform(ACTION_MIN, ACTION_MAX, size=len(r))
                     continue
-                a = acts[i] + m.rng.normal(0.0, noise, size=len(r))
-                out[r] = np.clip(a, _BIAS - _SCALE, _BIAS + _SCALE).astype(np.float32)
+                out[r] = noise[i].noisy(acts[i], episode[r], m.rng).astype(np.float32)
             return out
         return policy
 
@@ -781,7 +787,7 @@ class PopulationTrainer:
     # -- T-MAML-DDPG ------------------------------------------------------------------------
     def _query_policy(self, per_member: int, adapted: list[Params]) -> Any:
         """Trainer._explore_policy with each task's adapted actor (MAML's query episodes)."""
-        noise = self.cfg.ddpg.exploration_noise * (ACTION_MAX - ACTION_MIN)
+        noise = self._exploration()
 
         def policy(states: np.ndarray, snaps: Any) -> np.ndarray:
             idx = np.asarray(snaps.episode_indices)
@@ -805,8 +811,7 @@ class PopulationTrainer:
                 if m.state.env_steps < m.cfg.warmup_steps:
                     out[r] = m.rng.uniform(ACTION_MIN, ACTION_MAX, size=len(r))
                     continue
-                out[r] = np.clip(a[r] + m.rng.normal(0.0, noise, size=len(r)),
-                                 ACTION_MIN, ACTION_MAX)
+                out[r] = noise[i].noisy(a[r], idx[r], m.rng)
             return out
         return policy
 

@@ -33,6 +33,7 @@ from tmaml_planner.learning.agents import (
     ALGORITHMS,
     MAMLDDPG,
     DDPGConfig,
+    Exploration,
     MAMLConfig,
     MetaIteration,
     ReplayBuffer,
@@ -237,25 +238,30 @@ class Trainer:
 
     # -- acting --------------------------------------------------------------------------
     def _explore_policy(self, actors: Sequence[torch.nn.Module] | None = None) -> Callable:
-        """Exploring policy: uniform warm-up, then actor plus Gaussian noise.
+        """Exploring policy: uniform warm-up, then actor plus :class:`Exploration` noise.
 
         ``actors`` (one per episode of the batch) replace the agent's actor, as for MAML's
         query episodes collected with each task's adapted actor.
         """
+        noise = Exploration.of(self.cfg.ddpg, self._dt)     # one process per episode
+
         def policy(states: np.ndarray, snaps: Any) -> np.ndarray:
             if self.state.env_steps < self.cfg.warmup_steps:
                 return self.rng.uniform(ACTION_MIN, ACTION_MAX, size=len(states))
-            if actors is None:
-                return self.agent.act(states, self.rng)
             idx = snaps.episode_indices
+            if actors is None:
+                return noise.noisy(self.agent.act(states), idx, self.rng).astype(np.float32)
             a = np.empty(len(states))
             with torch.no_grad():
                 for j, i in enumerate(idx):
                     a[j] = float(actors[i](torch.as_tensor(states[j:j + 1]))[0, 0])
-            noise = self.rng.normal(0.0, self.cfg.ddpg.exploration_noise
-                                    * (ACTION_MAX - ACTION_MIN), size=a.shape)
-            return np.clip(a + noise, ACTION_MIN, ACTION_MAX)
+            return noise.noisy(a, idx, self.rng)
         return policy
+
+    @property
+    def _dt(self) -> float:
+        """s, the decision period of the training episodes."""
+        return (self.sim_config or SimConfig()).limits.dt
 
     def _greedy_policy(self) -> Callable:
         def policy(states: np.ndarray, snaps: object) -> np.ndarray:
