@@ -68,7 +68,7 @@ def test_multi_slot_batch_reproduces_the_reference_exactly(layout):
             ep = live[slot]
             ep['t'] += 1
             snap = ep['snap'] = env.snapshot(slot)
-            terms = {k: float(v[slot]) for k, v in res.terms.items()}
+            terms = ref.paper_terms({k: float(v[slot]) for k, v in res.terms.items()})
             ep['trace'].update(repr((snap, float(res.reward[slot]), int(res.outcome[slot]),
                                      terms)).encode())
             if res.terminated[slot] or res.truncated[slot]:

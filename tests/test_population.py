@@ -62,8 +62,8 @@ TD3 = {'td3': True, 'policy_frequency': 2, 'exploration_correlation_s': 2.0}
                                                     ('t_maml_ddpg', 0.0, True)])
 def test_member_of_a_population_is_the_same_run_as_alone(tmp_path, algorithm, bc_alpha, td3):
     kw = dict(MAML if algorithm == 't_maml_ddpg' else {})
-    if td3:
-        kw['ddpg'] = {**TINY['ddpg'], **TD3}
+    if td3:     # with the other learning options of issue 10 too
+        kw.update(ddpg={**TINY['ddpg'], **TD3}, reward='product', reward_scale=0.01)
     cfg = tiny(algorithm, **kw)
     alone = PopulationTrainer(cfg, [0], [tmp_path / 'alone'], bc_alpha=bc_alpha)
     alone.train(progress=False)

@@ -11,6 +11,8 @@ from intersection_sim.env import IntersectionEnv
 from intersection_sim.geometry import box_corners, boxes_overlap
 from intersection_sim.layout import ROUTE_STRAIGHT, get_layout
 from intersection_sim.reward import (
+    PRODUCT_REWARD,
+    REWARD_TERMS,
     EpisodeLimits,
     RewardConfig,
     collides,
@@ -101,8 +103,10 @@ def _pair(v_prev: float, a_prev: float, v: float, a: float):
 def test_speed_term_is_zero_at_exactly_15_kmh_and_linear_around_it():
     assert RewardConfig().desired_speed == V_DES
     prev, cur = _pair(V_DES, 0.0, V_DES, 0.0)
-    assert reward_terms(prev, cur, Outcome.RUNNING) == {'speed': 0.0, 'comfort': 0.0,
-                                                        'terminal': 0.0}
+    terms = reward_terms(prev, cur, Outcome.RUNNING)
+    assert terms == {'speed': 0.0, 'comfort': 0.0, 'terminal': 0.0, 'time': 0.0,
+                     'over_limit': 0.0}
+    assert tuple(terms) == REWARD_TERMS
     for v, expected in ((0.0, -1.0), (2 * V_DES, -1.0), (0.5 * V_DES, -0.5)):
         assert reward_terms(*_pair(V_DES, 0.0, v, 0.0), Outcome.RUNNING)['speed'] == \
             pytest.approx(expected)
@@ -152,3 +156,26 @@ def test_reward_term_arrays_are_the_snapshot_terms_element_by_element():
         single = reward_terms(prev, cur, int(outcome[i]), cfg)
         assert single == {k: float(t[i]) for k, t in terms.items()}
         assert reward(prev, cur, int(outcome[i]), cfg) == float(totals[i])
+
+
+def test_product_reward_costs_time_and_speed_over_the_limit_and_makes_risk_not_pay():
+    cfg = PRODUCT_REWARD
+    slow = reward_terms(*_pair(2.0, 0.0, 2.0, 0.0), Outcome.RUNNING, cfg)
+    assert slow == {'speed': 0.0, 'comfort': 0.0, 'terminal': 0.0, 'time': -0.1,
+                    'over_limit': 0.0}
+    fast = reward_terms(*_pair(12.0, 0.0, 12.0, 0.0), Outcome.RUNNING, cfg)
+    assert fast['over_limit'] == pytest.approx(-(12.0 - 10.0) / 10.0)
+    assert reward_terms(*_pair(10.0, 0.0, 10.0, 0.0), Outcome.RUNNING, cfg)['over_limit'] == 0
+    assert reward_terms(*_pair(5.0, 3.0, 5.0, -6.0), Outcome.RUNNING, cfg)['comfort'] == \
+        pytest.approx(-0.1)
+    # The most a risk can buy is the whole time limit and the timeout penalty; a 0.5 %
+    # collision risk costs more than that.
+    limits = EpisodeLimits()
+    most_time = limits.max_steps * cfg.time_cost - cfg.timeout
+    assert 0.005 * -cfg.collision > most_time
+    # In the simulator: the episode's return is its terms' sum, the time cost per step.
+    env = IntersectionEnv(SimConfig(reward=cfg))
+    env.reset(seed=4)
+    _, r, *_, info = env.step(0.0)
+    assert r == pytest.approx(sum(info['reward_terms'].values()))
+    assert info['reward_terms']['time'] == -0.1 and info['reward_terms']['speed'] == 0.0

@@ -10,6 +10,7 @@ from collections import deque
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -207,3 +208,31 @@ def test_outs_must_name_one_folder_per_seed(tmp_path, capsys):
     assert 'one per seed' in capsys.readouterr().err
     assert train_main(['--outs', str(tmp_path / 'a')]) == 2
     assert '--outs goes with --seeds' in capsys.readouterr().err
+
+
+def test_reward_scale_scales_the_replay_only_and_product_reward_is_trained_on(tmp_path):
+    """Warm-up episodes are the same; the replay holds scaled rewards; logs stay unscaled."""
+    from intersection_sim.reward import PRODUCT_REWARD
+    warm = {'episodes': 2, 'warmup_steps': 10_000, 'eval_every': 2}
+    one = Trainer(tiny('t_ddpg', **warm), tmp_path / 'one', tensorboard=False)
+    half = Trainer(tiny('t_ddpg', reward_scale=0.5, **warm), tmp_path / 'half',
+                   tensorboard=False)
+    one.train(progress=False)
+    half.train(progress=False)
+    n = one.replay.size
+    assert n == half.replay.size > 0
+    assert np.array_equal(half.replay.reward[:n], one.replay.reward[:n] * np.float32(0.5))
+    assert (tmp_path / 'one' / 'progress.csv').read_text().splitlines()[1].split(',')[6] == \
+        (tmp_path / 'half' / 'progress.csv').read_text().splitlines()[1].split(',')[6]
+    product = Trainer(tiny('t_ddpg', reward='product', **warm), tmp_path / 'product',
+                      tensorboard=False)
+    assert product.sim_config is not None and product.sim_config.reward == PRODUCT_REWARD
+    product.train(progress=False)
+    # The same random driving, another reward: the time cost is in every step's reward.
+    assert np.array_equal(product.replay.action[:n], one.replay.action[:n])
+    assert not np.array_equal(product.replay.reward[:n], one.replay.reward[:n])
+    assert float(product.replay.reward[:n].max()) <= -0.1 + 1e-6
+    with pytest.raises(ValueError, match="reward must be one of \\['paper', 'product'\\]"):
+        tiny('t_ddpg', reward='fast')
+    with pytest.raises(ValueError, match='reward_scale must be a positive number'):
+        tiny('t_ddpg', reward_scale=0.0)

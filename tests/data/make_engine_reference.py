@@ -74,6 +74,17 @@ def bank() -> list[tuple[str, int, str]]:
             for driver in DRIVERS]
 
 
+PAPER_TERMS = ('speed', 'comfort', 'terminal')
+"""The reward terms of the reference (the terms added since are zero in its reward)."""
+
+
+def paper_terms(terms: dict[str, float]) -> dict[str, float]:
+    """Return the reference's terms of ``terms``; the others must be zero."""
+    extra = {k: v for k, v in terms.items() if k not in PAPER_TERMS}
+    assert all(v == 0.0 for v in extra.values()), extra
+    return {k: terms[k] for k in PAPER_TERMS}
+
+
 def run(env_factory: Callable[[str], object], layout: str, seed: int, driver: str) -> dict:
     """Run one episode of the bank on ``env_factory(layout)``; record what the test checks."""
     env = env_factory(layout)
@@ -84,7 +95,8 @@ def run(env_factory: Callable[[str], object], layout: str, seed: int, driver: st
     while True:
         snap, r, term, trunc, info = env.step(act(snap, t))  # type: ignore[attr-defined]
         t += 1
-        trace.update(repr((snap, r, info['outcome'], info['reward_terms'])).encode())
+        trace.update(repr((snap, r, info['outcome'], paper_terms(info['reward_terms'])))
+                     .encode())
         if term or trunc:
             m = info['metrics']
             return {'layout': layout, 'seed': seed, 'driver': driver,

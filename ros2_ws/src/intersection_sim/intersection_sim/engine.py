@@ -28,6 +28,7 @@ from intersection_sim.behavior import idm_acceleration, yield_trigger
 from intersection_sim.geometry import FloatArray, Path
 from intersection_sim.layout import Layout, get_layout
 from intersection_sim.reward import (
+    REWARD_TERMS,
     EpisodeLimits,
     RewardConfig,
     clip_action,
@@ -419,7 +420,7 @@ class BatchedIntersectionEnv:
         result = BatchedStep(stepped=self.running.copy(), reward=np.zeros(nb),
                              terminated=np.zeros(nb, dtype=bool),
                              truncated=np.zeros(nb, dtype=bool), outcome=self.outcome.copy(),
-                             terms={k: np.zeros(nb) for k in ('speed', 'comfort', 'terminal')})
+                             terms={k: np.zeros(nb) for k in REWARD_TERMS})
         rows = np.flatnonzero(self.running)
         if rows.size == 0:
             return result

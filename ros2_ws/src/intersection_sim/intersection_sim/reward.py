@@ -38,6 +38,9 @@ class RewardConfig:
         collision: terminal reward on collision.
         timeout: terminal reward when the time limit is reached.
         passed: terminal reward on success.
+        time_cost: reward ``-time_cost`` per decision step (0 in the paper's reward).
+        speed_limit: m/s, the limit of the over-limit term.
+        w_over_limit: weight of the over-limit term ``-max(v - limit, 0) / limit``.
     """
 
     desired_speed: float = 15.0 / 3.6
@@ -46,6 +49,30 @@ class RewardConfig:
     collision: float = -1000.0
     timeout: float = -200.0
     passed: float = 0.0
+    time_cost: float = 0.0
+    speed_limit: float = 10.0
+    w_over_limit: float = 0.0
+
+
+PRODUCT_REWARD = RewardConfig(w_speed=0.0, time_cost=0.1, w_over_limit=1.0,
+                              collision=-20_000.0, timeout=-20.0)
+"""The product's reward (issue 10): time, not a desired speed, under a speed limit.
+
+* ``-0.1`` per 0.1 s step: 1 per second until the ego has passed; no speed-tracking term,
+  so nothing punishes driving faster than the paper's 15 km/h;
+* ``-max(v - 10 m/s, 0) / 10 m/s`` per step: the limit of the turn (36 km/h, the tuned
+  rule's go speed and the safety gate's cap);
+* the comfort term as in the paper;
+* timeout ``-20`` (on top of the 30 s already paid), collision ``-20,000``. A risk only
+  ever buys time: at most the 30 s limit and the timeout, 50 units, while a collision
+  risk of 0.5 % costs 100. A 0.5 % risk never pays.
+"""
+
+REWARD_TERMS = ('speed', 'comfort', 'terminal', 'time', 'over_limit')
+"""The names of the reward terms, in their order."""
+
+REWARDS = {'paper': RewardConfig(), 'product': PRODUCT_REWARD}
+"""The rewards by name (``TrainConfig.reward``)."""
 
 
 @dataclass(frozen=True)
@@ -100,7 +127,8 @@ def reward_term_arrays(ego_v: FloatArray, ego_a: FloatArray, prev_a: FloatArray,
         cfg: the weights.
 
     Returns:
-        ``speed``, ``comfort`` and ``terminal`` (already weighted); :func:`total` sums them.
+        ``speed``, ``comfort``, ``terminal``, ``time`` and ``over_limit`` (already
+        weighted); :func:`total` sums them. The last two are zero in the paper's reward.
     """
     speed = -cfg.w_speed * np.abs(ego_v - cfg.desired_speed) / cfg.desired_speed
     jerk_span = ACTION_MAX - ACTION_MIN
@@ -108,7 +136,10 @@ def reward_term_arrays(ego_v: FloatArray, ego_a: FloatArray, prev_a: FloatArray,
     terminal = np.where(outcome == Outcome.COLLISION, cfg.collision,
                         np.where(outcome == Outcome.TIMEOUT, cfg.timeout,
                                  np.where(outcome == Outcome.PASSED, cfg.passed, 0.0)))
-    return {'speed': speed, 'comfort': comfort, 'terminal': terminal}
+    time = np.full(np.shape(ego_v), -cfg.time_cost)
+    over = -cfg.w_over_limit * np.maximum(ego_v - cfg.speed_limit, 0.0) / cfg.speed_limit
+    return {'speed': speed, 'comfort': comfort, 'terminal': terminal, 'time': time,
+            'over_limit': over}
 
 
 def total(terms: Mapping[str, Any]) -> Any:
@@ -165,8 +196,7 @@ def reward_terms(prev: TrafficSnapshot, cur: TrafficSnapshot, outcome: int,
     """Named, weighted reward terms of the transition ``prev -> cur``.
 
     Returns:
-        ``speed``, ``comfort`` and ``terminal`` (:func:`reward_term_arrays`); their sum is
-        the reward.
+        the named terms of :func:`reward_term_arrays`; their sum is the reward.
     """
     terms = reward_term_arrays(np.array([cur.ego.speed]), np.array([cur.ego.acceleration]),
                                np.array([prev.ego.acceleration]), np.array([outcome]), cfg)

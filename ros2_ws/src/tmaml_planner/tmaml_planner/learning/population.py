@@ -75,6 +75,7 @@ from tmaml_planner.learning.sim_training import (
     apply_torch_settings,
     bank_metrics,
     config_matches,
+    training_sim_config,
 )
 from tmaml_planner.rollout import TEST_BANK_SEED, Episode, run_episodes, state_dim, training_seed
 
@@ -559,7 +560,7 @@ class PopulationTrainer:
         self.cfg = config
         self.device = torch.device(device)
         apply_torch_settings(config)
-        self.sim_config = sim_config
+        self.sim_config = training_sim_config(config, sim_config)
         dim = state_dim(config.frames)
         self.members = [_Member(replace(config, seed=int(s)), Path(o), dim)
                         for s, o in zip(seeds, out_dirs, strict=True)]
@@ -761,7 +762,8 @@ class PopulationTrainer:
         out = [eps[i * per:(i + 1) * per] for i in range(self.n)]
         for m, mine in zip(self.members, out, strict=True):
             for ep in mine:
-                m.replay.add(ep.states, ep.actions, ep.rewards, ep.next_states, ep.terminals)
+                m.replay.add(ep.states, ep.actions, ep.rewards * m.cfg.reward_scale,
+                             ep.next_states, ep.terminals)
                 m.state.env_steps += ep.steps
         return out
 

@@ -16,6 +16,7 @@ episodes of ``tasks_per_meta_update`` scenarios per iteration and hands them to 
 from __future__ import annotations
 
 import csv
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -26,7 +27,7 @@ import numpy as np
 import torch
 
 from intersection_sim.engine import SimConfig
-from intersection_sim.reward import ACTION_MAX, ACTION_MIN
+from intersection_sim.reward import ACTION_MAX, ACTION_MIN, REWARDS
 from intersection_sim.state import Outcome
 from tmaml_planner.checkpoint import load_checkpoint, make_metadata, save_checkpoint
 from tmaml_planner.learning.agents import (
@@ -65,6 +66,13 @@ class TrainConfig:
             five in ``scripts/bench_train.py``: 314 updates/s without, 418 with); the
             arithmetic changes only for values below about 1e-38. Off by default so that
             runs made before it repeat bit for bit.
+        reward: the reward trained on, a name of ``intersection_sim.reward.REWARDS``:
+            ``paper`` (the simulator's as configured) or ``product``
+            (:data:`~intersection_sim.reward.PRODUCT_REWARD`: time under a speed limit).
+            The test curve's returns are under the same reward.
+        reward_scale: rewards are multiplied by this before they enter the replay (the
+            critic's targets); logged returns are not. The paper's episode returns are
+            of order -50 to -1000, so 0.01 gives the critic returns of order one.
         ddpg: actor-critic settings.
         maml: meta-learning settings (t_maml_ddpg only).
     """
@@ -82,6 +90,8 @@ class TrainConfig:
     checkpoint_every: int = 100
     torch_threads: int = 1
     flush_denormal: bool = False
+    reward: str = 'paper'
+    reward_scale: float = 1.0
     ddpg: DDPGConfig = field(default_factory=DDPGConfig)
     maml: MAMLConfig = field(default_factory=MAMLConfig)
 
@@ -91,6 +101,10 @@ class TrainConfig:
             raise ValueError(f'algorithm must be one of {ALGORITHMS}, got {self.algorithm!r}')
         if self.k < 0 or self.episodes < 1 or self.eval_every < 1:
             raise ValueError('k >= 0, episodes >= 1 and eval_every >= 1 are required')
+        if self.reward not in REWARDS:
+            raise ValueError(f'reward must be one of {sorted(REWARDS)}, got {self.reward!r}')
+        if not (math.isfinite(self.reward_scale) and self.reward_scale > 0):
+            raise ValueError(f'reward_scale must be a positive number, got {self.reward_scale}')
 
     @property
     def frames(self) -> int:
@@ -98,6 +112,13 @@ class TrainConfig:
         if self.k:
             return self.k
         return 1 if self.algorithm == 'ddpg' else 4
+
+
+def training_sim_config(config: TrainConfig, sim_config: SimConfig | None) -> SimConfig | None:
+    """Return the simulator settings a run trains in: ``sim_config`` with its reward."""
+    if config.reward == 'paper':
+        return sim_config
+    return replace(sim_config or SimConfig(), reward=REWARDS[config.reward])
 
 
 def config_from_dict(d: dict[str, Any], base: TrainConfig | None = None) -> TrainConfig:
@@ -172,7 +193,7 @@ class Trainer:
         self.cfg = config
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
-        self.sim_config = sim_config
+        self.sim_config = training_sim_config(config, sim_config)
         apply_torch_settings(config)
         dim = state_dim(config.frames)
         self.agent = make_agent(config.algorithm, dim, ddpg=config.ddpg, maml=config.maml,
@@ -273,7 +294,8 @@ class Trainer:
         eps = run_episodes(seeds, self._explore_policy(actors), self.cfg.frames,
                            config=self.sim_config, record=True)
         for ep in eps:
-            self.replay.add(ep.states, ep.actions, ep.rewards, ep.next_states, ep.terminals)
+            self.replay.add(ep.states, ep.actions, ep.rewards * self.cfg.reward_scale,
+                            ep.next_states, ep.terminals)
             self.state.env_steps += ep.steps
         return eps
 
