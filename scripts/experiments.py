@@ -122,14 +122,51 @@ class Preset:
 CLEANRL = (('updates_per_step', 1.0), ('warmup_steps', 10_000), ('flush_denormal', True))
 
 
+# Issue 10's learning changes at CleanRL's ratio, each an ablation row on T-DDPG (3 seeds),
+# in order: what each one adds to the row before it; then all of them on every model.
+LEARNING_STEPS = (
+    ('T-DDPG +TD3', (('ddpg.td3', True), ('ddpg.policy_frequency', 2))),
+    ('T-DDPG +TD3 +OU noise 2 s', (('ddpg.exploration_correlation_s', 2.0),)),
+    ('T-DDPG +TD3 +OU +reward x0.01', (('reward_scale', 0.01),)),
+    ('T-DDPG +TD3 +OU +product reward x0.01', (('reward', 'product'),)),
+)
+LEARNING_ALONE = (
+    ('T-DDPG +OU noise 2 s', (('ddpg.exploration_correlation_s', 2.0),)),
+    ('T-DDPG +reward x0.01', (('reward_scale', 0.01),)),
+)
+
+
+def learning_runs(seeds: Sequence[int], ep: tuple[tuple[str, Any], ...]) -> list[Run]:
+    """Build the ``learning`` preset's grid (issue 10, item 3).
+
+    The baseline (T-DDPG at CleanRL's ratio); the changes stacked one by one
+    (:data:`LEARNING_STEPS`), each row the one before plus one change; two changes alone
+    (:data:`LEARNING_ALONE`), so that a stacked row's gain is not read as its change's
+    alone; and the whole stack on DDPG and T-MAML-DDPG.
+    """
+    runs = []
+    for s in seeds:
+        runs.append(Run('learning', 'T-DDPG', 't_ddpg', s, ep))
+        stack = ep
+        for label, change in LEARNING_STEPS:
+            stack = (*stack, *change)
+            runs.append(Run('learning', label, 't_ddpg', s, stack))
+        for label, change in LEARNING_ALONE:
+            runs.append(Run('learning', label, 't_ddpg', s, (*ep, *change)))
+        for label, algorithm in (('T-MAML-DDPG', 't_maml_ddpg'), ('DDPG', 'ddpg')):
+            runs.append(Run('learning', f'{label} all changes', algorithm, s, stack))
+    return runs
+
+
 def make_preset(name: str) -> Preset:
-    """Build a preset: ``full``, ``cleanrl`` or ``quick``.
+    """Build a preset: ``full``, ``cleanrl``, ``learning`` or ``quick``.
 
     ``full`` is the protocol (DESIGN.md section 5) at the paper-era ratio of 0.25 updates per
     step, ``cleanrl`` the same grid at CleanRL's ratio (ablations with 3 seeds), ``quick``
     a smoke version. ``full`` trains one run per task with the single trainer, as its
     committed results were made (the population trainer equals it only to rounding); the
-    others train populations.
+    others train populations. ``learning`` is the grid of issue 10's learning changes at
+    CleanRL's ratio (:func:`learning_runs`, 3 seeds).
     """
     if name == 'full':
         p = Preset(2000, (0, 1, 2, 3, 4), (0, 1), (100, 1000), population=False)
@@ -137,8 +174,11 @@ def make_preset(name: str) -> Preset:
         p = Preset(2000, (0, 1, 2, 3, 4), (0, 1, 2), (100, 1000), base=CLEANRL)
     elif name == 'quick':
         p = Preset(200, (0, 1), (0,), (100,))
+    elif name == 'learning':
+        return Preset(2000, (), (0, 1, 2), (100, 1000), base=CLEANRL,
+                      runs=learning_runs((0, 1, 2), (('episodes', 2000), *CLEANRL)))
     else:
-        raise SystemExit(f'unknown preset {name!r}: full, cleanrl or quick')
+        raise SystemExit(f'unknown preset {name!r}: full, cleanrl, learning or quick')
     ep = (('episodes', p.episodes), *p.base)
     for s in p.seeds:   # the longest run of a seed first, so that two jobs finish together
         p.runs.append(Run('main', 'T-MAML-DDPG', 't_maml_ddpg', s, ep))
@@ -791,7 +831,8 @@ class Command:
         command: train (the training runs), report (evaluation, table, figures) or all.
         preset: full (the protocol, DESIGN.md section 5, 0.25 updates per step), cleanrl
             (the same grid at 1 update per step with CleanRL's warm-up share, ablations
-            with 3 seeds; populations) or quick (a smoke version).
+            with 3 seeds; populations), learning (issue 10's learning changes at that
+            ratio, one by one, 3 seeds) or quick (a smoke version).
         partial: report: leave out runs that are not trained yet.
         address: Ray cluster to run the tasks on (e.g. 10.0.0.1:6379, or auto: the one
             `ray start` runs on this machine); None: RAY_ADDRESS when set, else a local
@@ -803,7 +844,7 @@ class Command:
     """
 
     command: tyro.conf.Positional[Literal['train', 'report', 'all']]
-    preset: Literal['full', 'cleanrl', 'quick'] = 'full'
+    preset: Literal['full', 'cleanrl', 'learning', 'quick'] = 'full'
     partial: bool = False
     address: str | None = None
     num_cpus: int | None = None

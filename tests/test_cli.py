@@ -190,7 +190,8 @@ def test_other_script_help(name, options, capsys, monkeypatch) -> None:
 def test_experiment_runs_reach_train_as_their_overrides() -> None:
     """Each run of the grid hands its overrides to ``train`` as flags it parses."""
     experiments = _script('experiments')
-    runs = experiments.make_preset('full').runs + experiments.make_preset('cleanrl').runs
+    runs = [r for name in ('full', 'cleanrl', 'learning')
+            for r in experiments.make_preset(name).runs]
     assert any(isinstance(v, bool) and not v for r in runs for _, v in r.overrides)
     assert any(k == 'flush_denormal' and v is True for r in runs for k, v in r.overrides)
     for run in runs:
@@ -218,6 +219,30 @@ def test_experiment_presets_and_labels() -> None:
     assert len(tasks) == 8 and [len(t) for t in tasks[:3]] == [5, 5, 5]
     with pytest.raises(SystemExit, match='unknown labels'):
         experiments.cmd_train('quick', experiments.RaySession(), ['No such label'])
+
+
+def test_learning_preset_stacks_one_change_per_row() -> None:
+    """Issue 10's grid: each stacked row is the row before plus its change; 3 seeds."""
+    experiments = _script('experiments')
+    learning = experiments.make_preset('learning')
+    assert {r.seed for r in learning.runs} == {0, 1, 2}
+    by_label = {r.label: dict(r.overrides) for r in learning.runs if r.seed == 0}
+    base = by_label['T-DDPG']
+    assert base['updates_per_step'] == 1.0 and base['warmup_steps'] == 10_000
+    previous = base
+    for label, change in experiments.LEARNING_STEPS:
+        row = by_label[label]
+        assert row == {**previous, **dict(change)}, label
+        previous = row
+    assert previous['ddpg.td3'] and previous['reward'] == 'product'
+    assert previous['reward_scale'] == 0.01 and previous['ddpg.exploration_correlation_s'] > 0
+    for label, change in experiments.LEARNING_ALONE:
+        assert by_label[label] == {**base, **dict(change)}
+    for label in ('T-MAML-DDPG all changes', 'DDPG all changes'):
+        assert by_label[label] == previous
+    tasks = experiments.plan_tasks(learning.runs, learning.population)
+    assert len(tasks) == 9 and all(len(t) == 3 for t in tasks)
+    assert len({r.name for r in learning.runs}) == len(learning.runs)
 
 
 PYTHON_M_HELP = [
