@@ -183,6 +183,7 @@ class StateFuzzer:
         self.loop = Genuine(rng)
         self.now_ns = 1_700_000_000 * 10**9
         self.last_answer: float = COMFORTABLE_STOP
+        self.restart_next = False       # a 'restart' case came: an older step follows
 
     # -- messages ----------------------------------------------------------------------
     def message(self, snap: TrafficSnapshot, age_s: float | None = None) -> Any:
@@ -334,6 +335,19 @@ class StateFuzzer:
         self.now_ns += int(rng.integers(0, 50_000_000))
         r = rng.random()
         loop = self.loop
+        if self.restart_next:
+            # What a restarted simulator sends after its late step 0: a step the old one
+            # passed (here an older state of the ongoing episode, as it looks to the core).
+            self.restart_next = False
+            snap = loop.history[int(rng.integers(1, len(loop.history) - 1))]
+            return Case(f'after a restart: step {snap.step}', self.now_ns,
+                        msg=self.message(snap))
+        if 0.97 <= r and loop.sent and len(loop.history) > 2:
+            # A restarted simulator's step 0 (same episode id), answered stale or future.
+            self.restart_next = True
+            age = self.pick((2.0, -2.0))
+            return Case(f'restart: step 0 {age:+.0f} s old', self.now_ns,
+                        msg=self.message(loop.history[0], age))
         if r < 0.3 or not loop.sent:
             self.now_ns += 100_000_000                   # the simulator's decision period
             return self.genuine()
@@ -382,11 +396,12 @@ def run_planner_fuzz(policy: Policy, reference_policy: Policy, seed: int,
     core = PlannerCore(policy, max_state_age=MAX_AGE, max_state_lead=MAX_LEAD)
     reference = PlannerCore(reference_policy, max_state_age=math.inf, max_state_lead=math.inf)
     last: Command | None = None                 # the model's answer to the last usable state
+    restarted = False       # a stale or future step 0 of last's episode came after step 0
     answers: list[Command | None] = []
     seen = dict.fromkeys(('policy', 'invalid', 'malformed', 'stale', 'future', 'duplicate',
                           'older', 'genuine', 'genuine policy'), 0)
     cover = dict.fromkeys(('no other vehicle', 'over 64 vehicles', 'step 4294967295',
-                           'negative stamp', 'non-finite', 'huge'), 0)
+                           'negative stamp', 'non-finite', 'huge', 'restart'), 0)
     most = 0
     for i in range(n):
         case = fuzz.next_case()
@@ -410,12 +425,17 @@ def run_planner_fuzz(policy: Policy, reference_policy: Policy, seed: int,
                     msg.step == last.step):
                 expect, ids = 'duplicate', (msg.episode_id, msg.step)
             elif last is not None and msg.episode_id == last.episode_id and (
-                    0 < msg.step < last.step):
+                    0 < msg.step < last.step) and not restarted:
                 expect, ids = 'older', (msg.episode_id, msg.step)
-            elif case.now_ns - stamp_ns(msg) > MAX_AGE * 1e9:
-                expect, ids = 'stale', (msg.episode_id, msg.step)
-            elif stamp_ns(msg) - case.now_ns > MAX_LEAD * 1e9:
-                expect, ids = 'future', (msg.episode_id, msg.step)
+            elif (case.now_ns - stamp_ns(msg) > MAX_AGE * 1e9
+                  or stamp_ns(msg) - case.now_ns > MAX_LEAD * 1e9):
+                expect = 'stale' if case.now_ns - stamp_ns(msg) > MAX_AGE * 1e9 else 'future'
+                ids = (msg.episode_id, msg.step)
+                if msg.step == 0 and last is not None and msg.episode_id == last.episode_id \
+                        and last.step > 0:
+                    # The table: after this, an older step is a restarted simulator's.
+                    restarted = True
+                    reference.on_state(snapshot_from_msg(msg), math.inf)
             else:
                 expect, ids = 'policy', (msg.episode_id, msg.step)
             seen[expect] += 1
@@ -442,7 +462,8 @@ def run_planner_fuzz(policy: Policy, reference_policy: Policy, seed: int,
                 ref = reference.on_state(snapshot_from_msg(msg), 0.0)
                 assert cmd.source == SOURCE_POLICY and cmd.reason == '', cmd
                 assert cmd == ref, f'{cmd} but a core fed only the usable states says {ref}'
-                last = cmd
+                cover['restart'] += restarted and msg.step < last.step
+                last, restarted = cmd, False
             elif expect != 'older':
                 assert cmd.source == SOURCE_FALLBACK, (expect, cmd)
                 assert cmd.acceleration == COMFORTABLE_STOP, cmd
@@ -476,6 +497,7 @@ def test_planner_core_answers_every_random_or_malformed_state_as_documented(poli
     _, seen = run_planner_fuzz(*policies, seed=SEED, n=N_STATES)
     # Every row of the table came up often; genuine states kept their policy answers.
     assert min(seen.values()) >= 50 and seen['most'] >= 900, seen
+    assert seen['restart'] >= 50, seen      # a restart's older step was answered, not dropped
     assert seen['genuine policy'] >= 0.95 * seen['genuine'], seen
 
 

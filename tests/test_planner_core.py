@@ -115,6 +115,44 @@ def test_step_zero_of_the_same_episode_id_resets_buffer_and_policy(ep0):
     np.testing.assert_array_equal(pol.calls[-1][2], stacked(*[restarted] * K))
 
 
+@pytest.mark.parametrize('age', [2.0, -2.0])       # stale, or stamped ahead of the clock
+def test_a_restarted_simulator_whose_step_0_came_late_is_served_from_its_step_1(ep0, age):
+    """A restarted simulator's late step 0, then its step 1: answered, not dropped.
+
+    The old simulator reached step 5; the new one's step 0 is answered stale (or future)
+    and it steps on that fallback; its step 1 is older than 5 but is the new run's.
+    """
+    new = episode(seed=99, episode_id=0, steps=3)
+    pol = StubPolicy()
+    core = PlannerCore(pol)
+    for s in ep0[:6]:
+        core.on_state(s)
+    late = core.on_state(new[0], age=age)
+    assert late is not None and late.source == SOURCE_FALLBACK and late.step == 0
+    resets = pol.resets
+    cmd = core.on_state(new[1])
+    assert cmd is not None and (cmd.step, cmd.source) == (1, SOURCE_POLICY)
+    assert pol.resets == resets + 1 and core.stats.out_of_order == 0
+    np.testing.assert_array_equal(pol.calls[-1][2], stacked(*[new[1]] * K))
+    # Then ordering is back: an older step of the new run is dropped again.
+    assert core.on_state(new[2]).step == 2
+    assert core.on_state(new[1]) is None
+    assert core.stats.out_of_order == 1
+
+
+def test_a_late_copy_of_step_0_does_not_restart_a_running_episode(ep0):
+    """A stale step 0 after the episode moved on changes nothing for the steps that follow."""
+    pol = StubPolicy()
+    core = PlannerCore(pol)
+    for s in ep0[:3]:
+        core.on_state(s)
+    assert core.on_state(ep0[0], age=2.0).source == SOURCE_FALLBACK
+    resets = pol.resets
+    cmd = core.on_state(ep0[3])
+    assert cmd is not None and cmd.step == 3 and pol.resets == resets
+    np.testing.assert_array_equal(pol.calls[-1][2], stacked(*ep0[:4]))
+
+
 def test_new_episode_id_resets_buffer_and_policy(ep0, ep1):
     pol = StubPolicy()
     core = PlannerCore(pol)

@@ -9,7 +9,9 @@ Defined behaviour for every input (DESIGN.md section 9):
 * new episode id, or step 0 of the current id (a restarted simulator): buffer and policy
   reset first;
 * the same (episode, step) again: the command already sent is sent again, unchanged;
-* an older step of the current episode: dropped (no command), counted;
+* an older step of the current episode: dropped (no command), counted; except after a
+  stale or future-stamped step 0 of that episode (a restarted simulator whose first
+  state came too late): the older step that follows is its step, and starts afresh;
 * invalid input (malformed, non-finite, implausible, unknown layout), a stale stamp, a stamp
   too far ahead of the clock, or a non-finite policy output: a comfortable stop marked
   ``SOURCE_FALLBACK`` with the reason; the next good state is used normally.
@@ -87,6 +89,9 @@ class PlannerCore:
         self.buffer = FrameBuffer(policy.k)
         self.stats = PlannerStats()
         self._last: Command | None = None
+        # A step 0 of the current episode was answered stale or future: the simulator may
+        # have restarted, so an older step than the last answered is not out of order.
+        self._restarted = False
 
     def set_policy(self, policy: Policy) -> None:
         """Swap the policy between two states.
@@ -155,17 +160,20 @@ class PlannerCore:
             if snap.step == last.step:
                 self.stats.duplicates += 1
                 return last
-            if 0 < snap.step < last.step:
+            if 0 < snap.step < last.step and not self._restarted:
                 self.stats.out_of_order += 1
                 return None
-        if not math.isfinite(age) or age > self.max_state_age:
-            return self._fallback(snap.episode_id, snap.step,
-                                  f'stale: state is {age:.3f} s old '
-                                  f'(limit {self.max_state_age:.3f} s)')
-        if age < -self.max_state_lead:
-            return self._fallback(snap.episode_id, snap.step,
-                                  f'future: state is stamped {-age:.3f} s ahead of the clock '
-                                  f'(limit {self.max_state_lead:.3f} s)')
+        stale = not math.isfinite(age) or age > self.max_state_age
+        if stale or age < -self.max_state_lead:
+            # Without this, a restarted simulator whose step 0 came late (a loaded machine)
+            # would have every later step dropped as older than the dead one's last.
+            self._restarted |= (snap.step == 0 and last is not None
+                                and snap.episode_id == last.episode_id and last.step > 0)
+            why = (f'stale: state is {age:.3f} s old (limit {self.max_state_age:.3f} s)'
+                   if stale else f'future: state is stamped {-age:.3f} s ahead of the clock '
+                                 f'(limit {self.max_state_lead:.3f} s)')
+            return self._fallback(snap.episode_id, snap.step, why)
+        self._restarted = False
         new_episode = (self.buffer.episode_id != snap.episode_id or snap.step == 0
                        or (last is not None and snap.step < last.step))
         if new_episode:
