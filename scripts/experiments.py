@@ -127,12 +127,14 @@ CLEANRL = (('updates_per_step', 1.0), ('warmup_steps', 10_000), ('flush_denormal
 LEARNING_STEPS = (
     ('T-DDPG +TD3', (('ddpg.td3', True), ('ddpg.policy_frequency', 2))),
     ('T-DDPG +TD3 +OU noise 2 s', (('ddpg.exploration_correlation_s', 2.0),)),
-    ('T-DDPG +TD3 +OU +reward x0.01', (('reward_scale', 0.01),)),
-    ('T-DDPG +TD3 +OU +product reward x0.01', (('reward', 'product'),)),
+    ('T-DDPG +TD3 +OU +stable slots', (('stable_slots', True),)),
+    ('T-DDPG +TD3 +OU +slots +reward x0.01', (('reward_scale', 0.01),)),
+    ('T-DDPG +TD3 +OU +slots +product reward x0.01', (('reward', 'product'),)),
 )
 LEARNING_ALONE = (
     ('T-DDPG +OU noise 2 s', (('ddpg.exploration_correlation_s', 2.0),)),
     ('T-DDPG +reward x0.01', (('reward_scale', 0.01),)),
+    ('T-DDPG +stable slots', (('stable_slots', True),)),
 )
 
 

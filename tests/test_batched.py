@@ -21,7 +21,14 @@ from intersection_sim.env import IntersectionEnv
 from intersection_sim.reward import EpisodeLimits, collides
 from intersection_sim.scenario import ScenarioConfig
 from intersection_sim.state import Outcome, TrafficSnapshot, VehicleSnap
-from tmaml_planner.features import FRAME_SIZE, MAX_SLOTS, make_frame, make_frames
+from tmaml_planner.features import (
+    FRAME_SIZE,
+    MAX_SLOTS,
+    make_frame,
+    make_frame_ids,
+    make_frames,
+    make_frames_ids,
+)
 from tmaml_planner.rollout import Episode, run_episodes
 from tmaml_planner.rule_based import GapAcceptancePolicy
 
@@ -193,6 +200,12 @@ def test_make_frames_subset_and_shape():
     np.testing.assert_array_equal(sub, frames[[3, 1]])
     for i in range(4):
         np.testing.assert_allclose(frames[i], make_frame(env.snapshot(i)), atol=FRAME_TOL)
+    # The slots' vehicle ids, as make_frame_ids reads them from the snapshots.
+    both, ids = make_frames_ids(env, [3, 1])
+    np.testing.assert_array_equal(both, sub)
+    for j, i in enumerate([3, 1]):
+        np.testing.assert_array_equal(ids[j], make_frame_ids(env.snapshot(i))[1])
+    assert (ids >= 0).sum() > 4         # vehicles present, not only empty slots
 
 
 def test_step_checks_actions_and_ignores_idle_slots():
@@ -254,12 +267,15 @@ def test_simulator_does_not_import_the_planner():
 
 
 # -- run_episodes on the batched env vs the former loop over IntersectionEnvs ---------------
-def run_episodes_single(seeds, policy, k, config=None, reset_hook=None):
-    """Run the loop run_episodes had before the batched env (one IntersectionEnv per seed)."""
+def run_episodes_single(seeds, policy, k, config=None, reset_hook=None, stable_slots=False):
+    """Run the loop run_episodes had before the batched env (one IntersectionEnv per seed).
+
+    Its states are built as the planner core builds them (make_frame_ids on snapshots).
+    """
     from tmaml_planner.features import FrameBuffer
     from tmaml_planner.rollout import _episode
     envs = [IntersectionEnv(config) for _ in seeds]
-    bufs = [FrameBuffer(k) for _ in seeds]
+    bufs = [FrameBuffer(k, stable_slots) for _ in seeds]
     snaps, nveh = [], []
     for i, (env, seed) in enumerate(zip(envs, seeds, strict=True)):
         snap, info = env.reset(seed=int(seed), options={'episode_id': i})
@@ -267,7 +283,7 @@ def run_episodes_single(seeds, policy, k, config=None, reset_hook=None):
         nveh.append(len(info['task'].vehicles))
         if reset_hook is not None:
             reset_hook(i)
-    states = [bufs[i].push(make_frame(s), i) for i, s in enumerate(snaps)]
+    states = [bufs[i].push(*frame_of(s, i)) for i, s in enumerate(snaps)]
     traj = [[] for _ in seeds]
     out = [None] * len(seeds)
     running = list(range(len(seeds)))
@@ -278,7 +294,7 @@ def run_episodes_single(seeds, policy, k, config=None, reset_hook=None):
         for j, i in enumerate(running):
             a = float(actions[j])
             snap, r, term, trunc, info = envs[i].step(a)
-            nxt = bufs[i].push(make_frame(snap), i)
+            nxt = bufs[i].push(*frame_of(snap, i))
             traj[i].append((states[i], a, r, nxt, float(term)))
             snaps[i], states[i] = snap, nxt
             if term or trunc:
@@ -288,6 +304,11 @@ def run_episodes_single(seeds, policy, k, config=None, reset_hook=None):
                 still.append(i)
         running = still
     return out
+
+
+def frame_of(snap, i):
+    frame, ids = make_frame_ids(snap)
+    return frame, i, ids
 
 
 def assert_episodes_close(a: Episode, b: Episode) -> None:
@@ -301,7 +322,8 @@ def assert_episodes_close(a: Episode, b: Episode) -> None:
         np.testing.assert_allclose(getattr(a, key), getattr(b, key), rtol=1e-6, atol=1e-6)
 
 
-def test_run_episodes_matches_the_single_env_loop_for_a_state_policy():
+@pytest.mark.parametrize('stable_slots', [False, True])
+def test_run_episodes_matches_the_single_env_loop_for_a_state_policy(stable_slots):
     k = 3
     w = np.random.default_rng(0).normal(size=k * FRAME_SIZE)
 
@@ -310,11 +332,15 @@ def test_run_episodes_matches_the_single_env_loop_for_a_state_policy():
 
     cfg = SimConfig(scenario=ScenarioConfig(layouts=('A', 'B', 'C')))
     seeds = list(range(500, 506))
-    new = run_episodes(seeds, policy, k, config=cfg, record=True)
-    old = run_episodes_single(seeds, policy, k, config=cfg)
+    new = run_episodes(seeds, policy, k, config=cfg, record=True, stable_slots=stable_slots)
+    old = run_episodes_single(seeds, policy, k, config=cfg, stable_slots=stable_slots)
     assert [e.seed for e in new] == seeds
     for a, b in zip(new, old, strict=True):
         assert_episodes_close(a, b)
+    if stable_slots:        # the stacking changed the states (and so this policy's driving)
+        plain = run_episodes(seeds, policy, k, config=cfg, record=True)
+        assert any(not np.array_equal(a.states[:len(b.states)], b.states[:len(a.states)])
+                   for a, b in zip(new, plain, strict=True))
 
 
 def test_run_episodes_rule_based_policy_reads_snapshots():

@@ -12,9 +12,11 @@ from tmaml_planner.features import (
     EGO_FEATURES,
     FRAME_SIZE,
     MAX_SLOTS,
+    NO_VEHICLE,
     SLOT_FEATURES,
     FrameBuffer,
     make_frame,
+    make_frame_ids,
 )
 
 N_EGO = len(EGO_FEATURES)
@@ -165,3 +167,64 @@ def test_buffer_rejects_a_wrong_frame_shape_and_keeps_its_frames():
         FrameBuffer(0)
     with pytest.raises(RuntimeError):
         FrameBuffer(1).state()
+
+
+# ==== Stable slots: a vehicle keeps its slot across the frames of a state ==================
+def _swapping_episode(seed_range=range(0, 60)):
+    """Snapshots of an episode in which two consecutive frames order their vehicles apart."""
+    for seed in seed_range:
+        env = IntersectionEnv()
+        snaps = [env.reset(seed=seed)[0]]
+        for _ in range(120):
+            snap, _, term, trunc, _ = env.step(0.5)
+            snaps.append(snap)
+            if term or trunc:
+                break
+        ids = [make_frame_ids(s)[1] for s in snaps]
+        for t in range(1, len(snaps)):
+            shared = set(ids[t].tolist()) & set(ids[t - 1].tolist()) - {NO_VEHICLE}
+            moved = [v for v in shared
+                     if list(ids[t]).index(v) != list(ids[t - 1]).index(v)]
+            if moved:
+                return snaps, t, moved
+    raise AssertionError('no episode swapped two vehicles: the test needs another seed range')
+
+
+def test_make_frame_ids_names_each_slots_vehicle():
+    snap = first_snapshot()
+    frame, ids = make_frame_ids(snap)
+    np.testing.assert_array_equal(frame, make_frame(snap))
+    assert ids.shape == (MAX_SLOTS,) and ids.dtype == np.int64
+    n = min(len(snap.others), MAX_SLOTS)
+    assert set(ids[:n].tolist()) <= {o.id for o in snap.others}
+    assert (ids[n:] == NO_VEHICLE).all()
+    # Slot j's speed is its vehicle's.
+    speeds = {o.id: o.speed for o in snap.others}
+    for j in range(n):
+        assert slot(frame, j)[SPEED] == pytest.approx(min(speeds[int(ids[j])] / 15.0, 1.0),
+                                                      abs=1e-6)
+
+
+def test_stable_slots_keep_each_vehicle_in_its_slot_across_the_frames():
+    snaps, t, moved = _swapping_episode()
+    (f0, i0), (f1, i1) = make_frame_ids(snaps[t - 1]), make_frame_ids(snaps[t])
+    # Per frame (the paper's stacking): the older frame is as it is, a vehicle elsewhere.
+    plain = FrameBuffer(2)
+    plain.push(f0, 0)
+    np.testing.assert_array_equal(plain.push(f1, 0), np.concatenate([f0, f1]))
+    stable = FrameBuffer(2, stable_slots=True)
+    stable.push(f0, 0, i0)
+    state = stable.push(f1, 0, i1)
+    older, newest = state[:FRAME_SIZE], state[FRAME_SIZE:]
+    np.testing.assert_array_equal(newest, f1)
+    np.testing.assert_array_equal(older[:N_EGO], f0[:N_EGO])
+    for j, v in enumerate(i1.tolist()):
+        if v in i0.tolist():        # the same vehicle, as the older frame saw it
+            np.testing.assert_array_equal(slot(older, j), slot(f0, i0.tolist().index(v)))
+        else:                       # not seen then (or an empty slot): zeros
+            np.testing.assert_array_equal(slot(older, j), np.zeros(N_SLOT))
+    j = i1.tolist().index(moved[0])
+    assert not np.array_equal(slot(older, j), slot(f0, j))     # it did move
+    # A stable buffer needs the ids.
+    with pytest.raises(ValueError, match='slot vehicle ids'):
+        FrameBuffer(2, stable_slots=True).push(f0, 0)

@@ -23,8 +23,9 @@ class StubPolicy:
 
     name = 'stub'
 
-    def __init__(self, k=K, value=0.5):
+    def __init__(self, k=K, value=0.5, stable_slots=False):
         self.k = k
+        self.stable_slots = stable_slots
         self.value = value
         self.calls = []
         self.resets = 0

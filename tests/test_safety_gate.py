@@ -116,7 +116,7 @@ def test_a_gated_rusher_waits_for_the_crossing_vehicles_and_passes():
 class Rush:
     """A policy that always floors it."""
 
-    name, k = 'rush', 1
+    name, k, stable_slots = 'rush', 1, False
 
     def reset(self) -> None:
         pass

@@ -236,3 +236,22 @@ def test_reward_scale_scales_the_replay_only_and_product_reward_is_trained_on(tm
         tiny('t_ddpg', reward='fast')
     with pytest.raises(ValueError, match='reward_scale must be a positive number'):
         tiny('t_ddpg', reward_scale=0.0)
+
+
+def test_a_stable_slot_policy_is_deployed_with_the_states_it_was_trained_on(tmp_path):
+    """stable_slots goes into the policy checkpoint; the planner and the evaluation use it."""
+    from tmaml_planner.evaluation import evaluate
+    from tmaml_planner.planner_core import PlannerCore
+    from tmaml_planner.rollout import TEST_BANK_SEED
+    tr = Trainer(tiny('t_ddpg', episodes=4, stable_slots=True), tmp_path, tensorboard=False)
+    tr.train(progress=False)
+    path = tr.save_policy(tmp_path / 'policy.pt')
+    policy = ActorPolicy(path)
+    assert policy.stable_slots and policy.metadata['stable_slots'] is True
+    assert PlannerCore(policy).buffer.stable_slots
+    seeds = [TEST_BANK_SEED + i for i in range(4)]
+    mine = [(e.outcome, e.steps, e.episode_return) for e in tr.evaluate(seeds)]
+    assert [(e.outcome, e.steps, e.episode_return) for e in evaluate(str(path), seeds)] == mine
+    # A checkpoint from before the option (no key) stacks per frame.
+    plain = Trainer(tiny('t_ddpg', episodes=4), tmp_path / 'plain', tensorboard=False)
+    assert not ActorPolicy(plain.save_policy(tmp_path / 'plain.pt')).stable_slots

@@ -16,6 +16,7 @@ test_bank_size: 10          # scenarios of the held-out test bank
 checkpoint_every: 100       # training episodes between resumable checkpoints
 torch_threads: 1
 flush_denormal: false       # true: flush subnormal floats to zero (faster Adam; see TrainConfig)
+stable_slots: false         # true: a vehicle keeps its slot across the frames of a state
 reward: paper               # paper | product (time under a speed limit, see reward.PRODUCT_REWARD)
 reward_scale: 1.0           # rewards x this in the replay (0.01: returns of order one)
 ddpg:

@@ -61,7 +61,8 @@ def evaluate(policy_spec: str, seeds: Sequence[int], config: SimConfig | None = 
         with torch.no_grad():
             return actor(torch.as_tensor(states)).numpy()[:, 0]
 
-    return _run_banked(seeds, lambda n: act, policy.k, config, chunk, gate)
+    return _run_banked(seeds, lambda n: act, policy.k, config, chunk, gate,
+                       stable_slots=policy.stable_slots)
 
 
 def evaluate_rule(params: GapAcceptanceConfig, seeds: Sequence[int],
@@ -85,7 +86,7 @@ def evaluate_rule(params: GapAcceptanceConfig, seeds: Sequence[int],
 def _run_banked(seeds: Sequence[int], make: Callable[[int], Callable[[np.ndarray, Any],
                                                                       np.ndarray]],
                 k: int, config: SimConfig | None, chunk: int,
-                gate: SafetyGate | None) -> list[Episode]:
+                gate: SafetyGate | None, stable_slots: bool = False) -> list[Episode]:
     """Run ``seeds`` in chunks with the policy ``make(chunk size)``, gated if asked."""
     out: list[Episode] = []
     for i in range(0, len(seeds), chunk):
@@ -101,9 +102,9 @@ def _run_banked(seeds: Sequence[int], make: Callable[[int], Callable[[np.ndarray
                     a[j] = d.acceleration
                     vetoes[e] += d.vetoed
                 return a
-            eps = run_episodes(part, gated, k, config=config)
+            eps = run_episodes(part, gated, k, config=config, stable_slots=stable_slots)
         else:
-            eps = run_episodes(part, act, k, config=config)
+            eps = run_episodes(part, act, k, config=config, stable_slots=stable_slots)
         for ep, v in zip(eps, vetoes, strict=True):
             ep.vetoes = v
         out += eps

@@ -11,6 +11,12 @@ Slots are sorted by the vehicle's time to reach its conflict zone with the ego p
 without a conflict, or already past it, come after, ordered by distance to the ego.
 Every feature is divided by the fixed bound in ``BOUNDS`` and clipped to [-1, 1].
 Change anything here and bump ``FRAME_LAYOUT_VERSION``: checkpoints record it.
+
+A k-frame state stacks frames whose slots are each sorted on their own, so a slot may hold
+another vehicle from one frame to the next. With ``stable_slots`` (:class:`FrameBuffer`, a
+training option recorded in checkpoints) the newest frame's order holds for the whole
+state: each older frame's slot ``j`` shows the vehicle of the newest frame's slot ``j``
+(zeros if it was not seen then). The frames themselves do not change.
 """
 
 from __future__ import annotations
@@ -82,12 +88,29 @@ def _slot(snap: TrafficSnapshot, lay: Layout, o: VehicleSnap) -> tuple[float, li
     return key, feats
 
 
+NO_VEHICLE = -1
+"""The vehicle id of an empty slot (:func:`make_frame_ids`)."""
+
+
 def make_frame(snap: TrafficSnapshot) -> np.ndarray:
     """Compute the observation frame of one snapshot (float32, ``FRAME_SIZE``)."""
+    return make_frame_ids(snap)[0]
+
+
+def make_frame_ids(snap: TrafficSnapshot) -> tuple[np.ndarray, np.ndarray]:
+    """Compute the frame of one snapshot and the vehicle id in each of its slots.
+
+    Returns:
+        the frame (float32, ``FRAME_SIZE``) and ``MAX_SLOTS`` ids (int64,
+        :data:`NO_VEHICLE` for an empty slot).
+    """
     lay = get_layout(snap.layout)
     ego = snap.ego
     b = BOUNDS
-    slots = sorted((_slot(snap, lay, o) for o in snap.others), key=lambda kv: kv[0])
+    keyed = sorted(((*_slot(snap, lay, o), o.id) for o in snap.others), key=lambda kv: kv[0])
+    slots = [(key, feats) for key, feats, _ in keyed]
+    ids = np.full(MAX_SLOTS, NO_VEHICLE, dtype=np.int64)
+    ids[:min(len(keyed), MAX_SLOTS)] = [vid for _, _, vid in keyed[:MAX_SLOTS]]
     ego_front = ego.path_s + 0.5 * ego.length
     ahead = [z.ego_in - ego_front for z in lay.conflicts.values()
              if z is not None and ego.path_s - 0.5 * ego.length < z.ego_out]
@@ -102,7 +125,7 @@ def make_frame(snap: TrafficSnapshot) -> np.ndarray:
     for _, feats in slots[:MAX_SLOTS]:
         frame.extend(feats)
     frame.extend([0.0] * (FRAME_SIZE - len(frame)))
-    return np.asarray(frame, dtype=np.float32)
+    return np.asarray(frame, dtype=np.float32), ids
 
 
 def _clip_unit(x: np.ndarray) -> np.ndarray:
@@ -141,6 +164,16 @@ def make_frames(env: BatchedIntersectionEnv,
 
     Returns:
         float32 array ``(len(indices), FRAME_SIZE)``.
+    """
+    return make_frames_ids(env, indices)[0]
+
+
+def make_frames_ids(env: BatchedIntersectionEnv,
+                    indices: Sequence[int] | np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`make_frames` and the slots' vehicle ids, ``(len(indices), MAX_SLOTS)``.
+
+    Row ``j`` equals ``make_frame_ids(env.snapshot(indices[j]))``.
     """
     rows = (np.arange(env.num_envs) if indices is None
             else np.asarray(indices, dtype=np.intp).reshape(-1))
@@ -184,7 +217,31 @@ def make_frames(env: BatchedIntersectionEnv,
     frames = np.zeros((len(rows), FRAME_SIZE), dtype=np.float32)
     frames[:, :len(EGO_FEATURES)] = _clip_unit(ego)
     frames[:, len(EGO_FEATURES):len(EGO_FEATURES) + slots.shape[1]] = slots
-    return frames
+    # The snapshot's vehicle ids are the columns' index + 1 (the ego is 0).
+    ids = np.full((len(rows), MAX_SLOTS), NO_VEHICLE, dtype=np.int64)
+    ids[:, :order.shape[1]] = np.where(active[r, order], order + 1, NO_VEHICLE)
+    return frames, ids
+
+
+_EGO = len(EGO_FEATURES)
+_SLOT = len(SLOT_FEATURES)
+
+
+def restack(frame: np.ndarray, ids: np.ndarray, order: np.ndarray) -> np.ndarray:
+    """``frame`` with its slots laid out as ``order`` (vehicle ids; empty: zeros).
+
+    Slot ``j`` of the result holds the vehicle ``order[j]`` of ``frame`` (its slot whose
+    id that is), or zeros when ``order[j]`` is :data:`NO_VEHICLE` or not in ``frame``.
+    """
+    out = np.zeros_like(frame)
+    out[:_EGO] = frame[:_EGO]
+    where = {int(v): i for i, v in enumerate(ids) if v != NO_VEHICLE}
+    for j, v in enumerate(order):
+        i = where.get(int(v))
+        if i is not None:
+            out[_EGO + j * _SLOT:_EGO + (j + 1) * _SLOT] = frame[_EGO + i * _SLOT:
+                                                                _EGO + (i + 1) * _SLOT]
+    return out
 
 
 class FrameBuffer:
@@ -192,39 +249,63 @@ class FrameBuffer:
 
     At episode start the buffer is padded by repeating the first frame, so a state is
     always ``k * FRAME_SIZE`` long. ``push`` with a different episode id starts afresh.
+    With ``stable_slots`` the older frames are laid out in the newest frame's slot order
+    (:func:`restack`; ``push`` then needs the slots' vehicle ids).
     """
 
-    def __init__(self, k: int) -> None:
+    def __init__(self, k: int, stable_slots: bool = False) -> None:
         """Create an empty buffer of ``k >= 1`` frames."""
         if k < 1:
             raise ValueError(f'k must be >= 1, got {k}')
         self.k = k
+        self.stable_slots = bool(stable_slots)
         self._frames: deque[np.ndarray] = deque(maxlen=k)
+        self._ids: deque[np.ndarray] = deque(maxlen=k)
         self.episode_id: int | None = None
 
     def reset(self) -> None:
         """Forget every frame."""
         self._frames.clear()
+        self._ids.clear()
         self.episode_id = None
 
-    def push(self, frame: np.ndarray, episode_id: int) -> np.ndarray:
-        """Add a frame and return the stacked state (float32, ``k * FRAME_SIZE``)."""
+    def push(self, frame: np.ndarray, episode_id: int,
+             ids: np.ndarray | None = None) -> np.ndarray:
+        """Add a frame (and its slots' vehicle ids) and return the stacked state.
+
+        Returns:
+            float32, ``k * FRAME_SIZE``.
+
+        Raises:
+            ValueError: a frame of the wrong shape, or no ``ids`` with ``stable_slots``.
+        """
         if frame.shape != (FRAME_SIZE,):
             raise ValueError(f'frame has shape {frame.shape}, expected ({FRAME_SIZE},)')
+        if self.stable_slots and (ids is None or np.shape(ids) != (MAX_SLOTS,)):
+            raise ValueError(f'a stable-slot frame buffer needs the {MAX_SLOTS} slot vehicle '
+                             f'ids of each frame (make_frame_ids), got {ids!r}')
         if episode_id != self.episode_id:
             self.reset()
             self.episode_id = episode_id
+        vid = np.asarray(ids if ids is not None else np.full(MAX_SLOTS, NO_VEHICLE))
         if not self._frames:
             self._frames.extend([frame] * self.k)
+            self._ids.extend([vid] * self.k)
         else:
             self._frames.append(frame)
+            self._ids.append(vid)
         return self.state()
 
     def state(self) -> np.ndarray:
         """Return the stacked state of the frames held."""
         if not self._frames:
             raise RuntimeError('the frame buffer is empty')
-        return np.concatenate(list(self._frames)).astype(np.float32, copy=False)
+        frames = list(self._frames)
+        if self.stable_slots:
+            order = self._ids[-1]
+            frames = [restack(f, i, order) for f, i in zip(frames[:-1], list(self._ids)[:-1],
+                                                           strict=True)] + [frames[-1]]
+        return np.concatenate(frames).astype(np.float32, copy=False)
 
     def __len__(self) -> int:
         """Return the number of frames held (``k`` once anything was pushed)."""

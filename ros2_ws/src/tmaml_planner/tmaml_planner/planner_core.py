@@ -37,7 +37,7 @@ from intersection_sim.state import (
     Command,
     TrafficSnapshot,
 )
-from tmaml_planner.features import FrameBuffer, make_frame
+from tmaml_planner.features import FrameBuffer, make_frame_ids
 from tmaml_planner.policies import Policy
 from tmaml_planner.safety_gate import SafetyGate
 
@@ -86,7 +86,7 @@ class PlannerCore:
         self.max_state_lead = max_state_lead
         self.fallback_accel = fallback_accel
         self.gate = gate
-        self.buffer = FrameBuffer(policy.k)
+        self.buffer = FrameBuffer(policy.k, policy.stable_slots)
         self.stats = PlannerStats()
         self._last: Command | None = None
         # A step 0 of the current episode was answered stale or future: the simulator may
@@ -96,12 +96,13 @@ class PlannerCore:
     def set_policy(self, policy: Policy) -> None:
         """Swap the policy between two states.
 
-        With the same ``k`` the frame buffer is kept: the new policy's next state is the one
-        it would have seen had it run since the episode start. With another ``k`` the next
-        state starts a fresh buffer (padded by repeating that state's frame).
+        With the same ``k`` and slot stacking the frame buffer is kept: the new policy's next
+        state is the one it would have seen had it run since the episode start. With another
+        ``k`` (or ``stable_slots``) the next state starts a fresh buffer (padded by repeating
+        that state's frame).
         """
-        if policy.k != self.buffer.k:
-            self.buffer = FrameBuffer(policy.k)
+        if (policy.k, policy.stable_slots) != (self.buffer.k, self.buffer.stable_slots):
+            self.buffer = FrameBuffer(policy.k, policy.stable_slots)
         self.policy = policy
         self.policy.reset()
 
@@ -180,7 +181,8 @@ class PlannerCore:
             self.buffer.reset()
             self.policy.reset()
             self.stats.resets += 1
-        state = self.buffer.push(make_frame(snap), snap.episode_id)
+        frame, ids = make_frame_ids(snap)
+        state = self.buffer.push(frame, snap.episode_id, ids)
         accel = self.policy.act(snap, state)
         if not math.isfinite(accel):
             return self._fallback(snap.episode_id, snap.step,

@@ -35,6 +35,7 @@ class Policy(Protocol):
 
     name: str
     k: int   # frames in the state it expects
+    stable_slots: bool   # its states keep a vehicle in one slot (features.FrameBuffer)
 
     def reset(self) -> None:
         """Start a new episode."""
@@ -51,6 +52,7 @@ class RuleBasedPolicy:
     """
 
     k = 1
+    stable_slots = False
 
     def __init__(self, name: str = 'rule_based') -> None:
         """Create the rule policy ``name``.
@@ -93,6 +95,8 @@ class ActorPolicy:
         check_compatible(meta, path)
         self.metadata = meta
         self.k = int(meta['k'])
+        # Recorded since the option exists; a checkpoint without it stacks per frame.
+        self.stable_slots = bool(meta.get('stable_slots', False))
         self.name = str(meta.get('name', meta['algorithm']))
         state_dict = data.get('actor')
         if not isinstance(state_dict, dict):

@@ -16,7 +16,7 @@ import numpy as np
 
 from intersection_sim.engine import BatchedIntersectionEnv, SimConfig
 from intersection_sim.state import EpisodeResult, TrafficSnapshot
-from tmaml_planner.features import FRAME_SIZE, FrameBuffer, make_frames
+from tmaml_planner.features import FRAME_SIZE, FrameBuffer, make_frames_ids
 
 # Seeds of the scenario banks; disjoint ranges, so no test scenario is ever trained on.
 DEMO_BANK_SEED = 10_000
@@ -91,7 +91,8 @@ class Episode(EpisodeResult):
 
 def run_episodes(seeds: Sequence[int], policy: BatchPolicy, k: int, *,
                  config: SimConfig | None = None, record: bool = False,
-                 reset_hook: Callable[[int], None] | None = None) -> list[Episode]:
+                 reset_hook: Callable[[int], None] | None = None,
+                 stable_slots: bool = False) -> list[Episode]:
     """Run one episode per seed, all side by side, and return them in seed order.
 
     Args:
@@ -102,19 +103,21 @@ def run_episodes(seeds: Sequence[int], policy: BatchPolicy, k: int, *,
         record: keep the transitions (for training).
         reset_hook: called with the index of each episode when it starts (stateful
             policies reset there).
+        stable_slots: stack the frames with the newest frame's slot order
+            (:class:`~tmaml_planner.features.FrameBuffer`).
     """
     if not seeds:
         return []
     env = BatchedIntersectionEnv(len(seeds), config)
-    bufs = [FrameBuffer(k) for _ in seeds]
+    bufs = [FrameBuffer(k, stable_slots) for _ in seeds]
     nveh = []
     for i, seed in enumerate(seeds):
         info = env.reset(i, seed=int(seed), episode_id=i)
         nveh.append(len(info['task'].vehicles))
         if reset_hook is not None:
             reset_hook(i)
-    frames = make_frames(env, range(len(seeds)))
-    states = [bufs[i].push(frames[i], i) for i in range(len(seeds))]
+    frames, ids = make_frames_ids(env, range(len(seeds)))
+    states = [bufs[i].push(frames[i], i, ids[i]) for i in range(len(seeds))]
     traj: list[list[tuple[np.ndarray, float, float, np.ndarray, float]]] = [[] for _ in seeds]
     out: list[Episode | None] = [None] * len(seeds)
     running = list(range(len(seeds)))
@@ -124,10 +127,10 @@ def run_episodes(seeds: Sequence[int], policy: BatchPolicy, k: int, *,
         full = np.zeros(env.num_envs)
         full[running] = actions.reshape(len(running))
         res = env.step(full)
-        frames = make_frames(env, running)
+        frames, ids = make_frames_ids(env, running)
         still = []
         for j, i in enumerate(running):
-            nxt = bufs[i].push(frames[j], i)
+            nxt = bufs[i].push(frames[j], i, ids[j])
             term = bool(res.terminated[i])
             if record:
                 traj[i].append((states[i], float(full[i]), float(res.reward[i]), nxt,

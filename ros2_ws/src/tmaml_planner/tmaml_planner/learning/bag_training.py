@@ -163,7 +163,8 @@ class BagTrainer:
     def _expected(self) -> dict[str, Any]:
         d = self.cfg.ddpg
         return {'frame_layout_version': FRAME_LAYOUT_VERSION, 'frame_size': FRAME_SIZE,
-                'k': self.k, 'hidden': [int(h) for h in d.hidden], 'activation': d.activation}
+                'k': self.k, 'hidden': [int(h) for h in d.hidden], 'activation': d.activation,
+                'stable_slots': self.cfg.stable_slots}
 
     def check_checkpoint(self, meta: dict[str, Any], path: str | os.PathLike[str]) -> None:
         """Raise unless the checkpoint's inputs and network are the trainer's.
@@ -172,15 +173,17 @@ class BagTrainer:
             CheckpointError: naming the checkpoint's and the trainer's values.
         """
         mine = self._expected()
-        theirs = {key: meta.get(key) for key in mine}
+        # A checkpoint from before the stable-slot option stacks its frames per frame.
+        theirs = {key: meta.get(key, False if key == 'stable_slots' else None)
+                  for key in mine}
         if theirs != mine:
             diff = [key for key in mine if theirs[key] != mine[key]]
             raise CheckpointError(
                 f'checkpoint {path} does not match the bags and network of this trainer '
                 f'(differs in {diff}): the checkpoint has {theirs}; the trainer rebuilds '
                 f"the bags' transitions with frame layout version {FRAME_LAYOUT_VERSION} "
-                f'and k={self.k} and expects {mine}. Start without it, or set k and '
-                f"ddpg.hidden / ddpg.activation to the checkpoint's")
+                f'and k={self.k} and expects {mine}. Start without it, or set k, '
+                f"stable_slots and ddpg.hidden / ddpg.activation to the checkpoint's")
 
     def _init_from(self, path: Path) -> None:
         data = load_checkpoint(path)
@@ -236,7 +239,8 @@ class BagTrainer:
         parts: list[Transitions] = []
         for ep in data.episodes:
             try:
-                parts.append(episode_transitions(ep, self.k))
+                parts.append(episode_transitions(ep, self.k,
+                                                 stable_slots=self.cfg.stable_slots))
             except RecordingError as exc:
                 report.skipped.append(str(exc))
         if not parts:
@@ -327,6 +331,7 @@ class BagTrainer:
                              transitions=self.transitions, updates=self.agent.updates,
                              actor_updates=self.agent.actor_updates, seed=cfg.seed,
                              bc_alpha=self.bc_alpha, init=self.init_path,
+                             stable_slots=cfg.stable_slots,
                              train_config=_jsonable(asdict(cfg)), **extra)
 
     def default_name(self) -> str:

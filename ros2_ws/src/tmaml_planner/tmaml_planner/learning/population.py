@@ -669,7 +669,8 @@ class PopulationTrainer:
         meta = make_metadata(m.cfg.algorithm, m.cfg.frames, m.cfg.ddpg.hidden,
                              m.cfg.ddpg.activation, name=name or m.cfg.algorithm,
                              episodes=m.state.episodes, env_steps=m.state.env_steps,
-                             seed=m.cfg.seed, train_config=_jsonable(asdict(m.cfg)))
+                             seed=m.cfg.seed, stable_slots=m.cfg.stable_slots,
+                             train_config=_jsonable(asdict(m.cfg)))
         return save_checkpoint(path, meta, {'actor': self.agent.shadows[i].actor.state_dict()})
 
     # -- acting -----------------------------------------------------------------------------
@@ -731,7 +732,7 @@ class PopulationTrainer:
         """Each member's deterministic episodes on ``seeds`` (nothing is learned)."""
         eps = run_episodes([s for _ in self.members for s in seeds],
                            self._greedy_policy(len(seeds)), self.cfg.frames,
-                           config=self.sim_config)
+                           config=self.sim_config, stable_slots=self.cfg.stable_slots)
         k = len(seeds)
         return [eps[i * k:(i + 1) * k] for i in range(self.n)]
 
@@ -758,7 +759,8 @@ class PopulationTrainer:
         policy = (self._explore_policy(per) if adapted is None
                   else self._query_policy(per, adapted))
         eps = run_episodes([s for mine in seeds for s in mine], policy, self.cfg.frames,
-                           config=self.sim_config, record=True)
+                           config=self.sim_config, record=True,
+                           stable_slots=self.cfg.stable_slots)
         out = [eps[i * per:(i + 1) * per] for i in range(self.n)]
         for m, mine in zip(self.members, out, strict=True):
             for ep in mine:

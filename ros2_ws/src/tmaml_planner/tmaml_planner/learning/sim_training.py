@@ -66,6 +66,9 @@ class TrainConfig:
             five in ``scripts/bench_train.py``: 314 updates/s without, 418 with); the
             arithmetic changes only for values below about 1e-38. Off by default so that
             runs made before it repeat bit for bit.
+        stable_slots: states keep a vehicle in the same slot across their frames (the
+            newest frame's order, :class:`~tmaml_planner.features.FrameBuffer`); recorded
+            in the policy checkpoint, so the planner stacks its states the same way.
         reward: the reward trained on, a name of ``intersection_sim.reward.REWARDS``:
             ``paper`` (the simulator's as configured) or ``product``
             (:data:`~intersection_sim.reward.PRODUCT_REWARD`: time under a speed limit).
@@ -90,6 +93,7 @@ class TrainConfig:
     checkpoint_every: int = 100
     torch_threads: int = 1
     flush_denormal: bool = False
+    stable_slots: bool = False
     reward: str = 'paper'
     reward_scale: float = 1.0
     ddpg: DDPGConfig = field(default_factory=DDPGConfig)
@@ -254,7 +258,8 @@ class Trainer:
         meta = make_metadata(self.cfg.algorithm, self.cfg.frames, self.cfg.ddpg.hidden,
                              self.cfg.ddpg.activation, name=name or self.cfg.algorithm,
                              episodes=self.state.episodes, env_steps=self.state.env_steps,
-                             seed=self.cfg.seed, train_config=_jsonable(asdict(self.cfg)))
+                             seed=self.cfg.seed, stable_slots=self.cfg.stable_slots,
+                             train_config=_jsonable(asdict(self.cfg)))
         return save_checkpoint(path, meta, {'actor': self.agent.actor.state_dict()})
 
     # -- acting --------------------------------------------------------------------------
@@ -292,7 +297,8 @@ class Trainer:
     def _collect(self, seeds: list[int],
                  actors: Sequence[torch.nn.Module] | None = None) -> list[Episode]:
         eps = run_episodes(seeds, self._explore_policy(actors), self.cfg.frames,
-                           config=self.sim_config, record=True)
+                           config=self.sim_config, record=True,
+                           stable_slots=self.cfg.stable_slots)
         for ep in eps:
             self.replay.add(ep.states, ep.actions, ep.rewards * self.cfg.reward_scale,
                             ep.next_states, ep.terminals)
@@ -335,7 +341,7 @@ class Trainer:
     def evaluate(self, seeds: list[int]) -> list[Episode]:
         """Deterministic episodes of the current actor (nothing is learned)."""
         return run_episodes(seeds, self._greedy_policy(), self.cfg.frames,
-                            config=self.sim_config)
+                            config=self.sim_config, stable_slots=self.cfg.stable_slots)
 
     # -- the loop ------------------------------------------------------------------------
     def train(self, progress: bool = True, stop_after: int | None = None) -> TrainState:

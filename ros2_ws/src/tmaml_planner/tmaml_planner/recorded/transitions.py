@@ -20,7 +20,7 @@ import numpy as np
 from intersection_sim.conversions import check_acceleration
 from intersection_sim.reward import EpisodeLimits, RewardConfig, outcome_of, reward
 from intersection_sim.state import COMFORTABLE_STOP, Outcome, TrafficSnapshot
-from tmaml_planner.features import FRAME_SIZE, FrameBuffer, make_frame
+from tmaml_planner.features import FRAME_SIZE, FrameBuffer, make_frame_ids
 
 
 class RecordingError(ValueError):
@@ -74,10 +74,19 @@ def applied_action(ep: RecordedEpisode, step: int) -> tuple[float, bool]:
     return float(cmd), False
 
 
+def _frame(snap: TrafficSnapshot, episode_id: int) -> tuple[np.ndarray, int, np.ndarray]:
+    frame, ids = make_frame_ids(snap)
+    return frame, episode_id, ids
+
+
 def episode_transitions(ep: RecordedEpisode, k: int,
                         reward_config: RewardConfig | None = None,
-                        limits: EpisodeLimits | None = None) -> Transitions:
+                        limits: EpisodeLimits | None = None,
+                        stable_slots: bool = False) -> Transitions:
     """Rebuild the k-frame transitions of a recorded episode.
+
+    ``stable_slots``: stack the frames as :class:`~tmaml_planner.features.FrameBuffer`
+    does with it (the newest frame's slot order).
 
     Raises:
         RecordingError: no states, a gap in the steps, or a state recorded after the
@@ -95,8 +104,8 @@ def episode_transitions(ep: RecordedEpisode, k: int,
         raise RecordingError(f'{where}: states are not the consecutive steps 0..n '
                              f'(first {steps[0]}, breaks before {gaps[:5]}); a dropped '
                              f'message or a partial recording')
-    buf = FrameBuffer(k)
-    state = buf.push(make_frame(snaps[0]), ep.episode_id)
+    buf = FrameBuffer(k, stable_slots)
+    state = buf.push(*_frame(snaps[0], ep.episode_id))
     n = len(snaps) - 1
     out_s = np.zeros((n, k * FRAME_SIZE), np.float32)
     out_n = np.zeros_like(out_s)
@@ -108,7 +117,7 @@ def episode_transitions(ep: RecordedEpisode, k: int,
     for t in range(n):
         prev, cur = snaps[t], snaps[t + 1]
         outcome = outcome_of(cur, limits)
-        nxt = buf.push(make_frame(cur), ep.episode_id)
+        nxt = buf.push(*_frame(cur, ep.episode_id))
         a, fell_back = applied_action(ep, t)
         fallbacks += fell_back
         out_s[t], out_n[t], acts[t] = state, nxt, a
