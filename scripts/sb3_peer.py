@@ -1,0 +1,165 @@
+"""Stable-Baselines3's TD3 and DDPG on our simulator: the check of our implementations.
+
+An independent implementation trained on the same states, scenarios and budget as our
+models (issue 10, item 4). ``train`` runs SB3 on :mod:`tmaml_planner.gym_env`'s environment
+(``tmaml/UnprotectedLeftTurn-v0`` with the k-frame state of T-DDPG, k = 4; DDPG's k = 1
+with ``--k 1``), on our training scenarios (``training_seed(seed, i)`` for episode ``i``) and
+for the same number of episodes, with the settings of our ``cleanrl`` preset where SB3 has
+them: 128-128 networks, batch 128, Adam at 3e-4, gamma 0.99, tau 0.005, one gradient step per
+environment step after 10,000 random steps, Gaussian exploration of 0.9 m/s^2 std
+(SB3 adds its noise in the [-1, 1] scaled space: 0.2 of the 4.5 m/s^2 half range). TD3 keeps
+SB3's own defaults for its delay and target smoothing (2, 0.2, 0.5), as our ``ddpg.td3``.
+
+SB3's actor is ``tanh(mlp(s))`` rescaled to [-6, 3]: the network of our ``Actor``, so the
+trained actor is exported as a planner checkpoint (``policy.pt``). planner_node, ``bag_eval``
+and ``experiments.py`` run it as they run ours; ``eval`` scores it on the test banks.
+
+    scripts/in_env.sh python scripts/sb3_peer.py train --algo td3 --seed 0
+    scripts/in_env.sh python scripts/sb3_peer.py eval runs/sb3/td3-k4-s0/policy.pt
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+import tyro
+
+ROOT = Path(__file__).resolve().parents[1]
+_SRC = ROOT / 'ros2_ws' / 'src'
+sys.path[:0] = [str(_SRC / 'intersection_sim'), str(_SRC / 'tmaml_planner')]
+
+from tmaml_planner.checkpoint import make_metadata, save_checkpoint  # noqa: E402
+from tmaml_planner.evaluation import bank, evaluate, summary  # noqa: E402
+from tmaml_planner.gym_env import make_env  # noqa: E402
+from tmaml_planner.rollout import (  # noqa: E402
+    FINAL_BANK_1000_SEED,
+    FINAL_BANK_3000_SEED,
+    training_seed,
+)
+
+RUNS = ROOT / 'runs' / 'sb3'
+NOISE_SCALED = 0.2          # SB3's action space is [-1, 1]: 0.2 x 4.5 m/s^2 = 0.9 m/s^2
+
+
+@dataclass(frozen=True)
+class Train:
+    """Train SB3's TD3 or DDPG on the simulator and export its actor.
+
+    Attributes:
+        algo: td3 or ddpg (SB3's).
+        seed: run seed (SB3's networks and noise; our training scenarios of that seed).
+        episodes: training budget in episodes (ours: 2000).
+        k: frames per state (4, T-DDPG's; 1, DDPG's).
+        learning_starts: random steps before learning (our cleanrl preset's 10,000).
+        hidden: hidden layer sizes of actor and critics.
+        out: output folder (default runs/sb3/<algo>-k<k>-s<seed>).
+        torch_threads: torch threads.
+    """
+
+    algo: Literal['td3', 'ddpg'] = 'td3'
+    seed: int = 0
+    episodes: int = 2000
+    k: int = 4
+    learning_starts: int = 10_000
+    hidden: tuple[int, ...] = (128, 128)
+    out: Path | None = None
+    torch_threads: int = 1
+
+
+@dataclass(frozen=True)
+class Eval:
+    """Score an exported policy on the 1000- and the 3000-scenario test banks.
+
+    Attributes:
+        policy: a policy.pt written by ``train``.
+        banks: bank sizes to run (1000: seeds 600000-, 3000: seeds 900000-).
+    """
+
+    policy: tyro.conf.Positional[Path]
+    banks: tuple[int, ...] = (1000, 3000)
+
+
+def export_actor(model: object, path: Path, algo: str, k: int, hidden: tuple[int, ...],
+                 **extra: object) -> Path:
+    """Write an SB3 TD3/DDPG actor as a planner checkpoint (our ``Actor``'s layout).
+
+    SB3's ``actor.mu`` is ``Linear, ReLU, ..., Linear, Tanh``; ours is the same ``Linear``
+    layers (``net.0``, ``net.2``, ...) with the tanh and the rescaling in ``forward``.
+    """
+    mu = model.actor.mu  # type: ignore[attr-defined]
+    linears = [m for m in mu if isinstance(m, torch.nn.Linear)]
+    if len(linears) != len(hidden) + 1:
+        raise ValueError(f'the SB3 actor has {len(linears)} linear layers, expected '
+                         f'{len(hidden) + 1} for hidden {hidden}')
+    state = {}
+    for i, lin in enumerate(linears):
+        state[f'net.{2 * i}.weight'] = lin.weight.detach().cpu().clone()
+        state[f'net.{2 * i}.bias'] = lin.bias.detach().cpu().clone()
+    meta = make_metadata('t_ddpg' if k > 1 else 'ddpg', k, hidden, 'relu',
+                         name=f'sb3_{algo}', peer='stable-baselines3', **extra)
+    return save_checkpoint(path, meta, {'actor': state})
+
+
+def train(args: Train) -> Path:
+    """Train, save SB3's model (``model.zip``) and the planner checkpoint (``policy.pt``)."""
+    from stable_baselines3 import DDPG, TD3
+    from stable_baselines3.common.callbacks import StopTrainingOnMaxEpisodes
+    from stable_baselines3.common.noise import NormalActionNoise
+    torch.set_num_threads(args.torch_threads)
+    out = args.out or RUNS / f'{args.algo}-k{args.k}-s{args.seed}'
+    out.mkdir(parents=True, exist_ok=True)
+    env = make_env(args.k, scenario_seeds=lambda i: training_seed(args.seed, i))
+    cls = TD3 if args.algo == 'td3' else DDPG
+    model = cls('MlpPolicy', env, learning_rate=3e-4, buffer_size=300_000,
+                learning_starts=args.learning_starts, batch_size=128, tau=0.005,
+                gamma=0.99, train_freq=1, gradient_steps=1,
+                action_noise=NormalActionNoise(np.zeros(1), NOISE_SCALED * np.ones(1)),
+                policy_kwargs={'net_arch': list(args.hidden)}, seed=args.seed, verbose=0,
+                device='cpu')
+    t0 = time.monotonic()
+    model.learn(total_timesteps=args.episodes * 300,   # an upper bound: 300 steps at most
+                callback=StopTrainingOnMaxEpisodes(args.episodes))
+    wall = time.monotonic() - t0
+    model.save(out / 'model.zip')
+    path = export_actor(model, out / 'policy.pt', args.algo, args.k, args.hidden,
+                        seed=args.seed, episodes=args.episodes,
+                        env_steps=int(model.num_timesteps), wall_time_s=round(wall, 1))
+    print(f'sb3 {args.algo} seed {args.seed}: {args.episodes} episodes, '
+          f'{model.num_timesteps} steps, {wall:.0f} s; policy {path}')
+    return path
+
+
+def score(args: Eval) -> dict[str, object]:
+    """Evaluate on the banks; print and write ``eval.json`` beside the policy."""
+    firsts = {1000: FINAL_BANK_1000_SEED, 3000: FINAL_BANK_3000_SEED}
+    results = {}
+    for n in args.banks:
+        if n not in firsts:
+            raise SystemExit(f'--banks: {n} is not a test bank; use 1000 and/or 3000')
+        results[str(n)] = summary(str(args.policy),
+                                  evaluate(str(args.policy), bank(firsts[n], n)))
+    path = args.policy.parent / 'eval.json'
+    path.write_text(json.dumps(results, indent=2) + '\n')
+    print(json.dumps(results, indent=2))
+    return results
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Parse the command line and run."""
+    cmd = tyro.extras.subcommand_cli_from_dict({'train': Train, 'eval': Eval},
+                                               description=__doc__, args=argv)
+    if isinstance(cmd, Train):
+        train(cmd)
+    else:
+        score(cmd)
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,95 @@
+"""The simulator as a Gymnasium environment, and Stable-Baselines3 trained on it (the peer)."""
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from intersection_sim.env import IntersectionEnv
+from tmaml_planner.features import FRAME_SIZE, make_frame
+from tmaml_planner.gym_env import ENV_ID, LeftTurnEnv, make_env
+from tmaml_planner.policies import ActorPolicy
+from tmaml_planner.rollout import run_episodes, training_seed
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _script(name: str):
+    spec = importlib.util.spec_from_file_location(name, ROOT / 'scripts' / f'{name}.py')
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.filterwarnings('ignore::UserWarning')     # the checker's advice on Box ranges
+def test_env_checker_passes_on_the_registered_env_and_the_k_frame_state():
+    env = gymnasium.make(ENV_ID)
+    assert isinstance(env.unwrapped, LeftTurnEnv)
+    check_env(env.unwrapped)
+    wrapped = make_env(k=4, stable_slots=True)
+    check_env(wrapped)
+    assert wrapped.observation_space.shape == (4 * FRAME_SIZE,)
+    assert wrapped.action_space.low[0] == -6.0 and wrapped.action_space.high[0] == 3.0
+
+
+def test_an_episode_is_the_simulators_and_the_state_is_the_trainers():
+    """The same scenario and actions: IntersectionEnv's episode, run_episodes' states."""
+    seed, k = 1_000_123, 4
+    w = np.random.default_rng(0).normal(size=k * FRAME_SIZE)
+
+    def act(state: np.ndarray) -> float:
+        return float(4.0 * np.tanh(state @ w))
+
+    env = make_env(k=k)
+    state, info = env.reset(options={'scenario_seed': seed})
+    assert info['scenario_seed'] == seed
+    sim = IntersectionEnv()
+    snap, _ = sim.reset(seed=seed, options={'episode_id': 0})
+    np.testing.assert_array_equal(state[-FRAME_SIZE:], make_frame(snap))
+    states, total, done = [state], 0.0, False
+    while not done:
+        a = act(state)
+        state, r, term, trunc, info = env.step(np.array([a], dtype=np.float32))
+        snap, r_sim, term_sim, trunc_sim, _ = sim.step(float(np.float32(a)))
+        assert (r, term, trunc) == (r_sim, term_sim, trunc_sim)
+        total += r
+        done = term or trunc
+        if not done:
+            states.append(state)
+    ep, = run_episodes([seed], lambda s, _: np.array([float(np.float32(act(x))) for x in s]),
+                       k, record=True)
+    assert ep.steps == len(states) and total == pytest.approx(ep.episode_return)
+    np.testing.assert_allclose(np.stack(states), ep.states, atol=1e-6)
+    assert info['outcome'] == ep.outcome
+
+
+def test_scenarios_come_from_the_given_seeds_in_order_or_from_resets_seed():
+    env = make_env(k=1, scenario_seeds=lambda i: training_seed(3, i))
+    got = [env.reset()[1]['scenario_seed'] for _ in range(3)]
+    assert got == [training_seed(3, i) for i in range(3)]
+    a, b = make_env(), make_env()
+    assert a.reset(seed=7)[1]['scenario_seed'] == b.reset(seed=7)[1]['scenario_seed']
+    assert a.reset()[1]['scenario_seed'] == b.reset()[1]['scenario_seed']
+
+
+@pytest.mark.parametrize('algo,k', [('td3', 4), ('ddpg', 1)])
+def test_sb3_trains_on_it_and_its_actor_is_a_planner_checkpoint(tmp_path, algo, k):
+    peer = _script('sb3_peer')
+    path = peer.train(peer.Train(algo=algo, seed=1, episodes=2, k=k, learning_starts=150,
+                                 hidden=(32, 32), out=tmp_path))
+    from stable_baselines3 import DDPG, TD3
+    model = (TD3 if algo == 'td3' else DDPG).load(tmp_path / 'model.zip', device='cpu')
+    assert model.num_timesteps > 150            # it learned after the random steps
+    policy = ActorPolicy(path)
+    assert (policy.k, policy.name, policy.metadata['peer']) == (k, f'sb3_{algo}',
+                                                                 'stable-baselines3')
+    states = np.random.default_rng(0).uniform(-1, 1, size=(64, k * FRAME_SIZE))
+    theirs, _ = model.predict(states.astype(np.float32), deterministic=True)
+    ours = [policy.act(None, s.astype(np.float32)) for s in states]
+    np.testing.assert_allclose(ours, theirs[:, 0], atol=1e-5)
+    assert np.ptp(ours) > 0                      # not a constant: the comparison means something
