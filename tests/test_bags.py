@@ -752,12 +752,15 @@ def test_sim_node_stopped_by_a_signal_leaves_a_bag(bed: RosTestbed, sig: int) ->
         assert (e1 == e0 and s1 == s0 + 1) or (e1 == e0 + 1 and s1 == 0), (e0, s0, e1, s1)
 
 
+@pytest.mark.parametrize('added', [
+    ('duplicate_commands', 'late_commands', 'mismatched_commands', 'vetoes'),   # the first
+    ('vetoes',),                    # the release with the ignored-command counters
+])
 def test_a_bag_with_the_earlier_episode_event_is_read_with_the_new_counters_zero(
-        tmp_path: Path) -> None:
-    """Bags recorded before the ignored-command counters keep working (they read 0)."""
+        tmp_path: Path, added: tuple[str, ...]) -> None:
+    """Bags recorded before counters were added keep working (those read 0)."""
     defs = message_definitions()
     name = 'tmaml_msgs/msg/EpisodeEvent'
-    added = ('duplicate_commands', 'late_commands', 'mismatched_commands')
     old_text = ''.join(line for line in defs.texts[name].splitlines(keepends=True)
                        if not line.startswith(tuple(f'uint32 {f}' for f in added)))
     store = get_typestore(Stores.ROS2_JAZZY)
@@ -770,7 +773,7 @@ def test_a_bag_with_the_earlier_episode_event_is_read_with_the_new_counters_zero
     (res,) = got.events()
     assert (res.episode_id, res.seed, res.outcome, res.steps, res.rejected_commands) == \
         (4, 77, Outcome.PASSED, 12, 2)
-    assert (res.duplicate_commands, res.late_commands, res.mismatched_commands) == (0, 0, 0)
+    assert all(getattr(res, f) == 0 for f in added)
     assert any('earlier tmaml_msgs/msg/EpisodeEvent without' in w.message and
                'those read 0' in w.message for w in got.warnings), got.warnings
     info = bag_info(tmp_path / 'old')

@@ -44,6 +44,12 @@ def test_demo_prints_the_table_and_the_json_path_last(tmp_path, policy):
     assert data['pass_rate'] + data['collision_rate'] + data['timeout_rate'] == pytest.approx(1)
     table = next(line for line in lines if line.startswith(policy))
     assert f'{100 * data["pass_rate"]:.1f}%' in table
+    # The gate's vetoes: counted by the simulator per episode, in the bag, the JSON and the
+    # table's last column.
+    head = next(line for line in lines if line.startswith('policy'))
+    assert head.split()[-1] == 'vetoes/ep' and data['safety_gate'] is True
+    assert data['vetoes_per_episode'] == pytest.approx(sum(e.vetoes for e in ends) / 3)
+    assert table.split()[-1] == f'{data["vetoes_per_episode"]:.2f}'
 
 
 def test_demo_prints_the_random_domain_it_picked(tmp_path):

@@ -32,12 +32,12 @@ def test_wilson_interval_edges():
 
 RESULTS = [
     {'outcome': Outcome.PASSED, 'duration': 8.0, 'min_ttc': 2.0, 'max_abs_jerk': 1.0,
-     'fallback_steps': 2},
+     'fallback_steps': 2, 'vetoes': 4},
     {'outcome': Outcome.PASSED, 'duration': 10.0, 'min_ttc': None, 'max_abs_jerk': 3.0},
     {'outcome': Outcome.PASSED, 'duration': 12.5, 'min_ttc': math.inf},
     {'outcome': Outcome.COLLISION, 'duration': 4.0, 'min_ttc': 0.0, 'max_abs_jerk': 8.0,
      'fallback_steps': 1},
-    {'outcome': Outcome.TIMEOUT, 'duration': 30.0, 'min_ttc': 4.0},
+    {'outcome': Outcome.TIMEOUT, 'duration': 30.0, 'min_ttc': 4.0, 'vetoes': 1},
 ]
 
 
@@ -53,6 +53,8 @@ def test_summarize_rates_and_means_on_a_hand_made_list():
     assert s['mean_min_ttc_s'] == pytest.approx((2.0 + 0.0 + 4.0) / 3)         # finite only
     assert s['mean_max_abs_jerk'] == pytest.approx(4.0)
     assert s['fallback_steps'] == 3
+    assert s['vetoes_per_episode'] == pytest.approx(5 / 5)        # absent: none
+    assert s['vetoed_episode_share'] == pytest.approx(2 / 5)
 
 
 def test_summarize_without_passes_or_results():
@@ -69,7 +71,9 @@ def test_format_table_has_one_row_per_policy():
     lines = table.splitlines()
     assert len(lines) == 4
     assert lines[2].startswith('demo') and '60.0%' in lines[2] and '10.17 s' in lines[2]
-    assert lines[3].startswith('crash') and '100.0%' in lines[3] and lines[3].endswith('-')
+    assert lines[3].startswith('crash') and '100.0%' in lines[3]
+    assert lines[0].split()[-1] == 'vetoes/ep'
+    assert lines[2].split()[-1] == '1.00' and lines[3].split()[-2:] == ['-', '0.00']
 
 
 def test_format_table_keeps_columns_apart_at_100_percent():

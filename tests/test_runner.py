@@ -140,6 +140,15 @@ def test_lockstep_a_command_for_the_current_step_steps_at_once():
     assert runner.result.policy == 'actor' and runner.result.fallback_steps == 0
 
 
+def test_commands_the_safety_gate_changed_are_counted_as_vetoes():
+    runner, _ = started()
+    runner.on_command(cmd(runner, 0.5))
+    runner.on_command(cmd(runner, -2.0, reason='gate: stop before the zone: vehicle 3'))
+    runner.on_command(cmd(runner, -6.0, fallback=True, reason='stale: gate: not a veto'))
+    assert runner.result.vetoes == 1 and runner.result.fallback_steps == 1
+    assert runner.result.as_dict()['vetoes'] == 1
+
+
 def test_lockstep_wrong_step_and_duplicate_commands_are_ignored():
     runner, _ = started()
     wrong = runner.on_command(cmd(runner, step=3))

@@ -102,7 +102,7 @@ def snapshot_from_msg(m: Any) -> TrafficSnapshot:
 
 _EVENT_INTS = ('episode_id', 'seed', 'outcome', 'num_vehicles', 'steps', 'fallback_steps',
                'rejected_commands', 'duplicate_commands', 'late_commands',
-               'mismatched_commands')
+               'mismatched_commands', 'vetoes')
 _EVENT_FLOATS = ('duration', 'episode_return', 'min_ttc', 'max_abs_jerk')
 
 

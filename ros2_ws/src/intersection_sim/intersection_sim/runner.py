@@ -371,6 +371,8 @@ class SimRunner:
             snap, ended = self.advance(cmd.acceleration, cmd.policy)
             if cmd.fallback and self.result is not None:
                 self.result.fallback_steps += 1    # the planner's own fallback counts too
+            if cmd.vetoed and self.result is not None:
+                self.result.vetoes += 1
         start = None
         if ended is not None:
             self.all_done = self.finished

@@ -74,6 +74,10 @@ SOURCE_POLICY = 0     # tmaml_msgs/AccelCommand.SOURCE_POLICY
 SOURCE_FALLBACK = 1   # tmaml_msgs/AccelCommand.SOURCE_FALLBACK
 
 
+GATE_REASON_PREFIX = 'gate: '
+"""How the ``reason`` of a command the planner's safety gate changed begins."""
+
+
 @dataclass(frozen=True)
 class Command:
     """An acceleration command for one state (mirrors tmaml_msgs/AccelCommand).
@@ -98,6 +102,11 @@ class Command:
     policy: str = ''
     reason: str = ''
     stamp: tuple[int, int] | None = None
+
+    @property
+    def vetoed(self) -> bool:
+        """Whether the planner's safety gate changed the policy's proposal."""
+        return self.source == SOURCE_POLICY and self.reason.startswith(GATE_REASON_PREFIX)
 
     @property
     def fallback(self) -> bool:
@@ -138,6 +147,8 @@ class EpisodeResult:
             comfortable stop (or, lockstep, a fallback answering a superseded state copy).
         mismatched_commands: commands ignored because they name a step not reached yet or
             another episode.
+        vetoes: steps driven by a command the planner's safety gate had changed (its
+            ``reason`` starts with :data:`GATE_REASON_PREFIX`).
     """
 
     episode_id: int = 0
@@ -156,6 +167,7 @@ class EpisodeResult:
     duplicate_commands: int = 0
     late_commands: int = 0
     mismatched_commands: int = 0
+    vetoes: int = 0
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-friendly dict of the fields above, ``outcome_name`` added.

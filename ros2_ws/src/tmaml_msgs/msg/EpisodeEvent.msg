@@ -28,3 +28,5 @@ uint32 duplicate_commands  # commands ignored: their step already had one (the f
 uint32 late_commands       # commands ignored: their step was driven without them (they came
                            # after the tick), or a fallback answering a superseded state copy
 uint32 mismatched_commands # commands ignored: a step not reached yet, or another episode
+uint32 vetoes              # steps driven by a command the planner's safety gate changed
+                           # (its reason starts with "gate: ")

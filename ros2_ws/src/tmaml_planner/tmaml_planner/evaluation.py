@@ -113,11 +113,7 @@ def _run_banked(seeds: Sequence[int], make: Callable[[int], Callable[[np.ndarray
 
 def summary(policy_name: str, episodes: Sequence[Episode]) -> dict[str, Any]:
     """:func:`tmaml_planner.metrics.summarize` of evaluated episodes, with the gate's vetoes."""
-    out = summarize([e.as_dict() for e in episodes], policy=policy_name)
-    n = len(episodes)
-    out['vetoes_per_episode'] = sum(e.vetoes for e in episodes) / n if n else 0.0
-    out['vetoed_episode_share'] = sum(e.vetoes > 0 for e in episodes) / n if n else 0.0
-    return out
+    return summarize([e.as_dict() for e in episodes], policy=policy_name)
 
 
 def early_test_return(test_returns: Sequence[float]) -> float:

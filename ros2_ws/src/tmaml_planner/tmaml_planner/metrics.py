@@ -88,13 +88,17 @@ def summarize(results: Iterable[Mapping[str, Any]], policy: str) -> dict[str, An
         'mean_min_ttc_s': sum(ttcs) / len(ttcs) if ttcs else None,
         'mean_max_abs_jerk': sum(jerks) / len(jerks) if jerks else None,
         'fallback_steps': sum(int(r.get('fallback_steps', 0)) for r in rs),
+        # Steps whose command the safety gate changed (0 without a gate, or in results
+        # recorded before it).
+        'vetoes_per_episode': sum(int(r.get('vetoes', 0)) for r in rs) / n if n else 0.0,
+        'vetoed_episode_share': sum(int(r.get('vetoes', 0)) > 0 for r in rs) / n if n else 0.0,
     }
 
 
 def format_table(rows: list[dict[str, Any]]) -> str:
     """Format :func:`summarize` outputs as a fixed-width table, one row per policy."""
     head = (f'{"policy":<22}{"scenarios":>10}{"pass":>18}{"collision":>18}{"timeout":>18}'
-            f'{"time to pass":>14}')
+            f'{"time to pass":>14}{"vetoes/ep":>11}')
     lines = [head, '-' * len(head)]
 
     def pct(row: dict[str, Any], key: str) -> str:
@@ -105,7 +109,8 @@ def format_table(rows: list[dict[str, Any]]) -> str:
         t = r['mean_time_to_pass_s']
         lines.append(f'{r["policy"]:<22}{r["scenarios"]:>10}{pct(r, "pass_rate"):>18}'
                      f'{pct(r, "collision_rate"):>18}{pct(r, "timeout_rate"):>18}'
-                     f'{(f"{t:.2f} s" if t is not None else "-"):>14}')
+                     f'{(f"{t:.2f} s" if t is not None else "-"):>14}'
+                     f'{r.get("vetoes_per_episode", 0.0):>11.2f}')
     return '\n'.join(lines)
 
 

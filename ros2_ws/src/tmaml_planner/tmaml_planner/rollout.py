@@ -80,8 +80,6 @@ class Episode(EpisodeResult):
     trainers keep outcomes in states that ``torch.load(weights_only=True)`` reads back.
     """
 
-    vetoes: int = 0       # actions the safety gate changed (evaluation with a gate)
-
     states: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float32))
     actions: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
     rewards: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 from intersection_sim.layout import ConflictZone
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN
+from intersection_sim.state import GATE_REASON_PREFIX as GATE
 from intersection_sim.state import TrafficSnapshot
 from tmaml_planner.rule_based import occupancy
 
@@ -151,7 +152,7 @@ class SafetyGate:
         reason = ''
         if a > cap_accel:
             a = max(cap_accel, ACTION_MIN)
-            reason = f'gate: speed capped at {cfg.speed_cap:g} m/s (a conflict is pending)'
+            reason = f'{GATE}speed capped at {cfg.speed_cap:g} m/s (a conflict is pending)'
         bad = self._violations(snap, conflicts, a)
         if not bad:
             return _decision(proposal, a, reason)
@@ -170,9 +171,9 @@ class SafetyGate:
             if ego.speed < 0.05 or ego.speed ** 2 <= 2.0 * cfg.max_brake * room:
                 stop = min(a, self._stop_command(ego.speed, max(to_zone - cfg.stop_margin,
                                                              0.0)))
-                return _decision(proposal, stop, f'gate: stop before the zone: {what}')
+                return _decision(proposal, stop, f'{GATE}stop before the zone: {what}')
         go = max(a, min(cfg.clear_accel, max(cap_accel, 0.0), ACTION_MAX))
-        return _decision(proposal, go, f'gate: clear the zone: {what}')
+        return _decision(proposal, go, f'{GATE}clear the zone: {what}')
 
     def _stop_command(self, v: float, gap: float) -> float:
         """Return the rule's braking towards a stop ``gap`` m ahead (never accelerating).

@@ -149,7 +149,7 @@ def _locate(bag: Path) -> tuple[Path, list[Path], dict[str, Any] | None]:
 # only these, at the end, is still read (with its own definition; the fields read 0).
 ADDED_FIELDS = {
     'tmaml_msgs/msg/EpisodeEvent': ('duplicate_commands', 'late_commands',
-                                    'mismatched_commands'),
+                                    'mismatched_commands', 'vetoes'),
 }
 
 

@@ -200,7 +200,7 @@ class LaunchOptions:
     """
 
     policy: str = DEFAULT_POLICY
-    episodes: int = 30
+    episodes: int = 100
     seed: int = DEMO_BANK_SEED
     layouts: str = 'A'
     mode: Literal['lockstep', 'realtime'] = 'lockstep'

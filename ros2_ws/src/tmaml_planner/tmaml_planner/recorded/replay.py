@@ -229,6 +229,7 @@ def replay_episode(ep: RecordedEpisode, core: PlannerCore, config: SimConfig | N
         if cmd is None:     # cannot happen: the steps of an episode only go up
             raise ReplayError(f'episode {ep.episode_id}: the planner dropped step {t}')
         res.fallback_steps += cmd.source == SOURCE_FALLBACK
+        res.vetoes += cmd.vetoed
         s, v, a = ego_step(s, v, cmd.acceleration, config)
         logged = states[t + 1]
         cur = TrafficSnapshot(step=logged.step, episode_id=logged.episode_id,
@@ -288,7 +289,8 @@ def logged_results(data: ReplayData, config: SimConfig | None = None) -> list[Ep
             min_ttc=min(min_ttc(s, config.ttc_radius_margin) for s in states),
             max_abs_jerk=jerk,
             fallback_steps=event.fallback_steps if event is not None else 0,
-            rejected_commands=event.rejected_commands if event is not None else 0))
+            rejected_commands=event.rejected_commands if event is not None else 0,
+            vetoes=event.vetoes if event is not None else 0))
     return out
 
 
