@@ -4,11 +4,12 @@ Policies: the rule with Autoware's margins (``rule_based``), the rule tuned on t
 validation bank (``rule_tuned``, scripts/tune_rule.py) and the shipped seed-0 actors
 (``ddpg``, ``t_ddpg``, ``t_maml_ddpg``); each deterministic, ungated and gated
 (:class:`~tmaml_planner.safety_gate.SafetyGate` with its default parameters, as the planner
-node runs it). Banks: the 1000-scenario test bank, the fresh 3000-scenario bank, and three
+node runs it). Banks: the 1000-scenario test bank, the fresh 3000-scenario bank, and four
 stress banks of 1000 scenarios each with traffic the policies were not trained on
-(``STRESS``): no driver yields, the ego starts faster (5-10 m/s instead of 0-5), slower
-traffic (desired speeds 6-8 m/s instead of 8-13.9). Reported per policy and bank: pass,
-collision (with the exact 95 % upper bound) and timeout rates, time to pass, mean episode
+(``STRESS``, ``STRESS_SIM``): no driver yields, the ego starts faster (5-10 m/s instead of
+0-5), slower traffic (desired speeds 6-8 m/s instead of 8-13.9), and drivers that yield
+late and stop with their nose 1.5 m inside the conflict zone. Reported per policy and bank:
+pass, collision (with the exact 95 % upper bound) and timeout rates, time to pass, mean episode
 time (timeouts at the limit), min TTC, max jerk, vetoes per episode and the share of
 episodes with a veto, and the time the gate costs (gated minus ungated mean episode time).
 Writes ``docs/results/gate/``; evaluations are cached under ``runs/gate_eval/`` (keyed by
@@ -48,11 +49,15 @@ from tmaml_planner.safety_gate import GateConfig, SafetyGate  # noqa: E402
 POLICIES = ('rule_based', 'rule_tuned', 'ddpg', 't_ddpg', 't_maml_ddpg')
 BANKS = {'1000': (FINAL_BANK_1000_SEED, 1000), '3000': (FINAL_BANK_3000_SEED, 3000),
          'no-yield': (STRESS_BANK_SEED, 1000), 'fast-ego': (STRESS_BANK_SEED + 10_000, 1000),
-         'slow-traffic': (STRESS_BANK_SEED + 20_000, 1000)}
+         'slow-traffic': (STRESS_BANK_SEED + 20_000, 1000),
+         'late-stop': (STRESS_BANK_SEED + 30_000, 1000)}
 # The stress banks' scenario distributions: the default one with these fields replaced.
 STRESS = {'no-yield': {'yield_probability': 0.0},
           'fast-ego': {'ego_speed': (5.0, 10.0)},
           'slow-traffic': {'desired_speed': (6.0, 8.0)}}
+# ... and the simulator's settings with these (yielding drivers stop with their nose 1.5 m
+# inside the conflict zone, SimConfig.yield_intrusion).
+STRESS_SIM = {'late-stop': {'yield_intrusion': 1.5}}
 CACHE = ROOT / 'runs' / 'gate_eval'
 OUT = ROOT / 'docs' / 'results' / 'gate'
 KEYS = ('scenarios', 'pass_rate', 'collision_rate', 'timeout_rate', 'collision_rate_upper95',
@@ -68,7 +73,7 @@ class GateEvalOptions:
         policies: policy specs (rules, shipped checkpoint names or .pt paths).
         banks: banks to run: '1000' (seeds 600000-600999), '3000' (the fresh bank,
             900000-902999), and the stress banks 'no-yield' (seeds 950000-), 'fast-ego'
-            (960000-), 'slow-traffic' (970000-).
+            (960000-), 'slow-traffic' (970000-), 'late-stop' (980000-).
         write: write docs/results/gate/ (else only print).
     """
 
@@ -85,8 +90,9 @@ def policy_digest(spec: str) -> str:
 
 
 def sim_config(bank_name: str) -> SimConfig:
-    """Return the simulator configuration of a bank (a stress bank's scenario changes)."""
-    return SimConfig(scenario=replace(ScenarioConfig(), **STRESS.get(bank_name, {})))
+    """Return the simulator configuration of a bank (a stress bank's changes)."""
+    return SimConfig(scenario=replace(ScenarioConfig(), **STRESS.get(bank_name, {})),
+                     **STRESS_SIM.get(bank_name, {}))
 
 
 def measure(spec: str, seeds: Sequence[int], gated: bool, code: str,
@@ -97,7 +103,8 @@ def measure(spec: str, seeds: Sequence[int], gated: bool, code: str,
     (:func:`~tmaml_planner.evaluation.source_fingerprint`).
     """
     changes = {k: list(v) if isinstance(v, tuple) else v
-               for k, v in STRESS.get(bank_name, {}).items()}
+               for k, v in {**STRESS.get(bank_name, {}),
+                            **STRESS_SIM.get(bank_name, {})}.items()}
     parts: list[Any] = [spec, list(seeds), gated, policy_digest(spec), code]
     if changes:
         parts.append(changes)

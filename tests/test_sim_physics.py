@@ -238,3 +238,24 @@ def test_integrate_is_silent_on_subnormal_accelerations():
         warnings.simplefilter('error')
         s, v = integrate(np.array([1.0]), np.array([2.0]), np.array([-5e-324]), 0.05)
     assert np.isfinite(s).all() and v[0] == 2.0
+
+
+@pytest.mark.parametrize('intrusion', [0.0, 1.5])
+def test_a_yielding_driver_stops_before_the_zone_or_with_its_nose_inside_it(intrusion):
+    """A yielding driver stops before the zone, or (late stopper) with its nose inside.
+
+    The paper's driver stops margin + min gap before the zone; a late stopper (the stress
+    bank's) stops with its nose ``yield_intrusion`` inside, whatever its min gap.
+    """
+    lay = get_layout('A')
+    zone = lay.conflicts[(0, ROUTE_STRAIGHT)]
+    cfg = SimConfig(yield_intrusion=intrusion)
+    env = IntersectionEnv(cfg)
+    env.reset(seed=0, options={'task': _straight_task(True, 10.0, 1.0)})
+    for t in range(58):                 # in, then stopped inside the zone: the driver yields
+        snap = env.step(1.0 if t < 8 else -6.0)[0]
+    veh = snap.others[0]
+    nose = veh.path_s + veh.length / 2 - zone.other_in
+    assert veh.yielding and veh.speed < 0.1
+    expected = intrusion if intrusion else -(cfg.yield_stop_margin + DRIVER.min_gap)
+    assert nose == pytest.approx(expected, abs=0.1)

@@ -69,6 +69,9 @@ class SimConfig:
         yield_fraction: share of the ego's length inside the conflict zone that makes a
             yielding driver brake (the paper's "most of the ego's body").
         yield_stop_margin: m, a yielding vehicle aims to stop this far before the zone.
+        yield_intrusion: m; > 0: yielding drivers brake late and stop with their nose this
+            far inside the conflict zone (a stress test, the gate's fourth stress bank);
+            0: they stop ``yield_stop_margin`` before it, as the paper's.
         speed_noise_rate: 1/s, mean-reversion rate of drivers' desired-speed fluctuation.
         ttc_radius_margin: m, added to the half widths for the time-to-collision disc.
     """
@@ -79,6 +82,7 @@ class SimConfig:
     substeps: int = 2
     yield_fraction: float = 0.5
     yield_stop_margin: float = 1.0
+    yield_intrusion: float = 0.0
     speed_noise_rate: float = 0.5
     ttc_radius_margin: float = 1.0
 
@@ -392,11 +396,19 @@ class BatchedIntersectionEnv:
         lead_v = np.where(follow, ego_v[:, None], lead_v)
         # Yield rule and its latch.
         front = s + st['half_len']
-        ahead = front < z_veh_in
         trigger = yield_trigger(ego_front, ego_rear, EGO_LENGTH, z_ego_in, st['z_trigger_out'],
                                 front, z_veh_in, st['reaction'], cfg.yield_fraction)
+        if cfg.yield_intrusion > 0:
+            # Late stoppers: the nose comes to rest yield_intrusion inside the zone (IDM
+            # stops min_gap short of its target, so the target lies that much further).
+            stop_at = z_veh_in + cfg.yield_intrusion
+            ahead = front < stop_at
+            yield_target = stop_at + st['min_gap']
+        else:
+            ahead = front < z_veh_in
+            yield_target = z_veh_in - cfg.yield_stop_margin
         yielding = (yielding | (trigger & st['yields'])) & (ego_rear < st['z_ego_out']) & ahead
-        yield_gap = z_veh_in - cfg.yield_stop_margin - front
+        yield_gap = yield_target - front
         use_yield = yielding & (yield_gap < gap)
         gap = np.where(use_yield, yield_gap, gap)
         dv = np.where(use_yield, v, v - lead_v)
