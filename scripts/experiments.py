@@ -130,11 +130,13 @@ LEARNING_STEPS = (
     ('T-DDPG +TD3 +OU +stable slots', (('stable_slots', True),)),
     ('T-DDPG +TD3 +OU +slots +reward x0.01', (('reward_scale', 0.01),)),
     ('T-DDPG +TD3 +OU +slots +product reward x0.01', (('reward', 'product'),)),
+    ('T-DDPG +TD3 +OU +slots +product +varied yielding', (('yield_share', (0.0, 1.0)),)),
 )
 LEARNING_ALONE = (
     ('T-DDPG +OU noise 2 s', (('ddpg.exploration_correlation_s', 2.0),)),
     ('T-DDPG +reward x0.01', (('reward_scale', 0.01),)),
     ('T-DDPG +stable slots', (('stable_slots', True),)),
+    ('T-DDPG +varied yielding', (('yield_share', (0.0, 1.0)),)),
 )
 
 

@@ -259,3 +259,22 @@ def test_a_yielding_driver_stops_before_the_zone_or_with_its_nose_inside_it(intr
     assert veh.yielding and veh.speed < 0.1
     expected = intrusion if intrusion else -(cfg.yield_stop_margin + DRIVER.min_gap)
     assert nose == pytest.approx(expected, abs=0.1)
+
+
+def test_yield_share_draws_each_tasks_share_of_yielding_drivers():
+    from intersection_sim.scenario import ScenarioConfig, sample_task
+
+    def shares(cfg: ScenarioConfig, n: int = 300) -> list[float]:
+        rng = np.random.default_rng(0)
+        tasks = [sample_task(rng, cfg) for _ in range(n)]
+        return [np.mean([v.driver.yields for v in t.vehicles]) for t in tasks]
+
+    assert max(shares(ScenarioConfig(yield_share=(0.0, 0.0)))) == 0.0
+    assert min(shares(ScenarioConfig(yield_share=(1.0, 1.0)))) == 1.0
+    varied, fixed = shares(ScenarioConfig(yield_share=(0.0, 1.0))), shares(ScenarioConfig())
+    assert np.mean(varied) == pytest.approx(0.5, abs=0.07)
+    assert np.mean(fixed) == pytest.approx(0.7, abs=0.07)
+    # Tasks differ in their share much more than draws of one fixed share do.
+    assert np.std(varied) > 1.3 * np.std(fixed)
+    with pytest.raises(ValueError, match='yield_share'):
+        ScenarioConfig(yield_share=(0.8, 0.2))

@@ -255,3 +255,17 @@ def test_a_stable_slot_policy_is_deployed_with_the_states_it_was_trained_on(tmp_
     # A checkpoint from before the option (no key) stacks per frame.
     plain = Trainer(tiny('t_ddpg', episodes=4), tmp_path / 'plain', tensorboard=False)
     assert not ActorPolicy(plain.save_policy(tmp_path / 'plain.pt')).stable_slots
+
+
+def test_yield_share_is_the_training_traffic(tmp_path):
+    from intersection_sim.engine import SimConfig
+    from tmaml_planner.learning.sim_training import training_sim_config
+    cfg = tiny('t_ddpg', yield_share=[0.0, 0.5], reward='product')
+    assert cfg.yield_share == (0.0, 0.5)
+    sim = training_sim_config(cfg, None)
+    assert sim.scenario.yield_share == (0.0, 0.5) and sim.reward.time_cost > 0
+    assert training_sim_config(tiny('t_ddpg'), None) is None
+    base = SimConfig(substeps=3)
+    assert training_sim_config(cfg, base).substeps == 3
+    tr = Trainer(cfg, tmp_path, tensorboard=False)
+    assert tr.sim_config is not None and tr.sim_config.scenario.yield_share == (0.0, 0.5)

@@ -70,6 +70,9 @@ class ScenarioConfig:
         gap: m, range of the bumper-to-bumper gap between consecutive vehicles of a lane.
         desired_speed: m/s, range of drivers' desired speeds.
         yield_probability: chance that a driver is a yielding type.
+        yield_share: ``(lo, hi)``: each task draws its own chance, uniform in this range,
+            in place of ``yield_probability`` (training on varied traffic); None: the
+            fixed ``yield_probability`` (and the random draws of every earlier task).
     """
 
     layouts: tuple[str, ...] = ('A',)
@@ -86,6 +89,7 @@ class ScenarioConfig:
     b_comf: tuple[float, float] = (1.5, 3.0)
     min_gap: tuple[float, float] = (1.5, 3.0)
     yield_probability: float = 0.7
+    yield_share: tuple[float, float] | None = None
     reaction_distance: tuple[float, float] = (8.0, 35.0)
     length: tuple[float, float] = (4.2, 5.0)
     width: tuple[float, float] = (1.8, 2.0)
@@ -97,6 +101,10 @@ class ScenarioConfig:
                              f'{self.min_vehicles}, {self.max_vehicles}')
         if not self.layouts:
             raise ValueError('layouts must name at least one layout')
+        if self.yield_share is not None and not 0 <= self.yield_share[0] <= \
+                self.yield_share[1] <= 1:
+            raise ValueError(f'yield_share must be (lo, hi) with 0 <= lo <= hi <= 1, got '
+                             f'{self.yield_share}')
 
 
 def _u(rng: np.random.Generator, lo_hi: tuple[float, float]) -> float:
@@ -110,6 +118,7 @@ def sample_task(rng: np.random.Generator, cfg: ScenarioConfig) -> Task:
     n = int(rng.integers(cfg.min_vehicles, cfg.max_vehicles + 1))
     ego_s = layout.ego_stop_line_s - _u(rng, cfg.ego_dist_before_stop)
     ego_speed = _u(rng, cfg.ego_speed)
+    p_yield = cfg.yield_probability if cfg.yield_share is None else _u(rng, cfg.yield_share)
     lanes = layout.params.lanes
     queue_end: dict[int, float] = {}          # lane -> rear of the last placed vehicle
     vehicles = []
@@ -123,7 +132,7 @@ def sample_task(rng: np.random.Generator, cfg: ScenarioConfig) -> Task:
                         speed_noise=_u(rng, cfg.speed_noise), headway=_u(rng, cfg.headway),
                         a_max=_u(rng, cfg.a_max), b_comf=_u(rng, cfg.b_comf),
                         min_gap=_u(rng, cfg.min_gap),
-                        yields=bool(rng.random() < cfg.yield_probability),
+                        yields=bool(rng.random() < p_yield),
                         reaction_distance=_u(rng, cfg.reaction_distance))
         if lane in queue_end:
             front = queue_end[lane] - _u(rng, cfg.gap)

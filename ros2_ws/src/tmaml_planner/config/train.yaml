@@ -19,6 +19,7 @@ flush_denormal: false       # true: flush subnormal floats to zero (faster Adam;
 stable_slots: false         # true: a vehicle keeps its slot across the frames of a state
 reward: paper               # paper | product (time under a speed limit, see reward.PRODUCT_REWARD)
 reward_scale: 1.0           # rewards x this in the replay (0.01: returns of order one)
+yield_share: null           # [lo, hi]: each episode's share of yielding drivers drawn from it
 ddpg:
   hidden: [128, 128]
   activation: relu

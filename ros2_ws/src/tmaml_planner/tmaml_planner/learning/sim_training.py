@@ -73,6 +73,9 @@ class TrainConfig:
             ``paper`` (the simulator's as configured) or ``product``
             (:data:`~intersection_sim.reward.PRODUCT_REWARD`: time under a speed limit).
             The test curve's returns are under the same reward.
+        yield_share: ``(lo, hi)``: train on traffic whose share of yielding drivers is
+            drawn per episode from this range (``ScenarioConfig.yield_share``; the test
+            curve's bank too); None: the simulator's fixed share (70 %).
         reward_scale: rewards are multiplied by this before they enter the replay (the
             critic's targets); logged returns are not. The paper's episode returns are
             of order -50 to -1000, so 0.01 gives the critic returns of order one.
@@ -96,6 +99,7 @@ class TrainConfig:
     stable_slots: bool = False
     reward: str = 'paper'
     reward_scale: float = 1.0
+    yield_share: tuple[float, float] | None = None
     ddpg: DDPGConfig = field(default_factory=DDPGConfig)
     maml: MAMLConfig = field(default_factory=MAMLConfig)
 
@@ -119,10 +123,19 @@ class TrainConfig:
 
 
 def training_sim_config(config: TrainConfig, sim_config: SimConfig | None) -> SimConfig | None:
-    """Return the simulator settings a run trains in: ``sim_config`` with its reward."""
-    if config.reward == 'paper':
+    """Return the simulator settings a run trains in: ``sim_config`` with its changes.
+
+    Its reward (``config.reward``) and its share of yielding drivers (``yield_share``).
+    """
+    if config.reward == 'paper' and config.yield_share is None:
         return sim_config
-    return replace(sim_config or SimConfig(), reward=REWARDS[config.reward])
+    sim = sim_config or SimConfig()
+    if config.reward != 'paper':
+        sim = replace(sim, reward=REWARDS[config.reward])
+    if config.yield_share is not None:
+        lo, hi = config.yield_share
+        sim = replace(sim, scenario=replace(sim.scenario, yield_share=(float(lo), float(hi))))
+    return sim
 
 
 def config_from_dict(d: dict[str, Any], base: TrainConfig | None = None) -> TrainConfig:
@@ -134,6 +147,8 @@ def config_from_dict(d: dict[str, Any], base: TrainConfig | None = None) -> Trai
         raise ValueError(f'unknown training config keys {sorted(unknown)}; '
                          f'known: {sorted(known)}')
     kw = dict(d)
+    if kw.get('yield_share') is not None:
+        kw['yield_share'] = tuple(kw['yield_share'])
     for name, cls in (('ddpg', DDPGConfig), ('maml', MAMLConfig)):
         if name in kw:
             sub = dict(kw[name])
