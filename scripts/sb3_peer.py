@@ -38,6 +38,7 @@ sys.path[:0] = [str(_SRC / 'intersection_sim'), str(_SRC / 'tmaml_planner')]
 from tmaml_planner.checkpoint import make_metadata, save_checkpoint  # noqa: E402
 from tmaml_planner.evaluation import bank, evaluate, summary  # noqa: E402
 from tmaml_planner.gym_env import make_env  # noqa: E402
+from tmaml_planner.policies import ActorPolicy  # noqa: E402
 from tmaml_planner.rollout import (  # noqa: E402
     FINAL_BANK_1000_SEED,
     FINAL_BANK_3000_SEED,
@@ -45,6 +46,7 @@ from tmaml_planner.rollout import (  # noqa: E402
 )
 
 RUNS = ROOT / 'runs' / 'sb3'
+RESULTS = ROOT / 'docs' / 'results' / 'sb3'
 NOISE_SCALED = 0.2          # SB3's action space is [-1, 1]: 0.2 x 4.5 m/s^2 = 0.9 m/s^2
 
 
@@ -80,10 +82,12 @@ class Eval:
     Attributes:
         policy: a policy.pt written by ``train``.
         banks: bank sizes to run (1000: seeds 600000-, 3000: seeds 900000-).
+        record: also write docs/results/sb3/<run folder>.json (the README's figures).
     """
 
     policy: tyro.conf.Positional[Path]
     banks: tuple[int, ...] = (1000, 3000)
+    record: bool = True
 
 
 def export_actor(model: object, path: Path, algo: str, k: int, hidden: tuple[int, ...],
@@ -137,7 +141,11 @@ def train(args: Train) -> Path:
 
 
 def score(args: Eval) -> dict[str, object]:
-    """Evaluate on the banks; print and write ``eval.json`` beside the policy."""
+    """Evaluate on the banks; print and write ``eval.json`` beside the policy.
+
+    With ``record``, the same into ``docs/results/sb3/<run folder>.json``, with the run's
+    metadata (seed, episodes, steps, training wall time).
+    """
     firsts = {1000: FINAL_BANK_1000_SEED, 3000: FINAL_BANK_3000_SEED}
     results = {}
     for n in args.banks:
@@ -148,6 +156,14 @@ def score(args: Eval) -> dict[str, object]:
     path = args.policy.parent / 'eval.json'
     path.write_text(json.dumps(results, indent=2) + '\n')
     print(json.dumps(results, indent=2))
+    if args.record:
+        meta = ActorPolicy(args.policy).metadata
+        keep = ('name', 'peer', 'seed', 'episodes', 'env_steps', 'wall_time_s', 'k')
+        out = RESULTS / f'{args.policy.parent.name}.json'
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps({'run': {k: meta.get(k) for k in keep}, 'banks': results},
+                                  indent=2) + '\n')
+        print(out)
     return results
 
 

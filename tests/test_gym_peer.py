@@ -93,3 +93,5 @@ def test_sb3_trains_on_it_and_its_actor_is_a_planner_checkpoint(tmp_path, algo, 
     ours = [policy.act(None, s.astype(np.float32)) for s in states]
     np.testing.assert_allclose(ours, theirs[:, 0], atol=1e-5)
     assert np.ptp(ours) > 0                      # not a constant: the comparison means something
+    with pytest.raises(SystemExit, match='not a test bank'):
+        peer.score(peer.Eval(policy=path, banks=(5,), record=False))
