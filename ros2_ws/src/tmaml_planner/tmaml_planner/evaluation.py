@@ -112,7 +112,7 @@ def _run_banked(seeds: Sequence[int], make: Callable[[int], Callable[[np.ndarray
 
 
 def summary(policy_name: str, episodes: Sequence[Episode]) -> dict[str, Any]:
-    """:func:`tmaml_planner.metrics.summarize` of evaluated episodes, with the gate's vetoes."""
+    """:func:`tmaml_planner.metrics.summarize` of evaluated episodes (their vetoes included)."""
     return summarize([e.as_dict() for e in episodes], policy=policy_name)
 
 

@@ -287,13 +287,10 @@ class FrameBuffer:
         if episode_id != self.episode_id:
             self.reset()
             self.episode_id = episode_id
-        vid = np.asarray(ids if ids is not None else np.full(MAX_SLOTS, NO_VEHICLE))
-        if not self._frames:
-            self._frames.extend([frame] * self.k)
-            self._ids.extend([vid] * self.k)
-        else:
-            self._frames.append(frame)
-            self._ids.append(vid)
+        pad = 1 if self._frames else self.k     # the first frame stands in for the older
+        self._frames.extend([frame] * pad)
+        if self.stable_slots:                   # only then are the ids read
+            self._ids.extend([np.asarray(ids)] * pad)
         return self.state()
 
     def state(self) -> np.ndarray:
