@@ -15,7 +15,9 @@ from typing import overload
 import numpy as np
 
 from intersection_sim.engine import BatchedIntersectionEnv, SimConfig
+from intersection_sim.scenario import Task
 from intersection_sim.state import EpisodeResult, TrafficSnapshot
+from intersection_sim.tasks import TrafficTask
 from tmaml_planner.features import FRAME_SIZE, FrameBuffer, make_frames_ids
 
 # Seeds of the scenario banks; disjoint ranges, so no test scenario is ever trained on.
@@ -31,6 +33,11 @@ STRESS_BANK_SEED = 950_000          # stress banks (scripts/gate_eval.py), 10000
 def training_seed(run_seed: int, episode: int) -> int:
     """Scenario seed of a training episode: ``1e6 * (run_seed + 1) + episode``."""
     return 1_000_000 * (run_seed + 1) + episode
+
+
+def task_episodes(pairs: Sequence[tuple[TrafficTask, int]]) -> tuple[list[int], list[Task]]:
+    """Seeds and scenarios of episodes ``(task, j)``, for :func:`run_episodes`' ``scenarios``."""
+    return ([t.episode_seed(j) for t, j in pairs], [t.scenario(j) for t, j in pairs])
 
 
 # policy(states (B, D) float32, snapshots) -> accelerations (B,)
@@ -90,7 +97,8 @@ class Episode(EpisodeResult):
 def run_episodes(seeds: Sequence[int], policy: BatchPolicy, k: int, *,
                  config: SimConfig | None = None, record: bool = False,
                  reset_hook: Callable[[int], None] | None = None,
-                 stable_slots: bool = False) -> list[Episode]:
+                 stable_slots: bool = False,
+                 scenarios: Sequence[Task] | None = None) -> list[Episode]:
     """Run one episode per seed, all side by side, and return them in seed order.
 
     Args:
@@ -103,14 +111,21 @@ def run_episodes(seeds: Sequence[int], policy: BatchPolicy, k: int, *,
             policies reset there).
         stable_slots: stack the frames with the newest frame's slot order
             (:class:`~tmaml_planner.features.FrameBuffer`).
+        scenarios: run these scenarios, one per seed, instead of the ones ``config``'s
+            generator draws from the seeds (the episodes of
+            :class:`~intersection_sim.tasks.TrafficTask` s); each slot's generator is
+            still seeded with its seed.
     """
     if not seeds:
         return []
+    if scenarios is not None and len(scenarios) != len(seeds):
+        raise ValueError(f'{len(scenarios)} scenarios for {len(seeds)} seeds')
     env = BatchedIntersectionEnv(len(seeds), config)
     bufs = [FrameBuffer(k, stable_slots) for _ in seeds]
     nveh = []
     for i, seed in enumerate(seeds):
-        info = env.reset(i, seed=int(seed), episode_id=i)
+        info = env.reset(i, seed=int(seed), episode_id=i,
+                         task=None if scenarios is None else scenarios[i])
         nveh.append(len(info['task'].vehicles))
         if reset_hook is not None:
             reset_hook(i)
