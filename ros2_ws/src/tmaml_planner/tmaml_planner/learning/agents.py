@@ -458,6 +458,16 @@ class MAMLConfig:
         matched_updates: also run meta-updates from a queue of recent tasks so the actor
             gets as many updates as T-DDPG's (one per critic update).
         task_states: states per task drawn for the support and for the query loss.
+        adaptation: what the inner step adapts with. ``shared_critic``: the shared
+            critic, frozen (the paper-era inner step; the tasks are scenarios, queued by
+            :class:`MetaIteration`). ``task_critic``: a copy of the critic fitted on
+            the task's own support episodes, so the step carries what happened in them
+            (:mod:`tmaml_planner.learning.task_adaptation`; needs a ``task_set`` to train
+            on).
+        critic_fit_steps: Adam steps of a task critic's fit (``task_critic``).
+        critic_fit_lr: their learning rate.
+        task_bank: tasks whose latest data the meta-batches are drawn from
+            (``task_critic``).
     """
 
     inner_lr: float = 0.05
@@ -465,6 +475,23 @@ class MAMLConfig:
     tasks_per_meta_update: int = 2
     matched_updates: bool = True
     task_states: int = 64
+    adaptation: str = 'shared_critic'
+    critic_fit_steps: int = 10
+    critic_fit_lr: float = 1e-3
+    task_bank: int = 64
+
+    def __post_init__(self) -> None:
+        """Check the values."""
+        if self.adaptation not in ADAPTATIONS:
+            raise ValueError(f'maml.adaptation must be one of {ADAPTATIONS}, got '
+                             f'{self.adaptation!r}')
+        if self.critic_fit_steps < 1 or self.task_bank < 1 or self.critic_fit_lr <= 0:
+            raise ValueError('maml.critic_fit_steps >= 1, maml.task_bank >= 1 and '
+                             'maml.critic_fit_lr > 0 are required')
+
+
+ADAPTATIONS = ('shared_critic', 'task_critic')
+"""What T-MAML-DDPG's inner step adapts with (:attr:`MAMLConfig.adaptation`)."""
 
 
 Task = tuple[torch.Tensor, torch.Tensor]
@@ -600,21 +627,24 @@ class MetaIteration:
         return [self.agent.adapted_actor(s) for s in supports]
 
     def support_and_query(self, seeds: list[int],
-                          collect: Callable[[list[int], list[Actor] | None], list[EpisodeT]]
+                          collect: Callable[[list[int], list[Actor] | None], list[EpisodeT]],
+                          query_seeds: list[int] | None = None
                           ) -> tuple[list[Task], list[EpisodeT]]:
         """Run the support and the query episode of each task (scenario ``seeds``).
 
         The support episodes run with the actor (``collect(seeds, None)``); each task's
         support is :meth:`draw_states` of its support episode; the inner step on it gives
-        an adapted actor per task, and the query episode of the same scenario runs with it
-        (``collect(seeds, actors)``); the task's query is :meth:`draw_states` of that.
+        an adapted actor per task, and the query episode runs with it
+        (``collect(query_seeds, actors)``: by default the same scenarios, ``seeds``); the
+        task's query is :meth:`draw_states` of that.
 
         Returns:
             the tasks, and the episodes: support and query of each task in turn.
         """
         supports = collect(seeds, None)
         support_states = [self.draw_states(ep.states) for ep in supports]
-        queries = collect(seeds, self.adapted_actors(support_states))
+        queries = collect(seeds if query_seeds is None else query_seeds,
+                          self.adapted_actors(support_states))
         tasks = [(s, self.draw_states(q.states))
                  for s, q in zip(support_states, queries, strict=True)]
         return tasks, [e for pair in zip(supports, queries, strict=True) for e in pair]

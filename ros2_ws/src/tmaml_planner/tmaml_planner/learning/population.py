@@ -557,6 +557,10 @@ class PopulationTrainer:
         if len(seeds) < 1 or len(set(seeds)) != len(seeds) or len(out_dirs) != len(seeds):
             raise ValueError(f'need distinct seeds and one output folder per seed, got '
                              f'seeds {list(seeds)} and {len(out_dirs)} folders')
+        if config.train_tasks or config.maml.adaptation != 'shared_critic':
+            raise ValueError('the population trainer does not train on task families yet '
+                             '(train_tasks, maml.adaptation task_critic): train each seed '
+                             'with the single trainer (train without --seeds)')
         self.cfg = config
         self.device = torch.device(device)
         apply_torch_settings(config)

@@ -28,7 +28,9 @@ import torch
 
 from intersection_sim.engine import SimConfig
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN, REWARDS
+from intersection_sim.scenario import Task as Scenario
 from intersection_sim.state import Outcome
+from intersection_sim.tasks import EPISODES_PER_TASK, TrafficTask, task_set
 from tmaml_planner.checkpoint import load_checkpoint, make_metadata, save_checkpoint
 from tmaml_planner.learning.agents import (
     ALGORITHMS,
@@ -40,6 +42,7 @@ from tmaml_planner.learning.agents import (
     ReplayBuffer,
     make_agent,
 )
+from tmaml_planner.learning.task_adaptation import TaskMetaIteration, adapt_policy, task_data
 from tmaml_planner.rollout import TEST_BANK_SEED, Episode, run_episodes, state_dim, training_seed
 
 
@@ -79,6 +82,13 @@ class TrainConfig:
         reward_scale: rewards are multiplied by this before they enter the replay (the
             critic's targets); logged returns are not. The paper's episode returns are
             of order -50 to -1000, so 0.01 gives the critic returns of order one.
+        train_tasks: 0: every episode is a scenario of the simulator's generator, and
+            T-MAML-DDPG's task is one scenario (support and query episodes share its
+            seed). N > 0: train on the first N tasks of the ``train`` set of
+            :mod:`intersection_sim.tasks` (driver populations on layout A, 3-4
+            vehicles). Each episode is drawn from a random one of them, and a
+            T-MAML-DDPG task's support and query are two different episodes of it.
+            Needed by ``maml.adaptation = 'task_critic'``.
         ddpg: actor-critic settings.
         maml: meta-learning settings (t_maml_ddpg only).
     """
@@ -100,6 +110,7 @@ class TrainConfig:
     reward: str = 'paper'
     reward_scale: float = 1.0
     yield_share: tuple[float, float] | None = None
+    train_tasks: int = 0
     ddpg: DDPGConfig = field(default_factory=DDPGConfig)
     maml: MAMLConfig = field(default_factory=MAMLConfig)
 
@@ -113,6 +124,16 @@ class TrainConfig:
             raise ValueError(f'reward must be one of {sorted(REWARDS)}, got {self.reward!r}')
         if not (math.isfinite(self.reward_scale) and self.reward_scale > 0):
             raise ValueError(f'reward_scale must be a positive number, got {self.reward_scale}')
+        if not 0 <= self.train_tasks <= 10_000:
+            raise ValueError(f'train_tasks must be in [0, 10000], got {self.train_tasks}')
+        if (self.algorithm == 't_maml_ddpg' and self.maml.adaptation == 'task_critic'
+                and not self.train_tasks):
+            raise ValueError("maml.adaptation 'task_critic' adapts to tasks of the task "
+                             'families: set train_tasks (e.g. 200)')
+        if self.train_tasks and _task_episode(self.seed, self.episodes) >= EPISODES_PER_TASK:
+            raise ValueError(f'with train_tasks, seed * {TASK_EPISODES_PER_SEED} + episodes '
+                             f'must stay below {EPISODES_PER_TASK}: seed {self.seed} with '
+                             f'{self.episodes} episodes does not')
 
     @property
     def frames(self) -> int:
@@ -120,6 +141,15 @@ class TrainConfig:
         if self.k:
             return self.k
         return 1 if self.algorithm == 'ddpg' else 4
+
+
+TASK_EPISODES_PER_SEED = 10_000
+"""With ``train_tasks``: run seed ``s`` draws episode ``s * this + e`` of a task at its
+training episode ``e``, so runs of different seeds never share an episode."""
+
+
+def _task_episode(seed: int, episode: int) -> int:
+    return seed * TASK_EPISODES_PER_SEED + episode
 
 
 def training_sim_config(config: TrainConfig, sim_config: SimConfig | None) -> SimConfig | None:
@@ -220,8 +250,15 @@ class Trainer:
         self.replay = ReplayBuffer(dim, config.replay_size, seed=config.seed)
         self.rng = np.random.default_rng(config.seed)
         # T-MAML-DDPG's schedule; it draws from the trainer's generator.
-        self.meta = (MetaIteration(self.agent, self.rng) if isinstance(self.agent, MAMLDDPG)
-                     else None)
+        self.meta: MetaIteration | None = None
+        self.task_meta: TaskMetaIteration | None = None
+        if isinstance(self.agent, MAMLDDPG):
+            if config.maml.adaptation == 'task_critic':
+                self.task_meta = TaskMetaIteration(self.agent, self.rng)
+            else:
+                self.meta = MetaIteration(self.agent, self.rng)
+        self.tasks: list[TrafficTask] = task_set('train', config.train_tasks)
+        self._scenarios: dict[int, Scenario] = {}     # episode seed -> its task's scenario
         self.state = TrainState()
         self._writer: Any = None
         self.resumed = self._maybe_resume()
@@ -250,6 +287,8 @@ class Trainer:
         torch.set_rng_state(data['torch_rng'])
         if self.meta is not None:
             self.meta.queue.extend((s, q) for s, q in data.get('task_queue', []))
+        if self.task_meta is not None:
+            self.task_meta.load_state_dict(data.get('task_bank', []))
         s = data['counters']
         self.state = TrainState(**s)
         # Logs may hold rows written after the checkpoint: cut them back to it.
@@ -266,7 +305,8 @@ class Trainer:
             'agent': self.agent.state_dict(), 'replay': self.replay.state_dict(),
             'rng': self.rng.bit_generator.state, 'torch_rng': torch.get_rng_state(),
             'counters': asdict(self.state),
-            'task_queue': [list(t) for t in self.meta.queue] if self.meta else []})
+            'task_queue': [list(t) for t in self.meta.queue] if self.meta else [],
+            'task_bank': self.task_meta.state_dict() if self.task_meta else []})
 
     def save_policy(self, path: Path, name: str | None = None) -> Path:
         """Write the actor as a planner checkpoint."""
@@ -311,9 +351,10 @@ class Trainer:
 
     def _collect(self, seeds: list[int],
                  actors: Sequence[torch.nn.Module] | None = None) -> list[Episode]:
+        scenarios = [self._scenarios.pop(s) for s in seeds] if self.tasks else None
         eps = run_episodes(seeds, self._explore_policy(actors), self.cfg.frames,
                            config=self.sim_config, record=True,
-                           stable_slots=self.cfg.stable_slots)
+                           stable_slots=self.cfg.stable_slots, scenarios=scenarios)
         for ep in eps:
             self.replay.add(ep.states, ep.actions, ep.rewards * self.cfg.reward_scale,
                             ep.next_states, ep.terminals)
@@ -334,23 +375,62 @@ class Trainer:
                                         update_actor=update_actor)
         return metrics
 
+    def _draw_tasks(self, n: int) -> list[TrafficTask]:
+        """``n`` training tasks drawn uniformly (without replacement while they last)."""
+        pick = self.rng.choice(len(self.tasks), size=n, replace=n > len(self.tasks))
+        return [self.tasks[int(i)] for i in pick]
+
+    def _task_seed(self, task: TrafficTask, episode: int) -> int:
+        """Seed of training episode ``episode`` run on ``task`` (its scenario is kept)."""
+        j = _task_episode(self.cfg.seed, episode)
+        seed = task.episode_seed(j)
+        self._scenarios[seed] = task.scenario(j, (self.sim_config or SimConfig()).scenario)
+        return seed
+
     def _iteration(self) -> list[Episode]:
         """Collect the next episodes and learn from them; return the episodes."""
         cfg = self.cfg
         left = cfg.episodes - self.state.episodes
-        if self.meta is None:
+        e0 = self.state.episodes
+        sample = lambda: self.replay.sample(cfg.ddpg.batch_size)  # noqa: E731
+        if self.meta is None and self.task_meta is None:
             n = min(cfg.parallel_episodes, left)
-            seeds = [training_seed(cfg.seed, self.state.episodes + i) for i in range(n)]
+            if self.tasks:
+                seeds = [self._task_seed(t, e0 + i) for i, t in enumerate(self._draw_tasks(n))]
+            else:
+                seeds = [training_seed(cfg.seed, e0 + i) for i in range(n)]
             eps = self._collect(seeds)
             self._td_updates(self._updates_for(sum(e.steps for e in eps)), True)
             return eps
-        # T-MAML-DDPG: a meta-iteration on ntask scenarios (the schedule is MetaIteration's).
+        # T-MAML-DDPG: a meta-iteration on ntask tasks.
         ntask = max(1, min(cfg.maml.tasks_per_meta_update, left // 2))
-        # A task is a scenario: its support and its query episode share the seed.
-        seeds = [training_seed(cfg.seed, self.state.episodes + 2 * t) for t in range(ntask)]
-        tasks, eps = self.meta.support_and_query(seeds, self._collect)
-        self.meta.learn(tasks, self._updates_for(sum(e.steps for e in eps)),
-                        lambda: self.replay.sample(cfg.ddpg.batch_size))
+        if not self.tasks:
+            # A task is a scenario: its support and its query episode share the seed
+            # (the schedule is MetaIteration's).
+            assert self.meta is not None
+            seeds = [training_seed(cfg.seed, e0 + 2 * t) for t in range(ntask)]
+            tasks, eps = self.meta.support_and_query(seeds, self._collect)
+            self.meta.learn(tasks, self._updates_for(sum(e.steps for e in eps)), sample)
+            return eps
+        # A task of the task families: support and query are two different episodes.
+        drawn = self._draw_tasks(ntask)
+        support_seeds = [self._task_seed(t, e0 + 2 * i) for i, t in enumerate(drawn)]
+        query_seeds = [self._task_seed(t, e0 + 2 * i + 1) for i, t in enumerate(drawn)]
+        if self.meta is not None:
+            tasks, eps = self.meta.support_and_query(support_seeds, self._collect,
+                                                     query_seeds=query_seeds)
+            self.meta.learn(tasks, self._updates_for(sum(e.steps for e in eps)), sample)
+            return eps
+        assert self.task_meta is not None and isinstance(self.agent, MAMLDDPG)
+        scale = cfg.reward_scale
+        supports = self._collect(support_seeds)
+        sdata = [task_data(self.agent, [ep], scale) for ep in supports]
+        actors = [adapt_policy(self.agent, d, cfg.maml) for d in sdata]
+        queries = self._collect(query_seeds, actors)
+        new = [(t.name, s, task_data(self.agent, [q], scale))
+               for t, s, q in zip(drawn, sdata, queries, strict=True)]
+        eps = [e for pair in zip(supports, queries, strict=True) for e in pair]
+        self.task_meta.learn(new, self._updates_for(sum(e.steps for e in eps)), sample)
         return eps
 
     def evaluate(self, seeds: list[int]) -> list[Episode]:
