@@ -162,15 +162,48 @@ def learning_runs(seeds: Sequence[int], ep: tuple[tuple[str, Any], ...]) -> list
     return runs
 
 
+# Issue 11: meta-learning as the paper means it. Every run trains on the first
+# META_TRAIN_TASKS tasks of the task families' train set (intersection_sim.tasks); the
+# models are then adapted with K episodes of held-out tasks (few_shot_report).
+META_TRAIN_TASKS = 200
+META_TASK_CRITIC = (('maml.adaptation', 'task_critic'),)
+FEW_SHOT_SETS = ('population', 'density', 'B', 'C')
+FEW_SHOT_TASKS = 4          # held-out tasks per set
+FEW_SHOT_EVAL = 200         # fresh evaluation episodes per task and K
+
+
+def meta_runs(seeds: Sequence[int], ablation_seeds: Sequence[int],
+              ep: tuple[tuple[str, Any], ...]) -> list[Run]:
+    """Build the ``meta`` preset's grid (issue 11), every run on the training task set.
+
+    T-MAML-DDPG with the task-critic inner step (the model), DDPG and T-DDPG (the
+    baselines, fine-tuned by the same adaptation), T-MAML-DDPG with the paper-era
+    shared-critic inner step on the same tasks, and the first-order ablation.
+    """
+    tasks = (*ep, ('train_tasks', META_TRAIN_TASKS))
+    runs = []
+    for s in seeds:
+        runs.append(Run('meta', 'T-MAML-DDPG', 't_maml_ddpg', s, (*tasks, *META_TASK_CRITIC)))
+        runs.append(Run('meta', 'T-DDPG', 't_ddpg', s, tasks))
+        runs.append(Run('meta', 'DDPG', 'ddpg', s, tasks))
+        runs.append(Run('meta', 'T-MAML-DDPG shared critic', 't_maml_ddpg', s, tasks))
+    for s in ablation_seeds:
+        runs.append(Run('order', 'T-MAML-DDPG first order', 't_maml_ddpg', s,
+                        (*tasks, *META_TASK_CRITIC, ('maml.first_order', True))))
+    return runs
+
+
 def make_preset(name: str) -> Preset:
-    """Build a preset: ``full``, ``cleanrl``, ``learning`` or ``quick``.
+    """Build a preset: ``full``, ``cleanrl``, ``learning``, ``meta`` or ``quick``.
 
     ``full`` is the protocol (DESIGN.md section 5) at the paper-era ratio of 0.25 updates per
     step, ``cleanrl`` the same grid at CleanRL's ratio (ablations with 3 seeds), ``quick``
     a smoke version. ``full`` trains one run per task with the single trainer, as its
     committed results were made (the population trainer equals it only to rounding); the
     others train populations. ``learning`` is the grid of issue 10's learning changes at
-    CleanRL's ratio (:func:`learning_runs`, 3 seeds).
+    CleanRL's ratio (:func:`learning_runs`, 3 seeds). ``meta`` is issue 11's: the models
+    trained on the task families at the paper-era ratio, 5 seeds, tested by K-shot
+    adaptation to held-out tasks (:func:`meta_runs`, :func:`few_shot_report`).
     """
     if name == 'full':
         p = Preset(2000, (0, 1, 2, 3, 4), (0, 1), (100, 1000), population=False)
@@ -181,6 +214,13 @@ def make_preset(name: str) -> Preset:
     elif name == 'learning':
         return Preset(2000, (), (0, 1, 2), (100, 1000), base=CLEANRL,
                       runs=learning_runs((0, 1, 2), (('episodes', 2000), *CLEANRL)))
+    elif name == 'meta':
+        # One run per task: the population trainer does not train on task families yet.
+        return Preset(2000, (0, 1, 2, 3, 4), (0, 1, 2), (100, 1000), population=False,
+                      runs=meta_runs((0, 1, 2, 3, 4), (0, 1, 2), (('episodes', 2000),)))
+    elif name == 'meta-quick':
+        return Preset(100, (0, 1), (0,), (100,), population=False,
+                      runs=meta_runs((0, 1), (0,), (('episodes', 100), ('warmup_steps', 500))))
     else:
         raise SystemExit(f'unknown preset {name!r}: full, cleanrl, learning or quick')
     ep = (('episodes', p.episodes), *p.base)
@@ -531,6 +571,11 @@ def cmd_report(preset_name: str, session: RaySession,
                'learning': learning, 'figures': figures,
                'early_tests': list(EARLY_TESTS),
                'report_wall_time_s': round(time.monotonic() - t0, 1)}
+    if preset_name.startswith('meta'):
+        few = few_shot_report(preset_name, preset, session, trained, out)
+        results['few_shot'] = few
+        results['figures'] += few['figures']
+        results['claims'] = meta_claims(few, learning)
     (out / 'results.json').write_text(json.dumps(results, indent=2) + '\n')
     (out / 'results.md').write_text(markdown(results))
     print(markdown(results))
@@ -779,6 +824,216 @@ def make_replays(policy_path: str, seeds: list[int], out: Path) -> list[str]:
     return names
 
 
+# ==== Issue 11: K-shot adaptation to held-out tasks ========================================
+def few_shot_task(label: str, state_path: str, set_name: str, n_tasks: int,
+                  shots: Sequence[int], eval_episodes: int) -> list[dict[str, Any]]:
+    """Body of one Ray task: one trained run adapted to the first ``n_tasks`` of a set.
+
+    Every model adapts with the same settings, those of the preset's T-MAML-DDPG
+    (:data:`FEW_SHOT_ADAPTATION`): T-DDPG and DDPG are thereby fine-tuned on the same K
+    episodes with the same number of gradient steps.
+    """
+    import torch
+
+    from intersection_sim.tasks import make_task
+    from tmaml_planner.learning.few_shot import few_shot, load_trained
+    torch.set_num_threads(EVAL_TASK_CPUS)
+    agent, cfg = load_trained(state_path)
+    rows = []
+    for i in range(n_tasks):
+        for row in few_shot(agent, cfg, make_task(set_name, i), shots=shots,
+                            eval_episodes=eval_episodes, adaptation=FEW_SHOT_ADAPTATION,
+                            seed=cfg.seed):
+            rows.append({key: row[key] for key in FEW_SHOT_KEYS} | {'policy': label})
+    return rows
+
+
+FEW_SHOT_KEYS = ('task', 'shots', 'support_steps', 'gradient_steps', 'scenarios',
+                 'pass_rate', 'collision_rate', 'timeout_rate', 'mean_return',
+                 'mean_time_to_pass_s')
+
+
+def _few_shot_adaptation() -> Any:
+    from tmaml_planner.learning.agents import MAMLConfig
+    return MAMLConfig(adaptation='task_critic')
+
+
+FEW_SHOT_ADAPTATION = _few_shot_adaptation()
+"""The adaptation every model of the ``meta`` preset gets: the default task-critic step
+(the one its T-MAML-DDPG is meta-trained for)."""
+
+
+def few_shot_report(preset_name: str, preset: Preset, session: RaySession,
+                    trained: Sequence[Run], out: Path) -> dict[str, Any]:
+    """K-shot adaptation of every trained run to the held-out sets; tables and figures.
+
+    One Ray task per run and set (cached next to the run, keyed by the training state's
+    SHA-256, the code and the protocol). Per label, set and K: the mean over seeds, with
+    95 % t-intervals, of the seed's mean over the set's tasks.
+    """
+    from intersection_sim.tasks import HELD_OUT_SETS
+    from tmaml_planner.checkpoint import file_sha256
+    from tmaml_planner.learning.few_shot import SHOTS
+    assert set(FEW_SHOT_SETS) <= set(HELD_OUT_SETS)
+    code = source_fingerprint()
+    protocol = {'tasks': FEW_SHOT_TASKS, 'eval': FEW_SHOT_EVAL, 'shots': list(SHOTS),
+                'adaptation': repr(FEW_SHOT_ADAPTATION)}
+    jobs, keys, out_rows = [], [], {}
+    for run in trained:
+        path = run_dir(preset_name, run) / 'train_state.pt'
+        for set_name in FEW_SHOT_SETS:
+            cache = path.parent / f'few_shot_{set_name}.json'
+            key = {'state': file_sha256(path), 'code': code, 'set': set_name, **protocol}
+            if cache.exists() and json.loads(cache.read_text()).get('key') == key:
+                out_rows[(run, set_name)] = json.loads(cache.read_text())['rows']
+            else:
+                jobs.append((run, set_name, str(path), cache))
+                keys.append(key)
+    if jobs:
+        task = session.remote(few_shot_task, num_cpus=EVAL_TASK_CPUS)
+        refs = [task.remote(run.label, p, set_name, FEW_SHOT_TASKS, SHOTS, FEW_SHOT_EVAL)
+                for run, set_name, p, _ in jobs]
+        for j, rows in session.wait_all(refs):
+            run, set_name, _, cache = jobs[j]
+            cache.write_text(json.dumps({'key': keys[j], 'rows': rows}) + '\n')
+            out_rows[(run, set_name)] = rows
+            print(f'[report] adapted {run.name} to {set_name}', flush=True)
+    # per label, set, K: one value per seed (the mean over the set's tasks)
+    per_seed: dict[str, dict[str, dict[int, dict[str, list[float]]]]] = {}
+    for (run, set_name), rows in out_rows.items():
+        for k in SHOTS:
+            mine = [r for r in rows if r['shots'] == k]
+            d = per_seed.setdefault(run.label, {}).setdefault(set_name, {}).setdefault(
+                k, {'seed': [], 'pass_rate': [], 'collision_rate': [], 'mean_return': [],
+                    'support_steps': []})
+            d['seed'].append(run.seed)
+            for m in ('pass_rate', 'collision_rate', 'mean_return', 'support_steps'):
+                d[m].append(float(np.mean([r[m] for r in mine])))
+    table = []
+    for label, by_set in per_seed.items():
+        for set_name, by_k in by_set.items():
+            for k, d in sorted(by_k.items()):
+                order = np.argsort(d['seed'])
+                table.append({'policy': label, 'set': set_name, 'shots': k,
+                              'seeds': len(d['seed']),
+                              **{m: mean_ci([d[m][i] for i in order])
+                                 for m in ('pass_rate', 'collision_rate', 'mean_return',
+                                           'support_steps')}})
+    figures = [few_shot_figure(table, out, preset_name)]
+    return {'table': table, 'per_seed': per_seed, 'figures': figures,
+            'protocol': protocol | {'sets': list(FEW_SHOT_SETS)}}
+
+
+def few_shot_figure(table: list[dict[str, Any]], out: Path, preset_name: str) -> str:
+    """Pass rate and return over K, one column per held-out set, one line per model."""
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(2, len(FEW_SHOT_SETS), figsize=(4 * len(FEW_SHOT_SETS), 7),
+                             sharex=True, squeeze=False)
+    labels = sorted({r['policy'] for r in table})
+    for c, set_name in enumerate(FEW_SHOT_SETS):
+        for r_i, metric in enumerate(('pass_rate', 'mean_return')):
+            ax = axes[r_i][c]
+            for label in labels:
+                rows = sorted((r for r in table if r['policy'] == label
+                               and r['set'] == set_name), key=lambda r: r['shots'])
+                if not rows:
+                    continue
+                x = [r['shots'] for r in rows]
+                m = np.array([r[metric][0] for r in rows])
+                lo = np.array([r[metric][1] for r in rows])
+                hi = np.array([r[metric][2] for r in rows])
+                ax.plot(x, m, marker='o', label=label)
+                ax.fill_between(x, lo, hi, alpha=0.15)
+            ax.set_title(f'held-out {set_name}')
+            ax.set_xlabel('K support episodes')
+            ax.set_ylabel('pass rate' if metric == 'pass_rate' else 'return')
+            ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle(f'K-shot adaptation to held-out tasks [{preset_name}] '
+                 f'(seed means, 95 % t-intervals)')
+    fig.tight_layout()
+    name = 'few_shot_curves.png'
+    fig.savefig(out / name, dpi=110)
+    plt.close(fig)
+    return name
+
+
+def _paired(a: dict[str, list[float]], b: dict[str, list[float]],
+            metric: str) -> tuple[float, float, float] | None:
+    """Mean and t-interval over the seeds both have of ``a[metric] - b[metric]``."""
+    common = sorted(set(a['seed']) & set(b['seed']))
+    if not common:
+        return None
+    va = dict(zip(a['seed'], a[metric], strict=True))
+    vb = dict(zip(b['seed'], b[metric], strict=True))
+    return mean_ci([va[s] - vb[s] for s in common])
+
+
+def meta_claims(few: dict[str, Any], learning: dict[str, Any]) -> list[dict[str, Any]]:
+    """Return the paper's claims, each with its numbers and whether the data supports it.
+
+    A claim holds when the 95 % t-interval over seeds of the paired difference it names
+    lies above zero; otherwise it is "not shown" (or "contradicted" when the interval lies
+    below zero).
+    """
+    ps = few['per_seed']
+    kmax = max(SHOTS_FOR_CLAIMS)
+
+    def verdict(ci: tuple[float, float, float] | None) -> str:
+        if ci is None:
+            return 'not measured'
+        return 'holds' if ci[1] > 0 else 'contradicted' if ci[2] < 0 else 'not shown'
+
+    def get(label: str, set_name: str, k: int) -> dict[str, list[float]] | None:
+        return ps.get(label, {}).get(set_name, {}).get(k)
+
+    def gain(label: str, set_name: str) -> dict[str, list[float]] | None:
+        a, b = get(label, set_name, kmax), get(label, set_name, 0)
+        if a is None or b is None:
+            return None
+        return {'seed': a['seed'], 'gain': [x - y for x, y in zip(
+            a['pass_rate'], b['pass_rate'], strict=True)]}
+
+    claims = []
+
+    def add(claim: str, ci: tuple[float, float, float] | None, what: str) -> None:
+        claims.append({'claim': claim, 'verdict': verdict(ci), 'difference': ci,
+                       'measure': what})
+
+    m, t = 'T-MAML-DDPG', 'T-DDPG'
+    for set_name in FEW_SHOT_SETS:
+        gm, gt = gain(m, set_name), gain(t, set_name)
+        add(f'T-MAML-DDPG adapts from {kmax} episodes of a new task ({set_name})',
+            _paired(gm, {'seed': gm['seed'], 'gain': [0.0] * len(gm['seed'])}, 'gain')
+            if gm else None, f'pass rate at K={kmax} minus K=0, T-MAML-DDPG')
+        add(f'it adapts more than T-DDPG fine-tuned the same way ({set_name})',
+            _paired(gm, gt, 'gain') if gm and gt else None,
+            f'(K={kmax} minus K=0 pass rate) of T-MAML-DDPG minus that of T-DDPG')
+    for set_name, what in (('B', 'layout B'), ('C', 'layout C'), ('density', '5 vehicles')):
+        for k in (0, kmax):
+            a, b = get(m, set_name, k), get(t, set_name, k)
+            add(f'T-MAML-DDPG generalises better than T-DDPG to {what}, K={k}',
+                _paired(a, b, 'pass_rate') if a and b else None,
+                'pass rate of T-MAML-DDPG minus T-DDPG')
+    a, b = gain(m, 'population'), gain('T-MAML-DDPG first order', 'population')
+    add('second order matters (population)', _paired(a, b, 'gain') if a and b else None,
+        f'(K={kmax} minus K=0 pass rate), second order minus first order')
+    early = {lab: s for lab, s in learning.items() if not lab.startswith('maml_vs')}
+    if m in early and t in early:
+        mm, tt = early[m]['early_test_return'], early[t]['early_test_return']
+        claims.append({'claim': 'higher early test return than T-DDPG (the paper: 66.7 %)',
+                       'verdict': 'holds' if mm[1] > tt[2] else
+                       'contradicted' if mm[2] < tt[1] else 'not shown',
+                       'difference': [mm[0] - tt[0], math.nan, math.nan],
+                       'measure': 'early test return, T-MAML-DDPG minus T-DDPG (seed means; '
+                                  'verdict from non-overlapping intervals)'})
+    return claims
+
+
+SHOTS_FOR_CLAIMS = (0, 10)
+"""The K values the claims compare: no adaptation against the most episodes."""
+
+
 def _fmt_ci(v: Any, pct: bool = False) -> str:
     if v is None:
         return '-'
@@ -823,8 +1078,33 @@ def markdown(results: dict[str, Any]) -> str:
         lines += ['', f'T-MAML-DDPG vs T-DDPG early test return: '
                   f'{100 * gain["vs_baseline"]:+.1f} % relative to T-DDPG, '
                   f'{100 * gain["paper"]:.1f} % by the paper\'s formula.']
+    if 'few_shot' in results:
+        lines += few_shot_markdown(results)
     lines += [''] + [f'![{f}]({f})' for f in results['figures']]
     return '\n'.join(lines) + '\n'
+
+
+def few_shot_markdown(results: dict[str, Any]) -> list[str]:
+    """Return the K-shot table and the claims table as Markdown lines."""
+    few = results['few_shot']
+    p = few['protocol']
+    lines = ['', f'K-shot adaptation: {p["tasks"]} held-out tasks per set, {p["eval"]} fresh '
+             f'episodes per task and K; per seed the mean over the tasks, then the seed mean '
+             f'with its 95 % t-interval.', '',
+             '| model | held-out set | K | seeds | pass % | collision % | return | '
+             'support steps |', '|---|---|---|---|---|---|---|---|']
+    for r in few['table']:
+        lines.append(f'| {r["policy"]} | {r["set"]} | {r["shots"]} | {r["seeds"]} | '
+                     f'{_fmt_ci(r["pass_rate"], True)} | {_fmt_ci(r["collision_rate"], True)} '
+                     f'| {_fmt_ci(r["mean_return"])} | {r["support_steps"][0]:.0f} |')
+    lines += ['', '| claim | verdict | difference (mean, 95 % t-CI over seeds) | measure |',
+              '|---|---|---|---|']
+    for c in results.get('claims', []):
+        d = c['difference']
+        diff = '-' if d is None else (f'{d[0]:.3f}' if not math.isfinite(d[1])
+                                      else f'{d[0]:.3f} [{d[1]:.3f}, {d[2]:.3f}]')
+        lines.append(f'| {c["claim"]} | {c["verdict"]} | {diff} | {c["measure"]} |')
+    return lines
 
 
 @dataclass(frozen=True)
@@ -836,7 +1116,9 @@ class Command:
         preset: full (the protocol, DESIGN.md section 5, 0.25 updates per step), cleanrl
             (the same grid at 1 update per step with CleanRL's warm-up share, ablations
             with 3 seeds; populations), learning (issue 10's learning changes at that
-            ratio, one by one, 3 seeds) or quick (a smoke version).
+            ratio, one by one, 3 seeds), meta (issue 11: trained on the task families,
+            tested by K-shot adaptation to held-out tasks), meta-quick (its smoke
+            version) or quick (a smoke version).
         partial: report: leave out runs that are not trained yet.
         address: Ray cluster to run the tasks on (e.g. 10.0.0.1:6379, or auto: the one
             `ray start` runs on this machine); None: RAY_ADDRESS when set, else a local
@@ -848,7 +1130,7 @@ class Command:
     """
 
     command: tyro.conf.Positional[Literal['train', 'report', 'all']]
-    preset: Literal['full', 'cleanrl', 'learning', 'quick'] = 'full'
+    preset: Literal['full', 'cleanrl', 'learning', 'meta', 'meta-quick', 'quick'] = 'full'
     partial: bool = False
     address: str | None = None
     num_cpus: int | None = None

@@ -1,0 +1,126 @@
+"""The deployment protocol of meta-learning: K episodes of a new task, adapt, evaluate.
+
+For a trained agent (a run's ``train_state.pt``: actor, critic and targets) and a
+held-out task (:mod:`intersection_sim.tasks`):
+
+1. **Support.** ``max(shots)`` episodes of the task (its episodes ``0, 1, ...``) are
+   driven by the agent's actor with its exploration noise (the training noise, seeded
+   per task). K-shot adaptation uses the first K of them, so the K = 2 set holds the
+   K = 1 set. They are counted: K is the number of episodes the adaptation saw.
+2. **Adapt** (:func:`~tmaml_planner.learning.task_adaptation.adapt_policy`). A task
+   critic is fitted on the K episodes, then the actor takes ``steps`` SGD steps on it.
+   T-MAML-DDPG is meta-trained for exactly this step. T-DDPG and DDPG get the same step
+   with the same settings and the same number of gradient steps: that is the fine-tuning
+   baseline. K = 0 is the unadapted actor.
+3. **Evaluate.** The adapted actor drives ``eval_episodes`` fresh episodes of the task
+   (from :data:`~intersection_sim.tasks.EVAL_EPISODE_OFFSET` on, never adapted on),
+   deterministically.
+
+:func:`few_shot` returns one row per K: the summary of the evaluation episodes
+(:func:`tmaml_planner.metrics.summarize`) plus the support episodes' count and steps.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from intersection_sim.engine import SimConfig
+from intersection_sim.tasks import TrafficTask
+from tmaml_planner.checkpoint import load_checkpoint
+from tmaml_planner.learning.agents import DDPG, Exploration, MAMLConfig, make_agent
+from tmaml_planner.learning.networks import Actor
+from tmaml_planner.learning.sim_training import TrainConfig, config_from_dict
+from tmaml_planner.learning.task_adaptation import adapt_policy, gradient_steps, task_data
+from tmaml_planner.metrics import summarize
+from tmaml_planner.rollout import Episode, run_episodes, state_dim, task_episodes
+
+SHOTS = (0, 1, 2, 5, 10)
+"""The issue's K values: support episodes per adaptation."""
+
+
+def load_trained(path: str | Path) -> tuple[DDPG, TrainConfig]:
+    """Load a run's whole agent from its ``train_state.pt`` (not a planner checkpoint).
+
+    Raises:
+        ValueError: the file is a planner checkpoint (it has no critic to adapt with),
+            or it has no training config.
+    """
+    data = load_checkpoint(path)
+    meta = data['metadata']
+    if meta.get('kind') != 'train_state' or 'agent' not in data:
+        raise ValueError(f'{path} is not a training state (train_state.pt): adaptation '
+                         f'needs the critic, which planner checkpoints do not hold')
+    saved = meta.get('train_config')
+    if not isinstance(saved, dict):
+        raise ValueError(f'{path} has no train_config in its metadata')
+    cfg = config_from_dict(saved)
+    agent = make_agent(cfg.algorithm, state_dim(cfg.frames), ddpg=cfg.ddpg, maml=cfg.maml,
+                       seed=cfg.seed)
+    agent.load_state_dict(data['agent'])
+    return agent, cfg
+
+
+def run_task(actor: torch.nn.Module, cfg: TrainConfig, task: TrafficTask, js: Sequence[int],
+             noise: tuple[Exploration, np.random.Generator] | None = None,
+             sim_config: SimConfig | None = None) -> list[Episode]:
+    """Episodes ``js`` of ``task`` driven by ``actor``; with ``noise``, recorded and noisy."""
+    seeds, scenarios = task_episodes([(task, j) for j in js])
+
+    def act(states: np.ndarray, snaps: Any) -> np.ndarray:
+        with torch.no_grad():
+            a = actor(torch.as_tensor(states))[:, 0].numpy().astype(np.float64)
+        if noise is None:
+            return a
+        return noise[0].noisy(a, snaps.episode_indices, noise[1])
+
+    return run_episodes(seeds, act, cfg.frames, config=sim_config, record=noise is not None,
+                        stable_slots=cfg.stable_slots, scenarios=scenarios)
+
+
+def few_shot(agent: DDPG, cfg: TrainConfig, task: TrafficTask, *,
+             shots: Sequence[int] = SHOTS, eval_episodes: int = 200,
+             adaptation: MAMLConfig | None = None, steps: int = 1,
+             seed: int = 0) -> list[dict[str, Any]]:
+    """Adapt ``agent`` to ``task`` from K support episodes for each K; evaluate each.
+
+    Args:
+        agent: the trained agent (actor and critic).
+        cfg: its training config (frames, stable slots, reward scale, exploration).
+        task: a held-out task.
+        shots: the K values.
+        eval_episodes: fresh episodes of the task per evaluation.
+        adaptation: the adaptation settings (inner learning rate, critic fit); default
+            ``cfg.maml``, the meta-trained model's. Pass the meta-trained model's to
+            fine-tune a T-DDPG with the same steps.
+        steps: actor steps of each adaptation.
+        seed: seeds the support episodes' exploration noise (with the task's seed).
+
+    Returns:
+        one row per K: ``shots``, ``support_steps``, ``gradient_steps`` and the
+        evaluation's :func:`~tmaml_planner.metrics.summarize` keys.
+    """
+    maml = adaptation or cfg.maml
+    kmax = max(shots)
+    supports: list[Episode] = []
+    if kmax:
+        rng = np.random.default_rng([seed, task.seed])
+        supports = run_task(agent.actor, cfg, task, range(kmax),
+                            noise=(Exploration.of(cfg.ddpg, SimConfig().limits.dt), rng))
+    evals = task.eval_episodes(eval_episodes)
+    rows = []
+    for k in shots:
+        data = task_data(agent, supports[:k], cfg.reward_scale) if k else None
+        actor: Actor = adapt_policy(agent, data, maml, steps)
+        eps = run_task(actor, cfg, task, evals)
+        row = summarize([e.as_dict() for e in eps], policy=f'{cfg.algorithm} K={k}')
+        row.update(task=task.name, shots=k, support_steps=sum(e.steps for e in supports[:k]),
+                   gradient_steps=gradient_steps(maml, steps) if k else 0,
+                   mean_return=float(np.mean([e.episode_return for e in eps])))
+        rows.append(row)
+    return rows
+
