@@ -486,8 +486,9 @@ def train_grid(runs: Sequence[Run], root: Path, session: RaySession,
 
 
 def cmd_train(preset_name: str, session: RaySession,
-              labels: Sequence[str] | None = None) -> None:
-    """Train every run of the preset (or those with ``labels``) as Ray tasks."""
+              labels: Sequence[str] | None = None,
+              seeds: Sequence[int] | None = None) -> None:
+    """Train every run of the preset (or those with ``labels`` and ``seeds``) as Ray tasks."""
     preset = make_preset(preset_name)
     runs = preset.runs
     if labels:
@@ -496,6 +497,8 @@ def cmd_train(preset_name: str, session: RaySession,
         if bad:
             raise SystemExit(f'unknown labels {bad}; the preset has {known}')
         runs = [r for r in runs if r.label in labels]
+    if seeds:
+        runs = [r for r in runs if r.seed in seeds]
     t0 = time.monotonic()
     train_grid(runs, RUNS / preset_name, session, population=preset.population)
     print(f'[train] all runs done in {time.monotonic() - t0:.0f} s', flush=True)
@@ -1127,6 +1130,7 @@ class Command:
             may run on); not used on a cluster.
         labels: train: only the runs with these legend labels (e.g. T-DDPG DDPG), the
             others later with the same command; None: every run.
+        seeds: train: only the runs of these seeds (with ``labels``: of those labels).
     """
 
     command: tyro.conf.Positional[Literal['train', 'report', 'all']]
@@ -1135,6 +1139,7 @@ class Command:
     address: str | None = None
     num_cpus: int | None = None
     labels: tuple[str, ...] | None = None
+    seeds: tuple[int, ...] | None = None
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -1144,7 +1149,7 @@ def main(argv: list[str] | None = None) -> None:
     session = RaySession(args.address, args.num_cpus)
     try:
         if args.command in ('train', 'all'):
-            cmd_train(args.preset, session, args.labels)
+            cmd_train(args.preset, session, args.labels, args.seeds)
         if args.command in ('report', 'all'):
             cmd_report(args.preset, session, partial=args.partial)
     except KeyboardInterrupt:

@@ -184,14 +184,28 @@ def test_the_bank_holds_the_latest_data_of_task_bank_tasks_and_round_trips():
     for i in range(6):
         meta.learn([(f't{i % 5}', _data(i), _data(100 + i))], 3, _sample)
     assert list(meta.bank) == ['t2', 't3', 't4', 't0']        # t0 came back, t1 fell out
-    assert torch.equal(meta.bank['t0'][0].state, _data(5).state)
+    assert torch.equal(meta.bank['t0'].support.state, _data(5).state)
+    # Critics are fitted when a task comes in, from the shared critic as it is then: t0
+    # came back in the last iteration (after its TD steps), t2 three iterations earlier.
+    def fit(d):
+        return fit_task_critic(agent, d, TASK.critic_fit_steps, TASK.critic_fit_lr)
+
+    assert all(torch.equal(fit(_data(5))[k], v)
+               for k, v in meta.bank['t0'].support_critic.items())
+    assert all(torch.equal(fit(join(_data(5), _data(105)))[k], v)
+               for k, v in meta.bank['t0'].query_critic.items())
+    assert not all(torch.equal(fit(_data(2))[k], v)
+                   for k, v in meta.bank['t2'].support_critic.items())
     assert agent.meta_updates == 6 * 3 and agent.updates == 18
     other = TaskMetaIteration(MAMLDDPG(DIM, SMALL, TASK, seed=6), np.random.default_rng(0))
     other.load_state_dict(meta.state_dict())
     assert list(other.bank) == list(meta.bank)
     for k in meta.bank:
-        for x, y in zip((*meta.bank[k][0], *meta.bank[k][1]),
-                        (*other.bank[k][0], *other.bank[k][1]), strict=True):
+        a, b = meta.bank[k], other.bank[k]
+        for x, y in zip((*a.support, *a.query, *a.support_critic.values(),
+                         *a.query_critic.values()),
+                        (*b.support, *b.query, *b.support_critic.values(),
+                         *b.query_critic.values()), strict=True):
             assert torch.equal(x, y)
     unmatched = MAMLDDPG(DIM, SMALL, replace(TASK, matched_updates=False), seed=6)
     TaskMetaIteration(unmatched, np.random.default_rng(0)).learn(

@@ -21,9 +21,9 @@ The meta-loss (:func:`task_meta_loss`) is the query loss of each task after that
 scored by a critic fitted on the support *and* query episodes (the best estimate of the
 task's values that the meta-learner has; the adaptation itself never sees the query).
 It is second order unless ``first_order``. :class:`TaskMetaIteration` schedules it over
-a bank of up to ``task_bank`` tasks, the latest data of each. Each meta-update draws its
-``tasks_per_meta_update`` tasks uniformly from the whole bank, not from a queue of the
-last few.
+a bank of up to ``task_bank`` tasks, the latest data of each with its two critics fitted
+when the data came in. Each meta-update draws its ``tasks_per_meta_update`` tasks
+uniformly from the whole bank, not from a queue of the last few.
 
 :func:`adapt_policy` is the deployment step: K episodes of a new task in, an adapted
 actor out. Meta-training runs the same procedure. It applies to any DDPG-family agent,
@@ -190,6 +190,15 @@ TaskPair = tuple[TaskData, TaskData]
 """One meta-training task: its support data and its query data."""
 
 
+class BankedTask(NamedTuple):
+    """A task in the bank: its data and its two critics, fitted when it came in."""
+
+    support: TaskData
+    query: TaskData
+    support_critic: Params      # fitted on the support (the inner step)
+    query_critic: Params        # fitted on support and query (scores the adapted actor)
+
+
 def task_meta_loss(agent: MAMLDDPG, tasks: Sequence[TaskPair],
                    critics: Callable[[int], tuple[Params, Params]]) -> torch.Tensor:
     """Sum over tasks of the query loss after the task-critic inner step.
@@ -215,13 +224,15 @@ class TaskMetaIteration:
 
     :meth:`learn` gets the iteration's new tasks (name, support, query) and the number
     ``n`` of critic updates their data bought. It runs the ``n`` TD steps of the shared
-    critic, puts the new tasks into the bank (a task seen again replaces its old data;
-    the oldest task leaves when the bank is full), then takes the meta-updates. With
+    critic, fits each new task's two critics from the shared critic as it is then, and
+    puts the new tasks into the bank (a task seen again replaces its old entry; the
+    oldest task leaves when the bank is full). Then it takes the meta-updates. With
     ``matched_updates`` there are ``max(1, n // policy_frequency)`` of them, as T-DDPG's
     actor updates; without, one. The first is on the new tasks. Each later one draws
-    ``tasks_per_meta_update`` tasks from the whole bank without replacement. A task's
-    two critics are fitted once per iteration, the first time it is drawn: the shared
-    critic does not change during the meta-updates.
+    ``tasks_per_meta_update`` tasks from the whole bank without replacement, with the
+    critics fitted when they came in. Refitting the whole bank every iteration would
+    cost ``2 * task_bank * critic_fit_steps`` critic steps per iteration, several
+    times the rest of it.
     """
 
     def __init__(self, agent: MAMLDDPG, rng: np.random.Generator) -> None:
@@ -230,13 +241,19 @@ class TaskMetaIteration:
             raise ValueError("TaskMetaIteration needs maml.adaptation = 'task_critic'")
         self.agent = agent
         self.rng = rng
-        self.bank: OrderedDict[str, TaskPair] = OrderedDict()
+        self.bank: OrderedDict[str, BankedTask] = OrderedDict()
 
-    def add(self, name: str, pair: TaskPair) -> None:
-        """Put a task's latest data into the bank."""
+    def add(self, name: str, support: TaskData, query: TaskData) -> None:
+        """Fit a task's critics on its latest data and put it into the bank."""
+        agent, maml = self.agent, self.agent.maml
+        entry = BankedTask(
+            support, query,
+            fit_task_critic(agent, support, maml.critic_fit_steps, maml.critic_fit_lr),
+            fit_task_critic(agent, join(support, query), maml.critic_fit_steps,
+                            maml.critic_fit_lr))
         self.bank.pop(name, None)
-        self.bank[name] = pair
-        while len(self.bank) > self.agent.maml.task_bank:
+        self.bank[name] = entry
+        while len(self.bank) > maml.task_bank:
             self.bank.popitem(last=False)
 
     def learn(self, tasks: Sequence[tuple[str, TaskData, TaskData]], critic_updates: int,
@@ -254,23 +271,9 @@ class TaskMetaIteration:
             losses['critic_loss'].append(agent.update(sample(), update_actor=False)
                                          ['critic_loss'])
         for name, s, q in tasks:
-            self.add(name, (s, q))
+            self.add(name, s, q)
         if not tasks:
             return losses
-        fitted: dict[str, tuple[Params, Params]] = {}
-
-        def critics_of(names: list[str]) -> Callable[[int], tuple[Params, Params]]:
-            def get(i: int) -> tuple[Params, Params]:
-                name = names[i]
-                if name not in fitted:
-                    s, q = self.bank[name]
-                    fitted[name] = (
-                        fit_task_critic(agent, s, maml.critic_fit_steps, maml.critic_fit_lr),
-                        fit_task_critic(agent, join(s, q), maml.critic_fit_steps,
-                                        maml.critic_fit_lr))
-                return fitted[name]
-            return get
-
         n_meta = (max(1, critic_updates // agent.config.policy_frequency)
                   if maml.matched_updates else 1)
         names = [name for name, _, _ in tasks]
@@ -280,8 +283,10 @@ class TaskMetaIteration:
                 size = min(maml.tasks_per_meta_update, len(keys))
                 names = [keys[int(i)] for i in self.rng.choice(len(keys), size=size,
                                                                 replace=False)]
-            pairs = [self.bank[n] for n in names]
-            loss = task_meta_loss(agent, pairs, critics_of(names))
+            entries = [self.bank[n] for n in names]
+            critics = [(e.support_critic, e.query_critic) for e in entries]
+            loss = task_meta_loss(agent, [(e.support, e.query) for e in entries],
+                                  critics.__getitem__)
             agent.actor_opt.zero_grad()
             loss.backward()
             agent.actor_opt.step()
@@ -291,12 +296,14 @@ class TaskMetaIteration:
         return losses
 
     def state_dict(self) -> list[list[object]]:
-        """Return the bank, oldest first: ``[name, support..., query...]`` per task."""
-        return [[name, *s, *q] for name, (s, q) in self.bank.items()]
+        """Return the bank, oldest first: name, support, query and the two critics."""
+        return [[name, *e.support, *e.query, e.support_critic, e.query_critic]
+                for name, e in self.bank.items()]
 
     def load_state_dict(self, rows: list[list[object]]) -> None:
         """Restore from :meth:`state_dict`."""
         self.bank.clear()
         for row in rows:
-            name, rest = str(row[0]), row[1:]
-            self.bank[name] = (TaskData(*rest[:3]), TaskData(*rest[3:]))  # type: ignore[arg-type]
+            name, r = str(row[0]), row[1:]
+            self.bank[name] = BankedTask(TaskData(*r[0:3]), TaskData(*r[3:6]),  # type: ignore[arg-type]
+                                         r[6], r[7])  # type: ignore[arg-type]

@@ -1,0 +1,140 @@
+"""The few-shot deployment protocol (issue 11, item 3) and the ``meta`` preset's claims."""
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from intersection_sim.tasks import EVAL_EPISODE_OFFSET, make_task
+from tmaml_planner.learning.agents import Exploration
+from tmaml_planner.learning.few_shot import few_shot, load_trained, run_task
+from tmaml_planner.learning.sim_training import Trainer, config_from_dict
+from tmaml_planner.learning.task_adaptation import adapt_policy, task_data
+from tmaml_planner.metrics import summarize
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = {'episodes': 8, 'warmup_steps': 300, 'eval_every': 8, 'test_bank_size': 2,
+        'parallel_episodes': 2, 'replay_size': 20_000, 'updates_per_step': 0.05,
+        'train_tasks': 6, 'ddpg': {'hidden': [32, 32], 'batch_size': 32},
+        'maml': {'tasks_per_meta_update': 2, 'task_states': 16, 'critic_fit_steps': 3,
+                 'inner_lr': 0.5}}
+
+
+@pytest.fixture(scope='module')
+def trained(tmp_path_factory):
+    out = {}
+    for algorithm, extra in (('t_maml_ddpg', {'adaptation': 'task_critic'}), ('t_ddpg', {})):
+        d = tmp_path_factory.mktemp(algorithm)
+        cfg = config_from_dict({**TINY, 'algorithm': algorithm,
+                                'maml': {**TINY['maml'], **extra}})
+        tr = Trainer(cfg, d, tensorboard=False)
+        tr.train(progress=False)
+        tr.save_policy(d / 'policy.pt')
+        out[algorithm] = d
+    return out
+
+
+def test_load_trained_needs_a_training_state(trained):
+    d = trained['t_maml_ddpg']
+    agent, cfg = load_trained(d / 'train_state.pt')
+    assert cfg.maml.adaptation == 'task_critic' and cfg.train_tasks == 6
+    ref = Trainer(cfg, d, tensorboard=False).agent
+    for a, b in zip(agent.critic.parameters(), ref.critic.parameters(), strict=True):
+        assert torch.equal(a, b)
+    with pytest.raises(ValueError, match='planner checkpoints do not hold'):
+        load_trained(d / 'policy.pt')
+
+
+@pytest.mark.parametrize('algorithm', ['t_maml_ddpg', 't_ddpg'])
+def test_k_shot_rows_follow_the_protocol(trained, algorithm):
+    agent, cfg = load_trained(trained[algorithm] / 'train_state.pt')
+    meta_cfg = load_trained(trained['t_maml_ddpg'] / 'train_state.pt')[1].maml
+    task = make_task('C', 1)
+    rows = few_shot(agent, cfg, task, shots=(0, 1, 2), eval_episodes=12,
+                    adaptation=meta_cfg, seed=0)
+    assert [r['shots'] for r in rows] == [0, 1, 2]
+    assert all(r['scenarios'] == 12 and r['task'] == 'C/1' for r in rows)
+    # K = 0 is the unadapted actor on the task's evaluation episodes.
+    eps = run_task(agent.actor, cfg, task, task.eval_episodes(12))
+    assert all(e.seed % 100_000 >= EVAL_EPISODE_OFFSET for e in eps)
+    want = summarize([e.as_dict() for e in eps], policy='x')
+    assert rows[0]['pass_rate'] == want['pass_rate']
+    assert rows[0]['support_steps'] == rows[0]['gradient_steps'] == 0
+    # The support sets are nested, counted, and take the same gradient steps per model.
+    assert 0 < rows[1]['support_steps'] < rows[2]['support_steps']
+    assert rows[1]['gradient_steps'] == rows[2]['gradient_steps'] == \
+        meta_cfg.critic_fit_steps + 1
+    # The adaptation changes the actor; the agent itself is left as it was.
+    before = [p.detach().clone() for p in agent.actor.parameters()]
+    again = few_shot(agent, cfg, task, shots=(0, 1, 2), eval_episodes=12,
+                     adaptation=meta_cfg, seed=0)
+    assert again == rows                                         # deterministic
+    assert all(torch.equal(a, b) for a, b in zip(before, agent.actor.parameters(),
+                                                   strict=True))
+    # One support episode moves the actor's actions on the task's states.
+    sup = run_task(agent.actor, cfg, task, [0],
+                   noise=(Exploration.of(cfg.ddpg, 0.1), np.random.default_rng(0)))
+    adapted = adapt_policy(agent, task_data(agent, sup, cfg.reward_scale), meta_cfg)
+    with torch.no_grad():
+        s = torch.as_tensor(sup[0].states)
+        assert float((adapted(s) - agent.actor(s)).abs().max()) > 1e-3
+
+
+def _experiments():
+    path = ROOT / 'scripts' / 'experiments.py'
+    spec = importlib.util.spec_from_file_location('script_experiments_meta', path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_meta_preset_trains_every_run_on_the_task_families():
+    ex = _experiments()
+    p = ex.make_preset('meta')
+    assert not p.population and p.episodes == 2000
+    labels = [r.label for r in p.runs]
+    for label in ('T-MAML-DDPG', 'T-DDPG', 'DDPG', 'T-MAML-DDPG shared critic'):
+        assert labels.count(label) == 5
+    assert labels.count('T-MAML-DDPG first order') == 3
+    for r in p.runs:
+        assert ('train_tasks', ex.META_TRAIN_TASKS) in r.overrides
+        assert (('maml.adaptation', 'task_critic') in r.overrides) == (
+            r.label in ('T-MAML-DDPG', 'T-MAML-DDPG first order'))
+    assert ex.FEW_SHOT_ADAPTATION.adaptation == 'task_critic'
+
+
+def test_claims_hold_only_when_the_interval_clears_zero():
+    ex = _experiments()
+    seeds = [0, 1, 2, 3, 4]
+
+    def entry(pass_rates):
+        return {'seed': seeds, 'pass_rate': list(pass_rates), 'collision_rate': [0.0] * 5,
+                'mean_return': [0.0] * 5, 'support_steps': [0.0] * 5}
+
+    base = np.array([0.5, 0.6, 0.55, 0.52, 0.58])
+    per_seed = {
+        # T-MAML-DDPG gains 0.1 +- a little from K = 0 to K = 10 on every set
+        'T-MAML-DDPG': {s: {0: entry(base), 10: entry(base + [0.1, 0.12, 0.09, 0.11, 0.1])}
+                        for s in ex.FEW_SHOT_SETS},
+        # T-DDPG: no gain, and lower everywhere
+        'T-DDPG': {s: {0: entry(base - 0.2), 10: entry(base - 0.2)} for s in ex.FEW_SHOT_SETS},
+        # first order: a noisy gain around the second order's
+        'T-MAML-DDPG first order': {'population': {
+            0: entry(base), 10: entry(base + [0.3, -0.1, 0.2, 0.0, 0.1])}},
+    }
+    claims = {c['claim']: c for c in ex.meta_claims({'per_seed': per_seed}, {})}
+    adapt = claims['T-MAML-DDPG adapts from 10 episodes of a new task (population)']
+    assert adapt['verdict'] == 'holds' and adapt['difference'][0] == pytest.approx(0.104)
+    assert claims['it adapts more than T-DDPG fine-tuned the same way (B)']['verdict'] == 'holds'
+    assert claims['T-MAML-DDPG generalises better than T-DDPG to layout C, K=0'][
+        'verdict'] == 'holds'
+    assert claims['second order matters (population)']['verdict'] == 'not shown'
+    flipped = {'T-MAML-DDPG': per_seed['T-DDPG'], 'T-DDPG': per_seed['T-MAML-DDPG']}
+    claims = {c['claim']: c for c in ex.meta_claims({'per_seed': flipped}, {})}
+    assert claims['T-MAML-DDPG generalises better than T-DDPG to 5 vehicles, K=0'][
+        'verdict'] == 'contradicted'
+    assert claims['second order matters (population)']['verdict'] == 'not measured'
