@@ -230,7 +230,9 @@ class TaskMetaIteration:
     ``matched_updates`` there are ``max(1, n // policy_frequency)`` of them, as T-DDPG's
     actor updates; without, one. The first is on the new tasks. Each later one draws
     ``tasks_per_meta_update`` tasks from the whole bank without replacement, with the
-    critics fitted when they came in. Refitting the whole bank every iteration would
+    critics fitted when they came in. Each meta-update's losses take ``task_states``
+    support and query states of each task (:meth:`draw`), as with the shared critic; the
+    fits use all of a task's transitions. Refitting the whole bank every iteration would
     cost ``2 * task_bank * critic_fit_steps`` critic steps per iteration, several
     times the rest of it.
     """
@@ -285,8 +287,8 @@ class TaskMetaIteration:
                                                                 replace=False)]
             entries = [self.bank[n] for n in names]
             critics = [(e.support_critic, e.query_critic) for e in entries]
-            loss = task_meta_loss(agent, [(e.support, e.query) for e in entries],
-                                  critics.__getitem__)
+            loss = task_meta_loss(agent, [(self.draw(e.support), self.draw(e.query))
+                                          for e in entries], critics.__getitem__)
             agent.actor_opt.zero_grad()
             loss.backward()
             agent.actor_opt.step()
@@ -294,6 +296,11 @@ class TaskMetaIteration:
             agent.meta_updates += 1
             losses['meta_loss'].append(float(loss.detach()))
         return losses
+
+    def draw(self, data: TaskData) -> TaskData:
+        """``task_states`` transitions of ``data`` drawn uniformly with replacement."""
+        idx = torch.from_numpy(self.rng.integers(0, len(data), size=self.agent.maml.task_states))
+        return TaskData(data.state[idx], data.action[idx], data.ret[idx])
 
     def state_dict(self) -> list[list[object]]:
         """Return the bank, oldest first: name, support, query and the two critics."""
