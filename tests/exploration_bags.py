@@ -24,6 +24,7 @@ from intersection_sim.bags import DEFAULT_CHUNK_SIZE, BagWriter
 from intersection_sim.conversions import snapshot_to_msg
 from intersection_sim.engine import BatchedIntersectionEnv
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN
+from intersection_sim.scenario import Task
 from intersection_sim.state import TrafficSnapshot
 from tmaml_msgs.msg import AccelCommand, EpisodeEvent, TrafficState, VehicleState
 from tmaml_planner.rollout import BatchPolicy, Episode, run_episodes
@@ -71,9 +72,9 @@ def _stamp(ns: int) -> Time:
 
 
 def _event(snap: TrafficSnapshot, seed: int, outcome: int, steps: int, ret: float,
-           ns: int) -> EpisodeEvent:
+           ns: int, policy: str = EXPLORER) -> EpisodeEvent:
     e = EpisodeEvent(episode_id=snap.episode_id, seed=seed, outcome=outcome,
-                     layout=snap.layout, num_vehicles=len(snap.others), policy=EXPLORER,
+                     layout=snap.layout, num_vehicles=len(snap.others), policy=policy,
                      steps=steps, duration=steps * 0.1, episode_return=ret, min_ttc=1e9)
     e.header.stamp = _stamp(ns)
     e.header.frame_id = 'map'
@@ -89,16 +90,33 @@ def record_exploration_bag(path: Path, seeds: Sequence[int], explorer: OUExplore
     Returns:
         per episode: seed, outcome, steps and return as the simulator counted them.
     """
+    step = explorer.process(len(seeds), noise_seed)
+    return record_bag(path, seeds, lambda running, snaps: step(running), EXPLORER,
+                      chunk_size=chunk_size)
+
+
+# act(running episode indices, their current snapshots) -> their accelerations
+StepPolicy = Callable[[list[int], list[TrafficSnapshot]], np.ndarray]
+
+
+def record_bag(path: Path, seeds: Sequence[int], act: StepPolicy, policy: str,
+               scenarios: Sequence[Task] | None = None,
+               chunk_size: int = DEFAULT_CHUNK_SIZE) -> list[dict]:
+    """Record one episode per seed driven by ``act`` (on ``scenarios`` when given).
+
+    Returns:
+        per episode: seed, outcome, steps and return as the simulator counted them.
+    """
     n = len(seeds)
     env = BatchedIntersectionEnv(n)
     for i, s in enumerate(seeds):
-        env.reset(i, seed=int(s), episode_id=i)
+        env.reset(i, seed=int(s), episode_id=i,
+                  task=None if scenarios is None else scenarios[i])
     snaps: list[list[TrafficSnapshot]] = [[env.snapshot(i)] for i in range(n)]
     actions: list[list[float]] = [[] for _ in range(n)]
-    step = explorer.process(n, noise_seed)
     running = list(range(n))
     while running:
-        acts = step(running)
+        acts = np.asarray(act(running, [snaps[i][-1] for i in running]), dtype=np.float64)
         full = np.zeros(n)
         full[running] = acts
         res = env.step(full)
@@ -116,7 +134,8 @@ def record_exploration_bag(path: Path, seeds: Sequence[int], explorer: OUExplore
             m = env.episode_metrics(i)
             first = snaps[i][0]
             bag.write('episode_event', serialize_message(
-                _event(first, int(seeds[i]), EpisodeEvent.OUTCOME_STARTED, 0, 0.0, ns)), ns)
+                _event(first, int(seeds[i]), EpisodeEvent.OUTCOME_STARTED, 0, 0.0, ns,
+                       policy)), ns)
             for t, snap in enumerate(snaps[i]):
                 ns += DT_NS
                 bag.write('traffic_state', serialize_message(snapshot_to_msg(
@@ -124,16 +143,17 @@ def record_exploration_bag(path: Path, seeds: Sequence[int], explorer: OUExplore
                 if t < len(actions[i]):
                     cmd = AccelCommand(step=snap.step, episode_id=i,
                                        acceleration=actions[i][t],
-                                       source=AccelCommand.SOURCE_POLICY, policy=EXPLORER)
+                                       source=AccelCommand.SOURCE_POLICY, policy=policy)
                     cmd.header.stamp = _stamp(ns)
                     cmd.header.frame_id = 'map'
                     bag.write('accel_cmd', serialize_message(cmd), ns + ANSWER_NS)
             ns += DT_NS
             bag.write('episode_event', serialize_message(
                 _event(snaps[i][-1], int(seeds[i]), int(m['outcome']), int(m['steps']),
-                       float(m['return']), ns)), ns)
+                       float(m['return']), ns, policy)), ns)
             results.append({'seed': int(seeds[i]), 'outcome': int(m['outcome']),
-                            'steps': int(m['steps']), 'episode_return': float(m['return'])})
+                            'steps': int(m['steps']), 'episode_return': float(m['return']),
+                            'actions': actions[i]})
     return results
 
 

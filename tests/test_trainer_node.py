@@ -194,3 +194,36 @@ def test_checkpoint_of_another_k_is_refused_at_start(bed: RosTestbed) -> None:
     assert trainer.returncode == 2, log
     assert 'Traceback' not in log
     assert 'does not match the bags' in log and "'k': 1" in log and "'k': 4" in log
+
+
+def test_adapt_from_a_meta_trained_state_writes_the_adapted_policy(bed: RosTestbed) -> None:
+    """adapt_from: K bags of a new intersection in, the adapted planner checkpoint out."""
+    from test_bag_adaptation import TINY, _record
+
+    from tmaml_planner.learning.sim_training import Trainer, config_from_dict
+    tr = Trainer(config_from_dict(TINY), bed.tmp / 'meta', tensorboard=False)
+    tr.train(progress=False)
+    tr.save_policy(bed.tmp / 'meta' / 'policy.pt')
+    state = bed.tmp / 'meta' / 'train_state.pt'
+    _record(state, bed.tmp / 'bag_c1', [0, 1])
+    _record(state, bed.tmp / 'bag_c2', [2])
+    out = bed.tmp / 'adapted.pt'
+    trainer = bed.start('tmaml_planner', 'trainer_node',
+                        {'adapt_from': str(state), 'output': str(out),
+                         'bags': f'[{bed.tmp / "bag_c1"}, {bed.tmp / "bag_c2"}]'},
+                        'trainer_node')
+    trainer.wait(60.0)
+    log = bed.log_path('trainer_node').read_text()
+    assert trainer.returncode == 0, log
+    assert 'adapting' in log and 't_maml_ddpg_adapted_k3' in log
+    meta = load_checkpoint(out)['metadata']
+    assert meta['support_episodes'] == 3 and meta['name'] == 't_maml_ddpg_adapted_k3'
+    make_policy(str(out))            # the planner loads it
+    # A planner checkpoint has no critic: refused at start, with the reason.
+    bad = bed.start('tmaml_planner', 'trainer_node',
+                    {'adapt_from': str(bed.tmp / 'meta' / 'policy.pt'),
+                     'output': str(bed.tmp / 'x.pt')}, 'trainer_bad')
+    bad.wait(60.0)
+    log = bed.log_path('trainer_bad').read_text()
+    assert bad.returncode == 2 and 'Traceback' not in log, log
+    assert 'planner checkpoints do not hold' in log

@@ -229,24 +229,9 @@ class BagTrainer:
             RecordingError: no complete episode in the bag.
         """
         key = os.path.abspath(path)
-        report = BagReport(path=key)
         if key in self.bags:
-            report.duplicate = True
-            return report
-        data = load_episodes([path])
-        report.warnings = [str(w) for w in data.warnings]
-        report.skipped = list(data.skipped)
-        parts: list[Transitions] = []
-        for ep in data.episodes:
-            try:
-                parts.append(episode_transitions(ep, self.k,
-                                                 stable_slots=self.cfg.stable_slots))
-            except RecordingError as exc:
-                report.skipped.append(str(exc))
-        if not parts:
-            why = f' ({report.skipped[0]})' if report.skipped else ''
-            raise RecordingError(f'{key}: no complete episode in the bag{why}; record whole '
-                                 f'episodes (sim_node bag_path) and retry')
+            return BagReport(path=key, duplicate=True)
+        report, parts = bag_transitions(path, self.k, self.cfg.stable_slots)
         tr = concatenate(parts)
         self.replay.add(tr.states, tr.actions, tr.rewards, tr.next_states, tr.terminals)
         if self.meta is not None:
@@ -350,6 +335,44 @@ class BagTrainer:
             'agent': self.agent.state_dict(), 'bags': list(self.bags),
             'replay_rng': self.replay.rng.bit_generator.state,
             'rng': self.rng.bit_generator.state, 'train_time': self.train_time})
+
+
+def bag_transitions(path: str | os.PathLike[str], k: int,
+                    stable_slots: bool) -> tuple[BagReport, list[Transitions]]:
+    """Read one bag: its report and the k-frame transitions of each complete episode.
+
+    Raises:
+        BagError: unreadable, empty, or without our topics (the message says which).
+        RecordingError: no complete episode in the bag.
+    """
+    key = os.path.abspath(path)
+    report = BagReport(path=key)
+    data = load_episodes([path])
+    report.warnings = [str(w) for w in data.warnings]
+    report.skipped = list(data.skipped)
+    parts: list[Transitions] = []
+    for ep in data.episodes:
+        try:
+            parts.append(episode_transitions(ep, k, stable_slots=stable_slots))
+        except RecordingError as exc:
+            report.skipped.append(str(exc))
+    if not parts:
+        why = f' ({report.skipped[0]})' if report.skipped else ''
+        raise RecordingError(f'{key}: no complete episode in the bag{why}; record whole '
+                             f'episodes (sim_node bag_path) and retry')
+    return report, parts
+
+
+def read_bag_transitions(path: str | os.PathLike[str], k: int,
+                         stable_slots: bool) -> tuple[BagReport, list[Transitions]]:
+    """:func:`bag_transitions`, with a bad bag reported (``error``) instead of raised."""
+    try:
+        report, parts = bag_transitions(path, k, stable_slots)
+    except (BagError, RecordingError, OSError) as exc:
+        return BagReport(path=os.path.abspath(path), error=str(exc)), []
+    report.episodes = len(parts)
+    report.transitions = sum(len(p) for p in parts)
+    return report, parts
 
 
 def load_train_config(path: str | os.PathLike[str] | None = None,

@@ -6,6 +6,11 @@ trains ``updates_per_bag`` updates per new bag, then writes the policy (``output
 resumable state next to it, both atomically. A restarted node with the same ``output``
 resumes from that state. Progress goes to ``~/progress`` (std_msgs/String, one JSON object
 per event) and to the log; a bag that cannot be used is logged with the reason and skipped.
+
+With ``adapt_from`` (a meta-trained run's ``train_state.pt``) the node adapts instead of
+training (:mod:`tmaml_planner.learning.bag_adaptation`): after each bag it adapts the
+trained actor to the episodes of all bags so far, the K support episodes of a new
+intersection, and writes ``output``, which a running planner_node hot-reloads.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from std_msgs.msg import String
 from intersection_sim.nodes.ros_params import declare_number, describe
 from intersection_sim.nodes.spin import run_node
 from tmaml_planner.checkpoint import CheckpointError
+from tmaml_planner.learning.bag_adaptation import AdaptationSession, BagAdapter
 from tmaml_planner.learning.bag_training import (
     BagTrainer,
     BagWatcher,
@@ -78,6 +84,11 @@ class TrainerNode(Node):
         init = p('init_checkpoint', '', describe(
             'start from this policy or state checkpoint when there is no state to resume '
             '("" = from scratch)')).value
+        adapt_from = p('adapt_from', '', describe(
+            "adapt this meta-trained run's train_state.pt to the bags instead of training "
+            '("" = train)')).value
+        adapt_steps = p('adapt_steps', 1, describe(
+            'actor steps of each adaptation (adapt_from)', 1, 1000, True)).value
         self.exit_when_done = p('exit_when_done', True, describe(
             'shut down once the listed bags are trained (without watch_dir) or '
             'total_updates is reached')).value
@@ -85,6 +96,16 @@ class TrainerNode(Node):
         self.finished = Future()
         self.exit_code = 0
         self.progress_pub = self.create_publisher(String, '~/progress', PROGRESS)
+        self.session: TrainingSession | AdaptationSession
+        if adapt_from:
+            adapter = BagAdapter(adapt_from, steps=adapt_steps)
+            self.session = AdaptationSession(adapter, output)
+            self.get_logger().info(
+                f'adapting {adapt_from} ({adapter.cfg.algorithm}, k={adapter.cfg.frames}) '
+                f'to the bags: {adapter.maml.critic_fit_steps} critic fit steps, '
+                f'{adapt_steps} actor step(s) at {adapter.maml.inner_lr}; output {output}')
+            self._start_bags(bags, watch_dir, watch_period)
+            return
         cfg = load_train_config(train_config or None, algorithm=algorithm, k=k, seed=seed,
                                 torch_threads=threads)
         state = state_path or state_path_for(output)
@@ -103,6 +124,9 @@ class TrainerNode(Node):
             if report.error:
                 self.get_logger().error(f'resumed state lists bag {report.path}, now '
                                         f'unusable: {report.error}')
+        self._start_bags(bags, watch_dir, watch_period)
+
+    def _start_bags(self, bags: list[str], watch_dir: str, watch_period: float) -> None:
         self.session.queue(bags)
         self.watcher = BagWatcher(watch_dir) if watch_dir else None
         if self.watcher is not None:
