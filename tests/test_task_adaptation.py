@@ -2,6 +2,7 @@
 
 import copy
 import csv
+import sys
 from dataclasses import replace
 from types import SimpleNamespace
 
@@ -260,3 +261,28 @@ def test_task_training_config_is_checked():
         MAMLConfig(adaptation='own_critic')
     with pytest.raises(ValueError, match='must stay below'):
         config_from_dict({'train_tasks': 10, 'seed': 9, 'episodes': 20_000})
+
+
+def test_second_order_script_measures_the_term_on_a_trained_bank(tmp_path, capsys):
+    import importlib.util
+    import json
+    from pathlib import Path
+    cfg = config_from_dict({**TINY, 'algorithm': 't_maml_ddpg',
+                            'maml': {**TINY['maml'], 'adaptation': 'task_critic'}})
+    Trainer(cfg, tmp_path, tensorboard=False).train(progress=False)
+    path = Path(__file__).resolve().parents[1] / 'scripts' / 'maml_second_order.py'
+    spec = importlib.util.spec_from_file_location('maml_second_order', path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    module.main([str(tmp_path), '--batches', '3'])
+    out = json.loads(capsys.readouterr().out)
+    assert out['tasks_in_bank'] > 0
+    for key in ('trained_rel_second_order', 'init_rel_second_order'):
+        mean, lo, hi = out[key]
+        assert 0 < lo <= mean <= hi < 10
+    with pytest.raises(SystemExit, match='not a T-MAML-DDPG task-critic run'):
+        shared = tmp_path / 'shared'
+        Trainer(config_from_dict({**TINY, 'algorithm': 't_maml_ddpg'}), shared,
+                tensorboard=False).train(progress=False)
+        module.main([str(shared)])
