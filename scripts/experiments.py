@@ -963,9 +963,12 @@ def few_shot_figure(table: list[dict[str, Any]], out: Path, preset_name: str) ->
 
 def _paired(a: dict[str, list[float]], b: dict[str, list[float]],
             metric: str) -> tuple[float, float, float] | None:
-    """Mean and t-interval over the seeds both have of ``a[metric] - b[metric]``."""
+    """Mean and t-interval over the seeds both have of ``a[metric] - b[metric]``.
+
+    None with fewer than two such seeds: one run gives no interval, so no verdict.
+    """
     common = sorted(set(a['seed']) & set(b['seed']))
-    if not common:
+    if len(common) < 2:
         return None
     va = dict(zip(a['seed'], a[metric], strict=True))
     vb = dict(zip(b['seed'], b[metric], strict=True))
@@ -984,7 +987,7 @@ def meta_claims(few: dict[str, Any], learning: dict[str, Any]) -> list[dict[str,
 
     def verdict(ci: tuple[float, float, float] | None) -> str:
         if ci is None:
-            return 'not measured'
+            return 'not measured (fewer than 2 seeds)'
         return 'holds' if ci[1] > 0 else 'contradicted' if ci[2] < 0 else 'not shown'
 
     def get(label: str, set_name: str, k: int) -> dict[str, list[float]] | None:
@@ -1022,7 +1025,8 @@ def meta_claims(few: dict[str, Any], learning: dict[str, Any]) -> list[dict[str,
     add('second order matters (population)', _paired(a, b, 'gain') if a and b else None,
         f'(K={kmax} minus K=0 pass rate), second order minus first order')
     early = {lab: s for lab, s in learning.items() if not lab.startswith('maml_vs')}
-    if m in early and t in early:
+    if m in early and t in early and min(len(early[m]['convergence_test_index']),
+                                         len(early[t]['convergence_test_index'])) >= 2:
         mm, tt = early[m]['early_test_return'], early[t]['early_test_return']
         claims.append({'claim': 'higher early test return than T-DDPG (the paper: 66.7 %)',
                        'verdict': 'holds' if mm[1] > tt[2] else

@@ -24,7 +24,7 @@ from intersection_sim.bags import DEFAULT_CHUNK_SIZE, BagWriter
 from intersection_sim.conversions import snapshot_to_msg
 from intersection_sim.engine import BatchedIntersectionEnv
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN
-from intersection_sim.scenario import Task
+from intersection_sim.scenario import ScenarioConfig
 from intersection_sim.state import TrafficSnapshot
 from tmaml_msgs.msg import AccelCommand, EpisodeEvent, TrafficState, VehicleState
 from tmaml_planner.rollout import BatchPolicy, Episode, run_episodes
@@ -100,9 +100,9 @@ StepPolicy = Callable[[list[int], list[TrafficSnapshot]], np.ndarray]
 
 
 def record_bag(path: Path, seeds: Sequence[int], act: StepPolicy, policy: str,
-               scenarios: Sequence[Task] | None = None,
+               scenarios: Sequence[ScenarioConfig] | None = None,
                chunk_size: int = DEFAULT_CHUNK_SIZE) -> list[dict]:
-    """Record one episode per seed driven by ``act`` (on ``scenarios`` when given).
+    """Record one episode per seed driven by ``act`` (``scenarios``: their generators).
 
     Returns:
         per episode: seed, outcome, steps and return as the simulator counted them.
@@ -111,7 +111,7 @@ def record_bag(path: Path, seeds: Sequence[int], act: StepPolicy, policy: str,
     env = BatchedIntersectionEnv(n)
     for i, s in enumerate(seeds):
         env.reset(i, seed=int(s), episode_id=i,
-                  task=None if scenarios is None else scenarios[i])
+                  scenario=None if scenarios is None else scenarios[i])
     snaps: list[list[TrafficSnapshot]] = [[env.snapshot(i)] for i in range(n)]
     actions: list[list[float]] = [[] for _ in range(n)]
     running = list(range(n))

@@ -83,6 +83,29 @@ def test_k_shot_rows_follow_the_protocol(trained, algorithm):
         assert float((adapted(s) - agent.actor(s)).abs().max()) > 1e-3
 
 
+def test_task_episodes_run_in_the_simulator_the_run_trained_in(trained):
+    from dataclasses import replace
+
+    from intersection_sim.engine import SimConfig
+    from intersection_sim.reward import PRODUCT_REWARD
+    from tmaml_planner.rollout import run_episodes, task_episodes
+    agent, cfg = load_trained(trained['t_ddpg'] / 'train_state.pt')
+    product = replace(cfg, reward='product')
+    task = make_task('population', 2)
+    eps = run_task(agent.actor, product, task, [50_000, 50_001])
+    seeds, gens = task_episodes([(task, 50_000), (task, 50_001)])
+
+    def act(states, _):
+        with torch.no_grad():
+            return agent.actor(torch.as_tensor(states))[:, 0].numpy().astype(np.float64)
+
+    want = run_episodes(seeds, act, cfg.frames, config=SimConfig(reward=PRODUCT_REWARD),
+                        scenarios=gens)
+    assert [e.episode_return for e in eps] == [e.episode_return for e in want]
+    paper = run_task(agent.actor, cfg, task, [50_000, 50_001])
+    assert [e.episode_return for e in paper] != [e.episode_return for e in eps]
+
+
 def _experiments():
     path = ROOT / 'scripts' / 'experiments.py'
     spec = importlib.util.spec_from_file_location('script_experiments_meta', path)
@@ -137,4 +160,9 @@ def test_claims_hold_only_when_the_interval_clears_zero():
     claims = {c['claim']: c for c in ex.meta_claims({'per_seed': flipped}, {})}
     assert claims['T-MAML-DDPG generalises better than T-DDPG to 5 vehicles, K=0'][
         'verdict'] == 'contradicted'
-    assert claims['second order matters (population)']['verdict'] == 'not measured'
+    assert claims['second order matters (population)']['verdict'].startswith('not measured')
+    # One seed gives no interval, so no verdict either way.
+    one = {label: {s: {k: {key: v[:1] for key, v in d.items()} for k, d in by_k.items()}
+                   for s, by_k in sets.items()} for label, sets in per_seed.items()}
+    claims = ex.meta_claims({'per_seed': one}, {})
+    assert all(c['verdict'].startswith('not measured') for c in claims)

@@ -73,6 +73,19 @@ def test_task_data_returns_to_go_by_hand():
         task_data(agent, [])
 
 
+def test_td3_closes_a_truncated_episode_with_the_smaller_target_critic():
+    agent = DDPG(DIM, replace(SMALL, td3=True), seed=0)
+    cut = _episode(1, False, 3)
+    data = task_data(agent, [cut])
+    with torch.no_grad():
+        last = torch.as_tensor(cut.next_states[-1:])
+        a = agent.actor_target(last)
+        q1, q2 = agent.critic_target(last, a), agent.critic2_target(last, a)
+    assert float(q1) != float(q2)
+    want = cut.rewards[0] + agent.config.gamma * min(float(q1), float(q2))
+    assert float(data.ret[0, 0]) == pytest.approx(want, rel=1e-5)
+
+
 def test_task_critic_fits_the_returns_and_leaves_the_shared_critic_alone():
     agent = DDPG(DIM, SMALL, seed=1)
     before = copy.deepcopy(agent.critic.state_dict())
@@ -259,8 +272,14 @@ def test_task_training_config_is_checked():
         config_from_dict({'algorithm': 't_maml_ddpg', 'maml': {'adaptation': 'task_critic'}})
     with pytest.raises(ValueError, match='maml.adaptation must be one of'):
         MAMLConfig(adaptation='own_critic')
-    with pytest.raises(ValueError, match='must stay below'):
-        config_from_dict({'train_tasks': 10, 'seed': 9, 'episodes': 20_000})
+    with pytest.raises(ValueError, match='at most 10000'):
+        config_from_dict({'train_tasks': 10, 'seed': 0, 'episodes': 20_000})
+    # Seed 5 would reach the tasks' evaluation episodes (50,000 on).
+    with pytest.raises(ValueError, match='evaluation episodes'):
+        config_from_dict({'train_tasks': 10, 'seed': 5, 'episodes': 100})
+    config_from_dict({'train_tasks': 10, 'seed': 4, 'episodes': 10_000})
+    with pytest.raises(ValueError, match='task_bank >= maml.tasks_per_meta_update'):
+        MAMLConfig(adaptation='task_critic', task_bank=1, tasks_per_meta_update=2)
 
 
 def test_second_order_script_measures_the_term_on_a_trained_bank(tmp_path, capsys):

@@ -5,6 +5,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from intersection_sim.engine import SimConfig
 from intersection_sim.scenario import ScenarioConfig
 from intersection_sim.state import Outcome
 from intersection_sim.tasks import (
@@ -115,7 +116,13 @@ def test_task_episodes_run_their_scenarios() -> None:
     assert seeds == [task.episode_seed(5), task.episode_seed(6)]
     eps = run_episodes(seeds, lambda s, _: np.zeros(len(s)), 4, scenarios=scenarios)
     assert [e.layout for e in eps] == ['C', 'C']
-    assert [e.num_vehicles for e in eps] == [len(s.vehicles) for s in scenarios]
+    assert [e.num_vehicles for e in eps] == [len(task.scenario(j).vehicles) for j in (5, 6)]
+    # The engine draws the episode with the slot's own generator, which then drives the
+    # drivers' speed noise as in every other episode: a bank episode of a simulator whose
+    # default generator is the task's is the same episode.
+    same = run_episodes(seeds, lambda s, _: np.zeros(len(s)), 4,
+                        config=SimConfig(scenario=task.scenario_config()))
+    assert [e.episode_return for e in same] == [e.episode_return for e in eps]
     with pytest.raises(ValueError, match='scenarios for'):
         run_episodes(seeds, lambda s, _: np.zeros(len(s)), 4, scenarios=scenarios[:1])
 

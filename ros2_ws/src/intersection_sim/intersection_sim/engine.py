@@ -273,7 +273,8 @@ class BatchedIntersectionEnv:
 
     # -- episode set-up ------------------------------------------------------------------
     def reset(self, index: int, seed: int | None = None, *, task: Task | None = None,
-              episode_id: int | None = None) -> dict[str, Any]:
+              episode_id: int | None = None,
+              scenario: ScenarioConfig | None = None) -> dict[str, Any]:
         """Start an episode in slot ``index``.
 
         Args:
@@ -281,6 +282,9 @@ class BatchedIntersectionEnv:
             seed: seeds the slot's generator; ``None`` draws one.
             task: run this task instead of sampling one (the generator is still seeded).
             episode_id: id carried in the snapshots; default: the slot's previous id + 1.
+            scenario: sample the task from this generator instead of the config's, with
+                the slot's seeded generator as usual (a task family's episode,
+                :class:`~intersection_sim.tasks.TrafficTask`).
 
         Returns:
             an info dict with ``seed`` and ``task``.
@@ -293,7 +297,7 @@ class BatchedIntersectionEnv:
         seed = int(seed)
         rng = np.random.default_rng(seed)
         if task is None:
-            task = sample_task(rng, self.config.scenario)
+            task = sample_task(rng, scenario or self.config.scenario)
         vs = task.vehicles
         n = len(vs)
         if n > self.max_vehicles:

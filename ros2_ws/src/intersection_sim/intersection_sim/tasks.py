@@ -38,7 +38,9 @@ The task sets (:func:`task_set`) are drawn from fixed seeds, task ``i`` of a set
   "train on A, test on B and C".
 
 Episode ``j`` of a task is the scenario that :meth:`TrafficTask.scenario` draws from
-seed :meth:`TrafficTask.episode_seed` ``(j)``. The seeds of different tasks never meet,
+seed :meth:`TrafficTask.episode_seed` ``(j)``: the engine draws it with the episode's own
+generator (``reset(seed, scenario=task.scenario_config())``), which then goes on to drive
+the drivers' speed noise, as for every other episode. The seeds of different tasks never meet,
 and they never meet the scenario banks of :mod:`tmaml_planner.rollout`. Episodes below
 :data:`EVAL_EPISODE_OFFSET` are for training and adaptation. Those from it on are for
 evaluation and are never trained or adapted on.
@@ -129,7 +131,7 @@ class TrafficTask:
         return self.seed * EPISODES_PER_TASK + int(j)
 
     def scenario(self, j: int, base: ScenarioConfig | None = None) -> Task:
-        """Episode ``j``'s scenario, drawn from this task's generator."""
+        """Return episode ``j``'s scenario, as the engine draws it for that episode."""
         rng = np.random.default_rng(self.episode_seed(j))
         return sample_task(rng, self.scenario_config(base))
 

@@ -15,7 +15,7 @@ from typing import overload
 import numpy as np
 
 from intersection_sim.engine import BatchedIntersectionEnv, SimConfig
-from intersection_sim.scenario import Task
+from intersection_sim.scenario import ScenarioConfig
 from intersection_sim.state import EpisodeResult, TrafficSnapshot
 from intersection_sim.tasks import TrafficTask
 from tmaml_planner.features import FRAME_SIZE, FrameBuffer, make_frames_ids
@@ -35,9 +35,16 @@ def training_seed(run_seed: int, episode: int) -> int:
     return 1_000_000 * (run_seed + 1) + episode
 
 
-def task_episodes(pairs: Sequence[tuple[TrafficTask, int]]) -> tuple[list[int], list[Task]]:
-    """Seeds and scenarios of episodes ``(task, j)``, for :func:`run_episodes`' ``scenarios``."""
-    return ([t.episode_seed(j) for t, j in pairs], [t.scenario(j) for t, j in pairs])
+def task_episodes(pairs: Sequence[tuple[TrafficTask, int]],
+                  base: ScenarioConfig | None = None
+                  ) -> tuple[list[int], list[ScenarioConfig]]:
+    """Seeds and generators of episodes ``(task, j)``, for :func:`run_episodes`' ``scenarios``.
+
+    ``base``: the scenario settings the tasks' generators start from (default
+    :class:`~intersection_sim.scenario.ScenarioConfig`).
+    """
+    return ([t.episode_seed(j) for t, j in pairs],
+            [t.scenario_config(base) for t, _ in pairs])
 
 
 # policy(states (B, D) float32, snapshots) -> accelerations (B,)
@@ -98,7 +105,7 @@ def run_episodes(seeds: Sequence[int], policy: BatchPolicy, k: int, *,
                  config: SimConfig | None = None, record: bool = False,
                  reset_hook: Callable[[int], None] | None = None,
                  stable_slots: bool = False,
-                 scenarios: Sequence[Task] | None = None) -> list[Episode]:
+                 scenarios: Sequence[ScenarioConfig] | None = None) -> list[Episode]:
     """Run one episode per seed, all side by side, and return them in seed order.
 
     Args:
@@ -111,10 +118,9 @@ def run_episodes(seeds: Sequence[int], policy: BatchPolicy, k: int, *,
             policies reset there).
         stable_slots: stack the frames with the newest frame's slot order
             (:class:`~tmaml_planner.features.FrameBuffer`).
-        scenarios: run these scenarios, one per seed, instead of the ones ``config``'s
-            generator draws from the seeds (the episodes of
-            :class:`~intersection_sim.tasks.TrafficTask` s); each slot's generator is
-            still seeded with its seed.
+        scenarios: one scenario generator per seed, in place of ``config``'s (the
+            episodes of :class:`~intersection_sim.tasks.TrafficTask` s, from
+            :func:`task_episodes`); each episode is drawn from its seed as usual.
     """
     if not seeds:
         return []
@@ -125,7 +131,7 @@ def run_episodes(seeds: Sequence[int], policy: BatchPolicy, k: int, *,
     nveh = []
     for i, seed in enumerate(seeds):
         info = env.reset(i, seed=int(seed), episode_id=i,
-                         task=None if scenarios is None else scenarios[i])
+                         scenario=None if scenarios is None else scenarios[i])
         nveh.append(len(info['task'].vehicles))
         if reset_hook is not None:
             reset_hook(i)

@@ -485,9 +485,10 @@ class MAMLConfig:
         if self.adaptation not in ADAPTATIONS:
             raise ValueError(f'maml.adaptation must be one of {ADAPTATIONS}, got '
                              f'{self.adaptation!r}')
-        if self.critic_fit_steps < 1 or self.task_bank < 1 or self.critic_fit_lr <= 0:
-            raise ValueError('maml.critic_fit_steps >= 1, maml.task_bank >= 1 and '
-                             'maml.critic_fit_lr > 0 are required')
+        if self.critic_fit_steps < 1 or self.critic_fit_lr <= 0 or \
+                self.task_bank < self.tasks_per_meta_update:
+            raise ValueError('maml.critic_fit_steps >= 1, maml.critic_fit_lr > 0 and '
+                             'maml.task_bank >= maml.tasks_per_meta_update are required')
 
 
 ADAPTATIONS = ('shared_critic', 'task_critic')

@@ -23,6 +23,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
+from intersection_sim.reward import REWARDS
 from tmaml_planner.checkpoint import make_metadata, save_checkpoint
 from tmaml_planner.learning.agents import MAMLConfig
 from tmaml_planner.learning.bag_training import BagReport, read_bag_transitions
@@ -75,11 +76,15 @@ class BagAdapter:
         return gradient_steps(self.maml, self.steps) if self.actor is not None else 0
 
     def add_bag(self, path: str | os.PathLike[str]) -> BagReport:
-        """Add the complete episodes of one bag to the support set (a report, never raises)."""
+        """Add the complete episodes of one bag to the support set (a report, never raises).
+
+        Their rewards are rebuilt with the reward the run trained on (``cfg.reward``).
+        """
         key = os.path.abspath(path)
         if key in self.bags:
             return BagReport(path=key, duplicate=True)
-        report, parts = read_bag_transitions(path, self.cfg.frames, self.cfg.stable_slots)
+        report, parts = read_bag_transitions(path, self.cfg.frames, self.cfg.stable_slots,
+                                             REWARDS[self.cfg.reward])
         if report.ok:
             self.bags.append(key)
             self.parts += parts

@@ -57,6 +57,7 @@ import torch
 import yaml
 
 from intersection_sim.bags import BagError
+from intersection_sim.reward import RewardConfig
 from tmaml_planner.checkpoint import (
     CheckpointError,
     NonFiniteWeightsError,
@@ -337,9 +338,12 @@ class BagTrainer:
             'rng': self.rng.bit_generator.state, 'train_time': self.train_time})
 
 
-def bag_transitions(path: str | os.PathLike[str], k: int,
-                    stable_slots: bool) -> tuple[BagReport, list[Transitions]]:
+def bag_transitions(path: str | os.PathLike[str], k: int, stable_slots: bool,
+                    reward_config: RewardConfig | None = None
+                    ) -> tuple[BagReport, list[Transitions]]:
     """Read one bag: its report and the k-frame transitions of each complete episode.
+
+    ``reward_config``: the reward the transitions get (default: the simulator's).
 
     Raises:
         BagError: unreadable, empty, or without our topics (the message says which).
@@ -353,7 +357,8 @@ def bag_transitions(path: str | os.PathLike[str], k: int,
     parts: list[Transitions] = []
     for ep in data.episodes:
         try:
-            parts.append(episode_transitions(ep, k, stable_slots=stable_slots))
+            parts.append(episode_transitions(ep, k, reward_config=reward_config,
+                                             stable_slots=stable_slots))
         except RecordingError as exc:
             report.skipped.append(str(exc))
     if not parts:
@@ -363,11 +368,12 @@ def bag_transitions(path: str | os.PathLike[str], k: int,
     return report, parts
 
 
-def read_bag_transitions(path: str | os.PathLike[str], k: int,
-                         stable_slots: bool) -> tuple[BagReport, list[Transitions]]:
+def read_bag_transitions(path: str | os.PathLike[str], k: int, stable_slots: bool,
+                         reward_config: RewardConfig | None = None
+                         ) -> tuple[BagReport, list[Transitions]]:
     """:func:`bag_transitions`, with a bad bag reported (``error``) instead of raised."""
     try:
-        report, parts = bag_transitions(path, k, stable_slots)
+        report, parts = bag_transitions(path, k, stable_slots, reward_config)
     except (BagError, RecordingError, OSError) as exc:
         return BagReport(path=os.path.abspath(path), error=str(exc)), []
     report.episodes = len(parts)

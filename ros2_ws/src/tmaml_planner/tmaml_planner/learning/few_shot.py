@@ -34,7 +34,7 @@ from intersection_sim.tasks import TrafficTask
 from tmaml_planner.checkpoint import load_checkpoint
 from tmaml_planner.learning.agents import DDPG, Exploration, MAMLConfig, make_agent
 from tmaml_planner.learning.networks import Actor
-from tmaml_planner.learning.sim_training import TrainConfig, config_from_dict
+from tmaml_planner.learning.sim_training import TrainConfig, config_from_dict, training_sim_config
 from tmaml_planner.learning.task_adaptation import adapt_policy, gradient_steps, task_data
 from tmaml_planner.metrics import summarize
 from tmaml_planner.rollout import Episode, run_episodes, state_dim, task_episodes
@@ -53,8 +53,10 @@ def load_trained(path: str | Path) -> tuple[DDPG, TrainConfig]:
     data = load_checkpoint(path)
     meta = data['metadata']
     if meta.get('kind') != 'train_state' or 'agent' not in data:
-        raise ValueError(f'{path} is not a training state (train_state.pt): adaptation '
-                         f'needs the critic, which planner checkpoints do not hold')
+        raise ValueError(f'{path} is not a training state of the online trainer '
+                         f'(train_state.pt, kind {meta.get("kind")!r}): adaptation needs the '
+                         f'critic and the training config, which planner checkpoints do not '
+                         f'hold')
     saved = meta.get('train_config')
     if not isinstance(saved, dict):
         raise ValueError(f'{path} has no train_config in its metadata')
@@ -68,8 +70,13 @@ def load_trained(path: str | Path) -> tuple[DDPG, TrainConfig]:
 def run_task(actor: torch.nn.Module, cfg: TrainConfig, task: TrafficTask, js: Sequence[int],
              noise: tuple[Exploration, np.random.Generator] | None = None,
              sim_config: SimConfig | None = None) -> list[Episode]:
-    """Episodes ``js`` of ``task`` driven by ``actor``; with ``noise``, recorded and noisy."""
-    seeds, scenarios = task_episodes([(task, j) for j in js])
+    """Episodes ``js`` of ``task`` driven by ``actor``; with ``noise``, recorded and noisy.
+
+    ``sim_config`` None: the simulator the run trained in (its reward among others).
+    """
+    sim = sim_config if sim_config is not None else training_sim_config(cfg, None)
+    seeds, scenarios = task_episodes([(task, j) for j in js],
+                                     None if sim is None else sim.scenario)
 
     def act(states: np.ndarray, snaps: Any) -> np.ndarray:
         with torch.no_grad():
@@ -78,7 +85,7 @@ def run_task(actor: torch.nn.Module, cfg: TrainConfig, task: TrafficTask, js: Se
             return a
         return noise[0].noisy(a, snaps.episode_indices, noise[1])
 
-    return run_episodes(seeds, act, cfg.frames, config=sim_config, record=noise is not None,
+    return run_episodes(seeds, act, cfg.frames, config=sim, record=noise is not None,
                         stable_slots=cfg.stable_slots, scenarios=scenarios)
 
 

@@ -28,9 +28,9 @@ import torch
 
 from intersection_sim.engine import SimConfig
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN, REWARDS
-from intersection_sim.scenario import Task as Scenario
+from intersection_sim.scenario import ScenarioConfig
 from intersection_sim.state import Outcome
-from intersection_sim.tasks import EPISODES_PER_TASK, TrafficTask, task_set
+from intersection_sim.tasks import EVAL_EPISODE_OFFSET, TrafficTask, task_set
 from tmaml_planner.checkpoint import load_checkpoint, make_metadata, save_checkpoint
 from tmaml_planner.learning.agents import (
     ALGORITHMS,
@@ -130,10 +130,14 @@ class TrainConfig:
                 and not self.train_tasks):
             raise ValueError("maml.adaptation 'task_critic' adapts to tasks of the task "
                              'families: set train_tasks (e.g. 200)')
-        if self.train_tasks and _task_episode(self.seed, self.episodes) >= EPISODES_PER_TASK:
-            raise ValueError(f'with train_tasks, seed * {TASK_EPISODES_PER_SEED} + episodes '
-                             f'must stay below {EPISODES_PER_TASK}: seed {self.seed} with '
-                             f'{self.episodes} episodes does not')
+        if self.train_tasks and (self.episodes > TASK_EPISODES_PER_SEED or not
+                                 0 <= _task_episode(self.seed, self.episodes)
+                                 <= EVAL_EPISODE_OFFSET):
+            raise ValueError(f'with train_tasks, a run has at most {TASK_EPISODES_PER_SEED} '
+                             f'episodes and seed * {TASK_EPISODES_PER_SEED} + episodes stays '
+                             f"within {EVAL_EPISODE_OFFSET} (the tasks' evaluation episodes "
+                             f'come after): seed {self.seed} with {self.episodes} episodes '
+                             f'does not')
 
     @property
     def frames(self) -> int:
@@ -258,7 +262,7 @@ class Trainer:
             else:
                 self.meta = MetaIteration(self.agent, self.rng)
         self.tasks: list[TrafficTask] = task_set('train', config.train_tasks)
-        self._scenarios: dict[int, Scenario] = {}     # episode seed -> its task's scenario
+        self._scenarios: dict[int, ScenarioConfig] = {}   # episode seed -> its task's generator
         self.state = TrainState()
         self._writer: Any = None
         self.resumed = self._maybe_resume()
@@ -381,10 +385,10 @@ class Trainer:
         return [self.tasks[int(i)] for i in pick]
 
     def _task_seed(self, task: TrafficTask, episode: int) -> int:
-        """Seed of training episode ``episode`` run on ``task`` (its scenario is kept)."""
+        """Seed of training episode ``episode`` run on ``task`` (its generator is kept)."""
         j = _task_episode(self.cfg.seed, episode)
         seed = task.episode_seed(j)
-        self._scenarios[seed] = task.scenario(j, (self.sim_config or SimConfig()).scenario)
+        self._scenarios[seed] = task.scenario_config((self.sim_config or SimConfig()).scenario)
         return seed
 
     def _iteration(self) -> list[Episode]:

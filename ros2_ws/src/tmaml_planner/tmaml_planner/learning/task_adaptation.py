@@ -73,7 +73,8 @@ def task_data(agent: DDPG, episodes: Sequence[RecordedEpisode],
 
     ``G_t = r_t + gamma * G_{t+1}``. The last step of an episode that ended without a
     terminal state (the time limit) adds ``gamma * Q'(s', pi'(s'))`` of the target
-    networks. Rewards are multiplied by ``reward_scale``, as they are in the replay.
+    networks (with TD3, the smaller of the two target critics, as its TD target). Rewards
+    are multiplied by ``reward_scale``, as they are in the replay.
     """
     gamma = agent.config.gamma
     states, actions, rets = [], [], []
@@ -85,7 +86,11 @@ def task_data(agent: DDPG, episodes: Sequence[RecordedEpisode],
         if not ep.terminals[-1]:
             with torch.no_grad():
                 last = torch.as_tensor(ep.next_states[-1:], dtype=torch.float32)
-                tail = float(agent.critic_target(last, agent.actor_target(last))[0, 0])
+                a = agent.actor_target(last)
+                q = agent.critic_target(last, a)
+                if agent.critic2_target is not None:
+                    q = torch.min(q, agent.critic2_target(last, a))
+                tail = float(q[0, 0])
         g = np.empty_like(r)
         acc = tail
         for t in range(len(r) - 1, -1, -1):

@@ -187,7 +187,8 @@ class TrainerNode(Node):
         if s.budget_spent or self.watcher is None or s.diverged:
             if s.diverged:
                 self.exit_code = 1   # the run failed; the last good checkpoint stays
-            elif not _exists(s.output):
+            elif (s.checkpoints == 0 if isinstance(s, AdaptationSession)
+                  else not _exists(s.output)):
                 self.exit_code = 2   # bad input, as bag_eval
                 self.get_logger().error(
                     'no usable bag: nothing was trained and no checkpoint was written '
