@@ -1091,6 +1091,26 @@ def markdown(results: dict[str, Any]) -> str:
     return '\n'.join(lines) + '\n'
 
 
+def generalisation_markdown(table: list[dict[str, Any]]) -> list[str]:
+    """Return the generalisation table: pass % per model on each held-out set, K=0 and 10."""
+    from tmaml_planner.learning.few_shot import SHOTS
+    ks = (0, max(SHOTS))
+    cols = [(s, k) for s in FEW_SHOT_SETS for k in ks]
+    lines = ['', 'Generalisation (pass %, seed mean and 95 % t-CI): trained on layout A with '
+             '3-4 vehicles; `B`, `C`: other intersections, `density`: 5 vehicles, '
+             '`population`: new drivers.', '',
+             '| model | ' + ' | '.join(f'{s} K={k}' for s, k in cols) + ' |',
+             '|---|' + '---|' * len(cols)]
+    for label in sorted({r['policy'] for r in table}):
+        cells = []
+        for s, k in cols:
+            row = next((r for r in table if r['policy'] == label and r['set'] == s
+                        and r['shots'] == k), None)
+            cells.append(_fmt_ci(row['pass_rate'], True) if row else '-')
+        lines.append(f'| {label} | ' + ' | '.join(cells) + ' |')
+    return lines
+
+
 def few_shot_markdown(results: dict[str, Any]) -> list[str]:
     """Return the K-shot table and the claims table as Markdown lines."""
     few = results['few_shot']
@@ -1104,6 +1124,7 @@ def few_shot_markdown(results: dict[str, Any]) -> list[str]:
         lines.append(f'| {r["policy"]} | {r["set"]} | {r["shots"]} | {r["seeds"]} | '
                      f'{_fmt_ci(r["pass_rate"], True)} | {_fmt_ci(r["collision_rate"], True)} '
                      f'| {_fmt_ci(r["mean_return"])} | {r["support_steps"][0]:.0f} |')
+    lines += generalisation_markdown(few['table'])
     lines += ['', '| claim | verdict | difference (mean, 95 % t-CI over seeds) | measure |',
               '|---|---|---|---|']
     for c in results.get('claims', []):

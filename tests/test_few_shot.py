@@ -166,3 +166,14 @@ def test_claims_hold_only_when_the_interval_clears_zero():
                    for s, by_k in sets.items()} for label, sets in per_seed.items()}
     claims = ex.meta_claims({'per_seed': one}, {})
     assert all(c['verdict'].startswith('not measured') for c in claims)
+
+
+def test_generalisation_table_has_a_cell_per_set_and_k():
+    ex = _experiments()
+    table = [{'policy': 'T-DDPG', 'set': s, 'shots': k, 'pass_rate': (0.5 + k / 100, 0.4, 0.6)}
+             for s in ex.FEW_SHOT_SETS for k in (0, 10)]
+    lines = ex.generalisation_markdown(table)
+    header = next(x for x in lines if x.startswith('| model'))
+    assert header.count('K=0') == header.count('K=10') == len(ex.FEW_SHOT_SETS)
+    row = next(x for x in lines if x.startswith('| T-DDPG'))
+    assert row.count('50.0 [40.0, 60.0]') == row.count('60.0 [40.0, 60.0]') == 4

@@ -25,6 +25,12 @@ a bank of up to ``task_bank`` tasks, the latest data of each with its two critic
 when the data came in. Each meta-update draws its ``tasks_per_meta_update`` tasks
 uniformly from the whole bank, not from a queue of the last few.
 
+Online, a task's query episode is driven by the actor adapted as at deployment
+(:func:`adapt_policy` on all its support states, with the critic as it was before the
+iteration's TD steps). The meta-loss's inner step then takes ``task_states`` of those
+states and the critics fitted after the TD steps. The actor that collected the query
+and the one the meta-loss scores are therefore close but not the same.
+
 :func:`adapt_policy` is the deployment step: K episodes of a new task in, an adapted
 actor out. Meta-training runs the same procedure. It applies to any DDPG-family agent,
 so "T-DDPG fine-tuned on the same K episodes with the same number of gradient steps" is
