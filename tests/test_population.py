@@ -59,10 +59,15 @@ TD3 = {'td3': True, 'policy_frequency': 2, 'exploration_correlation_s': 2.0}
 @pytest.mark.parametrize('algorithm,bc_alpha,td3', [('t_ddpg', 0.0, False), ('ddpg', 2.5, False),
                                                     ('t_maml_ddpg', 0.0, False),
                                                     ('t_ddpg', 0.0, True),
-                                                    ('t_maml_ddpg', 0.0, True)])
+                                                    ('t_maml_ddpg', 0.0, True),
+                                                    ('t_ddpg', 0.0, 'tasks'),
+                                                    ('t_maml_ddpg', 0.0, 'tasks')])
 def test_member_of_a_population_is_the_same_run_as_alone(tmp_path, algorithm, bc_alpha, td3):
     kw = dict(MAML if algorithm == 't_maml_ddpg' else {})
-    if td3:     # with the other learning options of issue 10 too
+    if td3 == 'tasks':      # issue 11's task families
+        kw.update(train_tasks=6, episodes=24)      # their episodes are shorter
+        td3 = False
+    elif td3:     # with the other learning options of issue 10 too
         kw.update(ddpg={**TINY['ddpg'], **TD3}, reward='product', reward_scale=0.01)
     cfg = tiny(algorithm, **kw)
     alone = PopulationTrainer(cfg, [0], [tmp_path / 'alone'], bc_alpha=bc_alpha)
@@ -226,12 +231,27 @@ def test_stacked_adam_is_one_adam_per_member_and_skips_masked_members():
         assert adam.steps[i] == opts[i].state[nets[i].weight]['step']
 
 
+@pytest.mark.parametrize('algorithm', ['t_ddpg', 't_maml_ddpg'])
+def test_population_draws_the_task_episodes_the_single_trainer_draws(tmp_path, algorithm):
+    cfg = tiny(algorithm, train_tasks=6, episodes=4, **(MAML if algorithm == 't_maml_ddpg'
+                                                       else {}))
+    single = Trainer(cfg, tmp_path / 'single', tensorboard=False)
+    single.train(progress=False)
+    run(cfg, [0], tmp_path)
+    seeds = [r[2] for r in rows(tmp_path / 's0' / 'progress.csv')[1:]]   # the seed column
+    assert seeds == [r[2] for r in rows(tmp_path / 'single' / 'progress.csv')[1:]]
+    assert len(set(seeds)) == 4 and all(int(s) > 10**12 for s in seeds)
+
+
 def test_population_refuses_what_it_cannot_run(tmp_path):
     with pytest.raises(ValueError, match='distinct seeds'):
         PopulationTrainer(tiny('t_ddpg'), [0, 0], [tmp_path / 'a', tmp_path / 'b'])
     run(tiny('t_ddpg', episodes=4), [0], tmp_path)
     with pytest.raises(ValueError, match='no train_state'):
         PopulationTrainer(tiny('t_ddpg', episodes=4), [0, 1], [tmp_path / 's0', tmp_path / 'x'])
+    with pytest.raises(ValueError, match='task-critic inner step'):
+        PopulationTrainer(tiny('t_maml_ddpg', train_tasks=6,
+                               maml={'adaptation': 'task_critic'}), [0], [tmp_path / 'tc'])
 
 
 def test_train_cli_trains_a_population_into_one_folder_per_seed(tmp_path, capsys):

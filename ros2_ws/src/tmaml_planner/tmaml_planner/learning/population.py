@@ -51,7 +51,9 @@ import torch
 
 from intersection_sim.engine import SimConfig
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN
+from intersection_sim.scenario import ScenarioConfig
 from intersection_sim.state import Outcome
+from intersection_sim.tasks import TrafficTask, task_set
 from tmaml_planner.checkpoint import load_checkpoint, make_metadata, save_checkpoint
 from tmaml_planner.learning.agents import (
     DDPG,
@@ -75,6 +77,8 @@ from tmaml_planner.learning.sim_training import (
     apply_torch_settings,
     bank_metrics,
     config_matches,
+    draw_tasks,
+    task_episode_seed,
     training_sim_config,
 )
 from tmaml_planner.rollout import TEST_BANK_SEED, Episode, run_episodes, state_dim, training_seed
@@ -557,10 +561,10 @@ class PopulationTrainer:
         if len(seeds) < 1 or len(set(seeds)) != len(seeds) or len(out_dirs) != len(seeds):
             raise ValueError(f'need distinct seeds and one output folder per seed, got '
                              f'seeds {list(seeds)} and {len(out_dirs)} folders')
-        if config.train_tasks or config.maml.adaptation != 'shared_critic':
-            raise ValueError('the population trainer does not train on task families yet '
-                             '(train_tasks, maml.adaptation task_critic): train each seed '
-                             'with the single trainer (train without --seeds)')
+        if config.maml.adaptation != 'shared_critic':
+            raise ValueError('the population trainer does not run the task-critic inner step '
+                             '(maml.adaptation task_critic) yet: train each seed with the '
+                             'single trainer (train without --seeds)')
         self.cfg = config
         self.device = torch.device(device)
         apply_torch_settings(config)
@@ -570,6 +574,9 @@ class PopulationTrainer:
                         for s, o in zip(seeds, out_dirs, strict=True)]
         self.agent = PopulationAgent(config.algorithm, dim, config.ddpg, seeds, self.device,
                                      bc_alpha=bc_alpha, maml=config.maml)
+        # Trainer's task families (train_tasks): each member draws from its generator.
+        self.tasks = task_set('train', config.train_tasks)
+        self._scenarios: dict[int, ScenarioConfig] = {}
         self.resumed = self._maybe_resume()
         if tensorboard:
             from torch.utils.tensorboard import SummaryWriter
@@ -757,14 +764,16 @@ class PopulationTrainer:
         """Run member ``i``'s episodes ``seeds[i]``, all side by side; add them to its data.
 
         ``adapted`` (T-MAML-DDPG's query episodes): one parameter set per task, episode
-        ``t`` of each member acting with its actor adapted to task ``t``.
+        ``t`` of each member acting with its actor adapted to task ``t``. With task
+        families, each seed's generator is the one :meth:`_task_seeds` kept.
         """
         per = len(seeds[0])
         policy = (self._explore_policy(per) if adapted is None
                   else self._query_policy(per, adapted))
-        eps = run_episodes([s for mine in seeds for s in mine], policy, self.cfg.frames,
-                           config=self.sim_config, record=True,
-                           stable_slots=self.cfg.stable_slots)
+        flat = [s for mine in seeds for s in mine]
+        scenarios = [self._scenarios.pop(s) for s in flat] if self.tasks else None
+        eps = run_episodes(flat, policy, self.cfg.frames, config=self.sim_config, record=True,
+                           stable_slots=self.cfg.stable_slots, scenarios=scenarios)
         out = [eps[i * per:(i + 1) * per] for i in range(self.n)]
         for m, mine in zip(self.members, out, strict=True):
             for ep in mine:
@@ -779,14 +788,30 @@ class PopulationTrainer:
             mask = counts > u
             self.agent.update(self._sample(mask), mask, update_actor=update_actor)
 
+    def _task_seeds(self, m: _Member, tasks: list[TrafficTask], first: int,
+                    stride: int = 1) -> list[int]:
+        """Trainer._task_seed for member ``m``: seeds of its episodes on ``tasks``."""
+        base = (self.sim_config or SimConfig()).scenario
+        seeds = []
+        for i, t in enumerate(tasks):
+            seed = task_episode_seed(t, m.cfg.seed, first + stride * i)
+            self._scenarios[seed] = t.scenario_config(base)
+            seeds.append(seed)
+        return seeds
+
     def _iteration(self) -> list[list[Episode]]:
         """Every member collects its next episodes and learns from them."""
         if isinstance(self.agent.shadows[0], MAMLDDPG):
             return self._meta_iteration()
         cfg = self.cfg
         n = min(cfg.parallel_episodes, cfg.episodes - self.episodes)
-        per = self._collect([[training_seed(m.cfg.seed, m.state.episodes + j)
-                              for j in range(n)] for m in self.members])
+        if self.tasks:
+            seeds = [self._task_seeds(m, draw_tasks(m.rng, self.tasks, n), m.state.episodes)
+                     for m in self.members]
+        else:
+            seeds = [[training_seed(m.cfg.seed, m.state.episodes + j) for j in range(n)]
+                     for m in self.members]
+        per = self._collect(seeds)
         counts = [m.updates_for(sum(e.steps for e in mine))
                   for m, mine in zip(self.members, per, strict=True)]
         self._td_updates(np.asarray(counts, dtype=np.int64), update_actor=True)
@@ -846,15 +871,24 @@ class PopulationTrainer:
         """Trainer's T-MAML-DDPG iteration (MetaIteration's schedule) for every member."""
         cfg, maml = self.cfg, self.agent.maml
         ntask = max(1, min(maml.tasks_per_meta_update, (cfg.episodes - self.episodes) // 2))
-        # A task is a scenario: its support and its query episode share the seed.
-        seeds = [[training_seed(m.cfg.seed, m.state.episodes + 2 * t) for t in range(ntask)]
-                 for m in self.members]
+        if self.tasks:
+            # Trainer's task families: support and query, two episodes of each drawn task.
+            drawn = [draw_tasks(m.rng, self.tasks, ntask) for m in self.members]
+            seeds = [self._task_seeds(m, d, m.state.episodes, 2)
+                     for m, d in zip(self.members, drawn, strict=True)]
+            query_seeds = [self._task_seeds(m, d, m.state.episodes + 1, 2)
+                           for m, d in zip(self.members, drawn, strict=True)]
+        else:
+            # A task is a scenario: its support and its query episode share the seed.
+            seeds = [[training_seed(m.cfg.seed, m.state.episodes + 2 * t)
+                      for t in range(ntask)] for m in self.members]
+            query_seeds = seeds
         supports = self._collect(seeds)
         s_states = [[self._draw(m, ep.states) for ep in mine]
                     for m, mine in zip(self.members, supports, strict=True)]
         stacked = torch.stack([torch.stack(mine) for mine in s_states]).to(self.device)
         adapted = [self.agent.adapted_params(stacked[:, t]) for t in range(ntask)]
-        queries = self._collect(seeds, adapted)
+        queries = self._collect(query_seeds, adapted)
         tasks = [[(s, self._draw(m, q.states)) for s, q in zip(ss, mine, strict=True)]
                  for m, ss, mine in zip(self.members, s_states, queries, strict=True)]
         eps = [[e for pair in zip(su, qu, strict=True) for e in pair]

@@ -156,6 +156,18 @@ def _task_episode(seed: int, episode: int) -> int:
     return seed * TASK_EPISODES_PER_SEED + episode
 
 
+def draw_tasks(rng: np.random.Generator, tasks: Sequence[TrafficTask],
+               n: int) -> list[TrafficTask]:
+    """``n`` of ``tasks`` drawn uniformly by ``rng`` (without replacement while they last)."""
+    pick = rng.choice(len(tasks), size=n, replace=n > len(tasks))
+    return [tasks[int(i)] for i in pick]
+
+
+def task_episode_seed(task: TrafficTask, run_seed: int, episode: int) -> int:
+    """Seed of run ``run_seed``'s training episode ``episode``, run on ``task``."""
+    return task.episode_seed(_task_episode(run_seed, episode))
+
+
 def training_sim_config(config: TrainConfig, sim_config: SimConfig | None) -> SimConfig | None:
     """Return the simulator settings a run trains in: ``sim_config`` with its changes.
 
@@ -380,14 +392,12 @@ class Trainer:
         return metrics
 
     def _draw_tasks(self, n: int) -> list[TrafficTask]:
-        """``n`` training tasks drawn uniformly (without replacement while they last)."""
-        pick = self.rng.choice(len(self.tasks), size=n, replace=n > len(self.tasks))
-        return [self.tasks[int(i)] for i in pick]
+        """:func:`draw_tasks` of the training tasks from the run's generator."""
+        return draw_tasks(self.rng, self.tasks, n)
 
     def _task_seed(self, task: TrafficTask, episode: int) -> int:
         """Seed of training episode ``episode`` run on ``task`` (its generator is kept)."""
-        j = _task_episode(self.cfg.seed, episode)
-        seed = task.episode_seed(j)
+        seed = task_episode_seed(task, self.cfg.seed, episode)
         self._scenarios[seed] = task.scenario_config((self.sim_config or SimConfig()).scenario)
         return seed
 
