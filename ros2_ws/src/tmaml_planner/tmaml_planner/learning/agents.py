@@ -577,6 +577,11 @@ class MAMLDDPG(DDPG):
         self.meta_updates = int(d.get('meta_updates', 0))
 
 
+def critic_td_steps(agent: DDPG, n: int, sample: Callable[[], Batch]) -> list[float]:
+    """``n`` TD steps of the critic with the actor frozen (a meta-iteration's); the losses."""
+    return [agent.update(sample(), update_actor=False)['critic_loss'] for _ in range(n)]
+
+
 class EpisodeData(Protocol):
     """What the meta-iteration reads of an episode: its states, one row per step."""
 
@@ -667,9 +672,7 @@ class MetaIteration:
         losses: dict[str, list[float]] = {'critic_loss': [], 'meta_loss': []}
         if critic_updates < 1:
             return losses
-        for _ in range(critic_updates):
-            losses['critic_loss'].append(agent.update(sample(), update_actor=False)
-                                         ['critic_loss'])
+        losses['critic_loss'] = critic_td_steps(agent, critic_updates, sample)
         if not tasks:
             return losses
         losses['meta_loss'].append(agent.meta_update(tasks))

@@ -47,7 +47,14 @@ import numpy as np
 import torch
 from torch.func import functional_call
 
-from tmaml_planner.learning.agents import DDPG, MAMLDDPG, Batch, MAMLConfig, Params
+from tmaml_planner.learning.agents import (
+    DDPG,
+    MAMLDDPG,
+    Batch,
+    MAMLConfig,
+    Params,
+    critic_td_steps,
+)
 from tmaml_planner.learning.networks import Actor
 
 
@@ -280,9 +287,7 @@ class TaskMetaIteration:
         losses: dict[str, list[float]] = {'critic_loss': [], 'meta_loss': []}
         if critic_updates < 1:
             return losses
-        for _ in range(critic_updates):
-            losses['critic_loss'].append(agent.update(sample(), update_actor=False)
-                                         ['critic_loss'])
+        losses['critic_loss'] = critic_td_steps(agent, critic_updates, sample)
         for name, s, q in tasks:
             self.add(name, s, q)
         if not tasks:
