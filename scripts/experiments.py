@@ -170,6 +170,7 @@ META_TASK_CRITIC = (('maml.adaptation', 'task_critic'),)
 FEW_SHOT_SETS = ('population', 'density', 'B', 'C')
 FEW_SHOT_TASKS = 4          # held-out tasks per set
 FEW_SHOT_EVAL = 200         # fresh evaluation episodes per task and K
+FEW_SHOT_STEPS = (1, 10)    # actor steps of an adaptation: MAML's one, and more
 
 
 def meta_runs(seeds: Sequence[int], ablation_seeds: Sequence[int],
@@ -735,6 +736,8 @@ def make_figures(curves: dict[str, list[dict[str, np.ndarray]]], out: Path,
     ]
     names = []
     for fname, title, labels, key in specs:
+        if sum(label in curves for label in labels) < 2:
+            continue                # a comparison this preset does not make
         fig, ax = plt.subplots(figsize=(8, 4.5))
         _plot_group(ax, curves, labels, key)
         ax.set_title(f'{title} [{preset}]')
@@ -836,7 +839,9 @@ def few_shot_task(label: str, state_path: str, set_name: str, n_tasks: int,
 
     Every model adapts with the same settings, those of the preset's T-MAML-DDPG
     (:data:`FEW_SHOT_ADAPTATION`): T-DDPG and DDPG are thereby fine-tuned on the same K
-    episodes with the same number of gradient steps.
+    episodes with the same number of gradient steps. Each adaptation is done with every
+    number of actor steps in :data:`FEW_SHOT_STEPS`: the one step T-MAML-DDPG is
+    meta-trained for (rows labelled ``label``), and more (``label, N steps``).
     """
     import torch
 
@@ -845,11 +850,13 @@ def few_shot_task(label: str, state_path: str, set_name: str, n_tasks: int,
     torch.set_num_threads(EVAL_TASK_CPUS)
     agent, cfg = load_trained(state_path)
     rows = []
-    for i in range(n_tasks):
-        for row in few_shot(agent, cfg, make_task(set_name, i), shots=shots,
-                            eval_episodes=eval_episodes, adaptation=FEW_SHOT_ADAPTATION,
-                            seed=cfg.seed):
-            rows.append({key: row[key] for key in FEW_SHOT_KEYS} | {'policy': label})
+    for steps in FEW_SHOT_STEPS:
+        name = label if steps == 1 else f'{label}, {steps} steps'
+        for i in range(n_tasks):
+            for row in few_shot(agent, cfg, make_task(set_name, i), shots=shots,
+                                eval_episodes=eval_episodes, adaptation=FEW_SHOT_ADAPTATION,
+                                steps=steps, seed=cfg.seed):
+                rows.append({key: row[key] for key in FEW_SHOT_KEYS} | {'policy': name})
     return rows
 
 
@@ -868,6 +875,20 @@ FEW_SHOT_ADAPTATION = _few_shot_adaptation()
 (the one its T-MAML-DDPG is meta-trained for)."""
 
 
+def _per_seed_of(per_seed: dict[str, Any], label: str, seed: int, set_name: str,
+                 rows: list[dict[str, Any]]) -> None:
+    """Add one run's rows on one set: per K the mean over the set's tasks."""
+    from tmaml_planner.learning.few_shot import SHOTS
+    for k in SHOTS:
+        mine = [r for r in rows if r['shots'] == k]
+        d = per_seed.setdefault(label, {}).setdefault(set_name, {}).setdefault(
+            k, {'seed': [], 'pass_rate': [], 'collision_rate': [], 'mean_return': [],
+                'support_steps': []})
+        d['seed'].append(seed)
+        for m in ('pass_rate', 'collision_rate', 'mean_return', 'support_steps'):
+            d[m].append(float(np.mean([r[m] for r in mine])))
+
+
 def few_shot_report(preset_name: str, preset: Preset, session: RaySession,
                     trained: Sequence[Run], out: Path) -> dict[str, Any]:
     """K-shot adaptation of every trained run to the held-out sets; tables and figures.
@@ -882,7 +903,7 @@ def few_shot_report(preset_name: str, preset: Preset, session: RaySession,
     assert set(FEW_SHOT_SETS) <= set(HELD_OUT_SETS)
     code = source_fingerprint()
     protocol = {'tasks': FEW_SHOT_TASKS, 'eval': FEW_SHOT_EVAL, 'shots': list(SHOTS),
-                'adaptation': repr(FEW_SHOT_ADAPTATION)}
+                'steps': list(FEW_SHOT_STEPS), 'adaptation': repr(FEW_SHOT_ADAPTATION)}
     jobs, keys, out_rows = [], [], {}
     for run in trained:
         path = run_dir(preset_name, run) / 'train_state.pt'
@@ -905,15 +926,10 @@ def few_shot_report(preset_name: str, preset: Preset, session: RaySession,
             print(f'[report] adapted {run.name} to {set_name}', flush=True)
     # per label, set, K: one value per seed (the mean over the set's tasks)
     per_seed: dict[str, dict[str, dict[int, dict[str, list[float]]]]] = {}
-    for (run, set_name), rows in out_rows.items():
-        for k in SHOTS:
-            mine = [r for r in rows if r['shots'] == k]
-            d = per_seed.setdefault(run.label, {}).setdefault(set_name, {}).setdefault(
-                k, {'seed': [], 'pass_rate': [], 'collision_rate': [], 'mean_return': [],
-                    'support_steps': []})
-            d['seed'].append(run.seed)
-            for m in ('pass_rate', 'collision_rate', 'mean_return', 'support_steps'):
-                d[m].append(float(np.mean([r[m] for r in mine])))
+    for (run, set_name), all_rows in out_rows.items():
+        for name in sorted({r['policy'] for r in all_rows}):
+            rows = [r for r in all_rows if r['policy'] == name]
+            _per_seed_of(per_seed, name, run.seed, set_name, rows)
     table = []
     for label, by_set in per_seed.items():
         for set_name, by_k in by_set.items():
@@ -1009,14 +1025,17 @@ def meta_claims(few: dict[str, Any], learning: dict[str, Any]) -> list[dict[str,
                        'measure': what})
 
     m, t = 'T-MAML-DDPG', 'T-DDPG'
-    for set_name in FEW_SHOT_SETS:
-        gm, gt = gain(m, set_name), gain(t, set_name)
-        add(f'T-MAML-DDPG adapts from {kmax} episodes of a new task ({set_name})',
-            _paired(gm, {'seed': gm['seed'], 'gain': [0.0] * len(gm['seed'])}, 'gain')
-            if gm else None, f'pass rate at K={kmax} minus K=0, T-MAML-DDPG')
-        add(f'it adapts more than T-DDPG fine-tuned the same way ({set_name})',
-            _paired(gm, gt, 'gain') if gm and gt else None,
-            f'(K={kmax} minus K=0 pass rate) of T-MAML-DDPG minus that of T-DDPG')
+    for steps in FEW_SHOT_STEPS:
+        suffix = '' if steps == 1 else f', {steps} steps'
+        how = f'{steps} actor step' + ('s' if steps > 1 else '')
+        for set_name in FEW_SHOT_SETS:
+            gm, gt = gain(m + suffix, set_name), gain(t + suffix, set_name)
+            add(f'T-MAML-DDPG adapts from {kmax} episodes of a new task ({set_name}, {how})',
+                _paired(gm, {'seed': gm['seed'], 'gain': [0.0] * len(gm['seed'])}, 'gain')
+                if gm else None, f'pass rate at K={kmax} minus K=0, T-MAML-DDPG')
+            add(f'it adapts more than T-DDPG fine-tuned the same way ({set_name}, {how})',
+                _paired(gm, gt, 'gain') if gm and gt else None,
+                f'(K={kmax} minus K=0 pass rate) of T-MAML-DDPG minus that of T-DDPG')
     for set_name, what in (('B', 'layout B'), ('C', 'layout C'), ('density', '5 vehicles')):
         for k in (0, kmax):
             a, b = get(m, set_name, k), get(t, set_name, k)

@@ -150,9 +150,13 @@ def test_claims_hold_only_when_the_interval_clears_zero():
             0: entry(base), 10: entry(base + [0.3, -0.1, 0.2, 0.0, 0.1])}},
     }
     claims = {c['claim']: c for c in ex.meta_claims({'per_seed': per_seed}, {})}
-    adapt = claims['T-MAML-DDPG adapts from 10 episodes of a new task (population)']
+    adapt = claims['T-MAML-DDPG adapts from 10 episodes of a new task (population, 1 actor step)']
     assert adapt['verdict'] == 'holds' and adapt['difference'][0] == pytest.approx(0.104)
-    assert claims['it adapts more than T-DDPG fine-tuned the same way (B)']['verdict'] == 'holds'
+    assert claims['it adapts more than T-DDPG fine-tuned the same way (B, 1 actor step)'][
+        'verdict'] == 'holds'
+    # The 10-step rows are not in this data: no verdict.
+    assert claims['T-MAML-DDPG adapts from 10 episodes of a new task (C, 10 actor steps)'][
+        'verdict'].startswith('not measured')
     assert claims['T-MAML-DDPG generalises better than T-DDPG to layout C, K=0'][
         'verdict'] == 'holds'
     assert claims['second order matters (population)']['verdict'] == 'not shown'
