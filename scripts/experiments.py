@@ -983,10 +983,11 @@ def _paired(a: dict[str, list[float]], b: dict[str, list[float]],
             metric: str) -> tuple[float, float, float] | None:
     """Mean and t-interval over the seeds both have of ``a[metric] - b[metric]``.
 
-    None with fewer than two such seeds: one run gives no interval, so no verdict.
+    None with fewer than :data:`MIN_CLAIM_SEEDS` such seeds: no verdict (one run gives no
+    interval, and two give an unreliable one: two equal differences give a zero-width one).
     """
     common = sorted(set(a['seed']) & set(b['seed']))
-    if len(common) < 2:
+    if len(common) < MIN_CLAIM_SEEDS:
         return None
     va = dict(zip(a['seed'], a[metric], strict=True))
     vb = dict(zip(b['seed'], b[metric], strict=True))
@@ -1005,7 +1006,7 @@ def meta_claims(few: dict[str, Any], learning: dict[str, Any]) -> list[dict[str,
 
     def verdict(ci: tuple[float, float, float] | None) -> str:
         if ci is None:
-            return 'not measured (fewer than 2 seeds)'
+            return f'not measured (fewer than {MIN_CLAIM_SEEDS} seeds)'
         return 'holds' if ci[1] > 0 else 'contradicted' if ci[2] < 0 else 'not shown'
 
     def get(label: str, set_name: str, k: int) -> dict[str, list[float]] | None:
@@ -1047,7 +1048,8 @@ def meta_claims(few: dict[str, Any], learning: dict[str, Any]) -> list[dict[str,
         f'(K={kmax} minus K=0 pass rate), second order minus first order')
     early = {lab: s for lab, s in learning.items() if not lab.startswith('maml_vs')}
     if m in early and t in early and min(len(early[m]['convergence_test_index']),
-                                         len(early[t]['convergence_test_index'])) >= 2:
+                                         len(early[t]['convergence_test_index'])) \
+            >= MIN_CLAIM_SEEDS:
         mm, tt = early[m]['early_test_return'], early[t]['early_test_return']
         claims.append({'claim': 'higher early test return than T-DDPG (the paper: 66.7 %)',
                        'verdict': 'holds' if mm[1] > tt[2] else
@@ -1058,6 +1060,8 @@ def meta_claims(few: dict[str, Any], learning: dict[str, Any]) -> list[dict[str,
     return claims
 
 
+MIN_CLAIM_SEEDS = 3
+"""Seeds a claim needs for a verdict."""
 SHOTS_FOR_CLAIMS = (0, 10)
 """The K values the claims compare: no adaptation against the most episodes."""
 

@@ -165,10 +165,10 @@ def test_claims_hold_only_when_the_interval_clears_zero():
     assert claims['T-MAML-DDPG generalises better than T-DDPG to 5 vehicles, K=0'][
         'verdict'] == 'contradicted'
     assert claims['second order matters (population)']['verdict'].startswith('not measured')
-    # One seed gives no interval, so no verdict either way.
-    one = {label: {s: {k: {key: v[:1] for key, v in d.items()} for k, d in by_k.items()}
+    # Fewer than 3 seeds give no verdict either way.
+    two = {label: {s: {k: {key: v[:2] for key, v in d.items()} for k, d in by_k.items()}
                    for s, by_k in sets.items()} for label, sets in per_seed.items()}
-    claims = ex.meta_claims({'per_seed': one}, {})
+    claims = ex.meta_claims({'per_seed': two}, {})
     assert all(c['verdict'].startswith('not measured') for c in claims)
 
 
