@@ -20,6 +20,7 @@ stable_slots: false         # true: a vehicle keeps its slot across the frames o
 reward: paper               # paper | product (time under a speed limit, see reward.PRODUCT_REWARD)
 reward_scale: 1.0           # rewards x this in the replay (0.01: returns of order one)
 yield_share: null           # [lo, hi]: each episode's share of yielding drivers drawn from it
+train_tasks: 0              # N > 0: train on the first N tasks of intersection_sim.tasks' train set
 ddpg:
   hidden: [128, 128]
   activation: relu
@@ -42,3 +43,7 @@ maml:
   tasks_per_meta_update: 2
   matched_updates: true
   task_states: 64
+  adaptation: shared_critic # shared_critic | task_critic (a critic fitted on the task's support)
+  critic_fit_steps: 10      # Adam steps of a task critic's fit (task_critic)
+  critic_fit_lr: 0.001
+  task_bank: 64             # tasks the meta-batches are drawn from (task_critic)
