@@ -89,6 +89,11 @@ def run_task(actor: torch.nn.Module, cfg: TrainConfig, task: TrafficTask, js: Se
                         stable_slots=cfg.stable_slots, scenarios=scenarios)
 
 
+def _period(cfg: TrainConfig) -> float:
+    """s, the decision period of the simulator the run trained in."""
+    return (training_sim_config(cfg, None) or SimConfig()).limits.dt
+
+
 def few_shot(agent: DDPG, cfg: TrainConfig, task: TrafficTask, *,
              shots: Sequence[int] = SHOTS, eval_episodes: int = 200,
              adaptation: MAMLConfig | None = None, steps: int = 1,
@@ -117,7 +122,7 @@ def few_shot(agent: DDPG, cfg: TrainConfig, task: TrafficTask, *,
     if kmax:
         rng = np.random.default_rng([seed, task.seed])
         supports = run_task(agent.actor, cfg, task, range(kmax),
-                            noise=(Exploration.of(cfg.ddpg, SimConfig().limits.dt), rng))
+                            noise=(Exploration.of(cfg.ddpg, _period(cfg)), rng))
     evals = task.eval_episodes(eval_episodes)
     rows = []
     for k in shots:
