@@ -135,11 +135,14 @@ def test_replay_buffer_wraps_and_round_trips():
 def test_exploration_noise_is_seeded_and_clipped():
     agent = DDPG(DIM, SMALL, seed=0)
     s = np.random.default_rng(0).normal(size=(50, DIM)).astype(np.float32)
-    a1 = agent.act(s, np.random.default_rng(7))
-    a2 = agent.act(s, np.random.default_rng(7))
+    a = agent.act(s)
+    assert np.array_equal(a, agent.act(s))       # acting itself draws nothing
+    noise = Exploration.of(SMALL, dt=0.1)
+    a1 = noise.noisy(a, np.arange(50), np.random.default_rng(7))
+    a2 = Exploration.of(SMALL, dt=0.1).noisy(a, np.arange(50), np.random.default_rng(7))
     assert np.array_equal(a1, a2)
     assert a1.min() >= -6.0 and a1.max() <= 3.0
-    assert not np.array_equal(a1, agent.act(s))
+    assert not np.array_equal(a1, a)
 
 
 @pytest.mark.parametrize('cls', [DDPG, MAMLDDPG, DDPGBC])
@@ -426,13 +429,16 @@ def test_td3_delays_t_maml_ddpgs_matched_meta_updates():
 
 
 # ==== Exploration: white or Ornstein-Uhlenbeck =============================================
-def test_white_exploration_is_ddpg_acts_noise_bit_for_bit():
+def test_white_exploration_is_gaussian_noise_of_the_configured_std_clipped():
     agent = DDPG(DIM, SMALL, seed=0)
     s = np.random.default_rng(0).normal(size=(50, DIM)).astype(np.float32)
     noise = Exploration.of(SMALL, dt=0.1)
     assert noise.c == 0.0
+    assert noise.std == pytest.approx((3.0 - -6.0) * SMALL.exploration_noise)
     mine = noise.noisy(agent.act(s), np.arange(50), np.random.default_rng(7))
-    assert np.array_equal(mine.astype(np.float32), agent.act(s, np.random.default_rng(7)))
+    by_hand = np.clip(agent.act(s) + np.random.default_rng(7).normal(0.0, noise.std, size=50),
+                      -6.0, 3.0)
+    assert np.array_equal(mine, by_hand)
 
 
 def test_ou_exploration_is_the_exact_ar1_per_episode_and_restarts_per_episode():

@@ -188,9 +188,9 @@ class Exploration:
     stationary std ``std`` and correlation time ``correlation_s`` at period ``dt``:
     ``x_0 = std * e_0``, ``x_t = c * x_{t-1} + sqrt(1 - c^2) * std * e_t``,
     ``c = exp(-dt / correlation_s)``, with ``e`` the standard normals that ``rng`` draws, one
-    per action in order: the same draws as white noise, which ``correlation_s = 0`` is
-    (bit for bit :meth:`DDPG.act`'s, cast to float32). Each episode's process starts
-    afresh the first time its key is seen, so use one object per batch of episodes.
+    per action in order: the same draws as white noise, which ``correlation_s = 0`` is.
+    Each episode's process starts afresh the first time its key is seen, so use one object
+    per batch of episodes.
     """
 
     def __init__(self, std: float, correlation_s: float, dt: float) -> None:
@@ -204,7 +204,11 @@ class Exploration:
 
     @classmethod
     def of(cls, config: DDPGConfig, dt: float) -> Exploration:
-        """Build the exploration ``config`` asks for (its std in m/s^2 as :meth:`DDPG.act`'s)."""
+        """Build the exploration ``config`` asks for.
+
+        ``exploration_noise`` is a fraction of the action range's half width, doubled
+        (the std in m/s^2 is ``(ACTION_MAX - ACTION_MIN) * exploration_noise``).
+        """
         std = (ACTION_MAX - ACTION_MIN) / 2.0 * config.exploration_noise * 2.0
         return cls(std, config.exploration_correlation_s, dt)
 
@@ -268,16 +272,13 @@ class DDPG:
 
     # -- acting --------------------------------------------------------------------------
     @torch.no_grad()
-    def act(self, state: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
-        """Actions for a batch of states; Gaussian noise added when ``rng`` is given."""
-        a = self.actor(torch.as_tensor(state, dtype=torch.float32)).numpy()[:, 0]
-        if rng is not None:
-            scale = self.actor.action_scale * self.config.exploration_noise * 2.0
-            a = a + rng.normal(0.0, scale, size=a.shape)
-            lo = self.actor.action_bias - self.actor.action_scale
-            hi = self.actor.action_bias + self.actor.action_scale
-            a = np.clip(a, lo, hi)
-        return a.astype(np.float32)
+    def act(self, state: np.ndarray) -> np.ndarray:
+        """Return the actor's deterministic actions for a batch of states.
+
+        Exploration noise is :class:`Exploration`'s, added by the trainers.
+        """
+        return self.actor(torch.as_tensor(state, dtype=torch.float32)).numpy()[:, 0].astype(
+            np.float32)
 
     # -- learning: one update, top to bottom ---------------------------------------------
     def update(self, batch: Batch, update_actor: bool = True) -> dict[str, float]:
