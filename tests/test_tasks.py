@@ -30,14 +30,20 @@ from tmaml_planner.rollout import (
 def test_sets_are_disjoint_and_deterministic() -> None:
     sets = {name: task_set(name, 50) for name in TASK_SET_SEEDS}
     assert task_set('train', 50) == sets['train']              # same seed, same tasks
-    seeds = [t.seed for ts in sets.values() for t in ts]
-    assert len(set(seeds)) == len(seeds)
+    # Disjoint at any size a set may have (10,000 tasks): the seed ranges, and so the
+    # episode seed ranges, of two sets do not overlap.
+    ranges = sorted((make_task(name, 0).episode_seed(0),
+                     make_task(name, 9_999).episode_seed(EPISODES_PER_TASK - 1), name)
+                    for name in TASK_SET_SEEDS)
+    for (_, hi, a), (lo, _, b) in zip(ranges, ranges[1:], strict=False):
+        assert hi < lo, (a, b)
+    # The parameters are each task's own draws: no held-out task repeats a training one.
     train = {(t.yield_share, t.reaction, t.headway, t.speed, t.aggressiveness)
              for t in sets['train']}
     for name in HELD_OUT_SETS:
         held = {(t.yield_share, t.reaction, t.headway, t.speed, t.aggressiveness)
                 for t in sets[name]}
-        assert not held & train, name
+        assert len(held) == 50 and not held & train, name
     assert {t.layout for t in sets['B']} == {'B'} and {t.layout for t in sets['C']} == {'C'}
     assert {t.vehicles for t in sets['density']} == {(5, 5)}
     assert {(t.layout, t.vehicles) for t in sets['train']} == {('A', (3, 4))}
@@ -128,6 +134,12 @@ def test_task_episodes_run_their_scenarios() -> None:
 
 
 def test_task_is_a_value() -> None:
+    """A task is frozen and compares by its parameters: usable as a key, rebuilt equal."""
     t = make_task('population', 0)
     assert isinstance(t, TrafficTask) and t.name == 'population/0'
-    assert hash(t) == hash(make_task('population', 0))
+    assert t == make_task('population', 0) and t != make_task('population', 1)
+    assert {t: 1}[make_task('population', 0)] == 1
+    with pytest.raises(AttributeError):
+        t.yield_share = 0.5  # type: ignore[misc]
+    moved = replace(t, yield_share=0.5)
+    assert moved != t and moved.scenario_config() != t.scenario_config()
