@@ -181,3 +181,78 @@ def test_generalisation_table_has_a_cell_per_set_and_k():
     assert header.count('K=0') == header.count('K=10') == len(ex.FEW_SHOT_SETS)
     row = next(x for x in lines if x.startswith('| T-DDPG'))
     assert row.count('50.0 [40.0, 60.0]') == row.count('60.0 [40.0, 60.0]') == 4
+
+
+# ==== The deployment study (scripts/deployment_study.py) ===================================
+def _study():
+    path = ROOT / 'scripts' / 'deployment_study.py'
+    spec = importlib.util.spec_from_file_location('script_deployment_study', path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_study_reference_setting_is_the_protocols_adaptation(trained):
+    st = _study()
+    ref = st.SETTINGS[0]
+    proto = st.experiments.FEW_SHOT_ADAPTATION
+    assert (ref.inner_lr, ref.actor_steps, ref.critic_fit_steps) == (
+        proto.inner_lr, 1, proto.critic_fit_steps)
+    path = trained['t_ddpg'] / 'train_state.pt'
+    rows = st.study_task(str(path), 'C', 1, 3)
+    assert [r['setting'] for r in rows if r['shots'] == 0] == [None]
+    assert {(r['setting'], r['shots']) for r in rows if r['shots']} == {
+        (s.name, k) for s in st.SETTINGS for k in st.SHOTS}
+    # The reference rows are the few-shot protocol's, K = 0 included.
+    agent, cfg = load_trained(path)
+    want = few_shot(agent, cfg, make_task('C', 0), shots=(0, *st.SHOTS), eval_episodes=3,
+                    adaptation=proto, steps=1, seed=cfg.seed)
+    got = [r for r in rows if r['setting'] in (None, ref.name)]
+    assert [(r['shots'], r['pass_rate'], r['mean_return']) for r in got] == [
+        (r['shots'], r['pass_rate'], r['mean_return']) for r in want]
+
+
+def test_study_selects_on_the_training_tasks_and_tests_on_held_out_ones():
+    st = _study()
+    a, b = st.SETTINGS[0].name, st.SETTINGS[1].name
+    kmax = max(st.SHOTS)
+
+    def rows(base, gain_a, gain_b):
+        out = []
+        for t, p in enumerate(base):
+            out.append({'task': f't{t}', 'shots': 0, 'pass_rate': p, 'setting': None})
+            for name, g in ((a, gain_a), (b, gain_b)):
+                for k in st.SHOTS:
+                    out.append({'task': f't{t}', 'shots': k, 'pass_rate': p + g[t],
+                                'setting': name})
+        for s in st.SETTINGS[2:]:       # the other settings change nothing
+            for t, p in enumerate(base):
+                out += [{'task': f't{t}', 'shots': k, 'pass_rate': p, 'setting': s.name}
+                        for k in st.SHOTS]
+        return out
+
+    per_run = {}
+    for seed in range(3):
+        # b gains on the training tasks, a on the held-out ones: b is selected.
+        per_run[('M', seed, 'train')] = rows([0.5, 0.7], [0.0, 0.0], [0.1, 0.05 + seed / 100])
+        per_run[('M', seed, 'C')] = rows([0.6, 0.8], [0.2, 0.1], [-0.1, -0.1])
+    out = st.summarise(per_run, ['C'])
+    assert out['selected'] == {'M': b} and out['select_shots'] == kmax
+    row = next(r for r in out['table'] if r['set'] == 'C' and r['setting'] == b
+               and r['shots'] == kmax)
+    assert row['gain'][0] == pytest.approx(-0.1) and row['seeds'] == 3
+    assert st.verdict(row['gain'], 3) == 'hurts'
+    train_b = next(r for r in out['table'] if r['set'] == 'train' and r['setting'] == b
+                   and r['shots'] == kmax)
+    # per seed (0.1 + 0.05 + seed / 100) / 2: 0.075, 0.08, 0.085
+    assert train_b['gain'][0] == pytest.approx(0.08)
+    assert st.verdict(train_b['gain'], 3) == 'helps'
+    assert train_b['unadapted'][0] == pytest.approx(0.6)
+    assert st.verdict(train_b['gain'], 2).startswith('not measured')
+    # A run that lacks a task's adapted rows is an error, not a silent mean.
+    broken = {**per_run, ('M', 0, 'C'): [r for r in per_run[('M', 0, 'C')]
+                                        if not (r['task'] == 't1' and r['setting'] == a)]}
+    with pytest.raises(ValueError, match='do not cover'):
+        st.summarise(broken, ['C'])
