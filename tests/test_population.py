@@ -52,6 +52,7 @@ def run(cfg: TrainConfig, seeds: list[int], root: Path, **kw) -> PopulationTrain
 
 
 MAML = {'maml': {'tasks_per_meta_update': 2, 'task_states': 16}}
+TASK_CRITIC = {'adaptation': 'task_critic', 'task_bank': 4, 'critic_fit_steps': 3}
 # Issue 10's learning options together: TD3's base and correlated exploration.
 TD3 = {'td3': True, 'policy_frequency': 2, 'exploration_correlation_s': 2.0}
 
@@ -61,11 +62,14 @@ TD3 = {'td3': True, 'policy_frequency': 2, 'exploration_correlation_s': 2.0}
                                                     ('t_ddpg', 0.0, True),
                                                     ('t_maml_ddpg', 0.0, True),
                                                     ('t_ddpg', 0.0, 'tasks'),
-                                                    ('t_maml_ddpg', 0.0, 'tasks')])
+                                                    ('t_maml_ddpg', 0.0, 'tasks'),
+                                                    ('t_maml_ddpg', 0.0, 'task_critic')])
 def test_member_of_a_population_is_the_same_run_as_alone(tmp_path, algorithm, bc_alpha, td3):
     kw = dict(MAML if algorithm == 't_maml_ddpg' else {})
-    if td3 == 'tasks':      # issue 11's task families
+    if td3 in ('tasks', 'task_critic'):      # issue 11's task families
         kw.update(train_tasks=6, episodes=24)      # their episodes are shorter
+        if td3 == 'task_critic':            # a bank smaller than the tasks seen
+            kw['maml'] = {**MAML['maml'], **TASK_CRITIC}
         td3 = False
     elif td3:     # with the other learning options of issue 10 too
         kw.update(ddpg={**TINY['ddpg'], **TD3}, reward='product', reward_scale=0.01)
@@ -85,6 +89,13 @@ def test_member_of_a_population_is_the_same_run_as_alone(tmp_path, algorithm, bc
                                                                              else 1000)
     assert pop.agent.updates[1] == alone.agent.updates[0]
     assert close(member(alone, 0), member(pop, 1)) <= TOL
+    if alone.task_critic:       # the same bank: tasks, data and fitted critics
+        a, b = alone.members[0].task_meta, pop.members[1].task_meta
+        assert a is not None and b is not None and list(a.bank) == list(b.bank)
+        assert len(a.bank) == 4
+        for name, e in a.bank.items():
+            assert torch.equal(e.support.ret, b.bank[name].support.ret)
+            assert close(e.query_critic, b.bank[name].query_critic) <= TOL
     for name in ('progress.csv', 'tests.csv'):             # the same episodes and tests
         assert rows(tmp_path / 'alone' / name) == rows(tmp_path / 'p0' / name)
     assert rows(tmp_path / 'p1' / 'progress.csv') != rows(tmp_path / 'p0' / 'progress.csv')
@@ -136,6 +147,18 @@ def test_population_of_one_is_the_single_trainer_up_to_rounding(tmp_path):
     assert pop1.agent.meta_updates[0] == tr.agent.meta_updates
     assert rows(tmp_path / 'msingle' / 'progress.csv') == \
         rows(tmp_path / 'mpop' / 's0' / 'progress.csv')
+    # The task-critic step: the same schedule, episodes and bank.
+    short = tiny('t_maml_ddpg', episodes=8, updates_per_step=0.05, train_tasks=6,
+                 maml={**MAML['maml'], **TASK_CRITIC})
+    tr = Trainer(short, tmp_path / 'tsingle', tensorboard=False)
+    tr.train(progress=False)
+    pop1 = run(short, [0], tmp_path / 'tpop')
+    assert tr.task_meta is not None and tr.agent.meta_updates > 1
+    assert pop1.agent.meta_updates[0] == tr.agent.meta_updates
+    assert rows(tmp_path / 'tsingle' / 'progress.csv') == \
+        rows(tmp_path / 'tpop' / 's0' / 'progress.csv')
+    bank = pop1.members[0].task_meta
+    assert bank is not None and list(bank.bank) == list(tr.task_meta.bank)
 
 
 @pytest.mark.parametrize('first_order', [False, True])
@@ -163,11 +186,48 @@ def test_meta_update_is_each_members_own_second_order_update(first_order):
                  {k: v.detach() for k, v in other.actor.items()}) > 1e-6
 
 
+@pytest.mark.parametrize('first_order', [False, True])
+def test_task_critic_meta_update_is_each_members_own(first_order):
+    """With per-task critics: one meta-update of a population is task_meta_loss's step."""
+    from tmaml_planner.learning.task_adaptation import TaskData, task_meta_loss
+    cfg, maml = DDPGConfig(hidden=(16, 16), activation='silu'), MAMLConfig(
+        task_states=8, first_order=first_order, inner_lr=0.5, adaptation='task_critic')
+    singles = [MAMLDDPG(48, cfg, maml, seed=s) for s in (4, 5)]
+    pop = PopulationAgent('t_maml_ddpg', 48, cfg, [4, 5], torch.device('cpu'), maml=maml)
+    g = torch.Generator().manual_seed(1)
+    sup, qry = torch.randn(2, 2, 8, 48, generator=g), torch.randn(2, 2, 8, 48, generator=g)
+    # Each member's task critics: its own critic moved by noise, one pair per task.
+    crit = [[tuple({k: v.detach() + 0.1 * torch.randn(v.shape, generator=g)
+                    for k, v in ag.critic.named_parameters()} for _ in range(2))
+             for _ in range(2)] for ag in singles]
+    blank = torch.zeros(8, 1)
+    for i, ag in enumerate(singles):
+        tasks = [(TaskData(sup[i, t], blank, blank), TaskData(qry[i, t], blank, blank))
+                 for t in range(2)]
+        loss = task_meta_loss(ag, tasks, lambda t, i=i: crit[i][t])
+        ag.actor_opt.zero_grad()
+        loss.backward()
+        ag.actor_opt.step()
+    stacked = [tuple(pop.stack_params([crit[i][t][j] for i in range(2)]) for j in range(2))
+               for t in range(2)]
+    pop.meta_update(sup, qry, torch.ones(2, 2), np.ones(2, bool), stacked)
+    for i, ag in enumerate(singles):
+        for name, p in ag.actor.named_parameters():
+            assert torch.allclose(p, pop.nets['actor'].member(i)[name], rtol=0, atol=1e-6), name
+    # The task critics reach the step: the shared critic's update is another one.
+    shared = PopulationAgent('t_maml_ddpg', 48, cfg, [4, 5], torch.device('cpu'), maml=maml)
+    shared.meta_update(sup, qry, torch.ones(2, 2), np.ones(2, bool))
+    assert close({k: v.detach() for k, v in pop.actor.items()},
+                 {k: v.detach() for k, v in shared.actor.items()}) > 1e-6
+
+
 @pytest.mark.parametrize('algorithm,td3', [('t_ddpg', False), ('t_maml_ddpg', False),
-                                           ('t_ddpg', True)])
+                                           ('t_ddpg', True), ('t_maml_ddpg', 'task_critic')])
 def test_population_resumes_where_it_stopped(tmp_path, algorithm, td3):
     kw = dict(MAML if algorithm == 't_maml_ddpg' else {})
-    if td3:     # the second critic, its Adam and the target-noise generator resume too
+    if td3 == 'task_critic':    # the bank of tasks and critics resumes too
+        kw.update(train_tasks=6, maml={**MAML['maml'], **TASK_CRITIC})
+    elif td3:     # the second critic, its Adam and the target-noise generator resume too
         kw['ddpg'] = {**TINY['ddpg'], **TD3}
     cfg = tiny(algorithm, **kw)
     ref = run(cfg, [0, 1], tmp_path / 'ref')
@@ -182,6 +242,10 @@ def test_population_resumes_where_it_stopped(tmp_path, algorithm, td3):
     assert single.agent.updates == resumed.agent.updates[1]
     for name, p in single.agent.critic.named_parameters():
         assert torch.equal(p, resumed.agent.nets['critic'].member(1)[name].detach())
+    if resumed.task_critic:
+        mine = resumed.members[1].task_meta
+        assert single.task_meta is not None and mine is not None and len(mine.bank) >= 2
+        assert list(single.task_meta.bank) == list(mine.bank)
     resumed.train(progress=False)
     for i in range(2):
         assert close(member(ref, i), member(resumed, i)) <= TOL
@@ -249,9 +313,9 @@ def test_population_refuses_what_it_cannot_run(tmp_path):
     run(tiny('t_ddpg', episodes=4), [0], tmp_path)
     with pytest.raises(ValueError, match='no train_state'):
         PopulationTrainer(tiny('t_ddpg', episodes=4), [0, 1], [tmp_path / 's0', tmp_path / 'x'])
-    with pytest.raises(ValueError, match='task-critic inner step'):
-        PopulationTrainer(tiny('t_maml_ddpg', train_tasks=6,
-                               maml={'adaptation': 'task_critic'}), [0], [tmp_path / 'tc'])
+    with pytest.raises(ValueError, match='set train_tasks'):
+        PopulationTrainer(tiny('t_maml_ddpg', maml={'adaptation': 'task_critic'}), [0],
+                          [tmp_path / 'tc'])
 
 
 def test_train_cli_trains_a_population_into_one_folder_per_seed(tmp_path, capsys):

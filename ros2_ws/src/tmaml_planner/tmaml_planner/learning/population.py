@@ -81,6 +81,7 @@ from tmaml_planner.learning.sim_training import (
     task_episode_seed,
     training_sim_config,
 )
+from tmaml_planner.learning.task_adaptation import TaskMetaIteration, adapt_policy, task_data
 from tmaml_planner.rollout import TEST_BANK_SEED, Episode, run_episodes, state_dim, training_seed
 
 Params = dict[str, torch.Tensor]
@@ -441,20 +442,26 @@ class PopulationAgent:
         return {k: v.detach() for k, v in new.items()}
 
     def meta_update(self, support: torch.Tensor, query: torch.Tensor, weight: torch.Tensor,
-                    mask: np.ndarray) -> None:
+                    mask: np.ndarray,
+                    critics: Sequence[tuple[Params, Params]] | None = None) -> None:
         """:meth:`MAMLDDPG.meta_update` of the members in ``mask``.
 
         ``support`` and ``query`` are ``(N, T, S, D)``: member ``i``'s tasks ``t`` with
         ``weight[i, t] = 1``; a task of weight 0 pads a member with fewer tasks (its loss,
         and so its gradient, is multiplied by 0).
+
+        ``critics`` (the task-critic step, :func:`task_meta_loss` per member): for each
+        task ``t`` the members' support and query critics, stacked ``(N, ...)`` in the
+        stacked layout. None: every task uses the shared critic.
         """
         critic = {k: v.detach() for k, v in self.critic.items()}
         params = self.actor
         total = torch.zeros(self.n, device=self.device)
         for t in range(support.shape[1]):
             s, q, w = support[:, t], query[:, t], weight[:, t]
-            adapted = self.adapt(params, s, critic, create_graph=not self.maml.first_order)
-            total = total + w * self.inner_losses(adapted, q, critic)
+            c_support, c_query = critics[t] if critics is not None else (critic, critic)
+            adapted = self.adapt(params, s, c_support, create_graph=not self.maml.first_order)
+            total = total + w * self.inner_losses(adapted, q, c_query)
             total = total + w * self.saturation_losses(self.actor_pre(params, q))
         grads = torch.autograd.grad(total.sum(), list(params.values()))
         self.actor_opt.step(grads, mask)
@@ -473,6 +480,26 @@ class PopulationAgent:
             torch._foreach_add_(tp, [t for i in idx for t in source.rows[i]], alpha=tau)
 
     # -- the members as plain agents --------------------------------------------------------
+    @torch.no_grad()
+    def nets_to_shadows(self, idx: Sequence[int] | None = None) -> None:
+        """Copy members ``idx``'s (None: all) networks into their plain agents.
+
+        Not their Adams or counters: enough for what runs on a member's plain agent
+        (the task-critic step's returns, critic fits and adaptation).
+        """
+        for i in range(self.n) if idx is None else idx:
+            ag = self.shadows[i]
+            for net in self.net_names:
+                stacked = self.nets[net].params
+                for name, p in getattr(ag, net).named_parameters():
+                    p.copy_(stack_layout(stacked[name][i]).cpu())
+
+    @torch.no_grad()
+    def stack_params(self, params: Sequence[Params]) -> Params:
+        """Stack one module-layout parameter set per member, ``(N, ...)`` stacked layout."""
+        return {k: torch.stack([stack_layout(p[k].detach()) for p in params]).to(self.device)
+                for k in params[0]}
+
     @torch.no_grad()
     def to_shadows(self) -> None:
         """Copy the stacked state into the plain agents (networks, Adams, counters)."""
@@ -520,6 +547,8 @@ class _Member:
         self.writer: Any = None
         # T-MAML-DDPG's queue of recent tasks (MetaIteration.queue).
         self.queue: deque[Task] = deque(maxlen=4 * config.maml.tasks_per_meta_update)
+        # The task-critic step's bank (TaskMetaIteration, on the member's plain agent).
+        self.task_meta: TaskMetaIteration | None = None
 
     @property
     def state_path(self) -> Path:
@@ -561,10 +590,6 @@ class PopulationTrainer:
         if len(seeds) < 1 or len(set(seeds)) != len(seeds) or len(out_dirs) != len(seeds):
             raise ValueError(f'need distinct seeds and one output folder per seed, got '
                              f'seeds {list(seeds)} and {len(out_dirs)} folders')
-        if config.maml.adaptation != 'shared_critic':
-            raise ValueError('the population trainer does not run the task-critic inner step '
-                             '(maml.adaptation task_critic) yet: train each seed with the '
-                             'single trainer (train without --seeds)')
         self.cfg = config
         self.device = torch.device(device)
         apply_torch_settings(config)
@@ -574,6 +599,12 @@ class PopulationTrainer:
                         for s, o in zip(seeds, out_dirs, strict=True)]
         self.agent = PopulationAgent(config.algorithm, dim, config.ddpg, seeds, self.device,
                                      bc_alpha=bc_alpha, maml=config.maml)
+        self.task_critic = (config.algorithm == 't_maml_ddpg'
+                            and config.maml.adaptation == 'task_critic')
+        if self.task_critic:
+            for m, ag in zip(self.members, self.agent.shadows, strict=True):
+                assert isinstance(ag, MAMLDDPG)
+                m.task_meta = TaskMetaIteration(ag, m.rng)
         # Trainer's task families (train_tasks): each member draws from its generator.
         self.tasks = task_set('train', config.train_tasks)
         self._scenarios: dict[int, ScenarioConfig] = {}
@@ -642,6 +673,8 @@ class PopulationTrainer:
             m.rng.bit_generator.state = data['rng']
             m.state = TrainState(**data['counters'])
             m.queue.extend((s, q) for s, q in data.get('task_queue', []))
+            if m.task_meta is not None:
+                m.task_meta.load_state_dict(data.get('task_bank', []))
             for name in ('progress.csv', 'tests.csv'):
                 _truncate_csv(m.out / name, 'episode', m.state.episodes)
         counts = {m.state.episodes for m in self.members}
@@ -669,7 +702,9 @@ class PopulationTrainer:
             save_checkpoint(m.next_path, meta, {
                 'agent': ag.state_dict(), 'replay': m.replay.state_dict(),
                 'rng': m.rng.bit_generator.state, 'torch_rng': torch.get_rng_state(),
-                'counters': asdict(m.state), 'task_queue': [list(t) for t in m.queue]})
+                'counters': asdict(m.state),
+                'task_queue': [] if m.task_meta is not None else [list(t) for t in m.queue],
+                'task_bank': m.task_meta.state_dict() if m.task_meta is not None else []})
         for m in self.members:
             m.next_path.replace(m.state_path)
 
@@ -801,6 +836,8 @@ class PopulationTrainer:
 
     def _iteration(self) -> list[list[Episode]]:
         """Every member collects its next episodes and learns from them."""
+        if self.task_critic:
+            return self._task_meta_iteration()
         if isinstance(self.agent.shadows[0], MAMLDDPG):
             return self._meta_iteration()
         cfg = self.cfg
@@ -921,6 +958,91 @@ class PopulationTrainer:
                     picked.append([m.queue[int(i)] for i in pick])
                 self.agent.meta_update(*self._stack_tasks(picked, mask), mask)
         return eps
+
+    def _task_meta_iteration(self) -> list[list[Episode]]:
+        """Trainer's task-critic iteration (:class:`TaskMetaIteration`) for every member.
+
+        What runs on one member's data alone runs on its plain agent, with the single
+        run's functions: the returns to go, the task critics' fits and the adaptation of
+        the query actors. The TD steps and the meta-updates, where the time goes, are
+        batched over the members; a meta-update's tasks and drawn states come from each
+        member's bank and generator (:meth:`TaskMetaIteration.meta_batch`), its critics
+        are the tasks' own.
+        """
+        cfg, maml, agent = self.cfg, self.agent.maml, self.agent
+        ntask = max(1, min(maml.tasks_per_meta_update, (cfg.episodes - self.episodes) // 2))
+        drawn = [draw_tasks(m.rng, self.tasks, ntask) for m in self.members]
+        seeds = [self._task_seeds(m, d, m.state.episodes, 2)
+                 for m, d in zip(self.members, drawn, strict=True)]
+        query_seeds = [self._task_seeds(m, d, m.state.episodes + 1, 2)
+                       for m, d in zip(self.members, drawn, strict=True)]
+        supports = self._collect(seeds)
+        # Adapt each member's actor to each task from its support episode, with the
+        # networks as they were before this iteration's TD steps (Trainer's order).
+        agent.nets_to_shadows()
+        sdata = [[task_data(ag, [ep], m.cfg.reward_scale) for ep in mine]
+                 for m, ag, mine in zip(self.members, agent.shadows, supports, strict=True)]
+        actors: list[list[Params]] = [
+            [{k: v.detach() for k, v in adapt_policy(ag, d, maml).named_parameters()}
+             for d in mine] for ag, mine in zip(agent.shadows, sdata, strict=True)]
+        adapted = [agent.stack_params([a[t] for a in actors]) for t in range(ntask)]
+        queries = self._collect(query_seeds, adapted)
+        eps = [[e for pair in zip(su, qu, strict=True) for e in pair]
+               for su, qu in zip(supports, queries, strict=True)]
+        counts = np.asarray([m.updates_for(sum(e.steps for e in mine))
+                             for m, mine in zip(self.members, eps, strict=True)],
+                            dtype=np.int64)
+        self._td_updates(counts, update_actor=False)
+        learn = counts >= 1
+        if not learn.any():
+            return eps
+        # TaskMetaIteration.learn, member by member: the new tasks into the bank, their
+        # critics fitted from the shared critic after the TD steps; then the meta-updates.
+        idx = np.flatnonzero(learn).tolist()
+        agent.nets_to_shadows(idx)
+        n_meta = np.zeros(self.n, dtype=np.int64)
+        names: list[list[str]] = [[] for _ in self.members]
+        keys: list[list[str]] = [[] for _ in self.members]
+        for i in idx:
+            m = self.members[i]
+            assert m.task_meta is not None
+            for t, s, q in zip(drawn[i], sdata[i], queries[i], strict=True):
+                m.task_meta.add(t.name, s, task_data(agent.shadows[i], [q], m.cfg.reward_scale))
+            names[i] = [t.name for t in drawn[i]]
+            keys[i] = list(m.task_meta.bank)
+            n_meta[i] = m.task_meta.meta_updates_for(int(counts[i]))
+        for u in range(int(n_meta.max(initial=0))):
+            mask = n_meta > u
+            tasks: list[list[Task]] = [[] for _ in self.members]
+            critics: list[list[tuple[Params, Params]]] = [[] for _ in self.members]
+            for i in np.flatnonzero(mask).tolist():
+                tm = self.members[i].task_meta
+                assert tm is not None
+                pairs, crit = tm.meta_batch(names[i] if u == 0 else None, keys[i])
+                tasks[i] = [(s.state, q.state) for s, q in pairs]
+                critics[i] = crit
+            sup, qry, w = self._stack_tasks(tasks, mask)
+            agent.meta_update(sup, qry, w, mask, self._stack_critics(critics, sup.shape[1]))
+        return eps
+
+    def _stack_critics(self, critics: list[list[tuple[Params, Params]]], width: int
+                       ) -> list[tuple[Params, Params]]:
+        """Per task slot, the members' support and query critics stacked ``(N, ...)``.
+
+        A member without a task in the slot (masked out, or fewer tasks) gets the shared
+        critic there: its weight is 0 in the meta-loss.
+        """
+        shared = self.agent.shadows
+        out = []
+        for t in range(width):
+            pair = []
+            for j in range(2):
+                per = [mine[t][j] if t < len(mine) else
+                       {k: v.detach() for k, v in shared[i].critic.named_parameters()}
+                       for i, mine in enumerate(critics)]
+                pair.append(self.agent.stack_params(per))
+            out.append((pair[0], pair[1]))
+        return out
 
     # -- the loop ---------------------------------------------------------------------------
     def train(self, progress: bool = True, stop_after: int | None = None) -> list[TrainState]:

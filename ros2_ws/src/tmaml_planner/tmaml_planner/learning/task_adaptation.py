@@ -283,7 +283,7 @@ class TaskMetaIteration:
         Returns:
             the losses in order, under ``critic_loss`` and ``meta_loss``.
         """
-        agent, maml = self.agent, self.agent.maml
+        agent = self.agent
         losses: dict[str, list[float]] = {'critic_loss': [], 'meta_loss': []}
         if critic_updates < 1:
             return losses
@@ -292,19 +292,11 @@ class TaskMetaIteration:
             self.add(name, s, q)
         if not tasks:
             return losses
-        n_meta = (max(1, critic_updates // agent.config.policy_frequency)
-                  if maml.matched_updates else 1)
         names = [name for name, _, _ in tasks]
         keys = list(self.bank)
-        for u in range(n_meta):
-            if u > 0:
-                size = min(maml.tasks_per_meta_update, len(keys))
-                names = [keys[int(i)] for i in self.rng.choice(len(keys), size=size,
-                                                                replace=False)]
-            entries = [self.bank[n] for n in names]
-            critics = [(e.support_critic, e.query_critic) for e in entries]
-            loss = task_meta_loss(agent, [(self.draw(e.support), self.draw(e.query))
-                                          for e in entries], critics.__getitem__)
+        for u in range(self.meta_updates_for(critic_updates)):
+            pairs, critics = self.meta_batch(names if u == 0 else None, keys)
+            loss = task_meta_loss(agent, pairs, critics.__getitem__)
             agent.actor_opt.zero_grad()
             loss.backward()
             agent.actor_opt.step()
@@ -312,6 +304,33 @@ class TaskMetaIteration:
             agent.meta_updates += 1
             losses['meta_loss'].append(float(loss.detach()))
         return losses
+
+    def meta_updates_for(self, critic_updates: int) -> int:
+        """Meta-updates of an iteration of ``critic_updates`` (>= 1) TD steps.
+
+        ``max(1, critic_updates // policy_frequency)`` with ``matched_updates``, else 1.
+        """
+        if not self.agent.maml.matched_updates:
+            return 1
+        return max(1, critic_updates // self.agent.config.policy_frequency)
+
+    def meta_batch(self, names: Sequence[str] | None, keys: Sequence[str]
+                   ) -> tuple[list[TaskPair], list[tuple[Params, Params]]]:
+        """Return the tasks of one meta-update: drawn states, and each task's two critics.
+
+        ``names`` (the iteration's new tasks, for its first meta-update) or, when None,
+        ``tasks_per_meta_update`` of ``keys`` (the bank's names) drawn without replacement.
+        Then ``task_states`` support and query states of each task (:meth:`draw`), in
+        that order. The population trainer calls this per member, so its draws are the
+        single run's.
+        """
+        if names is None:
+            size = min(self.agent.maml.tasks_per_meta_update, len(keys))
+            names = [keys[int(i)] for i in self.rng.choice(len(keys), size=size,
+                                                            replace=False)]
+        entries = [self.bank[n] for n in names]
+        return ([(self.draw(e.support), self.draw(e.query)) for e in entries],
+                [(e.support_critic, e.query_critic) for e in entries])
 
     def draw(self, data: TaskData) -> TaskData:
         """``task_states`` transitions of ``data`` drawn uniformly with replacement."""
