@@ -2,7 +2,9 @@
 
 A benchmark, not a test. In one process, one after another, each in a fresh temporary
 folder, all with the same configuration (TrainConfig's defaults, T-DDPG, 1 update per
-environment step, a short warm-up, tests only at the start):
+environment step, a short warm-up, tests only at the start; ``--task-critic``: the
+``meta`` preset's T-MAML-DDPG instead, the task-critic step on 200 training tasks at its
+0.25 updates per step unless ``--updates-per-step`` says otherwise):
 
 * single: today's :class:`~tmaml_planner.learning.sim_training.Trainer`, seed 0;
 * population 1: :class:`~tmaml_planner.learning.population.PopulationTrainer`, seed 0;
@@ -55,18 +57,22 @@ class BenchOptions:
         skip_single_population: do not run the population of one.
         profile: also profile the population-N run (cProfile) and print where its time
             goes (the functions with the most own time, as shares of the run).
+        task_critic: benchmark T-MAML-DDPG with the task-critic step (maml.adaptation
+            task_critic, train_tasks 200) instead of T-DDPG; updates are the critic's TD
+            steps, and each run's meta-updates are printed too.
     """
 
     seeds: int = 5
     episodes: int = 24
     warmup_steps: int = 500
-    updates_per_step: float = 1.0
+    updates_per_step: float | None = None
     threads: int = 1
     single_threads: int = 0
     flush_denormal: bool = True
     device: str = 'cpu'
     skip_single_population: bool = False
     profile: bool = False
+    task_critic: bool = False
 
 
 def _timed(make: Any, profile: Any = None) -> tuple[Any, float]:
@@ -97,11 +103,17 @@ def main(argv: Sequence[str] | None = None) -> None:
     """Run the three trainings and print a table and the JSON line."""
     args = tyro.cli(BenchOptions, description=__doc__, args=argv)
     single_threads = args.single_threads or args.threads
-    cfg = TrainConfig(algorithm='t_ddpg', episodes=args.episodes,
-                      warmup_steps=args.warmup_steps, updates_per_step=args.updates_per_step,
+    ups = args.updates_per_step if args.updates_per_step is not None else (
+        0.25 if args.task_critic else 1.0)
+    cfg = TrainConfig(algorithm='t_maml_ddpg' if args.task_critic else 't_ddpg',
+                      episodes=args.episodes,
+                      warmup_steps=args.warmup_steps, updates_per_step=ups,
                       eval_every=10 * args.episodes, test_bank_size=2,
                       checkpoint_every=10 * args.episodes, torch_threads=args.threads,
-                      flush_denormal=args.flush_denormal)
+                      flush_denormal=args.flush_denormal,
+                      train_tasks=200 if args.task_critic else 0)
+    if args.task_critic:
+        cfg = replace(cfg, maml=replace(cfg.maml, adaptation='task_critic'))
     results: dict[str, dict[str, float]] = {}
     with tempfile.TemporaryDirectory(prefix='bench-train-') as tmp:
         root = Path(tmp)
@@ -109,6 +121,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                                                       torch_threads=single_threads),
                                               root / 'single', tensorboard=False))
         results['single'] = {'updates': single.agent.updates,
+                             'meta_updates': getattr(single.agent, 'meta_updates', 0),
                              'env_steps': single.state.env_steps, 'wall_s': wall}
         sizes = [args.seeds] if args.skip_single_population else [1, args.seeds]
         profile = None
@@ -121,6 +134,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                 cfg, seeds, [root / f'pop{len(seeds)}' / f's{s}' for s in seeds],
                 device=args.device), profile)
             results[f'population_{n}'] = {'updates': int(pop.agent.updates.sum()),
+                                          'meta_updates': int(pop.agent.meta_updates.sum()),
                                           'env_steps': sum(m.state.env_steps
                                                            for m in pop.members),
                                           'update_steps': int(pop.agent.update_steps),
@@ -131,16 +145,18 @@ def main(argv: Sequence[str] | None = None) -> None:
           f'{os.cpu_count()} cores, torch threads {single_threads} (single) / '
           f'{args.threads} (population), flush_denormal {args.flush_denormal}, '
           f'device {args.device}')
-    print(f'{"run":>14} {"env steps":>10} {"updates":>8} {"wall s":>8} {"updates/s":>10}')
+    print(f'{"run":>14} {"env steps":>10} {"updates":>8} {"meta":>7} {"wall s":>8} '
+          f'{"updates/s":>10}')
     for name, r in results.items():
-        print(f'{name:>14} {r["env_steps"]:>10} {r["updates"]:>8} {r["wall_s"]:>8.1f} '
-              f'{r["updates_per_s"]:>10.0f}')
+        print(f'{name:>14} {r["env_steps"]:>10} {r["updates"]:>8} {r["meta_updates"]:>7} '
+              f'{r["wall_s"]:>8.1f} {r["updates_per_s"]:>10.0f}')
     if profile is not None:
         pop_run = results[f'population_{args.seeds}']
         _print_profile(profile, pop_run['wall_s'], int(pop_run['update_steps']))
     single_ups = results['single']['updates_per_s']
     pop_ups = results[f'population_{args.seeds}']['updates_per_s']
-    print(json.dumps({'seeds': args.seeds, 'updates_per_step': args.updates_per_step,
+    print(json.dumps({'seeds': args.seeds, 'updates_per_step': ups,
+                      'algorithm': cfg.algorithm, 'adaptation': cfg.maml.adaptation,
                       'single_updates_per_s': round(single_ups, 1),
                       'population_updates_per_s': round(pop_ups, 1),
                       'ratio': round(pop_ups / single_ups, 2),

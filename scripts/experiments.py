@@ -216,9 +216,9 @@ def make_preset(name: str) -> Preset:
         return Preset(2000, (), (0, 1, 2), (100, 1000), base=CLEANRL,
                       runs=learning_runs((0, 1, 2), (('episodes', 2000), *CLEANRL)))
     elif name == 'meta':
-        # One run per task, the single trainer for every model: the population trainer
-        # does not run the task-critic inner step yet (it trains the others on the task
-        # families, but equals the single trainer only to rounding).
+        # One run per task, the single trainer for every model, as the committed results
+        # were made (the population trainer runs every model here, the task-critic step
+        # included, but equals the single trainer only to rounding).
         return Preset(2000, (0, 1, 2, 3, 4), (0, 1, 2), (100, 1000), population=False,
                       runs=meta_runs((0, 1, 2, 3, 4), (0, 1, 2), (('episodes', 2000),)))
     elif name == 'meta-quick':

@@ -34,7 +34,11 @@ T-MAML-DDPG runs the single trainer's schedule (:class:`MetaIteration`'s) member
 the inner steps of all members are one batched step (their summed losses' gradient), the
 query episodes act with each member's adapted actor, and the meta-update differentiates
 through the inner step (second order unless ``first_order``) for every member at once;
-members with fewer tasks in a meta-update are padded with tasks of weight 0.
+members with fewer tasks in a meta-update are padded with tasks of weight 0. With the
+task-critic step (``maml.adaptation = 'task_critic'``, :class:`TaskMetaIteration`'s
+schedule) each member keeps its own bank; what uses one member's data alone (returns to
+go, critic fits, the adapted query actors) runs on its plain agent, and a meta-update
+scores each member's tasks with their own critics, stacked per task.
 """
 
 from __future__ import annotations
