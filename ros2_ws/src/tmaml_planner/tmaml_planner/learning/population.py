@@ -991,6 +991,9 @@ class PopulationTrainer:
              for d in mine] for ag, mine in zip(agent.shadows, sdata, strict=True)]
         adapted = [agent.stack_params([a[t] for a in actors]) for t in range(ntask)]
         queries = self._collect(query_seeds, adapted)
+        # The queries' returns with the same networks (a truncated episode's tail).
+        qdata = [[task_data(ag, [ep], m.cfg.reward_scale) for ep in mine]
+                 for m, ag, mine in zip(self.members, agent.shadows, queries, strict=True)]
         eps = [[e for pair in zip(su, qu, strict=True) for e in pair]
                for su, qu in zip(supports, queries, strict=True)]
         counts = np.asarray([m.updates_for(sum(e.steps for e in mine))
@@ -1010,8 +1013,8 @@ class PopulationTrainer:
         for i in idx:
             m = self.members[i]
             assert m.task_meta is not None
-            for t, s, q in zip(drawn[i], sdata[i], queries[i], strict=True):
-                m.task_meta.add(t.name, s, task_data(agent.shadows[i], [q], m.cfg.reward_scale))
+            for t, s, q in zip(drawn[i], sdata[i], qdata[i], strict=True):
+                m.task_meta.add(t.name, s, q)
             names[i] = [t.name for t in drawn[i]]
             keys[i] = list(m.task_meta.bank)
             n_meta[i] = m.task_meta.meta_updates_for(int(counts[i]))
