@@ -735,9 +735,13 @@ def make_figures(curves: dict[str, list[dict[str, np.ndarray]]], out: Path,
          'pass_rate'),
     ]
     names = []
+    main = {'DDPG', 'T-DDPG', 'T-MAML-DDPG'}
     for fname, title, labels, key in specs:
         if sum(label in curves for label in labels) < 2:
             continue                # a comparison this preset does not make
+        if fname.startswith('ablation') and not any(
+                label in curves for label in labels if label not in main):
+            continue                # the main models alone are not this ablation
         fig, ax = plt.subplots(figsize=(8, 4.5))
         _plot_group(ax, curves, labels, key)
         ax.set_title(f'{title} [{preset}]')

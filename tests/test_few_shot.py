@@ -256,3 +256,22 @@ def test_study_selects_on_the_training_tasks_and_tests_on_held_out_ones():
                                         if not (r['task'] == 't1' and r['setting'] == a)]}
     with pytest.raises(ValueError, match='do not cover'):
         st.summarise(broken, ['C'])
+
+
+def test_figures_only_for_comparisons_the_preset_makes(tmp_path):
+    """An ablation figure needs its ablation's runs: the main models alone are not one."""
+    ex = _experiments()
+    rng = np.random.default_rng(0)
+
+    def curve():
+        return {k: rng.normal(size=6) for k in ('mean_return', 'first_scenario_return',
+                                                'pass_rate')}
+
+    curves = {label: [curve(), curve()] for label in ('T-MAML-DDPG', 'T-DDPG')}
+    made = ex.make_figures(curves, tmp_path, 'meta')
+    assert 'fig6_tddpg_vs_tmaml.png' in made and (tmp_path / 'fig6_tddpg_vs_tmaml.png').exists()
+    assert not [f for f in made if f.startswith('ablation')]
+    assert 'fig1_ddpg_vs_tddpg.png' not in made          # no DDPG runs
+    curves['T-MAML-DDPG first order'] = [curve()]
+    made = ex.make_figures(curves, tmp_path, 'meta')
+    assert [f for f in made if f.startswith('ablation')] == ['ablation_order.png']
