@@ -908,17 +908,37 @@ class PopulationTrainer:
         dev = self.device
         return sup.to(dev), qry.to(dev), w.to(dev)
 
+    def _meta_tasks(self) -> tuple[list[list[TrafficTask]], list[list[int]], list[list[int]]]:
+        """Each member's drawn tasks and their support and query seeds (Trainer's).
+
+        A meta-iteration runs ``ntask`` tasks, support and query two episodes of each.
+        """
+        ntask = max(1, min(self.agent.maml.tasks_per_meta_update,
+                           (self.cfg.episodes - self.episodes) // 2))
+        drawn = [draw_tasks(m.rng, self.tasks, ntask) for m in self.members]
+        seeds = [self._task_seeds(m, d, m.state.episodes, 2)
+                 for m, d in zip(self.members, drawn, strict=True)]
+        query_seeds = [self._task_seeds(m, d, m.state.episodes + 1, 2)
+                       for m, d in zip(self.members, drawn, strict=True)]
+        return drawn, seeds, query_seeds
+
+    def _pairs_and_updates(self, supports: list[list[Episode]], queries: list[list[Episode]]
+                           ) -> tuple[list[list[Episode]], np.ndarray]:
+        """Each member's episodes in order (support, query, ...) and the updates they buy."""
+        eps = [[e for pair in zip(su, qu, strict=True) for e in pair]
+               for su, qu in zip(supports, queries, strict=True)]
+        counts = np.asarray([m.updates_for(sum(e.steps for e in mine))
+                             for m, mine in zip(self.members, eps, strict=True)],
+                            dtype=np.int64)
+        return eps, counts
+
     def _meta_iteration(self) -> list[list[Episode]]:
         """Trainer's T-MAML-DDPG iteration (MetaIteration's schedule) for every member."""
         cfg, maml = self.cfg, self.agent.maml
         ntask = max(1, min(maml.tasks_per_meta_update, (cfg.episodes - self.episodes) // 2))
         if self.tasks:
             # Trainer's task families: support and query, two episodes of each drawn task.
-            drawn = [draw_tasks(m.rng, self.tasks, ntask) for m in self.members]
-            seeds = [self._task_seeds(m, d, m.state.episodes, 2)
-                     for m, d in zip(self.members, drawn, strict=True)]
-            query_seeds = [self._task_seeds(m, d, m.state.episodes + 1, 2)
-                           for m, d in zip(self.members, drawn, strict=True)]
+            _, seeds, query_seeds = self._meta_tasks()
         else:
             # A task is a scenario: its support and its query episode share the seed.
             seeds = [[training_seed(m.cfg.seed, m.state.episodes + 2 * t)
@@ -932,11 +952,7 @@ class PopulationTrainer:
         queries = self._collect(query_seeds, adapted)
         tasks = [[(s, self._draw(m, q.states)) for s, q in zip(ss, mine, strict=True)]
                  for m, ss, mine in zip(self.members, s_states, queries, strict=True)]
-        eps = [[e for pair in zip(su, qu, strict=True) for e in pair]
-               for su, qu in zip(supports, queries, strict=True)]
-        counts = np.asarray([m.updates_for(sum(e.steps for e in mine))
-                             for m, mine in zip(self.members, eps, strict=True)],
-                            dtype=np.int64)
+        eps, counts = self._pairs_and_updates(supports, queries)
         # MetaIteration.learn, member by member: TD steps, one meta-update on the new
         # tasks, then (matched) counts - 1 more from each member's queue.
         self._td_updates(counts, update_actor=False)
@@ -973,13 +989,9 @@ class PopulationTrainer:
         member's bank and generator (:meth:`TaskMetaIteration.meta_batch`), its critics
         are the tasks' own.
         """
-        cfg, maml, agent = self.cfg, self.agent.maml, self.agent
-        ntask = max(1, min(maml.tasks_per_meta_update, (cfg.episodes - self.episodes) // 2))
-        drawn = [draw_tasks(m.rng, self.tasks, ntask) for m in self.members]
-        seeds = [self._task_seeds(m, d, m.state.episodes, 2)
-                 for m, d in zip(self.members, drawn, strict=True)]
-        query_seeds = [self._task_seeds(m, d, m.state.episodes + 1, 2)
-                       for m, d in zip(self.members, drawn, strict=True)]
+        maml, agent = self.agent.maml, self.agent
+        drawn, seeds, query_seeds = self._meta_tasks()
+        ntask = len(drawn[0])
         supports = self._collect(seeds)
         # Adapt each member's actor to each task from its support episode, with the
         # networks as they were before this iteration's TD steps (Trainer's order).
@@ -994,11 +1006,7 @@ class PopulationTrainer:
         # The queries' returns with the same networks (a truncated episode's tail).
         qdata = [[task_data(ag, [ep], m.cfg.reward_scale) for ep in mine]
                  for m, ag, mine in zip(self.members, agent.shadows, queries, strict=True)]
-        eps = [[e for pair in zip(su, qu, strict=True) for e in pair]
-               for su, qu in zip(supports, queries, strict=True)]
-        counts = np.asarray([m.updates_for(sum(e.steps for e in mine))
-                             for m, mine in zip(self.members, eps, strict=True)],
-                            dtype=np.int64)
+        eps, counts = self._pairs_and_updates(supports, queries)
         self._td_updates(counts, update_actor=False)
         learn = counts >= 1
         if not learn.any():
