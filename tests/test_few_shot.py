@@ -106,13 +106,19 @@ def test_task_episodes_run_in_the_simulator_the_run_trained_in(trained):
     assert [e.episode_return for e in paper] != [e.episode_return for e in eps]
 
 
-def _experiments():
-    path = ROOT / 'scripts' / 'experiments.py'
-    spec = importlib.util.spec_from_file_location('script_experiments_meta', path)
+def _script(name):
+    """Import ``scripts/<name>.py`` as a module."""
+    path = ROOT / 'scripts' / f'{name}.py'
+    spec = importlib.util.spec_from_file_location(f'script_{name}_meta', path)
+    assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module
     spec.loader.exec_module(module)
     return module
+
+
+def _experiments():
+    return _script('experiments')
 
 
 def test_meta_preset_trains_every_run_on_the_task_families():
@@ -185,13 +191,7 @@ def test_generalisation_table_has_a_cell_per_set_and_k():
 
 # ==== The deployment study (scripts/deployment_study.py) ===================================
 def _study():
-    path = ROOT / 'scripts' / 'deployment_study.py'
-    spec = importlib.util.spec_from_file_location('script_deployment_study', path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    return _script('deployment_study')
 
 
 def test_study_reference_setting_is_the_protocols_adaptation(trained):

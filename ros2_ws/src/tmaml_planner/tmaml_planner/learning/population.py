@@ -706,8 +706,7 @@ class PopulationTrainer:
             save_checkpoint(m.next_path, meta, {
                 'agent': ag.state_dict(), 'replay': m.replay.state_dict(),
                 'rng': m.rng.bit_generator.state, 'torch_rng': torch.get_rng_state(),
-                'counters': asdict(m.state),
-                'task_queue': [] if m.task_meta is not None else [list(t) for t in m.queue],
+                'counters': asdict(m.state), 'task_queue': [list(t) for t in m.queue],
                 'task_bank': m.task_meta.state_dict() if m.task_meta is not None else []})
         for m in self.members:
             m.next_path.replace(m.state_path)
@@ -908,13 +907,14 @@ class PopulationTrainer:
         dev = self.device
         return sup.to(dev), qry.to(dev), w.to(dev)
 
-    def _meta_tasks(self) -> tuple[list[list[TrafficTask]], list[list[int]], list[list[int]]]:
-        """Each member's drawn tasks and their support and query seeds (Trainer's).
+    def _tasks_per_iteration(self) -> int:
+        """Tasks of the next meta-iteration (Trainer's): two episodes each, within budget."""
+        return max(1, min(self.agent.maml.tasks_per_meta_update,
+                          (self.cfg.episodes - self.episodes) // 2))
 
-        A meta-iteration runs ``ntask`` tasks, support and query two episodes of each.
-        """
-        ntask = max(1, min(self.agent.maml.tasks_per_meta_update,
-                           (self.cfg.episodes - self.episodes) // 2))
+    def _meta_tasks(self) -> tuple[list[list[TrafficTask]], list[list[int]], list[list[int]]]:
+        """Each member's drawn tasks and their support and query seeds (Trainer's)."""
+        ntask = self._tasks_per_iteration()
         drawn = [draw_tasks(m.rng, self.tasks, ntask) for m in self.members]
         seeds = [self._task_seeds(m, d, m.state.episodes, 2)
                  for m, d in zip(self.members, drawn, strict=True)]
@@ -935,7 +935,7 @@ class PopulationTrainer:
     def _meta_iteration(self) -> list[list[Episode]]:
         """Trainer's T-MAML-DDPG iteration (MetaIteration's schedule) for every member."""
         cfg, maml = self.cfg, self.agent.maml
-        ntask = max(1, min(maml.tasks_per_meta_update, (cfg.episodes - self.episodes) // 2))
+        ntask = self._tasks_per_iteration()
         if self.tasks:
             # Trainer's task families: support and query, two episodes of each drawn task.
             _, seeds, query_seeds = self._meta_tasks()
