@@ -33,7 +33,10 @@ import numpy as np
 import tyro
 
 from tmaml_planner.evaluation import (
+    BANKS,
     EARLY_TESTS,
+    STRESS_BANKS,
+    NamedBank,
     bank,
     convergence_test_index,
     early_test_return,
@@ -577,6 +580,9 @@ def cmd_report(preset_name: str, session: RaySession,
                'learning': learning, 'figures': figures,
                'early_tests': list(EARLY_TESTS),
                'report_wall_time_s': round(time.monotonic() - t0, 1)}
+    if preset_name == 'learning' and trained:
+        results['ablation'] = learning_deltas(evals)
+        results['targets'] = learning_targets(RUNS / preset_name, trained, session)
     if preset_name.startswith('meta'):
         few = few_shot_report(preset_name, preset, session, trained, out)
         results['few_shot'] = few
@@ -591,26 +597,43 @@ def cmd_report(preset_name: str, session: RaySession,
 
 @dataclass(frozen=True)
 class EvalJob:
-    """One evaluation: ``policy`` (a policy.pt path or a rule) on a bank of seeds."""
+    """One evaluation: ``policy`` (a policy.pt path or a rule) on a bank of seeds.
+
+    ``traffic``: the name of a bank in ``tmaml_planner.evaluation.BANKS`` whose traffic the
+    seeds are driven in (a stress bank's); None: the default traffic. ``gated``: every
+    action through the safety gate (its default parameters, as planner_node runs it).
+    """
 
     label: str
     policy: str
     seeds: tuple[int, ...]
     cache: Path
+    traffic: str | None = None
+    gated: bool = False
 
 
 def cache_key(job: EvalJob, code: str) -> dict[str, Any]:
     """Return what a cached result is valid for: policy file (SHA-256), bank, code."""
     from tmaml_planner.checkpoint import file_sha256
-    return {'policy': file_sha256(job.policy) if job.policy.endswith('.pt') else job.policy,
-            'seeds': [job.seeds[0], len(job.seeds)], 'code': code}
+    key = {'policy': file_sha256(job.policy) if job.policy.endswith('.pt') else job.policy,
+           'seeds': [job.seeds[0], len(job.seeds)], 'code': code}
+    if job.traffic is not None:
+        key['traffic'] = BANKS[job.traffic].changes()
+    if job.gated:
+        key['gated'] = True
+    return key
 
 
-def eval_task(label: str, policy: str, seeds: Sequence[int]) -> dict[str, Any]:
+def eval_task(label: str, policy: str, seeds: Sequence[int], traffic: str | None = None,
+              gated: bool = False) -> dict[str, Any]:
     """Body of one Ray evaluation task: the summary of ``policy`` on ``seeds``."""
     import torch
+
+    from tmaml_planner.safety_gate import SafetyGate
     torch.set_num_threads(EVAL_TASK_CPUS)
-    s = summary(label, evaluate(policy, list(seeds)))
+    config = None if traffic is None else BANKS[traffic].config()
+    s = summary(label, evaluate(policy, list(seeds), config=config,
+                                gate=SafetyGate() if gated else None))
     return dict(s, torch_threads=torch.get_num_threads())
 
 
@@ -634,7 +657,8 @@ def evaluate_jobs(jobs: Sequence[EvalJob], session: RaySession) -> list[dict[str
         todo.append(i)
     if todo:
         task = session.remote(eval_task, num_cpus=EVAL_TASK_CPUS)
-        refs = [task.remote(jobs[i].label, jobs[i].policy, jobs[i].seeds) for i in todo]
+        refs = [task.remote(jobs[i].label, jobs[i].policy, jobs[i].seeds, jobs[i].traffic,
+                            jobs[i].gated) for i in todo]
         for j, s in session.wait_all(refs):
             i = todo[j]
             s.pop('torch_threads', None)
@@ -642,7 +666,7 @@ def evaluate_jobs(jobs: Sequence[EvalJob], session: RaySession) -> list[dict[str
             jobs[i].cache.write_text(json.dumps({'key': keys[i], 'summary': s}) + '\n')
             out[i] = s
             print(f'[report] evaluated {jobs[i].label} on {len(jobs[i].seeds)} scenarios '
-                  f'({jobs[i].cache.parent.name})', flush=True)
+                  f'({jobs[i].cache.parent.name}/{jobs[i].cache.name})', flush=True)
     assert all(s is not None for s in out)
     return [s for s in out if s is not None]
 
@@ -667,6 +691,155 @@ def build_table(evals: dict[str, dict[int, list[dict[str, Any]]]],
                 row[key] = mean_ci(vals) if vals else None
             rows.append(row)
     return rows
+
+
+def diff_ci(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float]:
+    """Return ``mean(b) - mean(a)`` with a 95 % Welch t-interval (independent seeds).
+
+    The Welch-Satterthwaite degrees of freedom are rounded down (a wider interval). With
+    one value on a side there is no interval: the bounds are the difference itself.
+    """
+    x, y = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    d = float(y.mean() - x.mean())
+    if len(x) < 2 or len(y) < 2:
+        return d, d, d
+    vx, vy = x.var(ddof=1) / len(x), y.var(ddof=1) / len(y)
+    se = math.sqrt(vx + vy)
+    if se == 0.0:
+        return d, d, d
+    df = (vx + vy) ** 2 / (vx ** 2 / (len(x) - 1) + vy ** 2 / (len(y) - 1))
+    t = T975.get(max(1, math.floor(df)), 1.96)
+    return d, d - t * se, d + t * se
+
+
+# Issue 10, items 3, 5 and 6: what the learning grid's report measures, fixed before any of
+# its runs was trained. The best learned policy is the run closest to the ungated target on
+# the validation bank (selection_key); the test and stress banks only measure it.
+TARGET_PASS = 0.99          # ungated: pass rate at least this ...
+TARGET_COLLISIONS = 0.005   # ... at a collision rate at most this, passing faster than the rule
+TARGET_TIME_CUT = 0.10      # gated: 0 collisions, mean episode time 10 % below the tuned rule's
+TARGET_BANKS = ('1000', '3000')
+DELTA_KEYS = ('pass_rate', 'collision_rate', 'mean_time_to_pass_s', 'mean_episode_time_s')
+
+
+def selection_key(s: dict[str, Any]) -> tuple[float, float, float]:
+    """Order runs by how near their validation summary ``s`` is to the ungated target.
+
+    First the collision rate above 0.5 %, then the pass rate below 99 %, then the mean time
+    to pass: among runs that meet both rates the fastest comes first.
+    """
+    time = s.get('mean_time_to_pass_s')
+    return (max(0.0, s['collision_rate'] - TARGET_COLLISIONS),
+            max(0.0, TARGET_PASS - s['pass_rate']),
+            math.inf if time is None else float(time))
+
+
+def learning_comparisons() -> list[tuple[str, str]]:
+    """(before, after) label pairs whose difference is what one change buys.
+
+    Each stacked row against the row before it; each change alone against the baseline;
+    the whole stack's other models against T-DDPG with the whole stack.
+    """
+    pairs, before = [], 'T-DDPG'
+    for label, _ in LEARNING_STEPS:
+        pairs.append((before, label))
+        before = label
+    pairs += [('T-DDPG', label) for label, _ in LEARNING_ALONE]
+    pairs += [(before, f'{model} all changes') for model in ('T-MAML-DDPG', 'DDPG')]
+    return pairs
+
+
+def learning_deltas(evals: dict[str, dict[int, list[dict[str, Any]]]],
+                    bank_size: int = 1000) -> list[dict[str, Any]]:
+    """Per comparison with both sides trained: what the change did on the bank, per metric."""
+    rows = []
+    for before, after in learning_comparisons():
+        a, b = evals.get(before, {}).get(bank_size), evals.get(after, {}).get(bank_size)
+        if not a or not b:
+            continue
+        row: dict[str, Any] = {'before': before, 'after': after, 'bank': bank_size,
+                               'seeds': [len(a), len(b)]}
+        for key in DELTA_KEYS:
+            va = [x[key] for x in a if x.get(key) is not None]
+            vb = [x[key] for x in b if x.get(key) is not None]
+            row[key] = diff_ci(va, vb) if va and vb else None
+        rows.append(row)
+    return rows
+
+
+def learning_targets(root: Path, trained: Sequence[Run], session: RaySession,
+                     banks: dict[str, NamedBank] | None = None) -> dict[str, Any]:
+    """Select the best learned run on the validation bank and measure it against the targets.
+
+    Every trained run (its folder under ``root``) is evaluated ungated on the validation
+    bank (seeds no test bank shares) and ranked by :func:`selection_key`. The chosen run
+    and the tuned rule are then evaluated, ungated and gated, on the two test banks and the
+    four stress banks, and each of the issue's targets is checked on the test banks.
+    ``banks``: the banks by name (default ``BANKS``; a test passes smaller ones).
+    """
+    banks = BANKS if banks is None else banks
+    val = banks['validation']
+    jobs = [EvalJob(r.label, str(root / r.name / 'policy.pt'), tuple(val.seeds()),
+                    root / r.name / 'eval_validation.json') for r in trained]
+    scored = sorted(zip(trained, evaluate_jobs(jobs, session), strict=True),
+                    key=lambda pair: selection_key(pair[1]))
+    best, best_val = scored[0]
+    chosen = f'{best.label}, seed {best.seed}'
+    policies = [(chosen, str(root / best.name / 'policy.pt'), root / best.name),
+                ('Rule-based (tuned)', 'rule_tuned', root / 'rule_tuned')]
+    jobs, where = [], []
+    for name in (*TARGET_BANKS, *STRESS_BANKS):
+        for gated in (False, True):
+            for label, spec, folder in policies:
+                suffix = '_gated' if gated else ''
+                jobs.append(EvalJob(label, spec, tuple(banks[name].seeds()),
+                                    folder / f'eval_{name}{suffix}.json',
+                                    traffic=name, gated=gated))
+                where.append((label, name, gated))
+    rows = [{'policy': label, 'bank': name, 'gated': gated,
+             **{k: s[k] for k in ('scenarios', 'pass_rate', 'collision_rate', 'timeout_rate',
+                                  'collision_rate_upper95', 'mean_time_to_pass_s',
+                                  'mean_episode_time_s', 'mean_min_ttc_s', 'mean_max_abs_jerk',
+                                  'vetoes_per_episode')}}
+            for (label, name, gated), s in zip(where, evaluate_jobs(jobs, session), strict=True)]
+
+    def get(label: str, name: str, gated: bool) -> dict[str, Any]:
+        return next(r for r in rows
+                    if (r['policy'], r['bank'], r['gated']) == (label, name, gated))
+
+    checks = []
+    for name in TARGET_BANKS:
+        rule, plain, gated = (get('Rule-based (tuned)', name, False), get(chosen, name, False),
+                              get(chosen, name, True))
+        rule_time, time = rule['mean_time_to_pass_s'], plain['mean_time_to_pass_s']
+        checks += [
+            {'target': f'ungated pass >= {100 * TARGET_PASS:g} %', 'bank': name,
+             'value': plain['pass_rate'], 'bound': TARGET_PASS,
+             'met': plain['pass_rate'] >= TARGET_PASS},
+            {'target': f'ungated collisions <= {100 * TARGET_COLLISIONS:g} %', 'bank': name,
+             'value': plain['collision_rate'], 'bound': TARGET_COLLISIONS,
+             'met': plain['collision_rate'] <= TARGET_COLLISIONS},
+            {'target': "ungated time to pass below the tuned rule's", 'bank': name,
+             'value': time, 'bound': rule_time,
+             'met': time is not None and rule_time is not None and time < rule_time},
+            {'target': 'gated: 0 collisions', 'bank': name,
+             'value': gated['collision_rate'], 'bound': 0.0,
+             'met': gated['collision_rate'] == 0.0},
+            {'target': f"gated mean episode time {100 * TARGET_TIME_CUT:g} % below the tuned "
+                       f"rule's", 'bank': name, 'value': gated['mean_episode_time_s'],
+             'bound': (1 - TARGET_TIME_CUT) * rule['mean_episode_time_s'],
+             'met': gated['mean_episode_time_s']
+             <= (1 - TARGET_TIME_CUT) * rule['mean_episode_time_s']}]
+    checks += [{'target': 'gated: 0 collisions on the stress bank', 'bank': name,
+                'value': get(chosen, name, True)['collision_rate'], 'bound': 0.0,
+                'met': get(chosen, name, True)['collision_rate'] == 0.0}
+               for name in STRESS_BANKS]
+    return {'selected': {'run': best.name, 'label': best.label, 'seed': best.seed,
+                         'validation': {k: best_val[k] for k in DELTA_KEYS},
+                         'ranking': [{'run': r.name, 'key': [
+                             None if math.isinf(x) else x for x in selection_key(v)]}
+                             for r, v in scored]},
+            'rows': rows, 'checks': checks}
 
 
 def learning_stats(curves: dict[str, list[dict[str, np.ndarray]]]) -> dict[str, Any]:
@@ -1116,8 +1289,65 @@ def markdown(results: dict[str, Any]) -> str:
                   f'{100 * gain["paper"]:.1f} % by the paper\'s formula.']
     if 'few_shot' in results:
         lines += few_shot_markdown(results)
+    if 'targets' in results:
+        lines += learning_markdown(results)
     lines += [''] + [f'![{f}]({f})' for f in results['figures']]
     return '\n'.join(lines) + '\n'
+
+
+def _fmt_delta(d: tuple[float, float, float] | None, scale: float = 1.0) -> str:
+    if d is None:
+        return '-'
+    m, lo, hi = (scale * x for x in d)
+    return f'{m:+.2f} [{lo:+.2f}, {hi:+.2f}]' if lo != hi else f'{m:+.2f}'
+
+
+def learning_markdown(results: dict[str, Any]) -> list[str]:
+    """Return the learning grid's sections: what each change bought, and the targets."""
+    lines = ['', 'What each change bought, on the 1000 bank (after minus before: difference of '
+             'the seed means, 95 % Welch t-interval; the seeds are independent runs):', '',
+             '| before | after | seeds | pass (points) | collisions (points) | '
+             'time to pass (s) | mean episode time (s) |', '|---|---|---|---|---|---|---|']
+    for r in results['ablation']:
+        lines.append(f'| {r["before"]} | {r["after"]} | {r["seeds"][0]} / {r["seeds"][1]} | '
+                     f'{_fmt_delta(r["pass_rate"], 100)} | '
+                     f'{_fmt_delta(r["collision_rate"], 100)} | '
+                     f'{_fmt_delta(r["mean_time_to_pass_s"])} | '
+                     f'{_fmt_delta(r["mean_episode_time_s"])} |')
+    t = results['targets']
+    sel = t['selected']
+    v = sel['validation']
+    lines += ['', f'The best learned policy, chosen on the validation bank (seeds '
+              f'{BANKS["validation"].first_seed}-, no test bank shares them) as the run '
+              f'nearest the ungated target (collisions over {100 * TARGET_COLLISIONS:g} % '
+              f'first, then pass under {100 * TARGET_PASS:g} %, then time to pass), among '
+              f'{len(sel["ranking"])} trained runs: **{sel["label"]}, seed {sel["seed"]}** '
+              f'(validation: {100 * v["pass_rate"]:.1f} % pass, '
+              f'{100 * v["collision_rate"]:.1f} % collisions).', '',
+              '| policy | bank | gate | pass % | collisions (rate, exact 95 % upper bound) | '
+              'timeout % | time to pass (s) | mean episode time (s) | min TTC (s) | '
+              'max jerk (m/s^3) | vetoes per episode |', '|---' * 11 + '|']
+    def num(x: float | None, fmt: str = '.2f') -> str:
+        return '-' if x is None else format(x, fmt)
+
+    def show(c: dict[str, Any], key: str) -> str:
+        x = c[key]
+        return '-' if x is None else (f'{x:.2f} s' if 'time' in c['target']
+                                      else f'{100 * x:.2f} %')
+    for r in t['rows']:
+        hits = round(r['collision_rate'] * r['scenarios'])
+        lines.append(f'| {r["policy"]} | {r["bank"]} | {"on" if r["gated"] else "off"} | '
+                     f'{100 * r["pass_rate"]:.1f} | {hits} ({100 * r["collision_rate"]:.1f} %, '
+                     f'upper {100 * r["collision_rate_upper95"]:.2f} %) | '
+                     f'{100 * r["timeout_rate"]:.1f} | {num(r["mean_time_to_pass_s"])} | '
+                     f'{num(r["mean_episode_time_s"])} | {num(r["mean_min_ttc_s"])} | '
+                     f'{num(r["mean_max_abs_jerk"], ".1f")} | '
+                     f'{r["vetoes_per_episode"]:.1f} |')
+    lines += ['', '| target | bank | measured | bound | met |', '|---|---|---|---|---|']
+    for c in t['checks']:
+        lines.append(f'| {c["target"]} | {c["bank"]} | {show(c, "value")} | '
+                     f'{show(c, "bound")} | {"yes" if c["met"] else "**no**"} |')
+    return lines
 
 
 def generalisation_markdown(table: list[dict[str, Any]]) -> list[str]:

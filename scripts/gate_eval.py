@@ -6,7 +6,7 @@ validation bank (``rule_tuned``, scripts/tune_rule.py) and the shipped seed-0 ac
 (:class:`~tmaml_planner.safety_gate.SafetyGate` with its default parameters, as the planner
 node runs it). Banks: the 1000-scenario test bank, the fresh 3000-scenario bank, and four
 stress banks of 1000 scenarios each with traffic the policies were not trained on
-(``STRESS``, ``STRESS_SIM``): no driver yields, the ego starts faster (5-10 m/s instead of
+(``tmaml_planner.evaluation.BANKS``): no driver yields, the ego starts faster (5-10 m/s instead of
 0-5), slower traffic (desired speeds 6-8 m/s instead of 8-13.9), and drivers that yield
 late and stop with their nose 1.5 m inside the conflict zone. Reported per policy and bank:
 pass, collision (with the exact 95 % upper bound) and timeout rates, time to pass, mean episode
@@ -23,7 +23,7 @@ import json
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -33,31 +33,20 @@ ROOT = Path(__file__).resolve().parents[1]
 _SRC = ROOT / 'ros2_ws' / 'src'
 sys.path[:0] = [str(_SRC / 'intersection_sim'), str(_SRC / 'tmaml_planner')]
 
-from intersection_sim.engine import SimConfig  # noqa: E402
-from intersection_sim.scenario import ScenarioConfig  # noqa: E402
 from tmaml_planner.checkpoint import file_sha256  # noqa: E402
-from tmaml_planner.evaluation import bank, evaluate, source_fingerprint, summary  # noqa: E402
-from tmaml_planner.policies import resolve_checkpoint  # noqa: E402
-from tmaml_planner.rollout import (  # noqa: E402
-    FINAL_BANK_1000_SEED,
-    FINAL_BANK_3000_SEED,
-    STRESS_BANK_SEED,
+from tmaml_planner.evaluation import (  # noqa: E402
+    BANKS,
+    evaluate,
+    source_fingerprint,
+    summary,
 )
+from tmaml_planner.policies import resolve_checkpoint  # noqa: E402
 from tmaml_planner.rule_based import RULE_POLICIES, TUNED_RULE_FILE  # noqa: E402
 from tmaml_planner.safety_gate import GateConfig, SafetyGate  # noqa: E402
 
 POLICIES = ('rule_based', 'rule_tuned', 'ddpg', 't_ddpg', 't_maml_ddpg')
-BANKS = {'1000': (FINAL_BANK_1000_SEED, 1000), '3000': (FINAL_BANK_3000_SEED, 3000),
-         'no-yield': (STRESS_BANK_SEED, 1000), 'fast-ego': (STRESS_BANK_SEED + 10_000, 1000),
-         'slow-traffic': (STRESS_BANK_SEED + 20_000, 1000),
-         'late-stop': (STRESS_BANK_SEED + 30_000, 1000)}
-# The stress banks' scenario distributions: the default one with these fields replaced.
-STRESS = {'no-yield': {'yield_probability': 0.0},
-          'fast-ego': {'ego_speed': (5.0, 10.0)},
-          'slow-traffic': {'desired_speed': (6.0, 8.0)}}
-# ... and the simulator's settings with these (yielding drivers stop with their nose 1.5 m
-# inside the conflict zone, SimConfig.yield_intrusion).
-STRESS_SIM = {'late-stop': {'yield_intrusion': 1.5}}
+# The test banks and the stress banks (tmaml_planner.evaluation.BANKS).
+BANK_NAMES = ('1000', '3000', 'no-yield', 'fast-ego', 'slow-traffic', 'late-stop')
 CACHE = ROOT / 'runs' / 'gate_eval'
 OUT = ROOT / 'docs' / 'results' / 'gate'
 KEYS = ('scenarios', 'pass_rate', 'collision_rate', 'timeout_rate', 'collision_rate_upper95',
@@ -78,7 +67,7 @@ class GateEvalOptions:
     """
 
     policies: tuple[str, ...] = POLICIES
-    banks: tuple[str, ...] = tuple(BANKS)
+    banks: tuple[str, ...] = BANK_NAMES
     write: bool = True
 
 
@@ -89,12 +78,6 @@ def policy_digest(spec: str) -> str:
     return '' if spec in RULE_POLICIES else file_sha256(resolve_checkpoint(spec))
 
 
-def sim_config(bank_name: str) -> SimConfig:
-    """Return the simulator configuration of a bank (a stress bank's changes)."""
-    return SimConfig(scenario=replace(ScenarioConfig(), **STRESS.get(bank_name, {})),
-                     **STRESS_SIM.get(bank_name, {}))
-
-
 def measure(spec: str, seeds: Sequence[int], gated: bool, code: str,
             bank_name: str = '1000') -> dict[str, Any]:
     """Evaluate ``spec`` on ``seeds`` of ``bank_name``'s distribution, gated or not.
@@ -102,9 +85,7 @@ def measure(spec: str, seeds: Sequence[int], gated: bool, code: str,
     Cached under the policy's file, the seeds, the bank's changes and ``code``
     (:func:`~tmaml_planner.evaluation.source_fingerprint`).
     """
-    changes = {k: list(v) if isinstance(v, tuple) else v
-               for k, v in {**STRESS.get(bank_name, {}),
-                            **STRESS_SIM.get(bank_name, {})}.items()}
+    changes = BANKS[bank_name].changes()
     parts: list[Any] = [spec, list(seeds), gated, policy_digest(spec), code]
     if changes:
         parts.append(changes)
@@ -112,7 +93,7 @@ def measure(spec: str, seeds: Sequence[int], gated: bool, code: str,
     path = CACHE / f'{key.hexdigest()[:20]}.json'
     if path.exists():
         return dict(json.loads(path.read_text()))
-    s = summary(spec, evaluate(spec, seeds, config=sim_config(bank_name),
+    s = summary(spec, evaluate(spec, seeds, config=BANKS[bank_name].config(),
                                gate=SafetyGate() if gated else None))
     out = {k: s[k] for k in KEYS}
     out['collisions'] = round(s['collision_rate'] * s['scenarios'])
@@ -157,8 +138,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     rows = []
     for spec in args.policies:
         for bank_name in args.banks:
-            first, size = BANKS[bank_name]
-            seeds = bank(first, size)
+            seeds = BANKS[bank_name].seeds()
             plain = measure(spec, seeds, False, code, bank_name)
             gated = measure(spec, seeds, True, code, bank_name)
             rows.append({'policy': spec, 'bank': bank_name, 'result': plain})

@@ -81,3 +81,26 @@ def test_the_tuned_rule_is_the_validation_search_choice(tmp_path, monkeypatch):
         make_policy('rule_tuned')
     with pytest.raises(ValueError, match='no rule policy'):
         rb.rule_config('rule_fast')
+
+
+def test_named_banks_are_disjoint_and_change_only_their_traffic():
+    from dataclasses import fields
+
+    from intersection_sim.engine import SimConfig
+    from intersection_sim.scenario import ScenarioConfig
+    from tmaml_planner.evaluation import BANKS, STRESS_BANKS
+    seeds = [set(b.seeds()) for b in BANKS.values()]
+    assert sum(map(len, seeds)) == len(set().union(*seeds))     # no seed in two banks
+    assert set(STRESS_BANKS) < set(BANKS)
+    default_scenario, default_sim = ScenarioConfig(), SimConfig()
+    for name, b in BANKS.items():
+        cfg = b.config()
+        changed = {f.name for f in fields(ScenarioConfig)
+                   if getattr(cfg.scenario, f.name) != getattr(default_scenario, f.name)}
+        changed |= {f.name for f in fields(SimConfig) if f.name != 'scenario'
+                    and getattr(cfg, f.name) != getattr(default_sim, f.name)}
+        # A test bank is the training traffic; a stress bank changes exactly what it names.
+        assert changed == set(b.changes()), name
+        assert bool(changed) == (name in STRESS_BANKS), name
+    assert BANKS['late-stop'].config().yield_intrusion == 1.5
+    assert BANKS['no-yield'].changes() == {'yield_probability': 0.0}

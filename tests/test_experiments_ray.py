@@ -188,6 +188,27 @@ def test_tiny_grid_on_a_local_ray_trains_skips_resumes_and_evaluates(tmp_path):
         assert [s['policy'] for s in summaries] == ['T-DDPG', 'DDPG', 'Rule-based']
         assert all(s['scenarios'] == 3 for s in summaries)
         assert all(job.cache.exists() for job in jobs)
+        # The learning report's selection and targets, on banks of 3 scenarios each.
+        from dataclasses import replace
+
+        from tmaml_planner.evaluation import BANKS
+        small = {name: replace(b, size=3) for name, b in BANKS.items()}
+        targets = ex.learning_targets(tmp_path, runs, session, banks=small)
+        vals = [json.loads((tmp_path / r.name / 'eval_validation.json').read_text())['summary']
+                for r in runs]
+        best = min(zip(runs, vals, strict=True), key=lambda p: ex.selection_key(p[1]))[0]
+        assert targets['selected']['run'] == best.name
+        rows = targets['rows']
+        assert len(rows) == 2 * 2 * 6 and all(r['scenarios'] == 3 for r in rows)
+        assert {r['bank'] for r in rows} == {'1000', '3000', 'no-yield', 'fast-ego',
+                                             'slow-traffic', 'late-stop'}
+        assert all(r['vetoes_per_episode'] == 0 for r in rows if not r['gated'])
+        assert len(targets['checks']) == 5 * 2 + 4
+        gated = {r['bank']: r for r in rows if r['gated'] and r['policy'] != 'Rule-based (tuned)'}
+        for c in targets['checks']:
+            if c['target'].startswith('gated: 0 collisions'):
+                assert c['met'] == (gated[c['bank']]['collision_rate'] == 0)
+        assert (tmp_path / 'rule_tuned' / 'eval_no-yield_gated.json').exists()
         task = session.remote(ex.eval_task, num_cpus=ex.EVAL_TASK_CPUS)
         import ray
         assert ray.get(task.remote('Rule-based', 'rule_based', seeds[:1]))['torch_threads'] == 1

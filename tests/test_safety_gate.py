@@ -156,13 +156,10 @@ def test_regression_a_fast_ego_is_not_braked_into_the_zone():
     A stop planned to the last centimetre overshot into the zone, and the gate then
     cleared it into the oncoming car.
     """
-    from dataclasses import replace
-
-    from intersection_sim.engine import SimConfig
-    from intersection_sim.scenario import ScenarioConfig
-    from tmaml_planner.evaluation import evaluate
-    fast = SimConfig(scenario=replace(ScenarioConfig(), ego_speed=(5.0, 10.0)))  # gate_eval's
-    ep, = evaluate('rule_tuned', [960174], config=fast, gate=SafetyGate())
+    from tmaml_planner.evaluation import BANKS, evaluate
+    fast = BANKS['fast-ego']
+    assert 960174 in fast.seeds() and fast.config().scenario.ego_speed == (5.0, 10.0)
+    ep, = evaluate('rule_tuned', [960174], config=fast.config(), gate=SafetyGate())
     assert ep.outcome == Outcome.PASSED
 
 

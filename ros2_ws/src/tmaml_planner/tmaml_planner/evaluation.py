@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import math
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -12,9 +13,18 @@ import numpy as np
 import torch
 
 from intersection_sim.engine import SimConfig
+from intersection_sim.scenario import ScenarioConfig
 from tmaml_planner.metrics import summarize
 from tmaml_planner.policies import ActorPolicy, RuleBasedPolicy, make_policy
-from tmaml_planner.rollout import Episode, run_episodes
+from tmaml_planner.rollout import (
+    FINAL_BANK_100_SEED,
+    FINAL_BANK_1000_SEED,
+    FINAL_BANK_3000_SEED,
+    STRESS_BANK_SEED,
+    VALIDATION_BANK_SEED,
+    Episode,
+    run_episodes,
+)
 from tmaml_planner.rule_based import GapAcceptanceConfig, GapAcceptancePolicy
 from tmaml_planner.safety_gate import SafetyGate
 
@@ -42,6 +52,55 @@ def source_fingerprint() -> str:
 def bank(first_seed: int, size: int) -> list[int]:
     """Seeds of a scenario bank."""
     return [first_seed + i for i in range(size)]
+
+
+@dataclass(frozen=True)
+class NamedBank:
+    """A fixed bank: its seeds and the traffic they are drawn from.
+
+    ``scenario`` and ``sim`` are the fields of :class:`ScenarioConfig` and
+    :class:`SimConfig` that differ from the defaults (a stress bank's traffic); empty for
+    the test banks, whose scenarios are those of training.
+    """
+
+    first_seed: int
+    size: int
+    scenario: tuple[tuple[str, Any], ...] = ()
+    sim: tuple[tuple[str, Any], ...] = ()
+
+    def seeds(self) -> list[int]:
+        """Return the bank's seeds."""
+        return bank(self.first_seed, self.size)
+
+    def config(self) -> SimConfig:
+        """Return the simulator configuration its episodes run with."""
+        return SimConfig(scenario=replace(ScenarioConfig(), **dict(self.scenario)),
+                         **dict(self.sim))
+
+    def changes(self) -> dict[str, Any]:
+        """Return what differs from the default traffic, JSON-ready (for cache keys)."""
+        return {k: list(v) if isinstance(v, tuple) else v
+                for k, v in (*self.scenario, *self.sim)}
+
+
+# Every named bank, seeds disjoint (tests/test_tasks.py). The validation bank tunes the rule
+# and selects checkpoints; the 1000 and 3000 banks are test banks; the stress banks hold
+# traffic no policy is trained on: no driver yields, the ego starts at 5-10 m/s instead of
+# 0-5, desired speeds of 6-8 m/s instead of 8-13.9, yielding drivers that stop with their
+# nose 1.5 m inside the conflict zone (SimConfig.yield_intrusion).
+BANKS = {
+    'validation': NamedBank(VALIDATION_BANK_SEED, 1000),
+    '100': NamedBank(FINAL_BANK_100_SEED, 100),
+    '1000': NamedBank(FINAL_BANK_1000_SEED, 1000),
+    '3000': NamedBank(FINAL_BANK_3000_SEED, 3000),
+    'no-yield': NamedBank(STRESS_BANK_SEED, 1000, scenario=(('yield_probability', 0.0),)),
+    'fast-ego': NamedBank(STRESS_BANK_SEED + 10_000, 1000,
+                          scenario=(('ego_speed', (5.0, 10.0)),)),
+    'slow-traffic': NamedBank(STRESS_BANK_SEED + 20_000, 1000,
+                              scenario=(('desired_speed', (6.0, 8.0)),)),
+    'late-stop': NamedBank(STRESS_BANK_SEED + 30_000, 1000, sim=(('yield_intrusion', 1.5),)),
+}
+STRESS_BANKS = ('no-yield', 'fast-ego', 'slow-traffic', 'late-stop')
 
 
 def evaluate(policy_spec: str, seeds: Sequence[int], config: SimConfig | None = None,

@@ -1,0 +1,132 @@
+"""The learning grid's report (issue 10): deltas per change, selection, targets."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import sys
+from pathlib import Path
+
+import pytest
+
+from tmaml_planner.evaluation import BANKS, STRESS_BANKS, evaluate, summary
+from tmaml_planner.safety_gate import SafetyGate
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope='module')
+def ex():
+    path = ROOT / 'scripts' / 'experiments.py'
+    spec = importlib.util.spec_from_file_location('script_experiments_learning', path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_welch_interval_by_hand(ex):
+    # Variances of the means 1/3 each: se = sqrt(2/3), Welch df = 4, t = 2.776.
+    d, lo, hi = ex.diff_ci([0.0, 1.0, 2.0], [2.0, 3.0, 4.0])
+    h = 2.776 * math.sqrt(2 / 3)
+    assert (d, lo, hi) == pytest.approx((2.0, 2.0 - h, 2.0 + h))
+    # Unequal spreads: df = (1/3 + 4/3)^2 / ((1/3)^2/2 + (4/3)^2/2) = 2.94 -> 2, t = 4.303.
+    d, lo, hi = ex.diff_ci([0.0, 1.0, 2.0], [0.0, 2.0, 4.0])
+    assert hi - d == pytest.approx(4.303 * math.sqrt(5 / 3))
+    assert ex.diff_ci([1.0], [3.0]) == (2.0, 2.0, 2.0)
+    assert ex.diff_ci([1.0, 1.0], [3.0, 3.0]) == (2.0, 2.0, 2.0)
+
+
+def test_selection_prefers_collisions_then_passes_then_time(ex):
+    def s(p, c, t):
+        return {'pass_rate': p, 'collision_rate': c, 'mean_time_to_pass_s': t}
+    runs = {'fast but colliding': s(0.995, 0.02, 9.0),
+            'safe, slow': s(0.995, 0.004, 15.0),
+            'safe, fast': s(0.991, 0.0, 12.0),
+            'safe, timid': s(0.90, 0.0, 11.0),
+            'never passes': s(0.0, 0.0, None)}
+    order = sorted(runs, key=lambda k: ex.selection_key(runs[k]))
+    assert order == ['safe, fast', 'safe, slow', 'safe, timid', 'never passes',
+                     'fast but colliding']
+
+
+def test_every_change_of_the_grid_is_compared_once(ex):
+    labels = {r.label for r in ex.make_preset('learning').runs}
+    pairs = ex.learning_comparisons()
+    assert sorted(after for _, after in pairs) == sorted(labels - {'T-DDPG'})
+    assert all(before in labels for before, _ in pairs)
+    steps = [label for label, _ in ex.LEARNING_STEPS]
+    assert pairs[:len(steps)] == list(zip(['T-DDPG', *steps[:-1]], steps, strict=True))
+    # The other models with every change are compared with T-DDPG with every change.
+    assert ('T-DDPG +TD3 +OU +slots +product +varied yielding', 'DDPG all changes') in pairs
+
+
+def test_deltas_are_differences_of_seed_means(ex):
+    def s(p, c):
+        return {'pass_rate': p, 'collision_rate': c, 'mean_time_to_pass_s': 10.0 + p,
+                'mean_episode_time_s': None}
+    first = ex.LEARNING_STEPS[0][0]
+    evals = {'T-DDPG': {1000: [s(0.90, 0.03), s(0.92, 0.02), s(0.94, 0.01)]},
+             first: {1000: [s(0.95, 0.01), s(0.97, 0.0), s(0.99, 0.0)]},
+             'T-DDPG +OU noise 2 s': {100: [s(1.0, 0.0)]}}       # not on the 1000 bank
+    rows = ex.learning_deltas(evals)
+    assert [(r['before'], r['after']) for r in rows] == [('T-DDPG', first)]
+    r = rows[0]
+    assert r['seeds'] == [3, 3]
+    assert r['pass_rate'][0] == pytest.approx(0.05)
+    assert r['collision_rate'][0] == pytest.approx(0.01 / 3 - 0.02)
+    assert r['mean_time_to_pass_s'][0] == pytest.approx(0.05)
+    assert r['mean_episode_time_s'] is None
+
+
+def test_a_stress_bank_job_runs_that_banks_traffic_through_the_gate(ex, tmp_path):
+    seeds = BANKS['no-yield'].seeds()[:4]
+    got = ex.eval_task('rule', 'rule_based', seeds, 'no-yield', True)
+    want = summary('rule', evaluate('rule_based', seeds, config=BANKS['no-yield'].config(),
+                                    gate=SafetyGate()))
+    got.pop('torch_threads')
+    assert got == want
+    assert got != summary('rule', evaluate('rule_based', seeds))
+    # Traffic and gate are part of what a cached evaluation is valid for.
+    job = ex.EvalJob('rule', 'rule_based', tuple(seeds), tmp_path / 'x.json')
+    keys = [ex.cache_key(j, 'code') for j in (
+        job, ex.EvalJob(**{**job.__dict__, 'traffic': 'no-yield'}),
+        ex.EvalJob(**{**job.__dict__, 'traffic': 'no-yield', 'gated': True}))]
+    assert len({str(k) for k in keys}) == 3
+    assert keys[1]['traffic'] == {'yield_probability': 0.0}
+
+
+def test_markdown_states_each_target_and_what_each_change_bought(ex):
+    row = {'scenarios': 1000, 'pass_rate': 0.97, 'collision_rate': 0.02, 'timeout_rate': 0.01,
+           'collision_rate_upper95': 0.03, 'mean_time_to_pass_s': 12.0,
+           'mean_episode_time_s': 12.5, 'mean_min_ttc_s': 2.0, 'mean_max_abs_jerk': 40.0,
+           'vetoes_per_episode': 0.0}
+    results = {'ablation': [{'before': 'T-DDPG', 'after': 'T-DDPG +TD3', 'bank': 1000,
+                             'seeds': [3, 3], 'pass_rate': (0.02, -0.01, 0.05),
+                             'collision_rate': (-0.01, -0.02, 0.0),
+                             'mean_time_to_pass_s': (0.5, 0.1, 0.9),
+                             'mean_episode_time_s': None}],
+               'targets': {'selected': {'run': 'r', 'label': 'T-DDPG +TD3', 'seed': 2,
+                                        'validation': {'pass_rate': 0.98,
+                                                       'collision_rate': 0.01},
+                                        'ranking': [{'run': 'r', 'key': [0.0, 0.0, 1.0]}]},
+                           'rows': [dict(row, policy='T-DDPG +TD3, seed 2', bank='1000',
+                                         gated=False)],
+                           'checks': [{'target': 'ungated pass >= 99 %', 'bank': '1000',
+                                       'value': 0.97, 'bound': 0.99, 'met': False},
+                                      {'target': 'gated mean episode time 10 % below',
+                                       'bank': '1000', 'value': 9.0, 'bound': 9.5,
+                                       'met': True}]}}
+    text = '\n'.join(ex.learning_markdown(results))
+    assert '| T-DDPG | T-DDPG +TD3 | 3 / 3 | +2.00 [-1.00, +5.00] | -1.00 [-2.00, +0.00] |' \
+        in text
+    assert '**T-DDPG +TD3, seed 2**' in text
+    assert '| 20 (2.0 %, upper 3.00 %) |' in text
+    assert '| ungated pass >= 99 % | 1000 | 97.00 % | 99.00 % | **no** |' in text
+    assert '| 9.00 s | 9.50 s | yes |' in text
+
+
+def test_targets_cover_the_test_and_stress_banks(ex):
+    assert ex.TARGET_BANKS == ('1000', '3000')
+    assert set(STRESS_BANKS) | set(ex.TARGET_BANKS) | {'validation'} <= set(BANKS)
