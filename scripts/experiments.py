@@ -906,6 +906,15 @@ def make_figures(curves: dict[str, list[dict[str, np.ndarray]]], out: Path,
          ['T-MAML-DDPG', 'T-MAML-DDPG inner lr 0.01', 'T-DDPG'], 'mean_return'),
         ('pass_rate_curves.png', 'Test pass rate', ['DDPG', 'T-DDPG', 'T-MAML-DDPG'],
          'pass_rate'),
+        # The learning grid: pass and collision rates, since its rewards differ in scale.
+        ('learning_stacked_pass_rate.png', 'Learning changes, stacked: test pass rate',
+         ['T-DDPG', *(label for label, _ in LEARNING_STEPS)], 'pass_rate'),
+        ('learning_stacked_collision_rate.png', 'Learning changes, stacked: test collision rate',
+         ['T-DDPG', *(label for label, _ in LEARNING_STEPS)], 'collision_rate'),
+        ('learning_alone_pass_rate.png', 'Learning changes, alone: test pass rate',
+         ['T-DDPG', *(label for label, _ in LEARNING_ALONE)], 'pass_rate'),
+        ('learning_models_pass_rate.png', 'Every change, per model: test pass rate',
+         [LEARNING_STEPS[-1][0], 'T-MAML-DDPG all changes', 'DDPG all changes'], 'pass_rate'),
     ]
     names = []
     main = {'DDPG', 'T-DDPG', 'T-MAML-DDPG'}
@@ -918,7 +927,7 @@ def make_figures(curves: dict[str, list[dict[str, np.ndarray]]], out: Path,
         fig, ax = plt.subplots(figsize=(8, 4.5))
         _plot_group(ax, curves, labels, key)
         ax.set_title(f'{title} [{preset}]')
-        ax.set_ylabel('test return' if 'return' in key else 'pass rate')
+        ax.set_ylabel('test return' if 'return' in key else key.replace('_', ' '))
         fig.tight_layout()
         fig.savefig(out / fname, dpi=110)
         plt.close(fig)

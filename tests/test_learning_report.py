@@ -130,3 +130,19 @@ def test_markdown_states_each_target_and_what_each_change_bought(ex):
 def test_targets_cover_the_test_and_stress_banks(ex):
     assert ex.TARGET_BANKS == ('1000', '3000')
     assert set(STRESS_BANKS) | set(ex.TARGET_BANKS) | {'validation'} <= set(BANKS)
+
+
+def test_learning_figures_follow_the_trained_rows(ex, tmp_path):
+    import numpy as np
+    rng = np.random.default_rng(0)
+
+    def curve():
+        return {k: rng.uniform(size=6) for k in ('mean_return', 'first_scenario_return',
+                                                 'pass_rate', 'collision_rate')}
+    curves = {label: [curve(), curve(), curve()]
+              for label in ('T-DDPG', ex.LEARNING_STEPS[-1][0])}
+    made = ex.make_figures(curves, tmp_path, 'learning')
+    assert made == ['learning_stacked_pass_rate.png', 'learning_stacked_collision_rate.png']
+    assert all((tmp_path / f).stat().st_size > 0 for f in made)
+    curves['DDPG all changes'] = [curve()]
+    assert 'learning_models_pass_rate.png' in ex.make_figures(curves, tmp_path, 'learning')
