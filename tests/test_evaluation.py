@@ -101,6 +101,10 @@ def test_named_banks_are_disjoint_and_change_only_their_traffic():
                     and getattr(cfg, f.name) != getattr(default_sim, f.name)}
         # A test bank is the training traffic; a stress bank changes exactly what it names.
         assert changed == set(b.changes()), name
-        assert bool(changed) == (name in STRESS_BANKS), name
+        stress = name.removeprefix('validation-')
+        assert bool(changed) == (stress in STRESS_BANKS), name
+        if stress != name:      # the stress traffic on validation seeds, for tuning
+            assert b.changes() == BANKS[stress].changes() and b.size == BANKS[stress].size
+            assert BANKS['validation'].first_seed < b.first_seed < BANKS['3000'].first_seed
     assert BANKS['late-stop'].config().yield_intrusion == 1.5
     assert BANKS['no-yield'].changes() == {'yield_probability': 0.0}

@@ -137,14 +137,14 @@ def test_the_planner_core_sends_the_gates_command_with_its_reason():
 
 
 def test_gated_bank_evaluation_counts_vetoes_and_removes_the_rushers_collisions():
-    from tmaml_planner.evaluation import _run_banked, summary
+    from tmaml_planner.evaluation import run_banked, summary
     seeds = list(range(1000, 1040))
 
     def make(n):
         return lambda states, snaps: np.full(len(states), ACTION_MAX)
 
-    plain = summary('rush', _run_banked(seeds, make, 1, None, 64, None))
-    gated = summary('rush', _run_banked(seeds, make, 1, None, 16, SafetyGate()))
+    plain = summary('rush', run_banked(seeds, make, 1, None, 64, None))
+    gated = summary('rush', run_banked(seeds, make, 1, None, 16, SafetyGate()))
     assert plain['collision_rate'] > 0 and plain['vetoes_per_episode'] == 0
     assert gated['collision_rate'] < plain['collision_rate']
     assert gated['vetoes_per_episode'] > 0 and 0 < gated['vetoed_episode_share'] <= 1

@@ -101,6 +101,11 @@ BANKS = {
     'late-stop': NamedBank(STRESS_BANK_SEED + 30_000, 1000, sim=(('yield_intrusion', 1.5),)),
 }
 STRESS_BANKS = ('no-yield', 'fast-ego', 'slow-traffic', 'late-stop')
+# The stress traffics on validation seeds (810000-, 820000-, ...: tuning the gate,
+# scripts/tune_gate.py), so that no stress test bank is looked at while tuning.
+BANKS.update({f'validation-{name}': replace(BANKS[name], first_seed=VALIDATION_BANK_SEED
+                                            + 10_000 * (i + 1))
+              for i, name in enumerate(STRESS_BANKS)})
 
 
 def evaluate(policy_spec: str, seeds: Sequence[int], config: SimConfig | None = None,
@@ -120,7 +125,7 @@ def evaluate(policy_spec: str, seeds: Sequence[int], config: SimConfig | None = 
         with torch.no_grad():
             return actor(torch.as_tensor(states)).numpy()[:, 0]
 
-    return _run_banked(seeds, lambda n: act, policy.k, config, chunk, gate,
+    return run_banked(seeds, lambda n: act, policy.k, config, chunk, gate,
                        stable_slots=policy.stable_slots)
 
 
@@ -139,13 +144,13 @@ def evaluate_rule(params: GapAcceptanceConfig, seeds: Sequence[int],
             return np.array([rules[e].act(snaps[j]) for j, e in enumerate(snaps.episode_indices)])
         return act
 
-    return _run_banked(seeds, make, 1, config, chunk, gate)
+    return run_banked(seeds, make, 1, config, chunk, gate)
 
 
-def _run_banked(seeds: Sequence[int], make: Callable[[int], Callable[[np.ndarray, Any],
-                                                                      np.ndarray]],
-                k: int, config: SimConfig | None, chunk: int,
-                gate: SafetyGate | None, stable_slots: bool = False) -> list[Episode]:
+def run_banked(seeds: Sequence[int], make: Callable[[int], Callable[[np.ndarray, Any],
+                                                                     np.ndarray]],
+               k: int, config: SimConfig | None, chunk: int,
+               gate: SafetyGate | None, stable_slots: bool = False) -> list[Episode]:
     """Run ``seeds`` in chunks with the policy ``make(chunk size)``, gated if asked."""
     out: list[Episode] = []
     for i in range(0, len(seeds), chunk):
