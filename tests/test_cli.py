@@ -7,7 +7,6 @@ are read from the dataclasses themselves: a field added without reaching the com
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import re
@@ -20,6 +19,7 @@ from types import ModuleType
 from typing import Any
 
 import pytest
+from script_loader import load_script
 
 from tmaml_planner.cli import bag_eval, bag_info, launcher, train
 
@@ -33,13 +33,7 @@ COLUMNS = '100'
 
 def _script(name: str) -> ModuleType:
     """Import ``scripts/<name>.py`` as a module."""
-    path = ROOT / 'scripts' / f'{name}.py'
-    spec = importlib.util.spec_from_file_location(f'script_{name}', path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_script(name)
 
 
 def _default_text(value: Any) -> str:

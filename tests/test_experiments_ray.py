@@ -7,7 +7,6 @@ its processes are gone after ``close``.
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 import os
 import signal
@@ -18,6 +17,7 @@ from pathlib import Path
 from types import ModuleType
 
 import pytest
+from script_loader import load_script
 
 pytestmark = pytest.mark.ray
 
@@ -46,13 +46,7 @@ finally:
 
 
 def _experiments() -> ModuleType:
-    path = ROOT / 'scripts' / 'experiments.py'
-    spec = importlib.util.spec_from_file_location('script_experiments_ray', path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_script('experiments', 'script_experiments_ray')
 
 
 def _descendants(pid: int) -> set[int]:

@@ -1,12 +1,11 @@
 """The few-shot deployment protocol (issue 11, item 3) and the ``meta`` preset's claims."""
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from script_loader import load_script
 
 from intersection_sim.tasks import EVAL_EPISODE_OFFSET, make_task
 from tmaml_planner.learning.agents import Exploration
@@ -108,13 +107,7 @@ def test_task_episodes_run_in_the_simulator_the_run_trained_in(trained):
 
 def _script(name):
     """Import ``scripts/<name>.py`` as a module."""
-    path = ROOT / 'scripts' / f'{name}.py'
-    spec = importlib.util.spec_from_file_location(f'script_{name}_meta', path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_script(name, f'script_{name}_meta')
 
 
 def _experiments():

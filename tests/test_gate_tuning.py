@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from dataclasses import replace
 from pathlib import Path
 
 import pytest
+from script_loader import load_script
 
 from tmaml_planner.evaluation import BANKS
 from tmaml_planner.safety_gate import GateConfig
@@ -17,13 +16,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope='module')
 def tg():
-    path = ROOT / 'scripts' / 'tune_gate.py'
-    spec = importlib.util.spec_from_file_location('script_tune_gate', path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_script('tune_gate')
 
 
 def test_grid_holds_the_default_and_banks_are_validation_ones(tg):

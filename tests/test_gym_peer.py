@@ -1,13 +1,12 @@
 """The simulator as a Gymnasium environment, and Stable-Baselines3 trained on it (the peer)."""
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import gymnasium
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
+from script_loader import load_script
 
 from intersection_sim.env import IntersectionEnv
 from tmaml_planner.features import FRAME_SIZE, make_frame
@@ -19,11 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _script(name: str):
-    spec = importlib.util.spec_from_file_location(name, ROOT / 'scripts' / f'{name}.py')
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_script(name, name)
 
 
 @pytest.mark.filterwarnings('ignore::UserWarning')     # the checker's advice on Box ranges

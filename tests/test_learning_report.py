@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
 from pathlib import Path
 
 import pytest
+from script_loader import load_script
 
 from tmaml_planner.evaluation import BANKS, STRESS_BANKS, evaluate, summary
 from tmaml_planner.safety_gate import SafetyGate
@@ -17,13 +16,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope='module')
 def ex():
-    path = ROOT / 'scripts' / 'experiments.py'
-    spec = importlib.util.spec_from_file_location('script_experiments_learning', path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_script('experiments', 'script_experiments_learning')
 
 
 def test_welch_interval_by_hand(ex):

@@ -2,13 +2,13 @@
 
 import copy
 import csv
-import sys
 from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
+from script_loader import load_script
 
 from tmaml_planner.learning.agents import DDPG, MAMLDDPG, DDPGConfig, MAMLConfig
 from tmaml_planner.learning.networks import Critic
@@ -283,17 +283,11 @@ def test_task_training_config_is_checked():
 
 
 def test_second_order_script_measures_the_term_on_a_trained_bank(tmp_path, capsys):
-    import importlib.util
     import json
-    from pathlib import Path
     cfg = config_from_dict({**TINY, 'algorithm': 't_maml_ddpg',
                             'maml': {**TINY['maml'], 'adaptation': 'task_critic'}})
     Trainer(cfg, tmp_path, tensorboard=False).train(progress=False)
-    path = Path(__file__).resolve().parents[1] / 'scripts' / 'maml_second_order.py'
-    spec = importlib.util.spec_from_file_location('maml_second_order', path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
+    module = load_script('maml_second_order', 'maml_second_order')
     module.main([str(tmp_path), '--batches', '3'])
     out = json.loads(capsys.readouterr().out)
     assert out['tasks_in_bank'] > 0
