@@ -581,7 +581,7 @@ def cmd_report(preset_name: str, session: RaySession,
                'early_tests': list(EARLY_TESTS),
                'report_wall_time_s': round(time.monotonic() - t0, 1)}
     if preset_name == 'learning' and trained:
-        results['ablation'] = learning_deltas(evals)
+        results['ablation'] = learning_deltas(evals, max(preset.bank_sizes))
         results['targets'] = learning_targets(RUNS / preset_name, trained, session)
     if preset_name.startswith('meta'):
         few = few_shot_report(preset_name, preset, session, trained, out)
@@ -1313,8 +1313,10 @@ def _fmt_delta(d: tuple[float, float, float] | None, scale: float = 1.0) -> str:
 
 def learning_markdown(results: dict[str, Any]) -> list[str]:
     """Return the learning grid's sections: what each change bought, and the targets."""
-    lines = ['', 'What each change bought, on the 1000 bank (after minus before: difference of '
-             'the seed means, 95 % Welch t-interval; the seeds are independent runs):', '',
+    bank_size = results['ablation'][0]['bank'] if results['ablation'] else 1000
+    lines = ['', f'What each change bought, on the {bank_size} bank (after minus before: '
+             'difference of the seed means, 95 % Welch t-interval; the seeds are independent '
+             'runs):', '',
              '| before | after | seeds | pass (points) | collisions (points) | '
              'time to pass (s) | mean episode time (s) |', '|---|---|---|---|---|---|---|']
     for r in results['ablation']:
