@@ -1338,6 +1338,7 @@ def learning_markdown(results: dict[str, Any]) -> list[str]:
               '| policy | bank | gate | pass % | collisions (rate, exact 95 % upper bound) | '
               'timeout % | time to pass (s) | mean episode time (s) | min TTC (s) | '
               'max jerk (m/s^3) | vetoes per episode |', '|---' * 11 + '|']
+
     def num(x: float | None, fmt: str = '.2f') -> str:
         return '-' if x is None else format(x, fmt)
 
