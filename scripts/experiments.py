@@ -134,6 +134,9 @@ LEARNING_STEPS = (
     ('T-DDPG +TD3 +OU +slots +reward x0.01', (('reward_scale', 0.01),)),
     ('T-DDPG +TD3 +OU +slots +product reward x0.01', (('reward', 'product'),)),
     ('T-DDPG +TD3 +OU +slots +product +varied yielding', (('yield_share', (0.0, 1.0)),)),
+    # The optional rule demonstrations: the warm-up driven by the tuned rule.
+    ('T-DDPG +TD3 +OU +slots +product +yielding +rule warm-up',
+     (('warmup_policy', 'rule_tuned'),)),
 )
 LEARNING_ALONE = (
     ('T-DDPG +OU noise 2 s', (('ddpg.exploration_correlation_s', 2.0),)),

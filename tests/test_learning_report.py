@@ -52,7 +52,7 @@ def test_every_change_of_the_grid_is_compared_once(ex):
     steps = [label for label, _ in ex.LEARNING_STEPS]
     assert pairs[:len(steps)] == list(zip(['T-DDPG', *steps[:-1]], steps, strict=True))
     # The other models with every change are compared with T-DDPG with every change.
-    assert ('T-DDPG +TD3 +OU +slots +product +varied yielding', 'DDPG all changes') in pairs
+    assert (steps[-1], 'DDPG all changes') in pairs and steps[-1].endswith('rule warm-up')
 
 
 def test_deltas_are_differences_of_seed_means(ex):

@@ -72,7 +72,9 @@ def test_member_of_a_population_is_the_same_run_as_alone(tmp_path, algorithm, bc
             kw['maml'] = {**MAML['maml'], **TASK_CRITIC}
         td3 = False
     elif td3:     # with the other learning options of issue 10 too
-        kw.update(ddpg={**TINY['ddpg'], **TD3}, reward='product', reward_scale=0.01)
+        # The rule's warm-up episodes pass in fewer steps: more updates per step.
+        kw.update(ddpg={**TINY['ddpg'], **TD3}, reward='product', reward_scale=0.01,
+                  warmup_policy='rule_tuned', updates_per_step=2.0)
     cfg = tiny(algorithm, **kw)
     alone = PopulationTrainer(cfg, [0], [tmp_path / 'alone'], bc_alpha=bc_alpha)
     alone.train(progress=False)
@@ -134,6 +136,12 @@ def test_population_of_one_is_the_single_trainer_up_to_rounding(tmp_path):
     run(ou, [0], tmp_path / 'ou')
     assert rows(tmp_path / 'ou_single' / 'progress.csv') == \
         rows(tmp_path / 'ou' / 's0' / 'progress.csv')
+    # The tuned rule's demonstrations as the warm-up: the same episodes too.
+    demo = replace(ou, warmup_steps=300, warmup_policy='rule_tuned')
+    Trainer(demo, tmp_path / 'demo_single', tensorboard=False).train(progress=False)
+    run(demo, [0], tmp_path / 'demo')
+    assert rows(tmp_path / 'demo_single' / 'progress.csv') == \
+        rows(tmp_path / 'demo' / 's0' / 'progress.csv')
     white = replace(ou, ddpg=replace(ou.ddpg, exploration_correlation_s=0.0))
     Trainer(white, tmp_path / 'white', tensorboard=False).train(progress=False)
     assert rows(tmp_path / 'ou_single' / 'progress.csv') != \

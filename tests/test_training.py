@@ -269,3 +269,31 @@ def test_yield_share_is_the_training_traffic(tmp_path):
     assert training_sim_config(cfg, base).substeps == 3
     tr = Trainer(cfg, tmp_path, tensorboard=False)
     assert tr.sim_config is not None and tr.sim_config.scenario.yield_share == (0.0, 0.5)
+
+
+def test_rule_warmup_drives_the_warmup_episodes_with_the_rule(tmp_path):
+    """Without noise the warm-up episodes are the rule's own; with it, near them."""
+    from intersection_sim.state import Outcome
+    from tmaml_planner.evaluation import evaluate
+    warm = {'episodes': 4, 'warmup_steps': 10_000, 'eval_every': 4}
+
+    def episodes(name: str, **kw) -> list[tuple[int, int, int, float]]:
+        Trainer(tiny('t_ddpg', **warm, **kw), tmp_path / name,
+                tensorboard=False).train(progress=False)
+        with (tmp_path / name / 'progress.csv').open() as f:
+            return [(int(r['seed']), int(r['outcome']), int(r['steps']), float(r['return']))
+                    for r in csv.DictReader(f)]
+    exact = episodes('exact', warmup_policy='rule_tuned',
+                     ddpg={**TINY['ddpg'], 'exploration_noise': 0.0})
+    rule = evaluate('rule_tuned', [seed for seed, *_ in exact])
+    assert [(o, n) for _, o, n, _ in exact] == [(int(e.outcome), e.steps) for e in rule]
+    assert [r for *_, r in exact] == pytest.approx([e.episode_return for e in rule], abs=1e-3)
+    noisy = episodes('noisy', warmup_policy='rule_tuned')
+    uniform = episodes('uniform')
+    assert [e[0] for e in noisy] == [e[0] for e in exact] == [e[0] for e in uniform]
+    assert noisy != exact
+    # The rule's driving passes where uniform-random driving does not.
+    passed = int(Outcome.PASSED)
+    assert sum(o == passed for _, o, *_ in noisy) > sum(o == passed for _, o, *_ in uniform)
+    with pytest.raises(ValueError, match="warmup_policy must be 'uniform' or one of"):
+        tiny('t_ddpg', warmup_policy='expert')

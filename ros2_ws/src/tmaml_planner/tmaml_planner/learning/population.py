@@ -75,6 +75,7 @@ from tmaml_planner.learning.sim_training import (
     TESTS_HEADER,
     TrainConfig,
     TrainState,
+    WarmUp,
     _CsvLog,
     _jsonable,
     _truncate_csv,
@@ -747,6 +748,7 @@ class PopulationTrainer:
 
     def _explore_policy(self, per_member: int) -> Any:
         noise = self._exploration()
+        warm = [WarmUp(m.cfg.warmup_policy) for m in self.members]
 
         def policy(states: np.ndarray, snaps: Any) -> np.ndarray:
             episode = np.asarray(snaps.episode_indices)
@@ -760,7 +762,7 @@ class PopulationTrainer:
                 if len(r) == 0:
                     continue
                 if i not in acts:
-                    out[r] = m.rng.uniform(ACTION_MIN, ACTION_MAX, size=len(r))
+                    out[r] = warm[i].actions(snaps, r, m.rng, noise[i])
                     continue
                 out[r] = noise[i].noisy(acts[i], episode[r], m.rng).astype(np.float32)
             return out
@@ -861,6 +863,7 @@ class PopulationTrainer:
     def _query_policy(self, per_member: int, adapted: list[Params]) -> Any:
         """Trainer._explore_policy with each task's adapted actor (MAML's query episodes)."""
         noise = self._exploration()
+        warm = [WarmUp(m.cfg.warmup_policy) for m in self.members]
 
         def policy(states: np.ndarray, snaps: Any) -> np.ndarray:
             idx = np.asarray(snaps.episode_indices)
@@ -882,7 +885,7 @@ class PopulationTrainer:
                 if len(r) == 0:
                     continue
                 if m.state.env_steps < m.cfg.warmup_steps:
-                    out[r] = m.rng.uniform(ACTION_MIN, ACTION_MAX, size=len(r))
+                    out[r] = warm[i].actions(snaps, r, m.rng, noise[i])
                     continue
                 out[r] = noise[i].noisy(a[r], idx[r], m.rng)
             return out

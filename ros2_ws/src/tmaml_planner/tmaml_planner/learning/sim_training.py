@@ -44,6 +44,7 @@ from tmaml_planner.learning.agents import (
 )
 from tmaml_planner.learning.task_adaptation import TaskMetaIteration, adapt_policy, task_data
 from tmaml_planner.rollout import TEST_BANK_SEED, Episode, run_episodes, state_dim, training_seed
+from tmaml_planner.rule_based import RULE_POLICIES, GapAcceptancePolicy, rule_config
 
 
 @dataclass(frozen=True)
@@ -55,7 +56,12 @@ class TrainConfig:
         k: frames per state (0 = the algorithm's default: 1 for ddpg, 4 otherwise).
         episodes: training budget in episodes (MAML's support and query count).
         seed: run seed (networks, exploration, training scenarios).
-        warmup_steps: uniform-random actions for this many environment steps.
+        warmup_steps: the warm-up's actions (``warmup_policy``) for this many environment
+            steps; no updates during them.
+        warmup_policy: what drives the warm-up episodes: ``uniform`` (uniform-random
+            actions, CleanRL's warm-up) or a rule of
+            :data:`~tmaml_planner.rule_based.RULE_POLICIES` (``rule_tuned``: the tuned
+            rule's demonstrations, :class:`WarmUp`).
         updates_per_step: gradient updates per collected environment step.
         replay_size: replay capacity in transitions.
         parallel_episodes: episodes collected side by side between updates.
@@ -98,6 +104,7 @@ class TrainConfig:
     episodes: int = 2000
     seed: int = 0
     warmup_steps: int = 2000
+    warmup_policy: str = 'uniform'
     updates_per_step: float = 0.25
     replay_size: int = 300_000
     parallel_episodes: int = 4
@@ -120,6 +127,9 @@ class TrainConfig:
             raise ValueError(f'algorithm must be one of {ALGORITHMS}, got {self.algorithm!r}')
         if self.k < 0 or self.episodes < 1 or self.eval_every < 1:
             raise ValueError('k >= 0, episodes >= 1 and eval_every >= 1 are required')
+        if self.warmup_policy not in ('uniform', *RULE_POLICIES):
+            raise ValueError(f"warmup_policy must be 'uniform' or one of {RULE_POLICIES}, "
+                             f'got {self.warmup_policy!r}')
         if self.reward not in REWARDS:
             raise ValueError(f'reward must be one of {sorted(REWARDS)}, got {self.reward!r}')
         if not (math.isfinite(self.reward_scale) and self.reward_scale > 0):
@@ -145,6 +155,31 @@ class TrainConfig:
         if self.k:
             return self.k
         return 1 if self.algorithm == 'ddpg' else 4
+
+
+class WarmUp:
+    """The warm-up's actions for one batch of episodes (``TrainConfig.warmup_policy``).
+
+    ``uniform``: uniform-random actions. A rule: every episode is driven by its own
+    instance of the rule (it is stateful), with the run's exploration noise on its
+    actions, so that the replay starts with the rule's demonstrations and actions near
+    them; they are trained on like any other transition.
+    """
+
+    def __init__(self, policy: str) -> None:
+        """Prepare the warm-up of one batch; ``policy`` as ``TrainConfig.warmup_policy``."""
+        self.params = None if policy == 'uniform' else rule_config(policy)
+        self._rules: dict[int, GapAcceptancePolicy] = {}
+
+    def actions(self, snaps: Any, rows: Sequence[int] | np.ndarray,
+                rng: np.random.Generator, noise: Exploration) -> np.ndarray:
+        """Return the actions of the states at ``rows`` of this step (``snaps``: all)."""
+        if self.params is None:
+            return rng.uniform(ACTION_MIN, ACTION_MAX, size=len(rows))
+        episodes = [int(snaps.episode_indices[j]) for j in rows]
+        rules = [self._rules.setdefault(e, GapAcceptancePolicy(self.params)) for e in episodes]
+        a = np.array([rule.act(snaps[j]) for rule, j in zip(rules, rows, strict=True)])
+        return noise.noisy(a, episodes, rng)
 
 
 TASK_EPISODES_PER_SEED = 10_000
@@ -335,16 +370,17 @@ class Trainer:
 
     # -- acting --------------------------------------------------------------------------
     def _explore_policy(self, actors: Sequence[torch.nn.Module] | None = None) -> Callable:
-        """Exploring policy: uniform warm-up, then actor plus :class:`Exploration` noise.
+        """Exploring policy: the warm-up (:class:`WarmUp`), then actor plus exploration noise.
 
         ``actors`` (one per episode of the batch) replace the agent's actor, as for MAML's
         query episodes collected with each task's adapted actor.
         """
         noise = Exploration.of(self.cfg.ddpg, self._dt)     # one process per episode
+        warm = WarmUp(self.cfg.warmup_policy)
 
         def policy(states: np.ndarray, snaps: Any) -> np.ndarray:
             if self.state.env_steps < self.cfg.warmup_steps:
-                return self.rng.uniform(ACTION_MIN, ACTION_MAX, size=len(states))
+                return warm.actions(snaps, range(len(states)), self.rng, noise)
             idx = snaps.episode_indices
             if actors is None:
                 return noise.noisy(self.agent.act(states), idx, self.rng).astype(np.float32)
