@@ -7,7 +7,8 @@ algorithm: t_ddpg           # ddpg | t_ddpg | t_maml_ddpg
 k: 0                        # frames per state; 0 = the algorithm's default (ddpg 1, others 4)
 episodes: 2000              # training budget; MAML's support and query episodes count
 seed: 0                     # networks, exploration and training scenarios
-warmup_steps: 2000          # uniform-random actions for this many environment steps
+warmup_steps: 2000          # warm-up actions (warmup_policy) for this many environment steps
+warmup_policy: uniform      # uniform (random actions) or rule_tuned / rule_based (rule demonstrations)
 updates_per_step: 0.25      # gradient updates per collected environment step
 replay_size: 300000         # transitions
 parallel_episodes: 4        # episodes collected side by side between updates
