@@ -740,13 +740,16 @@ def selection_key(s: dict[str, Any]) -> tuple[float, float, float]:
 def learning_comparisons() -> list[tuple[str, str]]:
     """(before, after) label pairs whose difference is what one change buys.
 
-    Each stacked row against the row before it; each change alone against the baseline;
-    the whole stack's other models against T-DDPG with the whole stack.
+    Each stacked row against the row before it (what its change added) and, from the
+    second on, against the baseline (what the stack so far bought); each change alone
+    against the baseline; the whole stack's other models against T-DDPG with the whole
+    stack.
     """
     pairs, before = [], 'T-DDPG'
     for label, _ in LEARNING_STEPS:
         pairs.append((before, label))
         before = label
+    pairs += [('T-DDPG', label) for label, _ in LEARNING_STEPS[1:]]
     pairs += [('T-DDPG', label) for label, _ in LEARNING_ALONE]
     pairs += [(before, f'{model} all changes') for model in ('T-MAML-DDPG', 'DDPG')]
     return pairs

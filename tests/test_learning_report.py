@@ -44,13 +44,16 @@ def test_selection_prefers_collisions_then_passes_then_time(ex):
                      'fast but colliding']
 
 
-def test_every_change_of_the_grid_is_compared_once(ex):
+def test_every_change_of_the_grid_is_compared(ex):
     labels = {r.label for r in ex.make_preset('learning').runs}
     pairs = ex.learning_comparisons()
-    assert sorted(after for _, after in pairs) == sorted(labels - {'T-DDPG'})
+    assert len(set(pairs)) == len(pairs)
+    assert {after for _, after in pairs} == labels - {'T-DDPG'}
     assert all(before in labels for before, _ in pairs)
     steps = [label for label, _ in ex.LEARNING_STEPS]
     assert pairs[:len(steps)] == list(zip(['T-DDPG', *steps[:-1]], steps, strict=True))
+    # What the stack so far bought over the baseline, from its second row on.
+    assert all(('T-DDPG', label) in pairs for label in steps[1:])
     # The other models with every change are compared with T-DDPG with every change.
     assert (steps[-1], 'DDPG all changes') in pairs and steps[-1].endswith('rule warm-up')
 
