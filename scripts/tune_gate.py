@@ -22,7 +22,9 @@ looked at:
   margins. The stress validation banks are evaluated only for the configurations that
   could still be chosen (in the order of that time), which gives the same choice.
 
-Writes ``docs/results/gate_tuning/`` (the search, the choice). Evaluations are cached under
+Then (``--test``, the default) every policy runs through the chosen gate on the 1000 and
+3000 test banks, looked at only after the choice. Writes ``docs/results/gate_tuning/``
+(the search, the choice, the test). Evaluations are cached under
 ``runs/tune_gate/`` by policy file, margins, bank and sources, so an interrupted search
 resumes. The gate's defaults are not changed by this script.
 """
@@ -65,6 +67,7 @@ MARGIN_AFTER = (0.0, 0.25, 0.5)
 LEARNED = ('ddpg', 't_ddpg', 't_maml_ddpg')
 RUSHER = 'rusher'
 DEFAULT_BANK = 'validation'
+TEST_BANKS = ('1000', '3000')
 STRESS_VALIDATION = ('validation-no-yield', 'validation-fast-ego', 'validation-slow-traffic',
                      'validation-late-stop')
 CACHE = ROOT / 'runs' / 'tune_gate'
@@ -81,11 +84,14 @@ class TuneGateOptions:
         policies: checkpoints (.pt paths or shipped names) the gate is tuned around besides
             the tuned rule and the rusher; their times are averaged for the selection.
         size: scenarios per validation bank (1000: the banks as defined).
+        test: then run every policy through the chosen gate on the 1000 and 3000 test
+            banks (looked at only after the choice).
         write: write docs/results/gate_tuning/ (else only print).
     """
 
     policies: tuple[str, ...] = LEARNED
     size: int = 1000
+    test: bool = True
     write: bool = True
 
 
@@ -184,11 +190,24 @@ def markdown(results: dict[str, Any]) -> str:
                      + ' | '.join(cells)
                      + f' | {r["learned_mean_episode_time_s"]:.2f} | {stress} |')
     c = results['chosen']
+    test = results.get('test')
     lines += ['', 'Chosen: none (no configuration is collision-free on every validation bank)'
               if c is None else f'Chosen: margin_before {c["margin_before"]:g} s, '
               f'margin_after {c["margin_after"]:g} s (default '
               f'{results["default"]["margin_before"]:g} s / '
               f'{results["default"]["margin_after"]:g} s).']
+    if test:
+        lines += ['', '## The chosen gate on the test banks', '',
+                  '| policy | bank | pass % | collisions | timeout % | time to pass (s) | '
+                  'mean episode time (s) | vetoes per episode |', '|---' * 8 + '|']
+        for p, by_bank in test.items():
+            for name, r in by_bank.items():
+                ttp = r['mean_time_to_pass_s']
+                lines.append(f'| {p} | {name} | {100 * r["pass_rate"]:.1f} | '
+                             f'{r["collisions"]} | {100 * r["timeout_rate"]:.1f} | '
+                             f'{"-" if ttp is None else f"{ttp:.2f}"} | '
+                             f'{r["mean_episode_time_s"]:.2f} | '
+                             f'{r["vetoes_per_episode"]:.1f} |')
     return '\n'.join(lines) + '\n'
 
 
@@ -198,9 +217,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     t0 = time.monotonic()
     banks = {name: replace(BANKS[name], size=args.size)
              for name in (DEFAULT_BANK, *STRESS_VALIDATION)}
-    results = search(args.policies, banks, source_fingerprint(),
-                     log=lambda m: print(m, flush=True))
+    code = source_fingerprint()
+    results = search(args.policies, banks, code, log=lambda m: print(m, flush=True))
     results['size'] = args.size
+    c = results['chosen']
+    if args.test and c is not None:
+        gate = replace(GateConfig(), margin_before=c['margin_before'],
+                       margin_after=c['margin_after'])
+        results['test'] = {p: {name: measure(p, gate, BANKS[name], code) for name in TEST_BANKS}
+                           for p in results['policies']}
     results['wall_time_s'] = round(time.monotonic() - t0, 1)
     text = markdown(results)
     print(text)

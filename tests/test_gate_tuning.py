@@ -51,8 +51,10 @@ def test_selection_is_the_fastest_gate_safe_on_every_validation_bank(tg, monkeyp
                              'learned_mean_episode_time_s': 10.5}
     assert sorted(set(stressed)) == [(0.0, 0.25), (0.25, 0.0)]
     assert out['policies'] == ['rule_tuned', 't_ddpg', 'rusher']
+    out['test'] = {'rusher': {'1000': fake('rusher', GateConfig(), BANKS['1000'], 'code')}}
     text = tg.markdown(out)
     assert 'Chosen: margin_before 0.25 s, margin_after 0 s (default 1 s / 0.5 s).' in text
+    assert '| rusher | 1000 | 100.0 | 0 | 0.0 | 12.50 | 12.50 | 1.0 |' in text
     # With every configuration colliding, nothing is chosen and the script says so.
     monkeypatch.setattr(tg, 'measure', lambda *a: dict(fake(*a), collisions=1))
     none = tg.search(('t_ddpg',), BANKS, 'code', log=lambda m: None)
