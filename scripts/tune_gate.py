@@ -23,8 +23,8 @@ looked at:
   could still be chosen (in the order of that time), which gives the same choice.
 
 Then (``--test``, the default) every policy runs through the chosen gate on the 1000 and
-3000 test banks, looked at only after the choice. Writes ``docs/results/gate_tuning/``
-(the search, the choice, the test). Evaluations are cached under
+3000 test banks and the four stress test banks, looked at only after the choice. Writes
+``docs/results/gate_tuning/`` (the search, the choice, the test). Evaluations are cached under
 ``runs/tune_gate/`` by policy file, margins, bank and sources, so an interrupted search
 resumes. The gate's defaults are not changed by this script.
 """
@@ -52,6 +52,7 @@ from intersection_sim.reward import ACTION_MAX  # noqa: E402
 from tmaml_planner.checkpoint import file_sha256  # noqa: E402
 from tmaml_planner.evaluation import (  # noqa: E402
     BANKS,
+    STRESS_BANKS,
     NamedBank,
     evaluate,
     run_banked,
@@ -67,7 +68,7 @@ MARGIN_AFTER = (0.0, 0.25, 0.5)
 LEARNED = ('ddpg', 't_ddpg', 't_maml_ddpg')
 RUSHER = 'rusher'
 DEFAULT_BANK = 'validation'
-TEST_BANKS = ('1000', '3000')
+TEST_BANKS = ('1000', '3000', *STRESS_BANKS)
 STRESS_VALIDATION = ('validation-no-yield', 'validation-fast-ego', 'validation-slow-traffic',
                      'validation-late-stop')
 CACHE = ROOT / 'runs' / 'tune_gate'
@@ -85,7 +86,7 @@ class TuneGateOptions:
             the tuned rule and the rusher; their times are averaged for the selection.
         size: scenarios per validation bank (1000: the banks as defined).
         test: then run every policy through the chosen gate on the 1000 and 3000 test
-            banks (looked at only after the choice).
+            banks and the four stress banks (looked at only after the choice).
         write: write docs/results/gate_tuning/ (else only print).
     """
 
