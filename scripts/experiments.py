@@ -580,6 +580,10 @@ def cmd_report(preset_name: str, session: RaySession,
                                 banks[min(banks)], out)
     results = {'preset': preset_name, 'episodes': preset.episodes, 'table': table,
                'runs_trained': len(preset.runs) - len(missing), 'runs_missing': missing,
+               'labels_missing': {label: sum(r.label == label and r.name in missing
+                                             for r in preset.runs)
+                                  for label in dict.fromkeys(r.label for r in preset.runs
+                                                             if r.name in missing)},
                'learning': learning, 'figures': figures,
                'early_tests': list(EARLY_TESTS),
                'report_wall_time_s': round(time.monotonic() - t0, 1)}
@@ -798,9 +802,12 @@ def learning_targets(root: Path, trained: Sequence[Run], session: RaySession,
         for gated in (False, True):
             for label, spec, folder in policies:
                 suffix = '_gated' if gated else ''
+                # A test bank's traffic is the default one: the same job (and cache file)
+                # as the main table's evaluation on it.
                 jobs.append(EvalJob(label, spec, tuple(banks[name].seeds()),
                                     folder / f'eval_{name}{suffix}.json',
-                                    traffic=name, gated=gated))
+                                    traffic=name if banks[name].changes() else None,
+                                    gated=gated))
                 where.append((label, name, gated))
     rows = [{'policy': label, 'bank': name, 'gated': gated,
              **{k: s[k] for k in ('scenarios', 'pass_rate', 'collision_rate', 'timeout_rate',
@@ -1269,10 +1276,13 @@ def _fmt_ci(v: Any, pct: bool = False) -> str:
 
 def markdown(results: dict[str, Any]) -> str:
     """Render the results as Markdown (table, learning statistics, figures)."""
+    missing = results['runs_missing']
+    if missing and results.get('labels_missing'):      # name the rows, not every folder
+        missing = [f'{label} ({n} runs)' for label, n in results['labels_missing'].items()]
     lines = [f'Preset `{results["preset"]}`: {results["episodes"]} training episodes per run, '
              f'{results["runs_trained"]} runs'
              + (f' ({len(results["runs_missing"])} not trained, left out: '
-                f'{", ".join(results["runs_missing"])})' if results['runs_missing'] else '')
+                f'{", ".join(missing)})' if missing else '')
              + '.',
              '', '| policy | bank | seeds | pass % (seed mean, 95 % t-CI) | pass % pooled Wilson '
              '| collision % | collision % exact 95 % upper bound, pooled | timeout % '
@@ -1325,6 +1335,8 @@ def learning_markdown(results: dict[str, Any]) -> list[str]:
              'runs):', '',
              '| before | after | seeds | pass (points) | collisions (points) | '
              'time to pass (s) | mean episode time (s) |', '|---|---|---|---|---|---|---|']
+    if not results['ablation']:
+        lines.append('| (no comparison has both rows trained yet) | | | | | | |')
     for r in results['ablation']:
         lines.append(f'| {r["before"]} | {r["after"]} | {r["seeds"][0]} / {r["seeds"][1]} | '
                      f'{_fmt_delta(r["pass_rate"], 100)} | '
