@@ -232,12 +232,13 @@ def test_learning_preset_stacks_one_change_per_row() -> None:
     assert previous['ddpg.td3'] and previous['reward'] == 'product'
     assert previous['reward_scale'] == 0.01 and previous['ddpg.exploration_correlation_s'] > 0
     assert previous['stable_slots'] is True and previous['yield_share'] == (0.0, 1.0)
+    assert previous['warmup_policy'] == 'rule_tuned'
     for label, change in experiments.LEARNING_ALONE:
         assert by_label[label] == {**base, **dict(change)}
     for label in ('T-MAML-DDPG all changes', 'DDPG all changes'):
         assert by_label[label] == previous
     tasks = experiments.plan_tasks(learning.runs, learning.population)
-    assert len(tasks) == 13 and all(len(t) == 3 for t in tasks)
+    assert len(tasks) == 14 and all(len(t) == 3 for t in tasks)
     assert len({r.name for r in learning.runs}) == len(learning.runs)
 
 
