@@ -36,6 +36,7 @@ from tmaml_planner.evaluation import (
     BANKS,
     EARLY_TESTS,
     STRESS_BANKS,
+    TEST_BANKS,
     NamedBank,
     bank,
     convergence_test_index,
@@ -725,7 +726,6 @@ def diff_ci(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float
 TARGET_PASS = 0.99          # ungated: pass rate at least this ...
 TARGET_COLLISIONS = 0.005   # ... at a collision rate at most this, passing faster than the rule
 TARGET_TIME_CUT = 0.10      # gated: 0 collisions, mean episode time 10 % below the tuned rule's
-TARGET_BANKS = ('1000', '3000')
 DELTA_KEYS = ('pass_rate', 'collision_rate', 'mean_time_to_pass_s', 'mean_episode_time_s')
 
 
@@ -798,7 +798,7 @@ def learning_targets(root: Path, trained: Sequence[Run], session: RaySession,
     policies = [(chosen, str(root / best.name / 'policy.pt'), root / best.name),
                 ('Rule-based (tuned)', 'rule_tuned', root / 'rule_tuned')]
     jobs, where = [], []
-    for name in (*TARGET_BANKS, *STRESS_BANKS):
+    for name in (*TEST_BANKS, *STRESS_BANKS):
         for gated in (False, True):
             for label, spec, folder in policies:
                 suffix = '_gated' if gated else ''
@@ -821,7 +821,7 @@ def learning_targets(root: Path, trained: Sequence[Run], session: RaySession,
                     if (r['policy'], r['bank'], r['gated']) == (label, name, gated))
 
     checks = []
-    for name in TARGET_BANKS:
+    for name in TEST_BANKS:
         rule, plain, gated = (get('Rule-based (tuned)', name, False), get(chosen, name, False),
                               get(chosen, name, True))
         rule_time, time = rule['mean_time_to_pass_s'], plain['mean_time_to_pass_s']

@@ -6,8 +6,8 @@ validation bank (``rule_tuned``, scripts/tune_rule.py) and the shipped seed-0 ac
 (:class:`~tmaml_planner.safety_gate.SafetyGate` with its default parameters, as the planner
 node runs it). Banks: the 1000-scenario test bank, the fresh 3000-scenario bank, and four
 stress banks of 1000 scenarios each with traffic the policies were not trained on
-(``tmaml_planner.evaluation.BANKS``): no driver yields, the ego starts faster (5-10 m/s instead of
-0-5), slower traffic (desired speeds 6-8 m/s instead of 8-13.9), and drivers that yield
+(``tmaml_planner.evaluation.BANKS``): no driver yields, the ego starts faster (5-10 m/s
+instead of 0-5), slower traffic (desired speeds 6-8 m/s instead of 8-13.9), and drivers that yield
 late and stop with their nose 1.5 m inside the conflict zone. Reported per policy and bank:
 pass, collision (with the exact 95 % upper bound) and timeout rates, time to pass, mean episode
 time (timeouts at the limit), min TTC, max jerk, vetoes per episode and the share of
@@ -33,20 +33,20 @@ ROOT = Path(__file__).resolve().parents[1]
 _SRC = ROOT / 'ros2_ws' / 'src'
 sys.path[:0] = [str(_SRC / 'intersection_sim'), str(_SRC / 'tmaml_planner')]
 
-from tmaml_planner.checkpoint import file_sha256  # noqa: E402
 from tmaml_planner.evaluation import (  # noqa: E402
     BANKS,
+    STRESS_BANKS,
+    TEST_BANKS,
     evaluate,
     source_fingerprint,
     summary,
 )
-from tmaml_planner.policies import resolve_checkpoint  # noqa: E402
-from tmaml_planner.rule_based import RULE_POLICIES, TUNED_RULE_FILE  # noqa: E402
+from tmaml_planner.policies import policy_digest  # noqa: E402
 from tmaml_planner.safety_gate import GateConfig, SafetyGate  # noqa: E402
 
 POLICIES = ('rule_based', 'rule_tuned', 'ddpg', 't_ddpg', 't_maml_ddpg')
 # The test banks and the stress banks (tmaml_planner.evaluation.BANKS).
-BANK_NAMES = ('1000', '3000', 'no-yield', 'fast-ego', 'slow-traffic', 'late-stop')
+BANK_NAMES = (*TEST_BANKS, *STRESS_BANKS)
 CACHE = ROOT / 'runs' / 'gate_eval'
 OUT = ROOT / 'docs' / 'results' / 'gate'
 KEYS = ('scenarios', 'pass_rate', 'collision_rate', 'timeout_rate', 'collision_rate_upper95',
@@ -69,13 +69,6 @@ class GateEvalOptions:
     policies: tuple[str, ...] = POLICIES
     banks: tuple[str, ...] = BANK_NAMES
     write: bool = True
-
-
-def policy_digest(spec: str) -> str:
-    """Return the SHA-256 of the file behind ``spec`` (none for the default rule)."""
-    if spec == 'rule_tuned':
-        return file_sha256(TUNED_RULE_FILE)
-    return '' if spec in RULE_POLICIES else file_sha256(resolve_checkpoint(spec))
 
 
 def measure(spec: str, seeds: Sequence[int], gated: bool, code: str,

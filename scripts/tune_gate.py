@@ -49,18 +49,17 @@ _SRC = ROOT / 'ros2_ws' / 'src'
 sys.path[:0] = [str(_SRC / 'intersection_sim'), str(_SRC / 'tmaml_planner')]
 
 from intersection_sim.reward import ACTION_MAX  # noqa: E402
-from tmaml_planner.checkpoint import file_sha256  # noqa: E402
 from tmaml_planner.evaluation import (  # noqa: E402
     BANKS,
     STRESS_BANKS,
+    TEST_BANKS,
     NamedBank,
     evaluate,
     run_banked,
     source_fingerprint,
     summary,
 )
-from tmaml_planner.policies import resolve_checkpoint  # noqa: E402
-from tmaml_planner.rule_based import RULE_POLICIES, TUNED_RULE_FILE  # noqa: E402
+from tmaml_planner.policies import policy_digest  # noqa: E402
 from tmaml_planner.safety_gate import GateConfig, SafetyGate  # noqa: E402
 
 MARGIN_BEFORE = (0.0, 0.25, 0.5, 1.0)
@@ -68,7 +67,7 @@ MARGIN_AFTER = (0.0, 0.25, 0.5)
 LEARNED = ('ddpg', 't_ddpg', 't_maml_ddpg')
 RUSHER = 'rusher'
 DEFAULT_BANK = 'validation'
-TEST_BANKS = ('1000', '3000', *STRESS_BANKS)
+CHECK_BANKS = (*TEST_BANKS, *STRESS_BANKS)
 STRESS_VALIDATION = ('validation-no-yield', 'validation-fast-ego', 'validation-slow-traffic',
                      'validation-late-stop')
 CACHE = ROOT / 'runs' / 'tune_gate'
@@ -102,12 +101,6 @@ def grid() -> list[GateConfig]:
             for b, a in itertools.product(MARGIN_BEFORE, MARGIN_AFTER)]
 
 
-def _digest(spec: str) -> str:
-    if spec == 'rule_tuned':
-        return file_sha256(TUNED_RULE_FILE)
-    return '' if spec in (*RULE_POLICIES, RUSHER) else file_sha256(resolve_checkpoint(spec))
-
-
 def _rush(n: int) -> Callable[[np.ndarray, Any], np.ndarray]:
     def act(states: np.ndarray, snaps: Any) -> np.ndarray:
         return np.full(len(states), ACTION_MAX)
@@ -116,8 +109,8 @@ def _rush(n: int) -> Callable[[np.ndarray, Any], np.ndarray]:
 
 def measure(spec: str, gate: GateConfig, bank: NamedBank, code: str) -> dict[str, Any]:
     """Evaluate ``spec`` through a gate of ``gate`` on ``bank`` (cached)."""
-    parts = [spec, _digest(spec), asdict(gate), bank.first_seed, bank.size, bank.changes(),
-             code]
+    digest = '' if spec == RUSHER else policy_digest(spec)
+    parts = [spec, digest, asdict(gate), bank.first_seed, bank.size, bank.changes(), code]
     path = CACHE / f'{hashlib.sha256(json.dumps(parts).encode()).hexdigest()[:20]}.json'
     if path.exists():
         return dict(json.loads(path.read_text()))
@@ -225,7 +218,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.test and c is not None:
         gate = replace(GateConfig(), margin_before=c['margin_before'],
                        margin_after=c['margin_after'])
-        results['test'] = {p: {name: measure(p, gate, BANKS[name], code) for name in TEST_BANKS}
+        results['test'] = {p: {name: measure(p, gate, BANKS[name], code) for name in CHECK_BANKS}
                            for p in results['policies']}
     results['wall_time_s'] = round(time.monotonic() - t0, 1)
     text = markdown(results)

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from script_loader import load_script
 
-from tmaml_planner.evaluation import BANKS, STRESS_BANKS, evaluate, summary
+from tmaml_planner.evaluation import BANKS, evaluate, summary
 from tmaml_planner.safety_gate import SafetyGate
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -121,11 +121,6 @@ def test_markdown_states_each_target_and_what_each_change_bought(ex):
     assert '| 20 (2.0 %, upper 3.00 %) |' in text
     assert '| ungated pass >= 99 % | 1000 | 97.00 % | 99.00 % | **no** |' in text
     assert '| 9.00 s | 9.50 s | yes |' in text
-
-
-def test_targets_cover_the_test_and_stress_banks(ex):
-    assert ex.TARGET_BANKS == ('1000', '3000')
-    assert set(STRESS_BANKS) | set(ex.TARGET_BANKS) | {'validation'} <= set(BANKS)
 
 
 def test_learning_figures_follow_the_trained_rows(ex, tmp_path):

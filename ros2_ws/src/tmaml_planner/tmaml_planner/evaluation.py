@@ -100,6 +100,7 @@ BANKS = {
                               scenario=(('desired_speed', (6.0, 8.0)),)),
     'late-stop': NamedBank(STRESS_BANK_SEED + 30_000, 1000, sim=(('yield_intrusion', 1.5),)),
 }
+TEST_BANKS = ('1000', '3000')
 STRESS_BANKS = ('no-yield', 'fast-ego', 'slow-traffic', 'late-stop')
 # The stress traffics on validation seeds (810000-, 820000-, ...: tuning the gate,
 # scripts/tune_gate.py), so that no stress test bank is looked at while tuning.

@@ -21,6 +21,7 @@ from tmaml_planner.features import FRAME_SIZE
 from tmaml_planner.learning.networks import Actor
 from tmaml_planner.rule_based import (
     RULE_POLICIES,
+    TUNED_RULE_FILE,
     GapAcceptanceConfig,
     GapAcceptancePolicy,
     rule_config,
@@ -146,6 +147,17 @@ def resolve_checkpoint(spec: str) -> Path:
     known = sorted(x.stem for x in CHECKPOINT_DIR.glob('*.pt')) if CHECKPOINT_DIR.exists() else []
     raise CheckpointError(f'no checkpoint {spec!r}: not an existing .pt file and not a shipped '
                           f'checkpoint name (shipped: {known or "none"})')
+
+
+def policy_digest(spec: str) -> str:
+    """Return the SHA-256 of the file behind ``spec`` ('' for the default rule: none).
+
+    The tuned rule's parameter file, or the checkpoint of a path or a shipped name: what
+    a cached evaluation of the policy is valid for.
+    """
+    if spec == 'rule_tuned':
+        return file_sha256(TUNED_RULE_FILE)
+    return '' if spec in RULE_POLICIES else file_sha256(resolve_checkpoint(spec))
 
 
 def make_policy(spec: str, threads: int | None = None) -> Policy:
