@@ -147,21 +147,35 @@ LEARNING_ALONE = (
 )
 
 
+# Rows that branch off a stacked row with one more change, compared with that row alone:
+# (label, the stacked row it starts from, change, compared gated). Training behind the gate
+# (added after the baseline's results, before any of its runs): the policy learns what to
+# propose when the gate is part of its environment; it is deployed gated, so the
+# comparison is of both rows behind the gate.
+LEARNING_BRANCHES = (
+    ('T-DDPG +TD3 +OU +slots +product +yielding +trained behind the gate',
+     'T-DDPG +TD3 +OU +slots +product +varied yielding', (('train_gate', True),), True),
+)
+
+
 def learning_runs(seeds: Sequence[int], ep: tuple[tuple[str, Any], ...]) -> list[Run]:
     """Build the ``learning`` preset's grid (issue 10, item 3).
 
     The baseline (T-DDPG at CleanRL's ratio); the changes stacked one by one
     (:data:`LEARNING_STEPS`), each row the one before plus one change; two changes alone
     (:data:`LEARNING_ALONE`), so that a stacked row's gain is not read as its change's
-    alone; and the whole stack on DDPG and T-MAML-DDPG.
+    alone; the branches off stacked rows (:data:`LEARNING_BRANCHES`); and the whole stack
+    on DDPG and T-MAML-DDPG.
     """
     runs = []
     for s in seeds:
         runs.append(Run('learning', 'T-DDPG', 't_ddpg', s, ep))
-        stack = ep
+        stack, stacks = ep, {}
         for label, change in LEARNING_STEPS:
-            stack = (*stack, *change)
+            stack = stacks[label] = (*stack, *change)
             runs.append(Run('learning', label, 't_ddpg', s, stack))
+        for label, base, change, _ in LEARNING_BRANCHES:
+            runs.append(Run('learning', label, 't_ddpg', s, (*stacks[base], *change)))
         for label, change in LEARNING_ALONE:
             runs.append(Run('learning', label, 't_ddpg', s, (*ep, *change)))
         for label, algorithm in (('T-MAML-DDPG', 't_maml_ddpg'), ('DDPG', 'ddpg')):

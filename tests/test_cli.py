@@ -237,8 +237,11 @@ def test_learning_preset_stacks_one_change_per_row() -> None:
         assert by_label[label] == {**base, **dict(change)}
     for label in ('T-MAML-DDPG all changes', 'DDPG all changes'):
         assert by_label[label] == previous
+    for label, start, change, _ in experiments.LEARNING_BRANCHES:
+        assert by_label[label] == {**by_label[start], **dict(change)}
+    assert by_label[experiments.LEARNING_BRANCHES[0][0]]['train_gate'] is True
     tasks = experiments.plan_tasks(learning.runs, learning.population)
-    assert len(tasks) == 14 and all(len(t) == 3 for t in tasks)
+    assert len(tasks) == 15 and all(len(t) == 3 for t in tasks)
     assert len({r.name for r in learning.runs}) == len(learning.runs)
 
 

@@ -173,3 +173,46 @@ def test_regression_the_gated_tuned_rule_does_not_creep_into_the_zone(seed):
     from tmaml_planner.evaluation import evaluate
     ep, = evaluate('rule_tuned', [seed], gate=SafetyGate())
     assert ep.outcome == Outcome.PASSED and ep.vetoes > 0
+
+
+def test_a_gated_rollout_executes_the_gates_commands_and_records_the_proposals():
+    """The gate as part of the environment (``TrainConfig.train_gate``).
+
+    The simulator drives the gate's commands (the same episode as those commands ungated),
+    the recorded transitions keep the policy's proposals, and ``vetoes`` counts the steps
+    where the two differ.
+    """
+    from tmaml_planner.rollout import run_episodes
+    seeds = list(range(1000, 1012))
+    commands: dict[int, list[float]] = {}
+
+    class Logging:
+        gate = SafetyGate()
+
+        def filter(self, snap, proposal):
+            d = self.gate.filter(snap, proposal)
+            commands.setdefault(snap.episode_id, []).append(d.acceleration)
+            return d
+
+    def rush(states, snaps):
+        return np.full(len(states), ACTION_MAX)
+
+    gated = run_episodes(seeds, rush, 4, record=True, gate=Logging())
+    assert [e.seed for e in gated] == seeds
+    vetoed = 0
+    for i, ep in enumerate(gated):
+        sent = np.array(commands[i])
+        assert len(sent) == ep.steps == len(ep.actions)
+        assert np.all(ep.actions == np.float32(ACTION_MAX))         # the proposals
+        assert ep.vetoes == int(np.sum(sent != ACTION_MAX))
+        vetoed += ep.vetoes
+
+        it = iter(sent)
+        again = run_episodes([ep.seed], lambda states, snaps, it=it: np.array([next(it)]), 4,
+                             record=True)[0]
+        assert (again.outcome, again.steps) == (ep.outcome, ep.steps)
+        assert again.episode_return == pytest.approx(ep.episode_return, abs=1e-9)
+        np.testing.assert_array_equal(again.states, ep.states)
+        np.testing.assert_array_equal(again.actions, sent.astype(np.float32))
+    assert vetoed > 0
+    assert all(ep.vetoes == 0 for ep in run_episodes(seeds[:3], rush, 4))

@@ -297,3 +297,17 @@ def test_rule_warmup_drives_the_warmup_episodes_with_the_rule(tmp_path):
     assert sum(o == passed for _, o, *_ in noisy) > sum(o == passed for _, o, *_ in uniform)
     with pytest.raises(ValueError, match="warmup_policy must be 'uniform' or one of"):
         tiny('t_ddpg', warmup_policy='expert')
+    # Trained behind the gate: the episodes are the gated rule's, and the test curve is
+    # gated too (an actor that always rushes is vetoed there).
+    from tmaml_planner.safety_gate import SafetyGate
+    gated = episodes('gated', warmup_policy='rule_tuned', train_gate=True,
+                     ddpg={**TINY['ddpg'], 'exploration_noise': 0.0})
+    rule = evaluate('rule_tuned', [seed for seed, *_ in gated], gate=SafetyGate())
+    assert [(o, n) for _, o, n, _ in gated] == [(int(e.outcome), e.steps) for e in rule]
+    assert [r for *_, r in gated] == pytest.approx([e.episode_return for e in rule], abs=1e-3)
+    for gate, name in ((True, 'rush_gated'), (False, 'rush')):
+        tr = Trainer(tiny('t_ddpg', **warm, train_gate=gate), tmp_path / name,
+                     tensorboard=False)
+        tr.agent.act = lambda states: np.full(len(states), 3.0)
+        vetoes = sum(e.vetoes for e in tr.evaluate(list(range(700_000, 700_010))))
+        assert vetoes > 0 if gate else vetoes == 0

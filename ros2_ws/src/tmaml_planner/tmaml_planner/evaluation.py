@@ -156,23 +156,8 @@ def run_banked(seeds: Sequence[int], make: Callable[[int], Callable[[np.ndarray,
     out: list[Episode] = []
     for i in range(0, len(seeds), chunk):
         part = list(seeds[i:i + chunk])
-        act = make(len(part))
-        vetoes = [0] * len(part)
-        if gate is not None:
-            def gated(states: np.ndarray, snaps: Any, act: Any = act,
-                      vetoes: list[int] = vetoes) -> np.ndarray:
-                a = np.asarray(act(states, snaps), dtype=np.float64).copy()
-                for j, e in enumerate(snaps.episode_indices):
-                    d = gate.filter(snaps[j], float(a[j]))
-                    a[j] = d.acceleration
-                    vetoes[e] += d.vetoed
-                return a
-            eps = run_episodes(part, gated, k, config=config, stable_slots=stable_slots)
-        else:
-            eps = run_episodes(part, act, k, config=config, stable_slots=stable_slots)
-        for ep, v in zip(eps, vetoes, strict=True):
-            ep.vetoes = v
-        out += eps
+        out += run_episodes(part, make(len(part)), k, config=config, stable_slots=stable_slots,
+                            gate=gate)
     return out
 
 

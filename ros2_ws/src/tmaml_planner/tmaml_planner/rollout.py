@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import overload
+from typing import Any, Protocol, overload
 
 import numpy as np
 
@@ -49,6 +49,14 @@ def task_episodes(pairs: Sequence[tuple[TrafficTask, int]],
 
 # policy(states (B, D) float32, snapshots) -> accelerations (B,)
 BatchPolicy = Callable[[np.ndarray, Sequence[TrafficSnapshot]], np.ndarray]
+
+
+class Gate(Protocol):
+    """The part of :class:`~tmaml_planner.safety_gate.SafetyGate` that run_episodes uses."""
+
+    def filter(self, snap: TrafficSnapshot, proposal: float) -> Any:
+        """Return a decision with ``acceleration`` (the command) and ``vetoed``."""
+        ...
 
 
 class LazySnapshots(Sequence[TrafficSnapshot]):
@@ -105,7 +113,8 @@ def run_episodes(seeds: Sequence[int], policy: BatchPolicy, k: int, *,
                  config: SimConfig | None = None, record: bool = False,
                  reset_hook: Callable[[int], None] | None = None,
                  stable_slots: bool = False,
-                 scenarios: Sequence[ScenarioConfig] | None = None) -> list[Episode]:
+                 scenarios: Sequence[ScenarioConfig] | None = None,
+                 gate: Gate | None = None) -> list[Episode]:
     """Run one episode per seed, all side by side, and return them in seed order.
 
     Args:
@@ -121,6 +130,11 @@ def run_episodes(seeds: Sequence[int], policy: BatchPolicy, k: int, *,
         scenarios: one scenario generator per seed, in place of ``config``'s (the
             episodes of :class:`~intersection_sim.tasks.TrafficTask` s, from
             :func:`task_episodes`); each episode is drawn from its seed as usual.
+        gate: every action is the policy's proposal, and the simulator executes the
+            gate's command for it, as the planner node does; each episode's ``vetoes``
+            counts the commands that differ from the proposal. Recorded transitions keep
+            the proposal, so a learner trained on them learns what to propose behind the
+            gate (the gate is part of its environment).
     """
     if not seeds:
         return []
@@ -140,12 +154,21 @@ def run_episodes(seeds: Sequence[int], policy: BatchPolicy, k: int, *,
     traj: list[list[tuple[np.ndarray, float, float, np.ndarray, float]]] = [[] for _ in seeds]
     out: list[Episode | None] = [None] * len(seeds)
     running = list(range(len(seeds)))
+    vetoes = [0] * len(seeds)
     while running:
         batch = np.stack([states[i] for i in running])
-        actions = np.asarray(policy(batch, LazySnapshots(env, running)), dtype=np.float64)
+        snaps = LazySnapshots(env, running)
+        actions = np.asarray(policy(batch, snaps), dtype=np.float64)
         full = np.zeros(env.num_envs)
         full[running] = actions.reshape(len(running))
-        res = env.step(full)
+        command = full
+        if gate is not None:
+            command = full.copy()
+            for j, i in enumerate(running):
+                d = gate.filter(snaps[j], float(full[i]))
+                command[i] = d.acceleration
+                vetoes[i] += bool(d.vetoed)
+        res = env.step(command)
         frames, ids = make_frames_ids(env, running)
         still = []
         for j, i in enumerate(running):
@@ -157,18 +180,18 @@ def run_episodes(seeds: Sequence[int], policy: BatchPolicy, k: int, *,
             states[i] = nxt
             if term or res.truncated[i]:
                 out[i] = _episode(int(seeds[i]), env.episode_metrics(i), traj[i], nveh[i],
-                                  env.layout_names[int(env.layout_index[i])])
+                                  env.layout_names[int(env.layout_index[i])], vetoes[i])
             else:
                 still.append(i)
         running = still
     return [e for e in out if e is not None]
 
 
-def _episode(seed: int, m: dict, traj: list, nveh: int, layout: str) -> Episode:
+def _episode(seed: int, m: dict, traj: list, nveh: int, layout: str, vetoes: int) -> Episode:
     ep = Episode(seed=seed, outcome=int(m['outcome']), steps=int(m['steps']),
                  duration=float(m['duration']), episode_return=float(m['return']),
                  min_ttc=float(m['min_ttc']), max_abs_jerk=float(m['max_abs_jerk']),
-                 num_vehicles=nveh, layout=layout)
+                 num_vehicles=nveh, layout=layout, vetoes=vetoes)
     if traj:
         ep.states = np.stack([t[0] for t in traj]).astype(np.float32)
         ep.actions = np.array([t[1] for t in traj], dtype=np.float32)

@@ -84,6 +84,7 @@ from tmaml_planner.learning.sim_training import (
     config_matches,
     draw_tasks,
     task_episode_seed,
+    training_gate,
     training_sim_config,
 )
 from tmaml_planner.learning.task_adaptation import TaskMetaIteration, adapt_policy, task_data
@@ -783,7 +784,8 @@ class PopulationTrainer:
         """Each member's deterministic episodes on ``seeds`` (nothing is learned)."""
         eps = run_episodes([s for _ in self.members for s in seeds],
                            self._greedy_policy(len(seeds)), self.cfg.frames,
-                           config=self.sim_config, stable_slots=self.cfg.stable_slots)
+                           config=self.sim_config, stable_slots=self.cfg.stable_slots,
+                           gate=training_gate(self.cfg))
         k = len(seeds)
         return [eps[i * k:(i + 1) * k] for i in range(self.n)]
 
@@ -813,7 +815,8 @@ class PopulationTrainer:
         flat = [s for mine in seeds for s in mine]
         scenarios = [self._scenarios.pop(s) for s in flat] if self.tasks else None
         eps = run_episodes(flat, policy, self.cfg.frames, config=self.sim_config, record=True,
-                           stable_slots=self.cfg.stable_slots, scenarios=scenarios)
+                           stable_slots=self.cfg.stable_slots, scenarios=scenarios,
+                           gate=training_gate(self.cfg))
         out = [eps[i * per:(i + 1) * per] for i in range(self.n)]
         for m, mine in zip(self.members, out, strict=True):
             for ep in mine:

@@ -45,6 +45,7 @@ from tmaml_planner.learning.agents import (
 from tmaml_planner.learning.task_adaptation import TaskMetaIteration, adapt_policy, task_data
 from tmaml_planner.rollout import TEST_BANK_SEED, Episode, run_episodes, state_dim, training_seed
 from tmaml_planner.rule_based import RULE_POLICIES, GapAcceptancePolicy, rule_config
+from tmaml_planner.safety_gate import SafetyGate
 
 
 @dataclass(frozen=True)
@@ -85,6 +86,12 @@ class TrainConfig:
         yield_share: ``(lo, hi)``: train on traffic whose share of yielding drivers is
             drawn per episode from this range (``ScenarioConfig.yield_share``; the test
             curve's bank too); None: the simulator's fixed share (70 %).
+        train_gate: train behind the safety gate, with its defaults (the planner node's,
+            :class:`~tmaml_planner.safety_gate.GateConfig`): the actor's proposals go
+            through the gate, the simulator executes the gate's command, and the replay
+            keeps the proposal, so the gate is part of the environment the critic learns
+            (:func:`~tmaml_planner.rollout.run_episodes`). The test curve runs gated too, as
+            such a policy is deployed.
         reward_scale: rewards are multiplied by this before they enter the replay (the
             critic's targets); logged returns are not. The paper's episode returns are
             of order -50 to -1000, so 0.01 gives the critic returns of order one.
@@ -117,6 +124,7 @@ class TrainConfig:
     reward: str = 'paper'
     reward_scale: float = 1.0
     yield_share: tuple[float, float] | None = None
+    train_gate: bool = False
     train_tasks: int = 0
     ddpg: DDPGConfig = field(default_factory=DDPGConfig)
     maml: MAMLConfig = field(default_factory=MAMLConfig)
@@ -201,6 +209,11 @@ def draw_tasks(rng: np.random.Generator, tasks: Sequence[TrafficTask],
 def task_episode_seed(task: TrafficTask, run_seed: int, episode: int) -> int:
     """Seed of run ``run_seed``'s training episode ``episode``, run on ``task``."""
     return task.episode_seed(_task_episode(run_seed, episode))
+
+
+def training_gate(config: TrainConfig) -> SafetyGate | None:
+    """Return the gate a run trains and is tested behind (``train_gate``), or None."""
+    return SafetyGate() if config.train_gate else None
 
 
 def training_sim_config(config: TrainConfig, sim_config: SimConfig | None) -> SimConfig | None:
@@ -406,7 +419,8 @@ class Trainer:
         scenarios = [self._scenarios.pop(s) for s in seeds] if self.tasks else None
         eps = run_episodes(seeds, self._explore_policy(actors), self.cfg.frames,
                            config=self.sim_config, record=True,
-                           stable_slots=self.cfg.stable_slots, scenarios=scenarios)
+                           stable_slots=self.cfg.stable_slots, scenarios=scenarios,
+                           gate=training_gate(self.cfg))
         for ep in eps:
             self.replay.add(ep.states, ep.actions, ep.rewards * self.cfg.reward_scale,
                             ep.next_states, ep.terminals)
@@ -486,7 +500,8 @@ class Trainer:
     def evaluate(self, seeds: list[int]) -> list[Episode]:
         """Deterministic episodes of the current actor (nothing is learned)."""
         return run_episodes(seeds, self._greedy_policy(), self.cfg.frames,
-                            config=self.sim_config, stable_slots=self.cfg.stable_slots)
+                            config=self.sim_config, stable_slots=self.cfg.stable_slots,
+                            gate=training_gate(self.cfg))
 
     # -- the loop ------------------------------------------------------------------------
     def train(self, progress: bool = True, stop_after: int | None = None) -> TrainState:
