@@ -545,6 +545,20 @@ def mean_ci(x: list[float]) -> tuple[float, float, float]:
     return m, m - h, m + h
 
 
+def gated_comparison_evals(preset_name: str, trained: Sequence[Run], seeds: Sequence[int],
+                           session: RaySession) -> dict[str, list[dict[str, Any]]]:
+    """Per label of a gated comparison, its trained seeds' gated summaries on ``seeds``."""
+    wanted = gated_comparison_labels()
+    runs = [r for r in trained if r.label in wanted]
+    jobs = [EvalJob(r.label, str(run_dir(preset_name, r) / 'policy.pt'), tuple(seeds),
+                    run_dir(preset_name, r) / f'eval_{len(seeds)}_gated.json', gated=True)
+            for r in runs]
+    out: dict[str, list[dict[str, Any]]] = {}
+    for r, s in zip(runs, evaluate_jobs(jobs, session), strict=True):
+        out.setdefault(r.label, []).append(s)
+    return out
+
+
 def cmd_report(preset_name: str, session: RaySession,
                partial: bool = False) -> dict[str, Any]:
     """Evaluate every run and the rule-based baseline; write the table, figures, JSON.
@@ -603,7 +617,10 @@ def cmd_report(preset_name: str, session: RaySession,
                'early_tests': list(EARLY_TESTS),
                'report_wall_time_s': round(time.monotonic() - t0, 1)}
     if preset_name == 'learning' and trained:
-        results['ablation'] = learning_deltas(evals, max(preset.bank_sizes))
+        results['ablation'] = learning_deltas(
+            evals, max(preset.bank_sizes),
+            gated_comparison_evals(preset_name, trained, banks[max(preset.bank_sizes)],
+                                   session))
         results['targets'] = learning_targets(RUNS / preset_name, trained, session)
     if preset_name.startswith('meta'):
         few = few_shot_report(preset_name, preset, session, trained, out)
@@ -755,34 +772,61 @@ def selection_key(s: dict[str, Any]) -> tuple[float, float, float]:
             math.inf if time is None else float(time))
 
 
-def learning_comparisons() -> list[tuple[str, str]]:
-    """(before, after) label pairs whose difference is what one change buys.
+def gated_selection_key(s: dict[str, Any]) -> tuple[float, float]:
+    """Order runs by how near their gated validation summary ``s`` is to the gated target.
+
+    First the collision rate (the target is 0), then the mean episode time (timeouts at
+    the limit).
+    """
+    time = s.get('mean_episode_time_s')
+    return (s['collision_rate'], math.inf if time is None else float(time))
+
+
+def learning_comparisons() -> list[tuple[str, str, bool]]:
+    """(before, after, gated) label triples whose difference is what one change buys.
 
     Each stacked row against the row before it (what its change added) and, from the
     second on, against the baseline (what the stack so far bought); each change alone
-    against the baseline; the whole stack's other models against T-DDPG with the whole
+    against the baseline; each branch against the stacked row it starts from (behind the
+    gate where ``gated``); the whole stack's other models against T-DDPG with the whole
     stack.
     """
     pairs, before = [], 'T-DDPG'
     for label, _ in LEARNING_STEPS:
-        pairs.append((before, label))
+        pairs.append((before, label, False))
         before = label
-    pairs += [('T-DDPG', label) for label, _ in LEARNING_STEPS[1:]]
-    pairs += [('T-DDPG', label) for label, _ in LEARNING_ALONE]
-    pairs += [(before, f'{model} all changes') for model in ('T-MAML-DDPG', 'DDPG')]
+    pairs += [('T-DDPG', label, False) for label, _ in LEARNING_STEPS[1:]]
+    pairs += [('T-DDPG', label, False) for label, _ in LEARNING_ALONE]
+    pairs += [(start, label, gated) for label, start, _, gated in LEARNING_BRANCHES]
+    pairs += [(before, f'{model} all changes', False) for model in ('T-MAML-DDPG', 'DDPG')]
     return pairs
 
 
+def gated_comparison_labels() -> set[str]:
+    """Labels whose runs the report also evaluates behind the gate on the largest bank."""
+    return {label for before, after, gated in learning_comparisons() if gated
+            for label in (before, after)}
+
+
 def learning_deltas(evals: dict[str, dict[int, list[dict[str, Any]]]],
-                    bank_size: int = 1000) -> list[dict[str, Any]]:
-    """Per comparison with both sides trained: what the change did on the bank, per metric."""
+                    bank_size: int = 1000,
+                    gated_evals: dict[str, list[dict[str, Any]]] | None = None
+                    ) -> list[dict[str, Any]]:
+    """Per comparison with both sides trained: what the change did on the bank, per metric.
+
+    A gated comparison compares both rows behind the gate (``gated_evals``: per label, the
+    seeds' gated summaries on the bank).
+    """
     rows = []
-    for before, after in learning_comparisons():
-        a, b = evals.get(before, {}).get(bank_size), evals.get(after, {}).get(bank_size)
+    for before, after, gated in learning_comparisons():
+        if gated:
+            a, b = ((gated_evals or {}).get(label) for label in (before, after))
+        else:
+            a, b = evals.get(before, {}).get(bank_size), evals.get(after, {}).get(bank_size)
         if not a or not b:
             continue
         row: dict[str, Any] = {'before': before, 'after': after, 'bank': bank_size,
-                               'seeds': [len(a), len(b)]}
+                               'gated': gated, 'seeds': [len(a), len(b)]}
         for key in DELTA_KEYS:
             va = [x[key] for x in a if x.get(key) is not None]
             vb = [x[key] for x in b if x.get(key) is not None]
@@ -793,24 +837,37 @@ def learning_deltas(evals: dict[str, dict[int, list[dict[str, Any]]]],
 
 def learning_targets(root: Path, trained: Sequence[Run], session: RaySession,
                      banks: dict[str, NamedBank] | None = None) -> dict[str, Any]:
-    """Select the best learned run on the validation bank and measure it against the targets.
+    """Select the best learned runs on the validation bank and measure them against the targets.
 
-    Every trained run (its folder under ``root``) is evaluated ungated on the validation
-    bank (seeds no test bank shares) and ranked by :func:`selection_key`. The chosen run
-    and the tuned rule are then evaluated, ungated and gated, on the two test banks and the
-    four stress banks, and each of the issue's targets is checked on the test banks.
+    Every trained run (its folder under ``root``) is evaluated on the validation bank
+    (seeds no test bank shares), ungated and gated. The run ranked first ungated by
+    :func:`selection_key` is the best learned policy; the run ranked first gated by
+    :func:`gated_selection_key` is the best gated one (it may be the same run). They and
+    the tuned rule are then evaluated, ungated and gated, on the two test banks and the
+    four stress banks. The ungated targets are checked on the first; the gated ones
+    (0 collisions, the time cut, 0 collisions on every stress bank) on both.
     ``banks``: the banks by name (default ``BANKS``; a test passes smaller ones).
     """
     banks = BANKS if banks is None else banks
     val = banks['validation']
-    jobs = [EvalJob(r.label, str(root / r.name / 'policy.pt'), tuple(val.seeds()),
-                    root / r.name / 'eval_validation.json') for r in trained]
-    scored = sorted(zip(trained, evaluate_jobs(jobs, session), strict=True),
-                    key=lambda pair: selection_key(pair[1]))
+
+    def ranked(gated: bool) -> list[tuple[Run, dict[str, Any]]]:
+        suffix = '_gated' if gated else ''
+        jobs = [EvalJob(r.label, str(root / r.name / 'policy.pt'), tuple(val.seeds()),
+                        root / r.name / f'eval_validation{suffix}.json', gated=gated)
+                for r in trained]
+        return sorted(zip(trained, evaluate_jobs(jobs, session), strict=True),
+                      key=lambda pair: (gated_selection_key if gated else selection_key)(
+                          pair[1]))
+    scored, gated_scored = ranked(False), ranked(True)
     best, best_val = scored[0]
+    gbest, gbest_val = gated_scored[0]
     chosen = f'{best.label}, seed {best.seed}'
-    policies = [(chosen, str(root / best.name / 'policy.pt'), root / best.name),
-                ('Rule-based (tuned)', 'rule_tuned', root / 'rule_tuned')]
+    gchosen = f'{gbest.label}, seed {gbest.seed}'
+    policies = [(chosen, str(root / best.name / 'policy.pt'), root / best.name)]
+    if gbest.name != best.name:
+        policies.append((gchosen, str(root / gbest.name / 'policy.pt'), root / gbest.name))
+    policies.append(('Rule-based (tuned)', 'rule_tuned', root / 'rule_tuned'))
     jobs, where = [], []
     for name in (*TEST_BANKS, *STRESS_BANKS):
         for gated in (False, True):
@@ -836,36 +893,42 @@ def learning_targets(root: Path, trained: Sequence[Run], session: RaySession,
 
     checks = []
     for name in TEST_BANKS:
-        rule, plain, gated = (get('Rule-based (tuned)', name, False), get(chosen, name, False),
-                              get(chosen, name, True))
+        rule, plain = get('Rule-based (tuned)', name, False), get(chosen, name, False)
         rule_time, time = rule['mean_time_to_pass_s'], plain['mean_time_to_pass_s']
         checks += [
-            {'target': f'ungated pass >= {100 * TARGET_PASS:g} %', 'bank': name,
-             'value': plain['pass_rate'], 'bound': TARGET_PASS,
+            {'policy': chosen, 'target': f'ungated pass >= {100 * TARGET_PASS:g} %',
+             'bank': name, 'value': plain['pass_rate'], 'bound': TARGET_PASS,
              'met': plain['pass_rate'] >= TARGET_PASS},
-            {'target': f'ungated collisions <= {100 * TARGET_COLLISIONS:g} %', 'bank': name,
-             'value': plain['collision_rate'], 'bound': TARGET_COLLISIONS,
+            {'policy': chosen, 'target': f'ungated collisions <= {100 * TARGET_COLLISIONS:g} %',
+             'bank': name, 'value': plain['collision_rate'], 'bound': TARGET_COLLISIONS,
              'met': plain['collision_rate'] <= TARGET_COLLISIONS},
-            {'target': "ungated time to pass below the tuned rule's", 'bank': name,
-             'value': time, 'bound': rule_time,
-             'met': time is not None and rule_time is not None and time < rule_time},
-            {'target': 'gated: 0 collisions', 'bank': name,
-             'value': gated['collision_rate'], 'bound': 0.0,
-             'met': gated['collision_rate'] == 0.0},
-            {'target': f"gated mean episode time {100 * TARGET_TIME_CUT:g} % below the tuned "
-                       f"rule's", 'bank': name, 'value': gated['mean_episode_time_s'],
-             'bound': (1 - TARGET_TIME_CUT) * rule['mean_episode_time_s'],
-             'met': gated['mean_episode_time_s']
-             <= (1 - TARGET_TIME_CUT) * rule['mean_episode_time_s']}]
-    checks += [{'target': 'gated: 0 collisions on the stress bank', 'bank': name,
-                'value': get(chosen, name, True)['collision_rate'], 'bound': 0.0,
-                'met': get(chosen, name, True)['collision_rate'] == 0.0}
-               for name in STRESS_BANKS]
-    return {'selected': {'run': best.name, 'label': best.label, 'seed': best.seed,
-                         'validation': {k: best_val[k] for k in DELTA_KEYS},
-                         'ranking': [{'run': r.name, 'key': [
-                             None if math.isinf(x) else x for x in selection_key(v)]}
-                             for r, v in scored]},
+            {'policy': chosen, 'target': "ungated time to pass below the tuned rule's",
+             'bank': name, 'value': time, 'bound': rule_time,
+             'met': time is not None and rule_time is not None and time < rule_time}]
+        for label, *_ in policies[:-1]:
+            gated = get(label, name, True)
+            cut = (1 - TARGET_TIME_CUT) * rule['mean_episode_time_s']
+            checks += [
+                {'policy': label, 'target': 'gated: 0 collisions', 'bank': name,
+                 'value': gated['collision_rate'], 'bound': 0.0,
+                 'met': gated['collision_rate'] == 0.0},
+                {'policy': label, 'target': f"gated mean episode time "
+                 f"{100 * TARGET_TIME_CUT:g} % below the tuned rule's", 'bank': name,
+                 'value': gated['mean_episode_time_s'], 'bound': cut,
+                 'met': gated['mean_episode_time_s'] <= cut}]
+    checks += [{'policy': label, 'target': 'gated: 0 collisions on the stress bank',
+                'bank': name, 'value': get(label, name, True)['collision_rate'], 'bound': 0.0,
+                'met': get(label, name, True)['collision_rate'] == 0.0}
+               for label, *_ in policies[:-1] for name in STRESS_BANKS]
+
+    def selected(run: Run, v: dict[str, Any], order: list[tuple[Run, dict[str, Any]]],
+                 key: Callable[[dict[str, Any]], tuple[float, ...]]) -> dict[str, Any]:
+        return {'run': run.name, 'label': run.label, 'seed': run.seed,
+                'validation': {k: v[k] for k in DELTA_KEYS},
+                'ranking': [{'run': r.name, 'key': [None if math.isinf(x) else x
+                                                    for x in key(s)]} for r, s in order]}
+    return {'selected': selected(best, best_val, scored, selection_key),
+            'selected_gated': selected(gbest, gbest_val, gated_scored, gated_selection_key),
             'rows': rows, 'checks': checks}
 
 
@@ -1352,7 +1415,8 @@ def learning_markdown(results: dict[str, Any]) -> list[str]:
     if not results['ablation']:
         lines.append('| (no comparison has both rows trained yet) | | | | | | |')
     for r in results['ablation']:
-        lines.append(f'| {r["before"]} | {r["after"]} | {r["seeds"][0]} / {r["seeds"][1]} | '
+        gate = ' (both behind the gate)' if r.get('gated') else ''
+        lines.append(f'| {r["before"]} | {r["after"]}{gate} | {r["seeds"][0]} / {r["seeds"][1]} | '
                      f'{_fmt_delta(r["pass_rate"], 100)} | '
                      f'{_fmt_delta(r["collision_rate"], 100)} | '
                      f'{_fmt_delta(r["mean_time_to_pass_s"])} | '
@@ -1366,8 +1430,16 @@ def learning_markdown(results: dict[str, Any]) -> list[str]:
               f'first, then pass under {100 * TARGET_PASS:g} %, then time to pass), among '
               f'{len(sel["ranking"])} trained runs: **{sel["label"]}, seed {sel["seed"]}** '
               f'(validation: {100 * v["pass_rate"]:.1f} % pass, '
-              f'{100 * v["collision_rate"]:.1f} % collisions).', '',
-              '| policy | bank | gate | pass % | collisions (rate, exact 95 % upper bound) | '
+              f'{100 * v["collision_rate"]:.1f} % collisions).']
+    g = t.get('selected_gated')
+    if g:
+        gv = g['validation']
+        lines += ['', f'The best gated learned policy, chosen on the same bank behind the gate '
+                  f'(collisions first, then mean episode time): **{g["label"]}, seed '
+                  f'{g["seed"]}** (validation, gated: {100 * gv["collision_rate"]:.1f} % '
+                  f'collisions, {gv["mean_episode_time_s"]:.2f} s mean episode time). The '
+                  f'gated targets are checked on both chosen runs.']
+    lines += ['', '| policy | bank | gate | pass % | collisions (rate, exact 95 % upper bound) | '
               'timeout % | time to pass (s) | mean episode time (s) | min TTC (s) | '
               'max jerk (m/s^3) | vetoes per episode |', '|---' * 11 + '|']
 
@@ -1387,9 +1459,11 @@ def learning_markdown(results: dict[str, Any]) -> list[str]:
                      f'{num(r["mean_episode_time_s"])} | {num(r["mean_min_ttc_s"])} | '
                      f'{num(r["mean_max_abs_jerk"], ".1f")} | '
                      f'{r["vetoes_per_episode"]:.1f} |')
-    lines += ['', '| target | bank | measured | bound | met |', '|---|---|---|---|---|']
+    lines += ['', '| policy | target | bank | measured | bound | met |',
+              '|---|---|---|---|---|---|']
     for c in t['checks']:
-        lines.append(f'| {c["target"]} | {c["bank"]} | {show(c, "value")} | '
+        lines.append(f'| {c.get("policy", sel["label"])} | {c["target"]} | {c["bank"]} | '
+                     f'{show(c, "value")} | '
                      f'{show(c, "bound")} | {"yes" if c["met"] else "**no**"} |')
     return lines
 

@@ -192,16 +192,22 @@ def test_tiny_grid_on_a_local_ray_trains_skips_resumes_and_evaluates(tmp_path):
                 for r in runs]
         best = min(zip(runs, vals, strict=True), key=lambda p: ex.selection_key(p[1]))[0]
         assert targets['selected']['run'] == best.name
+        gvals = [json.loads((tmp_path / r.name / 'eval_validation_gated.json').read_text())[
+            'summary'] for r in runs]
+        gbest = min(zip(runs, gvals, strict=True),
+                    key=lambda p: ex.gated_selection_key(p[1]))[0]
+        assert targets['selected_gated']['run'] == gbest.name
+        chosen = 1 if gbest == best else 2          # learned policies measured on the banks
         rows = targets['rows']
-        assert len(rows) == 2 * 2 * 6 and all(r['scenarios'] == 3 for r in rows)
+        assert len(rows) == (chosen + 1) * 2 * 6 and all(r['scenarios'] == 3 for r in rows)
         assert {r['bank'] for r in rows} == {'1000', '3000', 'no-yield', 'fast-ego',
                                              'slow-traffic', 'late-stop'}
         assert all(r['vetoes_per_episode'] == 0 for r in rows if not r['gated'])
-        assert len(targets['checks']) == 5 * 2 + 4
-        gated = {r['bank']: r for r in rows if r['gated'] and r['policy'] != 'Rule-based (tuned)'}
+        assert len(targets['checks']) == 3 * 2 + chosen * (2 * 2 + 4)
+        gated = {(r['policy'], r['bank']): r for r in rows if r['gated']}
         for c in targets['checks']:
             if c['target'].startswith('gated: 0 collisions'):
-                assert c['met'] == (gated[c['bank']]['collision_rate'] == 0)
+                assert c['met'] == (gated[c['policy'], c['bank']]['collision_rate'] == 0)
         assert (tmp_path / 'rule_tuned' / 'eval_no-yield_gated.json').exists()
         task = session.remote(ex.eval_task, num_cpus=ex.EVAL_TASK_CPUS)
         import ray

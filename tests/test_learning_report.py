@@ -46,7 +46,8 @@ def test_selection_prefers_collisions_then_passes_then_time(ex):
 
 def test_every_change_of_the_grid_is_compared(ex):
     labels = {r.label for r in ex.make_preset('learning').runs}
-    pairs = ex.learning_comparisons()
+    triples = ex.learning_comparisons()
+    pairs = [(before, after) for before, after, _ in triples]
     assert len(set(pairs)) == len(pairs)
     assert {after for _, after in pairs} == labels - {'T-DDPG'}
     assert all(before in labels for before, _ in pairs)
@@ -56,6 +57,11 @@ def test_every_change_of_the_grid_is_compared(ex):
     assert all(('T-DDPG', label) in pairs for label in steps[1:])
     # The other models with every change are compared with T-DDPG with every change.
     assert (steps[-1], 'DDPG all changes') in pairs and steps[-1].endswith('rule warm-up')
+    # Training behind the gate is compared with its starting row, both behind the gate.
+    gate_row, start = ex.LEARNING_BRANCHES[0][:2]
+    assert (start, gate_row, True) in triples
+    assert [t for t in triples if t[2]] == [(start, gate_row, True)]
+    assert ex.gated_comparison_labels() == {start, gate_row}
 
 
 def test_deltas_are_differences_of_seed_means(ex):
@@ -74,6 +80,22 @@ def test_deltas_are_differences_of_seed_means(ex):
     assert r['collision_rate'][0] == pytest.approx(0.01 / 3 - 0.02)
     assert r['mean_time_to_pass_s'][0] == pytest.approx(0.05)
     assert r['mean_episode_time_s'] is None
+    # A gated comparison uses the gated summaries, never the ungated ones.
+    gate_row, start = ex.LEARNING_BRANCHES[0][:2]
+    evals[start] = evals[gate_row] = {1000: [s(0.5, 0.5)]}
+    assert gate_row not in [r['after'] for r in ex.learning_deltas(evals)]
+    gated = {start: [s(0.90, 0.0), s(0.80, 0.0)], gate_row: [s(0.99, 0.0), s(0.97, 0.0)]}
+    rows = [r for r in ex.learning_deltas(evals, gated_evals=gated) if r['after'] == gate_row]
+    assert len(rows) == 1 and rows[0]['gated'] and rows[0]['seeds'] == [2, 2]
+    assert rows[0]['pass_rate'][0] == pytest.approx(0.13)
+
+
+def test_gated_selection_prefers_collisions_then_episode_time(ex):
+    def s(c, t):
+        return {'collision_rate': c, 'mean_episode_time_s': t}
+    runs = {'fast, one collision': s(0.001, 8.0), 'slow': s(0.0, 20.0), 'fast': s(0.0, 9.0)}
+    assert sorted(runs, key=lambda k: ex.gated_selection_key(runs[k])) == [
+        'fast', 'slow', 'fast, one collision']
 
 
 def test_a_stress_bank_job_runs_that_banks_traffic_through_the_gate(ex, tmp_path):
@@ -119,7 +141,7 @@ def test_markdown_states_each_target_and_what_each_change_bought(ex):
         in text
     assert '**T-DDPG +TD3, seed 2**' in text
     assert '| 20 (2.0 %, upper 3.00 %) |' in text
-    assert '| ungated pass >= 99 % | 1000 | 97.00 % | 99.00 % | **no** |' in text
+    assert '| T-DDPG +TD3 | ungated pass >= 99 % | 1000 | 97.00 % | 99.00 % | **no** |' in text
     assert '| 9.00 s | 9.50 s | yes |' in text
 
 
