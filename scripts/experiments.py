@@ -652,10 +652,18 @@ class EvalJob:
 
 
 def cache_key(job: EvalJob, code: str) -> dict[str, Any]:
-    """Return what a cached result is valid for: policy file (SHA-256), bank, code."""
-    from tmaml_planner.checkpoint import file_sha256
-    key = {'policy': file_sha256(job.policy) if job.policy.endswith('.pt') else job.policy,
-           'seeds': [job.seeds[0], len(job.seeds)], 'code': code}
+    """Return what a cached result is valid for: policy, bank, code.
+
+    A checkpoint by its SHA-256; a rule by its name and, for the tuned rule, its parameter
+    file's SHA-256 (:func:`~tmaml_planner.policies.policy_digest`), so a re-tuned rule is
+    evaluated again.
+    """
+    from tmaml_planner.policies import policy_digest
+    digest = policy_digest(job.policy)
+    key: dict[str, Any] = {'policy': digest if job.policy.endswith('.pt') else job.policy,
+                           'seeds': [job.seeds[0], len(job.seeds)], 'code': code}
+    if digest and not job.policy.endswith('.pt'):
+        key['rule_file'] = digest
     if job.traffic is not None:
         key['traffic'] = BANKS[job.traffic].changes()
     if job.gated:

@@ -113,6 +113,11 @@ def test_a_stress_bank_job_runs_that_banks_traffic_through_the_gate(ex, tmp_path
         ex.EvalJob(**{**job.__dict__, 'traffic': 'no-yield', 'gated': True}))]
     assert len({str(k) for k in keys}) == 3
     assert keys[1]['traffic'] == {'yield_probability': 0.0}
+    # A rule is keyed by its name; the tuned one by its parameter file too.
+    from tmaml_planner.policies import policy_digest
+    assert 'rule_file' not in keys[0]
+    tuned = ex.cache_key(ex.EvalJob(**{**job.__dict__, 'policy': 'rule_tuned'}), 'code')
+    assert tuned['policy'] == 'rule_tuned' and tuned['rule_file'] == policy_digest('rule_tuned')
 
 
 def test_markdown_states_each_target_and_what_each_change_bought(ex):
