@@ -179,3 +179,32 @@ def test_product_reward_costs_time_and_speed_over_the_limit_and_makes_risk_not_p
     _, r, *_, info = env.step(0.0)
     assert r == pytest.approx(sum(info['reward_terms'].values()))
     assert info['reward_terms']['time'] == -0.1 and info['reward_terms']['speed'] == 0.0
+
+
+def test_reward_stakes_are_the_summed_series():
+    """scripts/reward_stakes.py: closed forms against the series, and the break-even risk."""
+    from script_loader import load_script
+    st = load_script('reward_stakes', 'script_reward_stakes')
+    g = 0.99
+    assert st.discounted_sum(-0.1, 7, 30, g) == pytest.approx(
+        sum(-0.1 * g ** i for i in range(7, 37)))
+    assert st.discounted_sum(2.0, 0, 5, 1.0) == 10.0
+    assert st.discounted_sum(2.0, 3, 0, g) == 0.0
+    r = PRODUCT_REWARD
+    s = st.stakes(r, g, pass_s=8.0, wait_s=3.0, collision_s=3.0)
+    # By hand: going costs the time of 80 steps; waiting 30 more; a collision after 30.
+    assert s['go'] == pytest.approx(sum(-0.1 * g ** i for i in range(80)))
+    assert s['wait'] == pytest.approx(sum(-0.1 * g ** i for i in range(110)))
+    assert s['timeout'] == pytest.approx(sum(-0.1 * g ** i for i in range(300))
+                                         - 20.0 * g ** 299)
+    assert s['collision'] == pytest.approx(sum(-0.1 * g ** i for i in range(30))
+                                           - 20_000 * g ** 30)
+    for alt in ('wait', 'timeout'):
+        p = s[f'breakeven_{alt}']
+        assert 0 < p < 1
+        assert (1 - p) * s['go'] + p * s['collision'] == pytest.approx(s[alt])
+    # The paper's reward: standing costs its speed term (1 per step), driving nothing.
+    paper = st.stakes(RewardConfig(), g, 8.0, 3.0, 3.0)
+    assert paper['go'] == 0.0
+    assert paper['wait'] == pytest.approx(-sum(g ** i for i in range(30)))
+    assert paper['breakeven_wait'] > 100 * s['breakeven_wait']

@@ -65,7 +65,10 @@ PRODUCT_REWARD = RewardConfig(w_speed=0.0, time_cost=0.1, w_over_limit=1.0,
 * the comfort term as in the paper;
 * timeout ``-20`` (on top of the 30 s already paid), collision ``-20,000``. A risk only
   ever buys time: at most the 30 s limit and the timeout, 50 units, while a collision
-  risk of 0.5 % costs 100. A 0.5 % risk never pays.
+  risk of 0.5 % costs 100. A 0.5 % risk never pays. These sums are undiscounted; discounted
+  as the critic sees them (0.99 per step), going instead of timing out buys about 5 units
+  against a collision of about 14,800, so any risk above about 0.03 % does not pay
+  (``scripts/reward_stakes.py``).
 """
 
 REWARD_TERMS = ('speed', 'comfort', 'terminal', 'time', 'over_limit')
