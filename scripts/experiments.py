@@ -545,13 +545,18 @@ def mean_ci(x: list[float]) -> tuple[float, float, float]:
     return m, m - h, m + h
 
 
-def gated_comparison_evals(preset_name: str, trained: Sequence[Run], seeds: Sequence[int],
+def gated_comparison_evals(preset_name: str, trained: Sequence[Run],
                            session: RaySession) -> dict[str, list[dict[str, Any]]]:
-    """Per label of a gated comparison, its trained seeds' gated summaries on ``seeds``."""
+    """Per label of a gated comparison, its trained seeds' gated summaries on the 1000 bank.
+
+    The same jobs (and cache files) as :func:`learning_targets`' gated runs on that bank.
+    """
     wanted = gated_comparison_labels()
     runs = [r for r in trained if r.label in wanted]
-    jobs = [EvalJob(r.label, str(run_dir(preset_name, r) / 'policy.pt'), tuple(seeds),
-                    run_dir(preset_name, r) / f'eval_{len(seeds)}_gated.json', gated=True)
+    name = TEST_BANKS[0]
+    jobs = [EvalJob(r.label, str(run_dir(preset_name, r) / 'policy.pt'),
+                    tuple(BANKS[name].seeds()),
+                    run_dir(preset_name, r) / f'eval_{name}_gated.json', gated=True)
             for r in runs]
     out: dict[str, list[dict[str, Any]]] = {}
     for r, s in zip(runs, evaluate_jobs(jobs, session), strict=True):
@@ -618,9 +623,7 @@ def cmd_report(preset_name: str, session: RaySession,
                'report_wall_time_s': round(time.monotonic() - t0, 1)}
     if preset_name == 'learning' and trained:
         results['ablation'] = learning_deltas(
-            evals, max(preset.bank_sizes),
-            gated_comparison_evals(preset_name, trained, banks[max(preset.bank_sizes)],
-                                   session))
+            evals, max(preset.bank_sizes), gated_comparison_evals(preset_name, trained, session))
         results['targets'] = learning_targets(RUNS / preset_name, trained, session)
     if preset_name.startswith('meta'):
         few = few_shot_report(preset_name, preset, session, trained, out)
@@ -1412,6 +1415,10 @@ def _fmt_delta(d: tuple[float, float, float] | None, scale: float = 1.0) -> str:
     return f'{m:+.2f} [{lo:+.2f}, {hi:+.2f}]' if lo != hi else f'{m:+.2f}'
 
 
+def _fmt_s(x: float | None) -> str:
+    return '-' if x is None else f'{x:.2f} s'
+
+
 def learning_markdown(results: dict[str, Any]) -> list[str]:
     """Return the learning grid's sections: what each change bought, and the targets."""
     bank_size = results['ablation'][0]['bank'] if results['ablation'] else 1000
@@ -1445,7 +1452,7 @@ def learning_markdown(results: dict[str, Any]) -> list[str]:
         lines += ['', f'The best gated learned policy, chosen on the same bank behind the gate '
                   f'(collisions first, then mean episode time): **{g["label"]}, seed '
                   f'{g["seed"]}** (validation, gated: {100 * gv["collision_rate"]:.1f} % '
-                  f'collisions, {gv["mean_episode_time_s"]:.2f} s mean episode time). The '
+                  f'collisions, {_fmt_s(gv["mean_episode_time_s"])} mean episode time). The '
                   f'gated targets are checked on both chosen runs.']
     lines += ['', '| policy | bank | gate | pass % | collisions (rate, exact 95 % upper bound) | '
               'timeout % | time to pass (s) | mean episode time (s) | min TTC (s) | '

@@ -6,7 +6,9 @@ prints the discounted value each reward gives to the time saved and to a collisi
 collision probability at which going stops paying (the break-even risk):
 
 * going now passes after ``--pass-s`` seconds; waiting passes ``--wait-s`` seconds later,
-  or (the most a risk can ever buy) never and times out at the 30 s limit;
+  or (the most a risk can ever buy) never goes. The trainers treat the 30 s limit as a
+  truncation and bootstrap through it, and the state has no clock, so to the critic never
+  going is standing forever; the timeout penalty is left out;
 * a collision, if it happens, happens ``--collision-s`` seconds after the decision;
 * the ego standing still is ``v = 0``; driving is at the paper's desired speed (so its
   speed term is 0) and under the product's speed limit; the comfort term is left out.
@@ -15,7 +17,7 @@ These are closed forms of geometric sums, checked against the summed series in
 ``tests/test_reward.py``.
 
     scripts/in_env.sh python scripts/reward_stakes.py            # the table, as Markdown
-    scripts/in_env.sh python scripts/reward_stakes.py --gamma 1  # undiscounted
+    scripts/in_env.sh python scripts/reward_stakes.py --product-collision -1500
 """
 
 from __future__ import annotations
@@ -45,30 +47,34 @@ def stakes(reward: RewardConfig, gamma: float, pass_s: float, wait_s: float,
     """Return the discounted stakes of going now against waiting under ``reward``.
 
     Keys: ``go`` (the return of going now and passing after ``pass_s``), ``wait`` (waiting
-    ``wait_s`` standing, then the same drive), ``timeout`` (standing until the limit),
-    ``collision`` (a collision ``collision_s`` after the decision, the time cost paid until
-    then), the gains ``gain_wait = go - wait`` and ``gain_timeout = go - timeout``, and the
-    break-even risks ``breakeven_wait`` and ``breakeven_timeout``: the collision
-    probability ``p`` at which ``(1 - p) go + p collision`` equals the alternative.
+    ``wait_s`` standing, then the same drive), ``never`` (standing forever: the critic's
+    value of never going, as it bootstraps through the time limit), ``collision`` (a
+    collision ``collision_s`` after the decision, the time cost paid until then), the gains
+    ``gain_wait = go - wait`` and ``gain_never = go - never``, and the break-even risks
+    ``breakeven_wait`` and ``breakeven_never``: the collision probability ``p`` at which
+    ``(1 - p) go + p collision`` equals the alternative. A terminal reward comes with the
+    last step's reward: after ``n`` steps it is discounted by ``gamma ** (n - 1)``.
     """
+    if not 0.0 < gamma < 1.0:
+        raise ValueError(f'gamma must be in (0, 1) (the critic bootstraps forever), got {gamma}')
     lim = limits or EpisodeLimits()
     n_pass, n_wait = round(pass_s / lim.dt), round(wait_s / lim.dt)
     n_hit = round(collision_s / lim.dt)
     standing = -reward.time_cost - reward.w_speed          # per step at v = 0
     driving = -reward.time_cost                            # at the desired speed, under the limit
-    go = discounted_sum(driving, 0, n_pass, gamma) + reward.passed * gamma ** n_pass
+    go = discounted_sum(driving, 0, n_pass, gamma) + reward.passed * gamma ** (n_pass - 1)
     wait = (discounted_sum(standing, 0, n_wait, gamma)
             + discounted_sum(driving, n_wait, n_pass, gamma)
-            + reward.passed * gamma ** (n_wait + n_pass))
-    timeout = (discounted_sum(standing, 0, lim.max_steps, gamma)
-               + reward.timeout * gamma ** (lim.max_steps - 1))
-    collision = discounted_sum(driving, 0, n_hit, gamma) + reward.collision * gamma ** n_hit
+            + reward.passed * gamma ** (n_wait + n_pass - 1))
+    never = standing / (1.0 - gamma)
+    collision = (discounted_sum(driving, 0, n_hit, gamma)
+                 + reward.collision * gamma ** (n_hit - 1))
 
     def breakeven(other: float) -> float:
         return (go - other) / (go - collision)
-    return {'go': go, 'wait': wait, 'timeout': timeout, 'collision': collision,
-            'gain_wait': go - wait, 'gain_timeout': go - timeout,
-            'breakeven_wait': breakeven(wait), 'breakeven_timeout': breakeven(timeout)}
+    return {'go': go, 'wait': wait, 'never': never, 'collision': collision,
+            'gain_wait': go - wait, 'gain_never': go - never,
+            'breakeven_wait': breakeven(wait), 'breakeven_never': breakeven(never)}
 
 
 @dataclass
@@ -107,12 +113,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f'gamma {o.gamma:g} per {EpisodeLimits().dt:g} s step; going now passes in '
           f'{o.pass_s:g} s, a collision comes {o.collision_s:g} s after the decision.\n')
     print(f'| reward | collision (discounted) | gain of going over waiting {o.wait_s:g} s '
-          '| break-even risk | gain of going over timing out | break-even risk |')
+          '| break-even risk | gain of going over never going | break-even risk |')
     print('|---|---|---|---|---|---|')
     for name, s in rows.items():
         print(f'| {name} | {s["collision"]:.0f} | {s["gain_wait"]:.2f} | '
-              f'{100 * s["breakeven_wait"]:.3f} % | {s["gain_timeout"]:.2f} | '
-              f'{100 * s["breakeven_timeout"]:.3f} % |')
+              f'{100 * s["breakeven_wait"]:.3f} % | {s["gain_never"]:.2f} | '
+              f'{100 * s["breakeven_never"]:.3f} % |')
     return 0
 
 

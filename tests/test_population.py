@@ -142,6 +142,14 @@ def test_population_of_one_is_the_single_trainer_up_to_rounding(tmp_path):
     run(demo, [0], tmp_path / 'demo')
     assert rows(tmp_path / 'demo_single' / 'progress.csv') == \
         rows(tmp_path / 'demo' / 's0' / 'progress.csv')
+    # Behind the gate: the same episodes too, and not those of the ungated run.
+    gated = replace(demo, train_gate=True)
+    Trainer(gated, tmp_path / 'gated_single', tensorboard=False).train(progress=False)
+    run(gated, [0], tmp_path / 'gated')
+    assert rows(tmp_path / 'gated_single' / 'progress.csv') == \
+        rows(tmp_path / 'gated' / 's0' / 'progress.csv')
+    assert rows(tmp_path / 'gated_single' / 'progress.csv') != \
+        rows(tmp_path / 'demo_single' / 'progress.csv')
     white = replace(ou, ddpg=replace(ou.ddpg, exploration_correlation_s=0.0))
     Trainer(white, tmp_path / 'white', tensorboard=False).train(progress=False)
     assert rows(tmp_path / 'ou_single' / 'progress.csv') != \

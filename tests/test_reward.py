@@ -195,11 +195,11 @@ def test_reward_stakes_are_the_summed_series():
     # By hand: going costs the time of 80 steps; waiting 30 more; a collision after 30.
     assert s['go'] == pytest.approx(sum(-0.1 * g ** i for i in range(80)))
     assert s['wait'] == pytest.approx(sum(-0.1 * g ** i for i in range(110)))
-    assert s['timeout'] == pytest.approx(sum(-0.1 * g ** i for i in range(300))
-                                         - 20.0 * g ** 299)
+    assert s['never'] == pytest.approx(sum(-0.1 * g ** i for i in range(20_000)))
+    # The collision is the reward of the 30th step: discounted by g ** 29.
     assert s['collision'] == pytest.approx(sum(-0.1 * g ** i for i in range(30))
-                                           - 20_000 * g ** 30)
-    for alt in ('wait', 'timeout'):
+                                           - 20_000 * g ** 29)
+    for alt in ('wait', 'never'):
         p = s[f'breakeven_{alt}']
         assert 0 < p < 1
         assert (1 - p) * s['go'] + p * s['collision'] == pytest.approx(s[alt])
@@ -208,3 +208,8 @@ def test_reward_stakes_are_the_summed_series():
     assert paper['go'] == 0.0
     assert paper['wait'] == pytest.approx(-sum(g ** i for i in range(30)))
     assert paper['breakeven_wait'] > 100 * s['breakeven_wait']
+    with pytest.raises(ValueError, match='gamma must be in'):
+        st.stakes(PRODUCT_REWARD, 1.0, 8.0, 3.0, 3.0)
+    # The figures the README quotes.
+    assert (100 * paper['breakeven_wait'], 100 * s['breakeven_wait'],
+            100 * s['breakeven_never']) == pytest.approx((3.48, 0.0078, 0.030), abs=5e-3)

@@ -34,7 +34,12 @@ from intersection_sim.tasks import TrafficTask
 from tmaml_planner.checkpoint import load_checkpoint
 from tmaml_planner.learning.agents import DDPG, Exploration, MAMLConfig, make_agent
 from tmaml_planner.learning.networks import Actor
-from tmaml_planner.learning.sim_training import TrainConfig, config_from_dict, training_sim_config
+from tmaml_planner.learning.sim_training import (
+    TrainConfig,
+    config_from_dict,
+    training_gate,
+    training_sim_config,
+)
 from tmaml_planner.learning.task_adaptation import adapt_policy, gradient_steps, task_data
 from tmaml_planner.metrics import summarize
 from tmaml_planner.rollout import Episode, run_episodes, state_dim, task_episodes
@@ -72,7 +77,8 @@ def run_task(actor: torch.nn.Module, cfg: TrainConfig, task: TrafficTask, js: Se
              sim_config: SimConfig | None = None) -> list[Episode]:
     """Episodes ``js`` of ``task`` driven by ``actor``; with ``noise``, recorded and noisy.
 
-    ``sim_config`` None: the simulator the run trained in (its reward among others).
+    ``sim_config`` None: the simulator the run trained in (its reward among others). A run
+    trained behind the gate (``train_gate``) is adapted and evaluated behind it too.
     """
     sim = sim_config if sim_config is not None else training_sim_config(cfg, None)
     seeds, scenarios = task_episodes([(task, j) for j in js],
@@ -86,7 +92,8 @@ def run_task(actor: torch.nn.Module, cfg: TrainConfig, task: TrafficTask, js: Se
         return noise[0].noisy(a, snaps.episode_indices, noise[1])
 
     return run_episodes(seeds, act, cfg.frames, config=sim, record=noise is not None,
-                        stable_slots=cfg.stable_slots, scenarios=scenarios)
+                        stable_slots=cfg.stable_slots, scenarios=scenarios,
+                        gate=training_gate(cfg))
 
 
 def _period(cfg: TrainConfig) -> float:
