@@ -149,12 +149,12 @@ LEARNING_ALONE = (
 
 # Rows that branch off a stacked row with one more change, compared with that row alone:
 # (label, the stacked row it starts from, change, compared gated). Training behind the gate
-# (added after the baseline's results, before any of its runs): the policy learns what to
-# propose when the gate is part of its environment; it is deployed gated, so the
-# comparison is of both rows behind the gate.
+# (added after the baseline's results, before any of its runs): the whole stack, its
+# warm-up the rule's demonstrations, learning what to propose when the gate is part of its
+# environment. It is deployed gated, so the comparison is of both rows behind the gate.
 LEARNING_BRANCHES = (
-    ('T-DDPG +TD3 +OU +slots +product +yielding +trained behind the gate',
-     'T-DDPG +TD3 +OU +slots +product +varied yielding', (('train_gate', True),), True),
+    ('T-DDPG +TD3 +OU +slots +product +yielding +rule warm-up +trained behind the gate',
+     LEARNING_STEPS[-1][0], (('train_gate', True),), True),
 )
 
 
