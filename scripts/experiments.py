@@ -528,6 +528,53 @@ def cmd_train(preset_name: str, session: RaySession,
     print(f'[train] all runs done in {time.monotonic() - t0:.0f} s', flush=True)
 
 
+def run_status(preset_name: str) -> list[dict[str, Any]]:
+    """Per run of the preset, in grid order: how far it trained and its last test.
+
+    Read from the run folders only (no Ray, nothing loaded): ``trained`` (its policy.pt is
+    written), ``episodes`` (training episodes logged in progress.csv; an interrupted run
+    resumes from its last checkpoint at or below this), and the last deterministic test
+    of tests.csv (its episode, pass and collision rates), None where there is none yet.
+    """
+    preset = make_preset(preset_name)
+    rows = []
+    for run in preset.runs:
+        d = run_dir(preset_name, run)
+        episodes, test = 0, None
+        if (d / 'progress.csv').exists():
+            with (d / 'progress.csv').open() as f:
+                episodes = sum(1 for _ in csv.DictReader(f))
+        if (d / 'tests.csv').exists():
+            with (d / 'tests.csv').open() as f:
+                tests = list(csv.DictReader(f))
+            if tests:
+                test = {'episode': int(tests[-1]['episode']),
+                        'pass_rate': float(tests[-1]['pass_rate']),
+                        'collision_rate': float(tests[-1]['collision_rate'])}
+        rows.append({'run': run.name, 'label': run.label, 'seed': run.seed,
+                     'trained': (d / 'policy.pt').exists(), 'episodes': episodes,
+                     'budget': preset.episodes, 'last_test': test})
+    return rows
+
+
+def cmd_status(preset_name: str) -> None:
+    """Print :func:`run_status` as one line per label, its seeds side by side."""
+    rows = run_status(preset_name)
+    print(f'| label | seeds trained | episodes per seed (of {rows[0]["budget"]}) | '
+          'last test: episode, pass % / collisions % per seed |')
+    print('|---|---|---|---|')
+    for label in dict.fromkeys(r['label'] for r in rows):
+        mine = [r for r in rows if r['label'] == label]
+        tests = ', '.join('-' if r['last_test'] is None else
+                          f'{r["last_test"]["episode"]}: {100 * r["last_test"]["pass_rate"]:.0f}'
+                          f' / {100 * r["last_test"]["collision_rate"]:.0f}' for r in mine)
+        print(f'| {label} | {sum(r["trained"] for r in mine)} of {len(mine)} | '
+              f'{" / ".join(str(r["episodes"]) for r in mine)} | {tests} |')
+    done = sum(r['trained'] for r in rows)
+    print(f'\n{done} of {len(rows)} runs trained; `experiments.py train --preset '
+          f'{preset_name}` trains the rest and resumes the interrupted ones.')
+
+
 def read_tests(path: Path) -> dict[str, np.ndarray]:
     """Columns of a run's tests.csv as float arrays."""
     with path.open() as f:
@@ -1532,7 +1579,9 @@ class Command:
     """Regenerate the results (train the grid, then report), or one of the two steps.
 
     Attributes:
-        command: train (the training runs), report (evaluation, table, figures) or all.
+        command: train (the training runs), report (evaluation, table, figures), all
+            (both), or status (how far each run of the preset has trained and its last
+            test, read from the run folders; starts nothing).
         preset: full (the protocol, DESIGN.md section 5, 0.25 updates per step), cleanrl
             (the same grid at 1 update per step with CleanRL's warm-up share, ablations
             with 3 seeds; populations), learning (issue 10's learning changes at that
@@ -1550,7 +1599,7 @@ class Command:
         seeds: train: only the runs of these seeds (with ``labels``: of those labels).
     """
 
-    command: tyro.conf.Positional[Literal['train', 'report', 'all']]
+    command: tyro.conf.Positional[Literal['train', 'report', 'all', 'status']]
     preset: Literal['full', 'cleanrl', 'learning', 'meta', 'meta-quick', 'quick'] = 'full'
     partial: bool = False
     address: str | None = None
@@ -1562,6 +1611,9 @@ class Command:
 def main(argv: list[str] | None = None) -> None:
     """Parse the command line and run."""
     args = tyro.cli(Command, description=__doc__, args=argv)
+    if args.command == 'status':
+        cmd_status(args.preset)
+        return
     t0 = time.monotonic()
     session = RaySession(args.address, args.num_cpus)
     try:

@@ -164,3 +164,25 @@ def test_learning_figures_follow_the_trained_rows(ex, tmp_path):
     assert all((tmp_path / f).stat().st_size > 0 for f in made)
     curves['DDPG all changes'] = [curve()]
     assert 'learning_models_pass_rate.png' in ex.make_figures(curves, tmp_path, 'learning')
+
+
+def test_status_reads_how_far_each_run_trained(ex, tmp_path, monkeypatch, capsys):
+    """``experiments.py status``: from the run folders alone, in grid order."""
+    monkeypatch.setattr(ex, 'RUNS', tmp_path)
+    runs = ex.make_preset('learning').runs
+    first, second = runs[0], runs[1]
+    d = ex.run_dir('learning', first)
+    d.mkdir(parents=True)
+    (d / 'progress.csv').write_text('episode,return\n1,-5\n2,-4\n3,-3\n')
+    (d / 'tests.csv').write_text('episode,pass_rate,collision_rate\n0,0.0,0.0\n20,0.7,0.1\n')
+    (d / 'policy.pt').write_bytes(b'')
+    rows = ex.run_status('learning')
+    assert [r['run'] for r in rows] == [r.name for r in runs]
+    assert rows[0]['trained'] and rows[0]['episodes'] == 3
+    assert rows[0]['last_test'] == {'episode': 20, 'pass_rate': 0.7, 'collision_rate': 0.1}
+    assert rows[1]['run'] == second.name and not rows[1]['trained']
+    assert rows[1]['episodes'] == 0 and rows[1]['last_test'] is None
+    ex.main(['status', '--preset', 'learning'])
+    out = capsys.readouterr().out
+    assert f'| {first.label} | 1 of 3 | 3 / 0 / 0 | 20: 70 / 10, -, - |' in out
+    assert f'1 of {len(runs)} runs trained' in out
