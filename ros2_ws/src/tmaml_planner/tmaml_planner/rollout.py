@@ -187,7 +187,8 @@ def run_episodes(seeds: Sequence[int], policy: BatchPolicy, k: int, *,
     return [e for e in out if e is not None]
 
 
-def _episode(seed: int, m: dict, traj: list, nveh: int, layout: str, vetoes: int) -> Episode:
+def _episode(seed: int, m: dict, traj: list, nveh: int, layout: str,
+             vetoes: int = 0) -> Episode:
     ep = Episode(seed=seed, outcome=int(m['outcome']), steps=int(m['steps']),
                  duration=float(m['duration']), episode_return=float(m['return']),
                  min_ttc=float(m['min_ttc']), max_abs_jerk=float(m['max_abs_jerk']),
