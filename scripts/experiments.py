@@ -34,6 +34,7 @@ import tyro
 
 from tmaml_planner.evaluation import (
     BANKS,
+    CHECK_BANKS,
     EARLY_TESTS,
     STRESS_BANKS,
     TEST_BANKS,
@@ -918,8 +919,7 @@ def learning_targets(root: Path, trained: Sequence[Run], session: RaySession,
                       key=lambda pair: (gated_selection_key if gated else selection_key)(
                           pair[1]))
     scored, gated_scored = ranked(False), ranked(True)
-    best, best_val = scored[0]
-    gbest, gbest_val = gated_scored[0]
+    best, gbest = scored[0][0], gated_scored[0][0]
     chosen = f'{best.label}, seed {best.seed}'
     gchosen = f'{gbest.label}, seed {gbest.seed}'
     policies = [(chosen, str(root / best.name / 'policy.pt'), root / best.name)]
@@ -927,7 +927,7 @@ def learning_targets(root: Path, trained: Sequence[Run], session: RaySession,
         policies.append((gchosen, str(root / gbest.name / 'policy.pt'), root / gbest.name))
     policies.append(('Rule-based (tuned)', 'rule_tuned', root / 'rule_tuned'))
     jobs, where = [], []
-    for name in (*TEST_BANKS, *STRESS_BANKS):
+    for name in CHECK_BANKS:
         for gated in (False, True):
             for label, spec, folder in policies:
                 suffix = '_gated' if gated else ''
@@ -979,14 +979,15 @@ def learning_targets(root: Path, trained: Sequence[Run], session: RaySession,
                 'met': get(label, name, True)['collision_rate'] == 0.0}
                for label, *_ in policies[:-1] for name in STRESS_BANKS]
 
-    def selected(run: Run, v: dict[str, Any], order: list[tuple[Run, dict[str, Any]]],
+    def selected(order: list[tuple[Run, dict[str, Any]]],
                  key: Callable[[dict[str, Any]], tuple[float, ...]]) -> dict[str, Any]:
+        run, v = order[0]
         return {'run': run.name, 'label': run.label, 'seed': run.seed,
                 'validation': {k: v[k] for k in DELTA_KEYS},
                 'ranking': [{'run': r.name, 'key': [None if math.isinf(x) else x
                                                     for x in key(s)]} for r, s in order]}
-    return {'selected': selected(best, best_val, scored, selection_key),
-            'selected_gated': selected(gbest, gbest_val, gated_scored, gated_selection_key),
+    return {'selected': selected(scored, selection_key),
+            'selected_gated': selected(gated_scored, gated_selection_key),
             'rows': rows, 'checks': checks}
 
 

@@ -35,8 +35,7 @@ sys.path[:0] = [str(_SRC / 'intersection_sim'), str(_SRC / 'tmaml_planner')]
 
 from tmaml_planner.evaluation import (  # noqa: E402
     BANKS,
-    STRESS_BANKS,
-    TEST_BANKS,
+    CHECK_BANKS,
     evaluate,
     source_fingerprint,
     summary,
@@ -46,7 +45,7 @@ from tmaml_planner.safety_gate import GateConfig, SafetyGate  # noqa: E402
 
 POLICIES = ('rule_based', 'rule_tuned', 'ddpg', 't_ddpg', 't_maml_ddpg')
 # The test banks and the stress banks (tmaml_planner.evaluation.BANKS).
-BANK_NAMES = (*TEST_BANKS, *STRESS_BANKS)
+BANK_NAMES = CHECK_BANKS
 CACHE = ROOT / 'runs' / 'gate_eval'
 OUT = ROOT / 'docs' / 'results' / 'gate'
 KEYS = ('scenarios', 'pass_rate', 'collision_rate', 'timeout_rate', 'collision_rate_upper95',

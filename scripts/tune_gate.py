@@ -51,8 +51,7 @@ sys.path[:0] = [str(_SRC / 'intersection_sim'), str(_SRC / 'tmaml_planner')]
 from intersection_sim.reward import ACTION_MAX  # noqa: E402
 from tmaml_planner.evaluation import (  # noqa: E402
     BANKS,
-    STRESS_BANKS,
-    TEST_BANKS,
+    CHECK_BANKS,
     NamedBank,
     evaluate,
     run_banked,
@@ -67,7 +66,6 @@ MARGIN_AFTER = (0.0, 0.25, 0.5)
 LEARNED = ('ddpg', 't_ddpg', 't_maml_ddpg')
 RUSHER = 'rusher'
 DEFAULT_BANK = 'validation'
-CHECK_BANKS = (*TEST_BANKS, *STRESS_BANKS)
 STRESS_VALIDATION = ('validation-no-yield', 'validation-fast-ego', 'validation-slow-traffic',
                      'validation-late-stop')
 CACHE = ROOT / 'runs' / 'tune_gate'

@@ -102,6 +102,7 @@ BANKS = {
 }
 TEST_BANKS = ('1000', '3000')
 STRESS_BANKS = ('no-yield', 'fast-ego', 'slow-traffic', 'late-stop')
+CHECK_BANKS = (*TEST_BANKS, *STRESS_BANKS)     # what a chosen policy is measured on
 # The stress traffics on validation seeds (810000-, 820000-, ...: tuning the gate,
 # scripts/tune_gate.py), so that no stress test bank is looked at while tuning.
 BANKS.update({f'validation-{name}': replace(BANKS[name], first_seed=VALIDATION_BANK_SEED
