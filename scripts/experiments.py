@@ -153,10 +153,30 @@ LEARNING_ALONE = (
 # (added after the baseline's results, before any of its runs): the whole stack, its
 # warm-up the rule's demonstrations, learning what to propose when the gate is part of its
 # environment. It is deployed gated, so the comparison is of both rows behind the gate.
+#
+# The product reward's collision cost sized on discounted returns (added after the results of
+# the first three rows, before any run of it): ``scripts/reward_stakes.py`` shows that under
+# the discount the critic learns, -20,000 makes any risk above about 0.03 % not pay, so the
+# whole stack's critic is asked to resolve risks it cannot tell apart and may wait; -1,500
+# keeps "a 0.5 % risk never pays". It replaces the stack's reward, compared ungated.
 LEARNING_BRANCHES = (
     ('T-DDPG +TD3 +OU +slots +product +yielding +rule warm-up +trained behind the gate',
      LEARNING_STEPS[-1][0], (('train_gate', True),), True),
+    ('T-DDPG +TD3 +OU +slots +product +yielding +rule warm-up +collision cost 1500',
+     LEARNING_STEPS[-1][0], (('reward', 'product_discounted'),), False),
 )
+
+
+def with_changes(overrides: tuple[tuple[str, Any], ...],
+                 change: tuple[tuple[str, Any], ...]) -> tuple[tuple[str, Any], ...]:
+    """Return ``overrides`` with ``change`` applied.
+
+    A key already set keeps its place and takes the new value; a new key is appended. A
+    run's flags then never set a key twice.
+    """
+    new = dict(change)
+    out = tuple((key, new.pop(key, value)) for key, value in overrides)
+    return (*out, *new.items())
 
 
 def learning_runs(seeds: Sequence[int], ep: tuple[tuple[str, Any], ...]) -> list[Run]:
@@ -176,7 +196,7 @@ def learning_runs(seeds: Sequence[int], ep: tuple[tuple[str, Any], ...]) -> list
             stack = stacks[label] = (*stack, *change)
             runs.append(Run('learning', label, 't_ddpg', s, stack))
         for label, base, change, _ in LEARNING_BRANCHES:
-            runs.append(Run('learning', label, 't_ddpg', s, (*stacks[base], *change)))
+            runs.append(Run('learning', label, 't_ddpg', s, with_changes(stacks[base], change)))
         for label, change in LEARNING_ALONE:
             runs.append(Run('learning', label, 't_ddpg', s, (*ep, *change)))
         for label, algorithm in (('T-MAML-DDPG', 't_maml_ddpg'), ('DDPG', 'ddpg')):

@@ -240,8 +240,19 @@ def test_learning_preset_stacks_one_change_per_row() -> None:
     for label, start, change, _ in experiments.LEARNING_BRANCHES:
         assert by_label[label] == {**by_label[start], **dict(change)}
     assert by_label[experiments.LEARNING_BRANCHES[0][0]]['train_gate'] is True
+    # A branch that changes a key the stack already sets replaces it in place: one flag.
+    cost = experiments.LEARNING_BRANCHES[1][0]
+    assert by_label[cost]['reward'] == 'product_discounted'
+    (run,) = [r for r in learning.runs if r.label == cost and r.seed == 0]
+    assert run.train_flags().count('--reward') == 1
+    assert [k for k, _ in run.overrides] == [k for k, _ in
+                                             next(r for r in learning.runs if r.seed == 0 and
+                                                  r.label == experiments.LEARNING_STEPS[-1][0]
+                                                  ).overrides]
+    assert experiments.with_changes((('a', 1), ('b', 2)), (('c', 3), ('a', 4))) == (
+        ('a', 4), ('b', 2), ('c', 3))
     tasks = experiments.plan_tasks(learning.runs, learning.population)
-    assert len(tasks) == 15 and all(len(t) == 3 for t in tasks)
+    assert len(tasks) == 16 and all(len(t) == 3 for t in tasks)
     assert len({r.name for r in learning.runs}) == len(learning.runs)
 
 

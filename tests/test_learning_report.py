@@ -57,11 +57,14 @@ def test_every_change_of_the_grid_is_compared(ex):
     assert all(('T-DDPG', label) in pairs for label in steps[1:])
     # The other models with every change are compared with T-DDPG with every change.
     assert (steps[-1], 'DDPG all changes') in pairs and steps[-1].endswith('rule warm-up')
-    # Training behind the gate is compared with its starting row, both behind the gate.
+    # Training behind the gate is compared with its starting row, both behind the gate;
+    # the discounted collision cost with its starting row, ungated.
     gate_row, start = ex.LEARNING_BRANCHES[0][:2]
     assert (start, gate_row, True) in triples
     assert [t for t in triples if t[2]] == [(start, gate_row, True)]
     assert ex.gated_comparison_labels() == {start, gate_row}
+    cost_row, cost_start = ex.LEARNING_BRANCHES[1][:2]
+    assert (cost_start, cost_row, False) in triples and cost_start == steps[-1]
 
 
 def test_deltas_are_differences_of_seed_means(ex):

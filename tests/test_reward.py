@@ -11,8 +11,10 @@ from intersection_sim.env import IntersectionEnv
 from intersection_sim.geometry import box_corners, boxes_overlap
 from intersection_sim.layout import ROUTE_STRAIGHT, get_layout
 from intersection_sim.reward import (
+    PRODUCT_DISCOUNTED_REWARD,
     PRODUCT_REWARD,
     REWARD_TERMS,
+    REWARDS,
     EpisodeLimits,
     RewardConfig,
     collides,
@@ -213,3 +215,13 @@ def test_reward_stakes_are_the_summed_series():
     # The figures the README quotes.
     assert (100 * paper['breakeven_wait'], 100 * s['breakeven_wait'],
             100 * s['breakeven_never']) == pytest.approx((3.48, 0.0078, 0.030), abs=5e-3)
+    # The product reward sized on discounted returns: a 0.5 % risk still never pays, even
+    # against never going; the risks its critic must resolve are over ten times larger.
+    d = st.stakes(PRODUCT_DISCOUNTED_REWARD, g, 8.0, 3.0, 3.0)
+    assert d['breakeven_never'] < 0.005
+    assert d['breakeven_never'] > 10 * s['breakeven_never']
+    assert d['breakeven_wait'] > 10 * s['breakeven_wait']
+    assert (100 * d['breakeven_wait'], 100 * d['breakeven_never']) == pytest.approx(
+        (0.104, 0.400), abs=5e-3)
+    assert PRODUCT_DISCOUNTED_REWARD == replace(PRODUCT_REWARD, collision=-1500.0)
+    assert REWARDS['product_discounted'] is PRODUCT_DISCOUNTED_REWARD

@@ -71,10 +71,22 @@ PRODUCT_REWARD = RewardConfig(w_speed=0.0, time_cost=0.1, w_over_limit=1.0,
   (``scripts/reward_stakes.py``).
 """
 
+PRODUCT_DISCOUNTED_REWARD = RewardConfig(w_speed=0.0, time_cost=0.1, w_over_limit=1.0,
+                                         collision=-1_500.0, timeout=-20.0)
+"""The product's reward with its collision cost sized on discounted returns (issue 10).
+
+The same terms as :data:`PRODUCT_REWARD`; the collision costs ``-1,500`` instead of
+``-20,000``. Discounted as the critic sees them (0.99 per 0.1 s step), going now instead of
+never going pays up to a collision risk of about 0.40 %, and instead of waiting 3 s up to
+about 0.10 % (``scripts/reward_stakes.py``): a 0.5 % risk still never pays, while the
+critic is asked to resolve risks ten times larger than under ``-20,000`` (0.03 %).
+"""
+
 REWARD_TERMS = ('speed', 'comfort', 'terminal', 'time', 'over_limit')
 """The names of the reward terms, in their order."""
 
-REWARDS = {'paper': RewardConfig(), 'product': PRODUCT_REWARD}
+REWARDS = {'paper': RewardConfig(), 'product': PRODUCT_REWARD,
+           'product_discounted': PRODUCT_DISCOUNTED_REWARD}
 """The rewards by name (``TrainConfig.reward``)."""
 
 

@@ -81,7 +81,9 @@ class TrainConfig:
             in the policy checkpoint, so the planner stacks its states the same way.
         reward: the reward trained on, a name of ``intersection_sim.reward.REWARDS``:
             ``paper`` (the simulator's as configured) or ``product``
-            (:data:`~intersection_sim.reward.PRODUCT_REWARD`: time under a speed limit).
+            (:data:`~intersection_sim.reward.PRODUCT_REWARD`: time under a speed limit) or
+            ``product_discounted`` (the same with a collision cost sized on discounted
+            returns, :data:`~intersection_sim.reward.PRODUCT_DISCOUNTED_REWARD`).
             The test curve's returns are under the same reward.
         yield_share: ``(lo, hi)``: train on traffic whose share of yielding drivers is
             drawn per episode from this range (``ScenarioConfig.yield_share``; the test
