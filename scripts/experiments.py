@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import hashlib
 import json
 import logging
 import math
@@ -25,7 +26,7 @@ import sys
 import time
 import traceback
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -62,11 +63,21 @@ T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8
         9: 2.262}
 
 
+def gate_of(overrides: tuple[tuple[str, Any], ...]) -> tuple[tuple[str, Any], ...]:
+    """Return the ``gate.*`` overrides as (``GateConfig`` field, value) pairs."""
+    return tuple((key.partition('.')[2], value) for key, value in overrides
+                 if key.startswith('gate.'))
+
+
 def _name_value(value: Any) -> str:
     """Write a value as it appears in a run's folder name: ``true``, ``0_01``, ``32x32``."""
     if isinstance(value, tuple):
         return 'x'.join(map(str, value))
     return str(value).lower()
+
+
+NAME_LIMIT = 255
+"""Longest run folder name: the usual file-system limit (bytes; the names are ASCII)."""
 
 
 @dataclass(frozen=True)
@@ -81,10 +92,29 @@ class Run:
 
     @property
     def name(self) -> str:
-        """Folder name, e.g. ``t_maml_ddpg-episodes2000-maml_first_ordertrue-s0``."""
+        """Folder name, e.g. ``t_maml_ddpg-episodes2000-maml_first_ordertrue-s0``.
+
+        A name longer than :data:`NAME_LIMIT` keeps the first part of its overrides and
+        ends with a digest of all of them, so it stays unique; the folder's config.json
+        has the whole configuration.
+        """
         extra = ''.join(f'-{key}{_name_value(value)}'.replace('.', '_')
                         for key, value in self.overrides)
-        return f'{self.algorithm}{extra}-s{self.seed}'
+        name = f'{self.algorithm}{extra}-s{self.seed}'
+        if len(name) <= NAME_LIMIT:
+            return name
+        digest = hashlib.sha256(extra.encode()).hexdigest()[:12]
+        keep = NAME_LIMIT - len(f'{self.algorithm}--{digest}-s{self.seed}')
+        return f'{self.algorithm}{extra[:keep].rstrip("-_")}-{digest}-s{self.seed}'
+
+    @property
+    def gate(self) -> tuple[tuple[str, Any], ...]:
+        """The gate this run is deployed behind.
+
+        Its training gate's parameters that differ from the planner node's defaults (its
+        ``gate.*`` overrides); () for the defaults.
+        """
+        return gate_of(self.overrides)
 
     def train_flags(self) -> list[str]:
         """Return the overrides as train flags: `--k 2`, `--maml.first-order`, `--maml.no-...`."""
@@ -164,7 +194,19 @@ LEARNING_BRANCHES = (
      LEARNING_STEPS[-1][0], (('train_gate', True),), True),
     ('T-DDPG +TD3 +OU +slots +product +yielding +rule warm-up +collision cost 1500',
      LEARNING_STEPS[-1][0], (('reward', 'product_discounted'),), False),
+    # Behind the gate scripts/tune_gate.py chose on validation banks (0 s / 0 s margins; the
+    # planner node's default stays 1 s / 0.5 s). Compared with the whole stack, both behind
+    # that gate. Added before any run of it, after the first gate-trained results.
+    ('T-DDPG +TD3 +OU +slots +product +yielding +rule warm-up +trained behind the 0 s / 0 s '
+     'gate', LEARNING_STEPS[-1][0],
+     (('train_gate', True), ('gate.margin_before', 0.0), ('gate.margin_after', 0.0)), True),
 )
+
+
+def branch_gate(label: str) -> tuple[tuple[str, Any], ...]:
+    """Return the gate changes (as :attr:`Run.gate`) of a branch row; () for other rows."""
+    return next((gate_of(change) for name, _, change, _ in LEARNING_BRANCHES
+                 if name == label), ())
 
 
 def with_changes(overrides: tuple[tuple[str, Any], ...],
@@ -613,22 +655,28 @@ def mean_ci(x: list[float]) -> tuple[float, float, float]:
     return m, m - h, m + h
 
 
-def gated_comparison_evals(preset_name: str, trained: Sequence[Run],
-                           session: RaySession) -> dict[str, list[dict[str, Any]]]:
-    """Per label of a gated comparison, its trained seeds' gated summaries on the 1000 bank.
+def gated_comparison_evals(preset_name: str, trained: Sequence[Run], session: RaySession
+                           ) -> dict[tuple[str, str], tuple[list[dict[str, Any]], ...]]:
+    """Per gated comparison (before, after), both rows' gated summaries on the 1000 bank.
 
-    The same jobs (and cache files) as :func:`learning_targets`' gated runs on that bank.
+    Both rows are behind the same gate: the one the ``after`` row trained behind
+    (:attr:`Run.gate`). The same jobs (and cache files) as :func:`learning_targets`' gated
+    runs on that bank.
     """
-    wanted = gated_comparison_labels()
-    runs = [r for r in trained if r.label in wanted]
     name = TEST_BANKS[0]
-    jobs = [EvalJob(r.label, str(run_dir(preset_name, r) / 'policy.pt'),
-                    tuple(BANKS[name].seeds()),
-                    run_dir(preset_name, r) / f'eval_{name}_gated.json', gated=True)
-            for r in runs]
-    out: dict[str, list[dict[str, Any]]] = {}
-    for r, s in zip(runs, evaluate_jobs(jobs, session), strict=True):
-        out.setdefault(r.label, []).append(s)
+    out: dict[tuple[str, str], tuple[list[dict[str, Any]], ...]] = {}
+    for before, after, gated in learning_comparisons():
+        gate = next((r.gate for r in trained if r.label == after), None)
+        if not gated or gate is None:
+            continue
+        sides = [[r for r in trained if r.label == label] for label in (before, after)]
+        jobs = [EvalJob(r.label, str(run_dir(preset_name, r) / 'policy.pt'),
+                        tuple(BANKS[name].seeds()),
+                        gated_cache(run_dir(preset_name, r), name, gate), gated=True,
+                        gate=gate)
+                for side in sides for r in side]
+        got = evaluate_jobs(jobs, session)
+        out[(before, after)] = (got[:len(sides[0])], got[len(sides[0]):])
     return out
 
 
@@ -711,7 +759,8 @@ class EvalJob:
 
     ``traffic``: the name of a bank in ``tmaml_planner.evaluation.BANKS`` whose traffic the
     seeds are driven in (a stress bank's); None: the default traffic. ``gated``: every
-    action through the safety gate (its default parameters, as planner_node runs it).
+    action through the safety gate, with its default parameters (as planner_node runs it)
+    changed by ``gate`` (``GateConfig`` field, value pairs: a run's :attr:`Run.gate`).
     """
 
     label: str
@@ -720,6 +769,7 @@ class EvalJob:
     cache: Path
     traffic: str | None = None
     gated: bool = False
+    gate: tuple[tuple[str, Any], ...] = ()
 
 
 def cache_key(job: EvalJob, code: str) -> dict[str, Any]:
@@ -739,19 +789,40 @@ def cache_key(job: EvalJob, code: str) -> dict[str, Any]:
         key['traffic'] = BANKS[job.traffic].changes()
     if job.gated:
         key['gated'] = True
+        if job.gate:
+            key['gate'] = dict(job.gate)
     return key
 
 
+def gated_cache(folder: Path, bank_name: str, gate: tuple[tuple[str, Any], ...]) -> Path:
+    """Cache file of a gated evaluation on a bank, behind the gate with ``gate``'s changes."""
+    extra = ''.join(f'-{key}{_name_value(value)}'.replace('.', '_') for key, value in gate)
+    return folder / f'eval_{bank_name}_gated{extra}.json'
+
+
+def gate_margins(gate: tuple[tuple[str, Any], ...]) -> str:
+    """Return a gate's margins, before / after (``1 s / 0.5 s`` for the defaults)."""
+    from tmaml_planner.safety_gate import GateConfig
+    g = replace(GateConfig(), **dict(gate))
+    return f'{g.margin_before:g} s / {g.margin_after:g} s'
+
+
+def gate_text(gate: tuple[tuple[str, Any], ...]) -> str:
+    """How a table names a gate: 'on', or with its margins when they are not the defaults."""
+    return f'on, {gate_margins(gate)}' if gate else 'on'
+
+
 def eval_task(label: str, policy: str, seeds: Sequence[int], traffic: str | None = None,
-              gated: bool = False) -> dict[str, Any]:
+              gated: bool = False, gate: tuple[tuple[str, Any], ...] = ()) -> dict[str, Any]:
     """Body of one Ray evaluation task: the summary of ``policy`` on ``seeds``."""
     import torch
 
-    from tmaml_planner.safety_gate import SafetyGate
+    from tmaml_planner.safety_gate import GateConfig, SafetyGate
     torch.set_num_threads(EVAL_TASK_CPUS)
     config = None if traffic is None else BANKS[traffic].config()
     s = summary(label, evaluate(policy, list(seeds), config=config,
-                                gate=SafetyGate() if gated else None))
+                                gate=SafetyGate(replace(GateConfig(), **dict(gate)))
+                                if gated else None))
     return dict(s, torch_threads=torch.get_num_threads())
 
 
@@ -776,7 +847,7 @@ def evaluate_jobs(jobs: Sequence[EvalJob], session: RaySession) -> list[dict[str
     if todo:
         task = session.remote(eval_task, num_cpus=EVAL_TASK_CPUS)
         refs = [task.remote(jobs[i].label, jobs[i].policy, jobs[i].seeds, jobs[i].traffic,
-                            jobs[i].gated) for i in todo]
+                            jobs[i].gated, jobs[i].gate) for i in todo]
         for j, s in session.wait_all(refs):
             i = todo[j]
             s.pop('torch_threads', None)
@@ -881,31 +952,28 @@ def learning_comparisons() -> list[tuple[str, str, bool]]:
     return pairs
 
 
-def gated_comparison_labels() -> set[str]:
-    """Labels whose runs the report also evaluates behind the gate on the largest bank."""
-    return {label for before, after, gated in learning_comparisons() if gated
-            for label in (before, after)}
-
-
 def learning_deltas(evals: dict[str, dict[int, list[dict[str, Any]]]],
                     bank_size: int = 1000,
-                    gated_evals: dict[str, list[dict[str, Any]]] | None = None
-                    ) -> list[dict[str, Any]]:
+                    gated_evals: dict[tuple[str, str], tuple[list[dict[str, Any]], ...]]
+                    | None = None) -> list[dict[str, Any]]:
     """Per comparison with both sides trained: what the change did on the bank, per metric.
 
-    A gated comparison compares both rows behind the gate (``gated_evals``: per label, the
-    seeds' gated summaries on the bank).
+    A gated comparison compares both rows behind the same gate (``gated_evals``: per
+    (before, after), the two rows' seeds' gated summaries on the bank,
+    :func:`gated_comparison_evals`).
     """
     rows = []
     for before, after, gated in learning_comparisons():
         if gated:
-            a, b = ((gated_evals or {}).get(label) for label in (before, after))
+            a, b = (gated_evals or {}).get((before, after), (None, None))
         else:
             a, b = evals.get(before, {}).get(bank_size), evals.get(after, {}).get(bank_size)
         if not a or not b:
             continue
         row: dict[str, Any] = {'before': before, 'after': after, 'bank': bank_size,
                                'gated': gated, 'seeds': [len(a), len(b)]}
+        if gated:
+            row['gate'] = dict(branch_gate(after))
         for key in DELTA_KEYS:
             va = [x[key] for x in a if x.get(key) is not None]
             vb = [x[key] for x in b if x.get(key) is not None]
@@ -919,21 +987,24 @@ def learning_targets(root: Path, trained: Sequence[Run], session: RaySession,
     """Select the best learned runs on the validation bank and measure them against the targets.
 
     Every trained run (its folder under ``root``) is evaluated on the validation bank
-    (seeds no test bank shares), ungated and gated. The run ranked first ungated by
+    (seeds no test bank shares), ungated and gated (each behind the gate it trained behind,
+    :attr:`Run.gate`; the planner node's by default). The run ranked first ungated by
     :func:`selection_key` is the best learned policy; the run ranked first gated by
     :func:`gated_selection_key` is the best gated one (it may be the same run). They and
     the tuned rule are then evaluated, ungated and gated, on the two test banks and the
-    four stress banks. The ungated targets are checked on the first; the gated ones
-    (0 collisions, the time cut, 0 collisions on every stress bank) on both.
+    four stress banks (the rule behind each of their gates). The ungated targets are
+    checked on the first; the gated ones (0 collisions, the time cut, 0 collisions on every
+    stress bank) on both. A row's ``gate`` names the gate's changed parameters.
     ``banks``: the banks by name (default ``BANKS``; a test passes smaller ones).
     """
     banks = BANKS if banks is None else banks
     val = banks['validation']
 
     def ranked(gated: bool) -> list[tuple[Run, dict[str, Any]]]:
-        suffix = '_gated' if gated else ''
         jobs = [EvalJob(r.label, str(root / r.name / 'policy.pt'), tuple(val.seeds()),
-                        root / r.name / f'eval_validation{suffix}.json', gated=gated)
+                        gated_cache(root / r.name, 'validation', r.gate) if gated
+                        else root / r.name / 'eval_validation.json', gated=gated,
+                        gate=r.gate if gated else ())
                 for r in trained]
         return sorted(zip(trained, evaluate_jobs(jobs, session), strict=True),
                       key=lambda pair: (gated_selection_key if gated else selection_key)(
@@ -942,30 +1013,36 @@ def learning_targets(root: Path, trained: Sequence[Run], session: RaySession,
     best, gbest = scored[0][0], gated_scored[0][0]
     chosen = f'{best.label}, seed {best.seed}'
     gchosen = f'{gbest.label}, seed {gbest.seed}'
-    policies = [(chosen, str(root / best.name / 'policy.pt'), root / best.name)]
+    # (label, spec, folder, the gates it is measured behind)
+    policies = [(chosen, str(root / best.name / 'policy.pt'), root / best.name, [best.gate])]
     if gbest.name != best.name:
-        policies.append((gchosen, str(root / gbest.name / 'policy.pt'), root / gbest.name))
-    policies.append(('Rule-based (tuned)', 'rule_tuned', root / 'rule_tuned'))
+        policies.append((gchosen, str(root / gbest.name / 'policy.pt'), root / gbest.name,
+                         [gbest.gate]))
+    rule_gates = list(dict.fromkeys(gates[0] for *_, gates in policies))
+    policies.append(('Rule-based (tuned)', 'rule_tuned', root / 'rule_tuned', rule_gates))
     jobs, where = [], []
     for name in CHECK_BANKS:
         for gated in (False, True):
-            for label, spec, folder in policies:
-                suffix = '_gated' if gated else ''
-                # A test bank's traffic is the default one: the same job (and cache file)
-                # as the main table's evaluation on it.
-                jobs.append(EvalJob(label, spec, tuple(banks[name].seeds()),
-                                    folder / f'eval_{name}{suffix}.json',
-                                    traffic=name if banks[name].changes() else None,
-                                    gated=gated))
-                where.append((label, name, gated))
-    rows = [{'policy': label, 'bank': name, 'gated': gated,
+            for label, spec, folder, gates in policies:
+                for gate in gates if gated else [()]:
+                    # A test bank's traffic is the default one: the same job (and cache
+                    # file) as the main table's evaluation on it.
+                    jobs.append(EvalJob(label, spec, tuple(banks[name].seeds()),
+                                        gated_cache(folder, name, gate) if gated
+                                        else folder / f'eval_{name}.json',
+                                        traffic=name if banks[name].changes() else None,
+                                        gated=gated, gate=gate))
+                    where.append((label, name, gated, gate))
+    rows = [{'policy': label, 'bank': name, 'gated': gated, 'gate': dict(gate),
              **{k: s[k] for k in ('scenarios', 'pass_rate', 'collision_rate', 'timeout_rate',
                                   'collision_rate_upper95', 'mean_time_to_pass_s',
                                   'mean_episode_time_s', 'mean_min_ttc_s', 'mean_max_abs_jerk',
                                   'vetoes_per_episode')}}
-            for (label, name, gated), s in zip(where, evaluate_jobs(jobs, session), strict=True)]
+            for (label, name, gated, gate), s in zip(where, evaluate_jobs(jobs, session),
+                                                     strict=True)]
 
     def get(label: str, name: str, gated: bool) -> dict[str, Any]:
+        # A chosen run is measured behind one gate; the rule's ungated row is unique.
         return next(r for r in rows
                     if (r['policy'], r['bank'], r['gated']) == (label, name, gated))
 
@@ -1498,7 +1575,10 @@ def learning_markdown(results: dict[str, Any]) -> list[str]:
     if not results['ablation']:
         lines.append('| (no comparison has both rows trained yet) | | | | | | |')
     for r in results['ablation']:
-        gate = ' (both behind the gate)' if r.get('gated') else ''
+        gate = ''
+        if r.get('gated'):
+            g = tuple(r.get('gate', {}).items())
+            gate = f' (both behind the {gate_margins(g)} gate)' if g else ' (both behind the gate)'
         lines.append(f'| {r["before"]} | {r["after"]}{gate} | {r["seeds"][0]} / {r["seeds"][1]} | '
                      f'{_fmt_delta(r["pass_rate"], 100)} | '
                      f'{_fmt_delta(r["collision_rate"], 100)} | '
@@ -1535,7 +1615,8 @@ def learning_markdown(results: dict[str, Any]) -> list[str]:
                                       else f'{100 * x:.2f} %')
     for r in t['rows']:
         hits = round(r['collision_rate'] * r['scenarios'])
-        lines.append(f'| {r["policy"]} | {r["bank"]} | {"on" if r["gated"] else "off"} | '
+        gate = gate_text(tuple(r.get('gate', {}).items())) if r['gated'] else 'off'
+        lines.append(f'| {r["policy"]} | {r["bank"]} | {gate} | '
                      f'{100 * r["pass_rate"]:.1f} | {hits} ({100 * r["collision_rate"]:.1f} %, '
                      f'upper {100 * r["collision_rate_upper95"]:.2f} %) | '
                      f'{100 * r["timeout_rate"]:.1f} | {num(r["mean_time_to_pass_s"])} | '

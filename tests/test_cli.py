@@ -13,7 +13,7 @@ import re
 import subprocess
 import sys
 from collections.abc import Callable, Sequence
-from dataclasses import MISSING, fields, is_dataclass
+from dataclasses import MISSING, fields, is_dataclass, replace
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -252,8 +252,19 @@ def test_learning_preset_stacks_one_change_per_row() -> None:
     assert experiments.with_changes((('a', 1), ('b', 2)), (('c', 3), ('a', 4))) == (
         ('a', 4), ('b', 2), ('c', 3))
     tasks = experiments.plan_tasks(learning.runs, learning.population)
-    assert len(tasks) == 16 and all(len(t) == 3 for t in tasks)
+    assert len(tasks) == 17 and all(len(t) == 3 for t in tasks)
     assert len({r.name for r in learning.runs}) == len(learning.runs)
+    # Folder names fit the file system; a name only as long as the limit is kept whole.
+    assert all(len(r.name) <= experiments.NAME_LIMIT == 255 for r in learning.runs)
+    whole = [r for r in learning.runs if r.label == experiments.LEARNING_BRANCHES[0][0]][0]
+    assert whole.name.endswith('-warmup_policyrule_tuned-train_gatetrue-s0')
+    (long,) = [r for r in learning.runs if r.seed == 1 and r.label ==
+               experiments.LEARNING_BRANCHES[2][0]]
+    assert len(long.name) > 240 and long.name.startswith('t_ddpg-episodes2000-')
+    assert '--' not in long.name
+    assert long.name.endswith('-s1') and long.name[:-3] == replace(long, seed=0).name[:-3]
+    assert replace(long, overrides=long.overrides[:-1] + (('gate.margin_after', 0.25),)
+                   ).name != long.name
 
 
 PYTHON_M_HELP = [

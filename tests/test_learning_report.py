@@ -57,14 +57,15 @@ def test_every_change_of_the_grid_is_compared(ex):
     assert all(('T-DDPG', label) in pairs for label in steps[1:])
     # The other models with every change are compared with T-DDPG with every change.
     assert (steps[-1], 'DDPG all changes') in pairs and steps[-1].endswith('rule warm-up')
-    # Training behind the gate is compared with its starting row, both behind the gate;
-    # the discounted collision cost with its starting row, ungated.
-    gate_row, start = ex.LEARNING_BRANCHES[0][:2]
-    assert (start, gate_row, True) in triples
-    assert [t for t in triples if t[2]] == [(start, gate_row, True)]
-    assert ex.gated_comparison_labels() == {start, gate_row}
-    cost_row, cost_start = ex.LEARNING_BRANCHES[1][:2]
+    # Training behind a gate is compared with its starting row, both behind that gate; the
+    # discounted collision cost with its starting row, ungated.
+    (gate_row, start), (cost_row, cost_start), (tuned_row, tuned_start) = (
+        b[:2] for b in ex.LEARNING_BRANCHES)
+    assert [t for t in triples if t[2]] == [(start, gate_row, True),
+                                            (tuned_start, tuned_row, True)]
     assert (cost_start, cost_row, False) in triples and cost_start == steps[-1]
+    assert ex.branch_gate(gate_row) == () and ex.branch_gate(steps[-1]) == ()
+    assert ex.branch_gate(tuned_row) == (('margin_before', 0.0), ('margin_after', 0.0))
 
 
 def test_deltas_are_differences_of_seed_means(ex):
@@ -85,12 +86,18 @@ def test_deltas_are_differences_of_seed_means(ex):
     assert r['mean_episode_time_s'] is None
     # A gated comparison uses the gated summaries, never the ungated ones.
     gate_row, start = ex.LEARNING_BRANCHES[0][:2]
-    evals[start] = evals[gate_row] = {1000: [s(0.5, 0.5)]}
+    tuned_row = ex.LEARNING_BRANCHES[2][0]
+    evals[start] = evals[gate_row] = evals[tuned_row] = {1000: [s(0.5, 0.5)]}
     assert gate_row not in [r['after'] for r in ex.learning_deltas(evals)]
-    gated = {start: [s(0.90, 0.0), s(0.80, 0.0)], gate_row: [s(0.99, 0.0), s(0.97, 0.0)]}
-    rows = [r for r in ex.learning_deltas(evals, gated_evals=gated) if r['after'] == gate_row]
-    assert len(rows) == 1 and rows[0]['gated'] and rows[0]['seeds'] == [2, 2]
-    assert rows[0]['pass_rate'][0] == pytest.approx(0.13)
+    gated = {(start, gate_row): ([s(0.90, 0.0), s(0.80, 0.0)], [s(0.99, 0.0), s(0.97, 0.0)]),
+             (start, tuned_row): ([s(0.5, 0.0)], [s(0.6, 0.0)])}
+    rows = {r['after']: r for r in ex.learning_deltas(evals, gated_evals=gated)
+            if r['gated']}
+    assert set(rows) == {gate_row, tuned_row}
+    assert rows[gate_row]['seeds'] == [2, 2] and rows[gate_row]['gate'] == {}
+    assert rows[gate_row]['pass_rate'][0] == pytest.approx(0.13)
+    assert rows[tuned_row]['gate'] == {'margin_before': 0.0, 'margin_after': 0.0}
+    assert rows[tuned_row]['pass_rate'][0] == pytest.approx(0.1)
 
 
 def test_gated_selection_prefers_collisions_then_episode_time(ex):
@@ -189,3 +196,75 @@ def test_status_reads_how_far_each_run_trained(ex, tmp_path, monkeypatch, capsys
     out = capsys.readouterr().out
     assert f'| {first.label} | 1 of 3 | 3 / 0 / 0 | 20: 70 / 10, -, - |' in out
     assert f'1 of {len(runs)} runs trained' in out
+
+
+def test_a_run_is_measured_behind_the_gate_it_trained_behind(ex, tmp_path, monkeypatch):
+    """Selection, targets and gated comparisons evaluate a run behind its own gate."""
+    from dataclasses import replace
+
+    from tmaml_planner.safety_gate import GateConfig
+    tuned_row, start = ex.LEARNING_BRANCHES[2][:2]
+    runs = {r.label: r for r in ex.make_preset('learning').runs if r.seed == 0}
+    plain, tuned = runs[start], runs[tuned_row]
+    zero = (('margin_before', 0.0), ('margin_after', 0.0))
+    assert plain.gate == () and tuned.gate == zero
+    for r in (plain, tuned):
+        (tmp_path / r.name).mkdir()
+        (tmp_path / r.name / 'policy.pt').write_bytes(r.name.encode())
+    assert tuned.train_flags()[-4:] == ['--gate.margin-before', '0.0',
+                                        '--gate.margin-after', '0.0']
+    seen = []
+
+    def fake(jobs, session):
+        seen.extend(jobs)
+        out = []
+        for j in jobs:
+            if not j.gated:
+                c = 0.2 if j.label == tuned_row or tuned.name in j.policy else 0.001
+                out.append({'pass_rate': 1 - c, 'collision_rate': c,
+                            'mean_time_to_pass_s': 10.0, 'mean_episode_time_s': 10.0})
+            else:
+                t = 8.0 if j.gate else 12.0
+                out.append({'pass_rate': 1.0, 'collision_rate': 0.0,
+                            'mean_time_to_pass_s': t, 'mean_episode_time_s': t})
+            out[-1].update(scenarios=3, timeout_rate=0.0, collision_rate_upper95=1.0,
+                           mean_min_ttc_s=2.0, mean_max_abs_jerk=20.0, vetoes_per_episode=0.0)
+        return out
+    monkeypatch.setattr(ex, 'evaluate_jobs', fake)
+    small = {name: replace(b, size=3) for name, b in BANKS.items()}
+    targets = ex.learning_targets(tmp_path, [plain, tuned], None, banks=small)
+    assert targets['selected']['run'] == plain.name
+    assert targets['selected_gated']['run'] == tuned.name
+    gated_jobs = [j for j in seen if j.gated]
+    for j in gated_jobs:
+        if tuned.name in j.policy:
+            assert j.gate == zero
+            assert j.cache.name.endswith('_gated-margin_before0_0-margin_after0_0.json')
+        elif plain.name in j.policy:
+            assert j.gate == () and j.cache.name.endswith('_gated.json')
+    # The rule is measured behind both chosen runs' gates; the keys tell them apart.
+    rule_gates = {j.gate for j in gated_jobs if j.policy == 'rule_tuned'}
+    assert rule_gates == {(), zero}
+    key = ex.cache_key(next(j for j in gated_jobs if j.gate), 'code')
+    assert key['gate'] == {'margin_before': 0.0, 'margin_after': 0.0}
+    assert 'gate' not in ex.cache_key(next(j for j in gated_jobs if not j.gate), 'code')
+    label = f'{tuned_row}, seed 0'
+    rows = [r for r in targets['rows'] if r['policy'] == label and r['gated']]
+    assert len(rows) == 6 and all(r['gate'] == dict(zero) for r in rows)
+    checks = [c for c in targets['checks'] if c['policy'] == label]
+    assert all(c['met'] for c in checks) and len(checks) == 2 * 2 + 4
+    text = '\n'.join(ex.learning_markdown({'ablation': [], 'targets': targets}))
+    assert f'| {label} | 1000 | on, 0 s / 0 s |' in text
+    assert '| Rule-based (tuned) | 1000 | on |' in text
+    # A gated comparison: both rows behind the branch's gate.
+    seen.clear()
+    monkeypatch.setattr(ex, 'RUNS', tmp_path)
+    got = ex.gated_comparison_evals('learning', [plain, tuned], None)
+    assert set(got) == {(start, tuned_row)}
+    assert {j.gate for j in seen} == {zero} and len(seen) == 2
+    # The evaluation task drives the gate it is given.
+    seeds = BANKS['validation'].seeds()[:2]
+    g = ex.eval_task('rule', 'rule_based', seeds, None, True, zero)
+    g.pop('torch_threads')
+    assert g == summary('rule', evaluate('rule_based', seeds, gate=SafetyGate(
+        replace(GateConfig(), margin_before=0.0, margin_after=0.0))))

@@ -61,3 +61,27 @@ def test_bad_flag_values_are_reported(capsys):
     assert main(['--algorithm', 'sac']) == 2
     err = capsys.readouterr().err
     assert 'bad configuration' in err and 't_maml_ddpg' in err
+
+
+def test_the_training_gate_takes_its_parameters_and_refuses_them_alone(tmp_path, capsys):
+    """``gate``: the margins of the gate a run trains behind, by flag or file."""
+    from tmaml_planner.learning.sim_training import training_gate
+    from tmaml_planner.safety_gate import GateConfig
+    cfg = parse_args(['--train-gate', '--gate.margin-before', '0', '--gate.margin-after',
+                      '0']).train
+    assert (cfg.gate.margin_before, cfg.gate.margin_after) == (0.0, 0.0)
+    assert cfg.gate.speed_cap == GateConfig().speed_cap
+    gate = training_gate(cfg)
+    assert gate is not None and gate.config == cfg.gate
+    assert training_gate(TrainConfig()) is None
+    assert training_gate(TrainConfig(train_gate=True)).config == GateConfig()
+    custom = tmp_path / 'gate.yaml'
+    custom.write_text('train_gate: true\ngate: {margin_before: 0.25}\n')
+    assert parse_args(['--config', str(custom)]).train.gate.margin_before == 0.25
+    # Gate settings without the gate would silently do nothing.
+    assert main(['--gate.margin-before', '0']) == 2
+    err = capsys.readouterr().err
+    assert 'bad configuration' in err and 'set train_gate too' in err
+    custom.write_text('gate: {margin_after: 2.0, no_such_key: 1}\ntrain_gate: true\n')
+    assert main(['--config', str(custom)]) == 2
+    assert 'unknown gate config keys' in capsys.readouterr().err

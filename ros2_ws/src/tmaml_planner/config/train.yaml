@@ -49,3 +49,12 @@ maml:
   critic_fit_steps: 10      # Adam steps of a task critic's fit (task_critic)
   critic_fit_lr: 0.001
   task_bank: 64             # tasks the meta-batches are drawn from (task_critic)
+gate:                       # the gate trained behind (train_gate); default: the planner node's
+  margin_before: 1.0        # s clear of a zone before a vehicle enters it
+  margin_after: 0.5         # s after the vehicle has left it
+  speed_cap: 10.0           # m/s while a conflict is pending
+  clear_accel: 3.0          # m/s^2 towards the cap when the ego must clear a zone
+  max_brake: 6.0            # m/s^2, the hardest braking it plans with
+  stop_margin: 1.0          # m between the ego's front and the zone where it stops
+  min_speed: 0.5            # m/s; slower short of its zone is taken as waiting
+  dt: 0.1                   # s, decision period

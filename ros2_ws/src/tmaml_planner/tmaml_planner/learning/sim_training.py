@@ -45,7 +45,7 @@ from tmaml_planner.learning.agents import (
 from tmaml_planner.learning.task_adaptation import TaskMetaIteration, adapt_policy, task_data
 from tmaml_planner.rollout import TEST_BANK_SEED, Episode, run_episodes, state_dim, training_seed
 from tmaml_planner.rule_based import RULE_POLICIES, GapAcceptancePolicy, rule_config
-from tmaml_planner.safety_gate import SafetyGate
+from tmaml_planner.safety_gate import GateConfig, SafetyGate
 
 
 @dataclass(frozen=True)
@@ -88,12 +88,13 @@ class TrainConfig:
         yield_share: ``(lo, hi)``: train on traffic whose share of yielding drivers is
             drawn per episode from this range (``ScenarioConfig.yield_share``; the test
             curve's bank too); None: the simulator's fixed share (70 %).
-        train_gate: train behind the safety gate, with its defaults (the planner node's,
-            :class:`~tmaml_planner.safety_gate.GateConfig`): the actor's proposals go
-            through the gate, the simulator executes the gate's command, and the replay
-            keeps the proposal, so the gate is part of the environment the critic learns
-            (:func:`~tmaml_planner.rollout.run_episodes`). The test curve runs gated too, as
-            such a policy is deployed.
+        train_gate: train behind the safety gate (its parameters ``gate``): the actor's
+            proposals go through the gate, the simulator executes the gate's command, and
+            the replay keeps the proposal, so the gate is part of the environment the
+            critic learns (:func:`~tmaml_planner.rollout.run_episodes`). The test curve
+            runs gated too, as such a policy is deployed.
+        gate: the parameters of that gate (:class:`~tmaml_planner.safety_gate.GateConfig`;
+            default: the planner node's). Only with ``train_gate``.
         reward_scale: rewards are multiplied by this before they enter the replay (the
             critic's targets); logged returns are not. The paper's episode returns are
             of order -50 to -1000, so 0.01 gives the critic returns of order one.
@@ -127,6 +128,7 @@ class TrainConfig:
     reward_scale: float = 1.0
     yield_share: tuple[float, float] | None = None
     train_gate: bool = False
+    gate: GateConfig = field(default_factory=GateConfig)
     train_tasks: int = 0
     ddpg: DDPGConfig = field(default_factory=DDPGConfig)
     maml: MAMLConfig = field(default_factory=MAMLConfig)
@@ -144,6 +146,9 @@ class TrainConfig:
             raise ValueError(f'reward must be one of {sorted(REWARDS)}, got {self.reward!r}')
         if not (math.isfinite(self.reward_scale) and self.reward_scale > 0):
             raise ValueError(f'reward_scale must be a positive number, got {self.reward_scale}')
+        if self.gate != GateConfig() and not self.train_gate:
+            raise ValueError('gate settings only apply behind the gate: set train_gate too '
+                             '(--train-gate), or leave gate at its defaults')
         if not 0 <= self.train_tasks <= 10_000:
             raise ValueError(f'train_tasks must be in [0, 10000], got {self.train_tasks}')
         if (self.algorithm == 't_maml_ddpg' and self.maml.adaptation == 'task_critic'
@@ -215,7 +220,7 @@ def task_episode_seed(task: TrafficTask, run_seed: int, episode: int) -> int:
 
 def training_gate(config: TrainConfig) -> SafetyGate | None:
     """Return the gate a run trains and is tested behind (``train_gate``), or None."""
-    return SafetyGate() if config.train_gate else None
+    return SafetyGate(config.gate) if config.train_gate else None
 
 
 def training_sim_config(config: TrainConfig, sim_config: SimConfig | None) -> SimConfig | None:
@@ -245,7 +250,7 @@ def config_from_dict(d: dict[str, Any], base: TrainConfig | None = None) -> Trai
     kw = dict(d)
     if kw.get('yield_share') is not None:
         kw['yield_share'] = tuple(kw['yield_share'])
-    for name, cls in (('ddpg', DDPGConfig), ('maml', MAMLConfig)):
+    for name, cls in (('ddpg', DDPGConfig), ('maml', MAMLConfig), ('gate', GateConfig)):
         if name in kw:
             sub = dict(kw[name])
             bad = set(sub) - {f.name for f in fields(cls)}
