@@ -232,7 +232,8 @@ def test_reward_scale_scales_the_replay_only_and_product_reward_is_trained_on(tm
     assert np.array_equal(product.replay.action[:n], one.replay.action[:n])
     assert not np.array_equal(product.replay.reward[:n], one.replay.reward[:n])
     assert float(product.replay.reward[:n].max()) <= -0.1 + 1e-6
-    with pytest.raises(ValueError, match="reward must be one of \\['paper', 'product'\\]"):
+    with pytest.raises(ValueError, match=r"reward must be one of \['paper', 'product', "
+                       r"'product_discounted'\], got 'fast'"):
         tiny('t_ddpg', reward='fast')
     with pytest.raises(ValueError, match='reward_scale must be a positive number'):
         tiny('t_ddpg', reward_scale=0.0)
