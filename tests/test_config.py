@@ -49,7 +49,7 @@ NODES = {
 CHANGED = {
     'sim_node': {'seed': 7, 'max_vehicles': 4, 'layouts': 'A,B', 'rate_hz': 20.0,
                  'exit_on_finish': False},
-    'planner_node': {'max_state_age_s': 0.25, 'torch_threads': 2},
+    'planner_node': {'max_state_age_s': 0.25, 'torch_threads': 2, 'gate_margin_before_s': 0.0},
     'trainer_node': {'seed': 3, 'updates_per_bag': 500, 'bc_alpha': 2.5,
                      'algorithm': 'ddpg', 'exit_when_done': False},
 }
@@ -211,7 +211,8 @@ def test_params_files_run_the_closed_loop(tmp_path: Path) -> None:
 
 
 FLOAT_PARAMS = {'sim_node': ('rate_hz', 'lockstep_resend_s'),
-                'planner_node': ('max_state_age_s', 'max_state_lead_s'),
+                'planner_node': ('max_state_age_s', 'max_state_lead_s', 'gate_margin_before_s',
+                                 'gate_margin_after_s'),
                 'trainer_node': ('watch_period_s', 'bc_alpha')}
 
 
@@ -230,6 +231,7 @@ def test_float_parameters_take_integer_values(node_name: str) -> None:
     ('sim_node', 'rate_hz', '1000', 'outside the allowed range 0.1 to 100'),
     ('sim_node', 'lockstep_resend_s', 'soon', "'soon' is not a number"),
     ('planner_node', 'max_state_age_s', '-1.0', 'outside the allowed range 0.01 to 60'),
+    ('planner_node', 'gate_margin_after_s', '-0.5', 'outside the allowed range 0 to 10'),
     ('trainer_node', 'bc_alpha', 'true', 'True is not a number'),
 ])
 def test_an_unusable_number_names_the_parameter_and_the_range(node_name, name, value, needle):
@@ -254,6 +256,40 @@ def test_planner_checks_numbers_set_at_run_time() -> None:
             assert not word.successful and "'x' is not a number" in word.reason
             assert not far.successful and 'outside the allowed range' in far.reason
             assert node.core.max_state_lead == 0.5 and node.core.max_state_age == 2.0
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.shutdown()
+
+
+def test_planner_gate_margins_reach_the_gate_and_are_checked() -> None:
+    """The gate's margins as parameters: at start, at run time, kept across on / off."""
+    from rclpy.parameter import Parameter
+
+    from tmaml_planner.nodes.planner_node import PlannerNode
+    from tmaml_planner.safety_gate import GateConfig
+    rclpy.init(args=['test_config', '--ros-args', '-p', 'policy:=rule_based',
+                     '-p', 'gate_margin_before_s:=0'], domain_id=random.randint(1, 100))
+    try:
+        node = PlannerNode()
+        try:
+            gate = node.core.gate
+            assert gate is not None
+            assert (gate.config.margin_before, gate.config.margin_after) == (
+                0.0, GateConfig().margin_after)
+            ok, bad = node.set_parameters([Parameter('gate_margin_after_s', value=0.25),
+                                           Parameter('gate_margin_before_s', value=11.0)])
+            assert ok.successful and not bad.successful
+            assert 'gate_margin_before_s' in bad.reason and 'allowed range 0 to 10' in bad.reason
+            assert node.core.gate.config == GateConfig(margin_before=0.0, margin_after=0.25)
+            # Off, then on again: the margins set are kept, and a margin set while the gate
+            # is off applies when it is switched back on.
+            assert node.set_parameters([Parameter('safety_gate', value=False)])[0].successful
+            assert node.core.gate is None
+            assert node.set_parameters([Parameter('gate_margin_after_s', value=1)])[0].successful
+            assert node.core.gate is None
+            assert node.set_parameters([Parameter('safety_gate', value=True)])[0].successful
+            assert node.core.gate.config == GateConfig(margin_before=0.0, margin_after=1.0)
         finally:
             node.destroy_node()
     finally:

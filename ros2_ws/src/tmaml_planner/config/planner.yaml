@@ -9,3 +9,5 @@
     max_state_lead_s: 0.5     # s, a state stamped further ahead of the clock gets a fallback
     torch_threads: 1          # torch intra-op threads (1 avoids contention on small machines)
     safety_gate: true         # run every policy command through the safety gate
+    gate_margin_before_s: 1.0 # s, the gate keeps the ego clear of a zone this long before a vehicle enters it
+    gate_margin_after_s: 0.5  # s, ... and out of it until this long after the vehicle has left

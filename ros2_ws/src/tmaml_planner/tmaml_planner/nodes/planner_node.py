@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -16,10 +18,13 @@ from tmaml_msgs.msg import AccelCommand, TrafficState
 from tmaml_planner.checkpoint import CheckpointError
 from tmaml_planner.planner_core import PlannerCore
 from tmaml_planner.policies import DEFAULT_POLICY, LoadedPolicy, load_policy, reload_policy
-from tmaml_planner.safety_gate import SafetyGate
+from tmaml_planner.safety_gate import GateConfig, SafetyGate
 
 AGE_RANGE = (0.01, 60.0)     # s, max_state_age_s
 LEAD_RANGE = (0.0, 3600.0)   # s, max_state_lead_s
+MARGIN_RANGE = (0.0, 10.0)   # s, gate_margin_before_s / gate_margin_after_s
+NUMBER_RANGES = {'max_state_age_s': AGE_RANGE, 'max_state_lead_s': LEAD_RANGE,
+                 'gate_margin_before_s': MARGIN_RANGE, 'gate_margin_after_s': MARGIN_RANGE}
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                       history=HistoryPolicy.KEEP_LAST)
 
@@ -47,9 +52,19 @@ class PlannerNode(Node):
             description='torch intra-op threads (1 avoids contention on small machines)')).value
         gated = p('safety_gate', True, ParameterDescriptor(
             description='run every policy command through the safety gate')).value
+        default = GateConfig()
+        self.gate_config = GateConfig(
+            margin_before=declare_number(
+                self, 'gate_margin_before_s', default.margin_before,
+                "the gate's margin: clear of a conflict zone this long before a vehicle "
+                'enters it, s', *MARGIN_RANGE),
+            margin_after=declare_number(
+                self, 'gate_margin_after_s', default.margin_after,
+                "the gate's margin: enter a conflict zone no sooner than this after a "
+                'vehicle has left it, s', *MARGIN_RANGE))
         self.loaded = load_policy(spec, threads=self.threads)
         self.core = PlannerCore(self.loaded.policy, max_state_age=age, max_state_lead=lead,
-                                gate=SafetyGate() if gated else None)
+                                gate=SafetyGate(self.gate_config) if gated else None)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.create_service(Trigger, '~/reload', self._on_reload)
         self.pub = self.create_publisher(AccelCommand, 'accel_cmd', RELIABLE)
@@ -57,7 +72,11 @@ class PlannerNode(Node):
                                  raw=True)
         self.get_logger().info(f'policy {self.core.policy.name!r} (k={self.core.policy.k}), '
                                f'max state age {age:.2f} s, lead {lead:.2f} s, safety gate '
-                               f'{"on" if gated else "off"}')
+                               f'{self._gate_text(gated)}')
+
+    def _gate_text(self, on: bool) -> str:
+        g = self.gate_config
+        return f'on (margins {g.margin_before:g} s / {g.margin_after:g} s)' if on else 'off'
 
     def _on_set_parameters(self, params: list) -> SetParametersResult:
         for prm in params:
@@ -67,21 +86,27 @@ class PlannerNode(Node):
                 except CheckpointError as exc:
                     return SetParametersResult(successful=False, reason=str(exc))
                 self._use(loaded)
-            elif prm.name in ('max_state_age_s', 'max_state_lead_s'):
-                lo, hi = AGE_RANGE if prm.name == 'max_state_age_s' else LEAD_RANGE
-                problem = number_problem(prm.name, prm.value, lo, hi)
+            elif prm.name in NUMBER_RANGES:
+                problem = number_problem(prm.name, prm.value, *NUMBER_RANGES[prm.name])
                 if problem:
                     return SetParametersResult(successful=False, reason=problem)
                 if prm.name == 'max_state_age_s':
                     self.core.max_state_age = float(prm.value)
-                else:
+                elif prm.name == 'max_state_lead_s':
                     self.core.max_state_lead = float(prm.value)
+                else:
+                    field = prm.name.removeprefix('gate_').removesuffix('_s')
+                    self.gate_config = replace(self.gate_config, **{field: float(prm.value)})
+                    if self.core.gate is not None:
+                        self.core.gate = SafetyGate(self.gate_config)
+                    on = self.core.gate is not None
+                    self.get_logger().info(f'safety gate {self._gate_text(on)}')
             elif prm.name == 'safety_gate':
                 if not isinstance(prm.value, bool):
                     return SetParametersResult(successful=False,
                                                reason='safety_gate must be true or false')
-                self.core.gate = SafetyGate() if prm.value else None
-                self.get_logger().info(f'safety gate {"on" if prm.value else "off"}')
+                self.core.gate = SafetyGate(self.gate_config) if prm.value else None
+                self.get_logger().info(f'safety gate {self._gate_text(prm.value)}')
         return SetParametersResult(successful=True)
 
     def _use(self, loaded: LoadedPolicy) -> None:
