@@ -282,6 +282,12 @@ def test_planner_gate_margins_reach_the_gate_and_are_checked() -> None:
             assert ok.successful and not bad.successful
             assert 'gate_margin_before_s' in bad.reason and 'allowed range 0 to 10' in bad.reason
             assert node.core.gate.config == GateConfig(margin_before=0.0, margin_after=0.25)
+            # A set with a bad value changes nothing, not even its good values.
+            res = node.set_parameters_atomically([Parameter('gate_margin_before_s', value=2.0),
+                                                  Parameter('max_state_age_s', value='x')])
+            assert not res.successful and "'x' is not a number" in res.reason
+            assert node.core.gate.config == GateConfig(margin_before=0.0, margin_after=0.25)
+            assert node.get_parameter('gate_margin_before_s').value == 0
             # Off, then on again: the margins set are kept, and a margin set while the gate
             # is off applies when it is switched back on.
             assert node.set_parameters([Parameter('safety_gate', value=False)])[0].successful

@@ -85,3 +85,9 @@ def test_the_training_gate_takes_its_parameters_and_refuses_them_alone(tmp_path,
     custom.write_text('gate: {margin_after: 2.0, no_such_key: 1}\ntrain_gate: true\n')
     assert main(['--config', str(custom)]) == 2
     assert 'unknown gate config keys' in capsys.readouterr().err
+    # Only the margins, which planner_node deploys, and only usable values of them.
+    assert main(['--train-gate', '--gate.speed-cap', '12']) == 2
+    assert "only the gate's margins" in capsys.readouterr().err
+    for bad in ('-1', 'nan', '11'):
+        assert main(['--train-gate', '--gate.margin-after', bad]) == 2
+        assert 'gate.margin_after must be in [0, 10] s' in capsys.readouterr().err

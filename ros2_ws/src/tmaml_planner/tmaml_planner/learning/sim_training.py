@@ -47,6 +47,10 @@ from tmaml_planner.rollout import TEST_BANK_SEED, Episode, run_episodes, state_d
 from tmaml_planner.rule_based import RULE_POLICIES, GapAcceptancePolicy, rule_config
 from tmaml_planner.safety_gate import GateConfig, SafetyGate
 
+GATE_MARGINS = ('margin_before', 'margin_after')
+"""The gate's fields a run may train behind other values of (planner_node's parameters
+``gate_margin_before_s`` / ``gate_margin_after_s`` deploy them)."""
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -94,7 +98,8 @@ class TrainConfig:
             critic learns (:func:`~tmaml_planner.rollout.run_episodes`). The test curve
             runs gated too, as such a policy is deployed.
         gate: the parameters of that gate (:class:`~tmaml_planner.safety_gate.GateConfig`;
-            default: the planner node's). Only with ``train_gate``.
+            default: the planner node's). Only with ``train_gate``, and only its margins
+            (:data:`GATE_MARGINS`, 0 to 10 s) may differ from the defaults.
         reward_scale: rewards are multiplied by this before they enter the replay (the
             critic's targets); logged returns are not. The paper's episode returns are
             of order -50 to -1000, so 0.01 gives the critic returns of order one.
@@ -149,6 +154,16 @@ class TrainConfig:
         if self.gate != GateConfig() and not self.train_gate:
             raise ValueError('gate settings only apply behind the gate: set train_gate too '
                              '(--train-gate), or leave gate at its defaults')
+        default_gate = GateConfig()
+        other = sorted(f.name for f in fields(GateConfig) if f.name not in GATE_MARGINS
+                       and getattr(self.gate, f.name) != getattr(default_gate, f.name))
+        if other:
+            raise ValueError(f"only the gate's margins ({', '.join(GATE_MARGINS)}) can be "
+                             f'trained behind, as planner_node deploys them; got {other}')
+        for name in GATE_MARGINS:
+            value = getattr(self.gate, name)
+            if not (math.isfinite(value) and 0.0 <= value <= 10.0):
+                raise ValueError(f'gate.{name} must be in [0, 10] s, got {value}')
         if not 0 <= self.train_tasks <= 10_000:
             raise ValueError(f'train_tasks must be in [0, 10000], got {self.train_tasks}')
         if (self.algorithm == 't_maml_ddpg' and self.maml.adaptation == 'task_critic'
@@ -272,7 +287,7 @@ def config_matches(saved: Any, config: TrainConfig) -> bool:
     """Whether a checkpoint's ``train_config`` is ``config``.
 
     A key the checkpoint lacks (a field added since it was written, at the top or in
-    ``ddpg`` / ``maml``) matches when ``config`` has that field's default, so older runs
+    ``ddpg`` / ``maml`` / ``gate``) matches when ``config`` has that field's default, so older runs
     still resume.
     """
     return _matches(saved, _jsonable(asdict(config)), _jsonable(asdict(TrainConfig())))

@@ -79,34 +79,42 @@ class PlannerNode(Node):
         return f'on (margins {g.margin_before:g} s / {g.margin_after:g} s)' if on else 'off'
 
     def _on_set_parameters(self, params: list) -> SetParametersResult:
+        """Check every parameter of the set first, then apply them all (or none)."""
+        loaded = None
         for prm in params:
             if prm.name == 'policy':
                 try:
                     loaded = load_policy(str(prm.value), threads=self.threads)
                 except CheckpointError as exc:
                     return SetParametersResult(successful=False, reason=str(exc))
-                self._use(loaded)
             elif prm.name in NUMBER_RANGES:
                 problem = number_problem(prm.name, prm.value, *NUMBER_RANGES[prm.name])
                 if problem:
                     return SetParametersResult(successful=False, reason=problem)
-                if prm.name == 'max_state_age_s':
-                    self.core.max_state_age = float(prm.value)
-                elif prm.name == 'max_state_lead_s':
-                    self.core.max_state_lead = float(prm.value)
-                else:
-                    field = prm.name.removeprefix('gate_').removesuffix('_s')
-                    self.gate_config = replace(self.gate_config, **{field: float(prm.value)})
-                    if self.core.gate is not None:
-                        self.core.gate = SafetyGate(self.gate_config)
-                    on = self.core.gate is not None
-                    self.get_logger().info(f'safety gate {self._gate_text(on)}')
+            elif prm.name == 'safety_gate' and not isinstance(prm.value, bool):
+                return SetParametersResult(successful=False,
+                                           reason='safety_gate must be true or false')
+        gate_changed = False
+        for prm in params:
+            if prm.name == 'policy' and loaded is not None:
+                self._use(loaded)
+            elif prm.name == 'max_state_age_s':
+                self.core.max_state_age = float(prm.value)
+            elif prm.name == 'max_state_lead_s':
+                self.core.max_state_lead = float(prm.value)
+            elif prm.name in ('gate_margin_before_s', 'gate_margin_after_s'):
+                field = prm.name.removeprefix('gate_').removesuffix('_s')
+                self.gate_config = replace(self.gate_config, **{field: float(prm.value)})
+                gate_changed = True
             elif prm.name == 'safety_gate':
-                if not isinstance(prm.value, bool):
-                    return SetParametersResult(successful=False,
-                                               reason='safety_gate must be true or false')
-                self.core.gate = SafetyGate(self.gate_config) if prm.value else None
-                self.get_logger().info(f'safety gate {self._gate_text(prm.value)}')
+                self.core.gate = SafetyGate() if prm.value else None
+                gate_changed = True
+        if gate_changed:
+            on = self.core.gate is not None
+            self.core.gate = SafetyGate(self.gate_config) if on else None
+            g = self.gate_config
+            self.get_logger().info(f'safety gate {"on" if on else "off"}, margins '
+                                   f'{g.margin_before:g} s / {g.margin_after:g} s')
         return SetParametersResult(successful=True)
 
     def _use(self, loaded: LoadedPolicy) -> None:
