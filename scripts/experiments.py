@@ -94,9 +94,9 @@ class Run:
     def name(self) -> str:
         """Folder name, e.g. ``t_maml_ddpg-episodes2000-maml_first_ordertrue-s0``.
 
-        A name longer than :data:`NAME_LIMIT` keeps the first part of its overrides and
-        ends with a digest of all of them, so it stays unique; the folder's config.json
-        has the whole configuration.
+        A name longer than :data:`NAME_LIMIT` keeps the first and the last part of its
+        overrides around a digest of all of them, so it stays unique and still shows the
+        row's last changes; the folder's config.json has the whole configuration.
         """
         extra = ''.join(f'-{key}{_name_value(value)}'.replace('.', '_')
                         for key, value in self.overrides)
@@ -105,14 +105,15 @@ class Run:
             return name
         digest = hashlib.sha256(extra.encode()).hexdigest()[:12]
         keep = NAME_LIMIT - len(f'{self.algorithm}--{digest}-s{self.seed}')
-        return f'{self.algorithm}{extra[:keep].rstrip("-_")}-{digest}-s{self.seed}'
+        head, tail = extra[:keep // 2].rstrip('-_'), extra[-(keep - keep // 2):].lstrip('-_')
+        return f'{self.algorithm}{head}-{digest}-{tail}-s{self.seed}'
 
     @property
     def gate(self) -> tuple[tuple[str, Any], ...]:
-        """The gate this run is deployed behind.
+        """The gate this run is deployed behind: its ``gate.*`` overrides.
 
-        Its training gate's parameters that differ from the planner node's defaults (its
-        ``gate.*`` overrides); () for the defaults.
+        (``GateConfig`` field, value) pairs that change the planner node's default gate;
+        () for the defaults.
         """
         return gate_of(self.overrides)
 
@@ -225,7 +226,7 @@ def learning_runs(seeds: Sequence[int], ep: tuple[tuple[str, Any], ...]) -> list
     """Build the ``learning`` preset's grid (issue 10, item 3).
 
     The baseline (T-DDPG at CleanRL's ratio); the changes stacked one by one
-    (:data:`LEARNING_STEPS`), each row the one before plus one change; two changes alone
+    (:data:`LEARNING_STEPS`), each row the one before plus one change; four changes alone
     (:data:`LEARNING_ALONE`), so that a stacked row's gain is not read as its change's
     alone; the branches off stacked rows (:data:`LEARNING_BRANCHES`); and the whole stack
     on DDPG and T-MAML-DDPG.
@@ -660,23 +661,29 @@ def gated_comparison_evals(preset_name: str, trained: Sequence[Run], session: Ra
     """Per gated comparison (before, after), both rows' gated summaries on the 1000 bank.
 
     Both rows are behind the same gate: the one the ``after`` row trained behind
-    (:attr:`Run.gate`). The same jobs (and cache files) as :func:`learning_targets`' gated
-    runs on that bank.
+    (:func:`branch_gate`). Only comparisons with both rows trained are evaluated, all in one
+    batch. Behind a run's own gate these are the jobs (and cache files) of
+    :func:`learning_targets` on that bank.
     """
     name = TEST_BANKS[0]
-    out: dict[tuple[str, str], tuple[list[dict[str, Any]], ...]] = {}
+    plans, jobs = [], []
     for before, after, gated in learning_comparisons():
-        gate = next((r.gate for r in trained if r.label == after), None)
-        if not gated or gate is None:
-            continue
         sides = [[r for r in trained if r.label == label] for label in (before, after)]
-        jobs = [EvalJob(r.label, str(run_dir(preset_name, r) / 'policy.pt'),
-                        tuple(BANKS[name].seeds()),
-                        gated_cache(run_dir(preset_name, r), name, gate), gated=True,
-                        gate=gate)
-                for side in sides for r in side]
-        got = evaluate_jobs(jobs, session)
-        out[(before, after)] = (got[:len(sides[0])], got[len(sides[0]):])
+        if not gated or not all(sides):
+            continue
+        gate = branch_gate(after)
+        plans.append(((before, after), len(sides[0]), len(sides[0]) + len(sides[1])))
+        jobs += [EvalJob(r.label, str(run_dir(preset_name, r) / 'policy.pt'),
+                         tuple(BANKS[name].seeds()),
+                         gated_cache(run_dir(preset_name, r), name, gate), gated=True,
+                         gate=gate)
+                 for side in sides for r in side]
+    got = evaluate_jobs(jobs, session) if jobs else []
+    out: dict[tuple[str, str], tuple[list[dict[str, Any]], ...]] = {}
+    start = 0
+    for pair, split, size in plans:
+        out[pair] = (got[start:start + split], got[start + split:start + size])
+        start += size
     return out
 
 
@@ -773,7 +780,7 @@ class EvalJob:
 
 
 def cache_key(job: EvalJob, code: str) -> dict[str, Any]:
-    """Return what a cached result is valid for: policy, bank, code.
+    """Return what a cached result is valid for: policy, bank, traffic, gate, code.
 
     A checkpoint by its SHA-256; a rule by its name and, for the tuned rule, its parameter
     file's SHA-256 (:func:`~tmaml_planner.policies.policy_digest`), so a re-tuned rule is
@@ -1597,8 +1604,9 @@ def learning_markdown(results: dict[str, Any]) -> list[str]:
     g = t.get('selected_gated')
     if g:
         gv = g['validation']
-        lines += ['', f'The best gated learned policy, chosen on the same bank behind the gate '
-                  f'(collisions first, then mean episode time): **{g["label"]}, seed '
+        lines += ['', f'The best gated learned policy, chosen on the same bank, each run '
+                  f"behind the gate it trained behind (the planner node's default gate for "
+                  f'the others; collisions first, then mean episode time): **{g["label"]}, seed '
                   f'{g["seed"]}** (validation, gated: {100 * gv["collision_rate"]:.1f} % '
                   f'collisions, {_fmt_s(gv["mean_episode_time_s"])} mean episode time). The '
                   f'gated targets are checked on both chosen runs.']

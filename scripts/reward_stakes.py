@@ -17,7 +17,7 @@ These are closed forms of geometric sums, checked against the summed series in
 ``tests/test_reward.py``.
 
     scripts/in_env.sh python scripts/reward_stakes.py            # the table, as Markdown
-    scripts/in_env.sh python scripts/reward_stakes.py --product-collision -1500
+    scripts/in_env.sh python scripts/reward_stakes.py --product-collision -1000 -3000
 """
 
 from __future__ import annotations
@@ -87,7 +87,7 @@ class Options:
         wait_s: s the ego waits for the next gap instead.
         collision_s: s from the decision to the collision, when going collides.
         product_collision: also the product's reward with each of these collision costs
-            (e.g. -1500), to size one.
+            (e.g. -1000 -3000), to size one.
         json: print the figures as one JSON object instead of the table.
     """
 

@@ -262,6 +262,7 @@ def test_learning_preset_stacks_one_change_per_row() -> None:
                experiments.LEARNING_BRANCHES[2][0]]
     assert len(long.name) > 240 and long.name.startswith('t_ddpg-episodes2000-')
     assert '--' not in long.name
+    assert long.name.endswith('-train_gatetrue-gate_margin_before0_0-gate_margin_after0_0-s1')
     assert long.name.endswith('-s1') and long.name[:-3] == replace(long, seed=0).name[:-3]
     assert replace(long, overrides=long.overrides[:-1] + (('gate.margin_after', 0.25),)
                    ).name != long.name
