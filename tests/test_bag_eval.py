@@ -210,3 +210,18 @@ def test_mismatched_checkpoints(recorded, bad_checkpoints, command) -> None:
                      'actor weights do not fit its metadata', 'k=2', '(k=4)', 'retrain')
     assert_bad_input(bag_eval(command, bag, '--policy', 'no_such_model', timeout=60.0),
                      'no checkpoint', 'shipped')
+
+
+def test_closed_loop_drives_through_the_gate_margins_it_is_given(tmp_path, capsys) -> None:
+    """``--gate-margin-before/-after``: planner_node's margins; bad values refused first."""
+    from tmaml_planner.cli.bag_eval import parse_args, run
+    from tmaml_planner.safety_gate import GateConfig
+    args = parse_args(['closed-loop', str(tmp_path / 'x'), '--gate-margin-before', '0',
+                       '--gate-margin-after', '0.25'])
+    assert args.gate().config == GateConfig(margin_before=0.0, margin_after=0.25)
+    assert parse_args(['closed-loop', str(tmp_path / 'x')]).gate().config == GateConfig()
+    assert parse_args(['closed-loop', str(tmp_path / 'x'), '--no-safety-gate']).gate() is None
+    # Checked before any bag is read: the missing bag is not what is reported.
+    assert run(['closed-loop', str(tmp_path / 'missing'), '--gate-margin-after', '-1']) == 2
+    err = capsys.readouterr().err
+    assert '--gate-margin-after must be in [0, 10] s' in err and 'no such bag' not in err

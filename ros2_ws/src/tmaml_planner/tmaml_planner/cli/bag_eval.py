@@ -15,6 +15,7 @@ with a warning.
 from __future__ import annotations
 
 import json
+import math
 import sys
 import tempfile
 import time
@@ -43,7 +44,7 @@ from tmaml_planner.recorded.replay import (
     summarize_open_loop,
 )
 from tmaml_planner.recorded.transitions import RecordingError
-from tmaml_planner.safety_gate import SafetyGate
+from tmaml_planner.safety_gate import GateConfig, SafetyGate
 
 PROG = 'bag_eval'
 EXIT_BAD_INPUT = 2
@@ -85,10 +86,27 @@ class ClosedLoopCommand(_Common):
 
     Attributes:
         safety_gate: drive through the safety gate, as planner_node does by default.
+        gate_margin_before: s, the gate's margin before a vehicle enters a zone (as
+            planner_node's ``gate_margin_before_s``).
+        gate_margin_after: s, its margin after the vehicle has left (``gate_margin_after_s``).
     """
 
     name: ClassVar[str] = 'closed-loop'
     safety_gate: bool = True
+    gate_margin_before: float = GateConfig().margin_before
+    gate_margin_after: float = GateConfig().margin_after
+
+    def gate(self) -> SafetyGate | None:
+        """Return the gate the policies drive through (None with ``--no-safety-gate``)."""
+        for flag, value in (('--gate-margin-before', self.gate_margin_before),
+                            ('--gate-margin-after', self.gate_margin_after)):
+            if not (math.isfinite(value) and 0.0 <= value <= 10.0):
+                raise BadInputError(f"{flag} must be in [0, 10] s (as planner_node's "
+                                    f'gate margins), got {value}')
+        if not self.safety_gate:
+            return None
+        return SafetyGate(GateConfig(margin_before=self.gate_margin_before,
+                                     margin_after=self.gate_margin_after))
 
 
 @dataclass(frozen=True)
@@ -166,8 +184,9 @@ def _closed_loop(args: ClosedLoopCommand, data: ReplayData,
     rows = [summarize_closed_loop(logged, f'log ({",".join(names) or "recorded"})')]
     episodes: dict[str, list[dict[str, Any]]] = {'log': [r.as_dict() for r in logged]}
     runs: dict[str, list[ClosedLoopResult]] = {}
+    gate = args.gate()
     for spec, policy in zip(specs, policies, strict=True):
-        results = closed_loop(data, policy, gate=SafetyGate() if args.safety_gate else None)
+        results = closed_loop(data, policy, gate=gate)
         label = _label(spec)
         rows.append(summarize_closed_loop(results, label))
         episodes[label] = [r.as_dict() for r in results]
@@ -288,6 +307,8 @@ def run(argv: Sequence[str] | None = None) -> int:
             raise BadInputError(f'--torch-threads must be >= 1, got {args.torch_threads}')
         if isinstance(args, OpenLoopCommand) and not args.answer_timeout > 0:
             raise BadInputError(f'--answer-timeout must be > 0 s, got {args.answer_timeout}')
+        if isinstance(args, ClosedLoopCommand):
+            args.gate()               # its values are checked before the bags are read
         data = _load(args.bags)
         if isinstance(args, ClosedLoopCommand):
             report = _closed_loop(args, data, specs)
