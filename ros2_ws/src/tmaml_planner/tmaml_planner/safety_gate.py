@@ -31,6 +31,9 @@ from intersection_sim.state import GATE_REASON_PREFIX as GATE
 from intersection_sim.state import TrafficSnapshot
 from tmaml_planner.rule_based import occupancy
 
+MARGIN_RANGE = (0.0, 10.0)
+"""s: the margins a deployment or a training run may set (planner_node, bag_eval, train)."""
+
 
 @dataclass(frozen=True)
 class GateConfig:

@@ -44,7 +44,7 @@ from tmaml_planner.recorded.replay import (
     summarize_open_loop,
 )
 from tmaml_planner.recorded.transitions import RecordingError
-from tmaml_planner.safety_gate import GateConfig, SafetyGate
+from tmaml_planner.safety_gate import MARGIN_RANGE, GateConfig, SafetyGate
 
 PROG = 'bag_eval'
 EXIT_BAD_INPUT = 2
@@ -100,7 +100,7 @@ class ClosedLoopCommand(_Common):
         """Return the gate the policies drive through (None with ``--no-safety-gate``)."""
         for flag, value in (('--gate-margin-before', self.gate_margin_before),
                             ('--gate-margin-after', self.gate_margin_after)):
-            if not (math.isfinite(value) and 0.0 <= value <= 10.0):
+            if not (math.isfinite(value) and MARGIN_RANGE[0] <= value <= MARGIN_RANGE[1]):
                 raise BadInputError(f"{flag} must be in [0, 10] s (as planner_node's "
                                     f'gate margins), got {value}')
         if not self.safety_gate:

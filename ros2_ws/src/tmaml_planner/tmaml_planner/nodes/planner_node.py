@@ -18,11 +18,10 @@ from tmaml_msgs.msg import AccelCommand, TrafficState
 from tmaml_planner.checkpoint import CheckpointError
 from tmaml_planner.planner_core import PlannerCore
 from tmaml_planner.policies import DEFAULT_POLICY, LoadedPolicy, load_policy, reload_policy
-from tmaml_planner.safety_gate import GateConfig, SafetyGate
+from tmaml_planner.safety_gate import MARGIN_RANGE, GateConfig, SafetyGate
 
 AGE_RANGE = (0.01, 60.0)     # s, max_state_age_s
 LEAD_RANGE = (0.0, 3600.0)   # s, max_state_lead_s
-MARGIN_RANGE = (0.0, 10.0)   # s, gate_margin_before_s / gate_margin_after_s
 NUMBER_RANGES = {'max_state_age_s': AGE_RANGE, 'max_state_lead_s': LEAD_RANGE,
                  'gate_margin_before_s': MARGIN_RANGE, 'gate_margin_after_s': MARGIN_RANGE}
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
@@ -94,7 +93,7 @@ class PlannerNode(Node):
             elif prm.name == 'safety_gate' and not isinstance(prm.value, bool):
                 return SetParametersResult(successful=False,
                                            reason='safety_gate must be true or false')
-        gate_changed = False
+        gate_changed, on = False, self.core.gate is not None
         for prm in params:
             if prm.name == 'policy' and loaded is not None:
                 self._use(loaded)
@@ -107,10 +106,8 @@ class PlannerNode(Node):
                 self.gate_config = replace(self.gate_config, **{field: float(prm.value)})
                 gate_changed = True
             elif prm.name == 'safety_gate':
-                self.core.gate = SafetyGate() if prm.value else None
-                gate_changed = True
+                on, gate_changed = prm.value, True
         if gate_changed:
-            on = self.core.gate is not None
             self.core.gate = SafetyGate(self.gate_config) if on else None
             g = self.gate_config
             self.get_logger().info(f'safety gate {"on" if on else "off"}, margins '
