@@ -4,16 +4,19 @@ Policies: the rule with Autoware's margins (``rule_based``), the rule tuned on t
 validation bank (``rule_tuned``, scripts/tune_rule.py) and the shipped seed-0 actors
 (``ddpg``, ``t_ddpg``, ``t_maml_ddpg``); each deterministic, ungated and gated
 (:class:`~tmaml_planner.safety_gate.SafetyGate` with its default parameters, as the planner
-node runs it). Banks: the 1000-scenario test bank, the fresh 3000-scenario bank, and four
-stress banks of 1000 scenarios each with traffic the policies were not trained on
+node runs it, or with the margins of ``--gate-margin-before`` / ``--gate-margin-after``, as
+planner_node's ``gate_margin_before_s`` / ``gate_margin_after_s``). Banks: the
+1000-scenario test bank, the fresh 3000-scenario bank, and four stress banks of 1000
+scenarios each with traffic the policies were not trained on
 (``tmaml_planner.evaluation.BANKS``): no driver yields, the ego starts faster (5-10 m/s
-instead of 0-5), slower traffic (desired speeds 6-8 m/s instead of 8-13.9), and drivers that yield
-late and stop with their nose 1.5 m inside the conflict zone. Reported per policy and bank:
+instead of 0-5), slower traffic (desired speeds 6-8 m/s instead of 8-13.9), and drivers that
+yield late and stop with their nose 1.5 m inside the conflict zone. Reported per policy and bank:
 pass, collision (with the exact 95 % upper bound) and timeout rates, time to pass, mean episode
 time (timeouts at the limit), min TTC, max jerk, vetoes per episode and the share of
 episodes with a veto, and the time the gate costs (gated minus ungated mean episode time).
-Writes ``docs/results/gate/``; evaluations are cached under ``runs/gate_eval/`` (keyed by
-policy file, seeds, the bank's scenario changes and the sources).
+Writes ``docs/results/gate/`` (with other margins, ``docs/results/gate/margins-B-A/``);
+evaluations are cached under ``runs/gate_eval/`` (keyed by policy file, seeds, the bank's
+scenario changes, the gate's margins when they are not the defaults, and the sources).
 """
 
 from __future__ import annotations
@@ -41,7 +44,7 @@ from tmaml_planner.evaluation import (  # noqa: E402
     summary,
 )
 from tmaml_planner.policies import policy_digest  # noqa: E402
-from tmaml_planner.safety_gate import GateConfig, SafetyGate  # noqa: E402
+from tmaml_planner.safety_gate import GateConfig, SafetyGate, check_margin  # noqa: E402
 
 POLICIES = ('rule_based', 'rule_tuned', 'ddpg', 't_ddpg', 't_maml_ddpg')
 # The test banks and the stress banks (tmaml_planner.evaluation.BANKS).
@@ -63,30 +66,53 @@ class GateEvalOptions:
             900000-902999), and the stress banks 'no-yield' (seeds 950000-), 'fast-ego'
             (960000-), 'slow-traffic' (970000-), 'late-stop' (980000-).
         write: write docs/results/gate/ (else only print).
+        gate_margin_before: s, the gate's margin before a vehicle enters a conflict zone
+            (planner_node's gate_margin_before_s).
+        gate_margin_after: s, its margin after the vehicle has left (gate_margin_after_s).
     """
 
     policies: tuple[str, ...] = POLICIES
     banks: tuple[str, ...] = BANK_NAMES
     write: bool = True
+    gate_margin_before: float = GateConfig().margin_before
+    gate_margin_after: float = GateConfig().margin_after
+
+    def gate(self) -> GateConfig:
+        """Return the gate's parameters (ValueError naming the flag of a margin out of range)."""
+        check_margin('--gate-margin-before', self.gate_margin_before)
+        check_margin('--gate-margin-after', self.gate_margin_after)
+        return GateConfig(margin_before=self.gate_margin_before,
+                          margin_after=self.gate_margin_after)
+
+    def out(self) -> Path:
+        """Return where the tables go: docs/results/gate/, a subfolder for other margins."""
+        gate = self.gate()
+        if gate == GateConfig():
+            return OUT
+        return OUT / f'margins-{gate.margin_before:g}-{gate.margin_after:g}'
 
 
 def measure(spec: str, seeds: Sequence[int], gated: bool, code: str,
-            bank_name: str = '1000') -> dict[str, Any]:
+            bank_name: str = '1000', gate: GateConfig | None = None) -> dict[str, Any]:
     """Evaluate ``spec`` on ``seeds`` of ``bank_name``'s distribution, gated or not.
 
-    Cached under the policy's file, the seeds, the bank's changes and ``code``
+    Gated, it drives through ``gate`` (None: the default gate). Cached under the policy's
+    file, the seeds, the bank's changes, a gate other than the default and ``code``
     (:func:`~tmaml_planner.evaluation.source_fingerprint`).
     """
     changes = BANKS[bank_name].changes()
+    gate = gate or GateConfig()
     parts: list[Any] = [spec, list(seeds), gated, policy_digest(spec), code]
     if changes:
         parts.append(changes)
+    if gated and gate != GateConfig():
+        parts.append(asdict(gate))
     key = hashlib.sha256(json.dumps(parts).encode())
     path = CACHE / f'{key.hexdigest()[:20]}.json'
     if path.exists():
         return dict(json.loads(path.read_text()))
     s = summary(spec, evaluate(spec, seeds, config=BANKS[bank_name].config(),
-                               gate=SafetyGate() if gated else None))
+                               gate=SafetyGate(gate) if gated else None))
     out = {k: s[k] for k in KEYS}
     out['collisions'] = round(s['collision_rate'] * s['scenarios'])
     CACHE.mkdir(parents=True, exist_ok=True)
@@ -125,6 +151,11 @@ def markdown(results: dict[str, Any]) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     """Evaluate, print and write."""
     args = tyro.cli(GateEvalOptions, description=__doc__, args=argv)
+    try:
+        gate = args.gate()
+    except ValueError as exc:
+        print(f'gate_eval: error: {exc}', file=sys.stderr)
+        return 2
     t0 = time.monotonic()
     code = source_fingerprint()
     rows = []
@@ -132,7 +163,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         for bank_name in args.banks:
             seeds = BANKS[bank_name].seeds()
             plain = measure(spec, seeds, False, code, bank_name)
-            gated = measure(spec, seeds, True, code, bank_name)
+            gated = measure(spec, seeds, True, code, bank_name, gate)
             rows.append({'policy': spec, 'bank': bank_name, 'result': plain})
             rows.append({'policy': f'{spec} + gate', 'bank': bank_name, 'result': gated,
                          'time_lost_s': gated['mean_episode_time_s']
@@ -140,15 +171,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(_row(spec, bank_name, plain, None), flush=True)
             print(_row(f'{spec} + gate', bank_name, gated, rows[-1]['time_lost_s']),
                   flush=True)
-    results = {'gate': asdict(GateConfig()), 'rows': rows,
+    results = {'gate': asdict(gate), 'rows': rows,
                'wall_time_s': round(time.monotonic() - t0, 1)}
     text = markdown(results)
     print(text)
     if args.write:
-        OUT.mkdir(parents=True, exist_ok=True)
-        (OUT / 'results.json').write_text(json.dumps(results, indent=2) + '\n')
-        (OUT / 'results.md').write_text(text)
-        print((OUT / 'results.md').relative_to(ROOT))
+        out = args.out()
+        out.mkdir(parents=True, exist_ok=True)
+        (out / 'results.json').write_text(json.dumps(results, indent=2) + '\n')
+        (out / 'results.md').write_text(text)
+        md = out / 'results.md'
+        print(md.relative_to(ROOT) if md.is_relative_to(ROOT) else md)
     return 0
 
 

@@ -301,6 +301,8 @@ def test_python_m_help_of_the_source_tree(argv) -> None:
     (['--episodes', '0'], '--episodes must be >= 1'),
     (['--layouts', 'A,Z'], "unknown ['Z']; known layouts ['A', 'B', 'C']"),
     (['--layouts', ','], 'unknown []'),
+    (['--gate-margin-before', '-0.5'], '--gate-margin-before must be in [0, 10] s, got -0.5'),
+    (['--gate-margin-after', 'nan'], '--gate-margin-after must be in [0, 10] s, got nan'),
 ])
 def test_launcher_refuses_bad_options_before_starting_anything(argv, needle, tmp_path,
                                                                 capsys) -> None:

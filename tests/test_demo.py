@@ -53,12 +53,20 @@ def test_demo_prints_the_table_and_the_json_path_last(tmp_path, policy):
 
 
 def test_demo_prints_the_random_domain_it_picked(tmp_path):
-    """Without --domain-id the demo picks a private domain and says which."""
+    """Without --domain-id the demo picks a private domain and says which.
+
+    The gate's margins given to the demo reach planner_node (its log) and the JSON.
+    """
     res = subprocess.run([sys.executable, str(ROOT / 'scripts' / 'demo.py'), '--episodes', '1',
-                          '--policy', 'rule_based', '--no-bag', '--out', str(tmp_path / 'd')],
+                          '--policy', 'rule_based', '--no-bag', '--out', str(tmp_path / 'd'),
+                          '--gate-margin-before', '0', '--gate-margin-after', '0.25'],
                          cwd=tmp_path, capture_output=True, text=True, timeout=100)
     assert res.returncode == 0, res.stdout + res.stderr
     lines = res.stdout.strip().splitlines()
     data = json.loads((tmp_path / lines[-1]).read_text())
     assert 1 <= data['ros_domain_id'] <= 100 and data['bag'] is None
     assert lines[0].endswith(f'ROS domain {data["ros_domain_id"]}')
+    assert 'with the safety gate (margins 0 s / 0.25 s)' in lines[0]
+    assert (data['gate_margin_before_s'], data['gate_margin_after_s']) == (0, 0.25)
+    log = (tmp_path / 'd' / 'planner_node.log').read_text()
+    assert 'safety gate on (margins 0 s / 0.25 s)' in log

@@ -35,6 +35,18 @@ MARGIN_RANGE = (0.0, 10.0)
 """s: the margins a deployment or a training run may set (planner_node, bag_eval, train)."""
 
 
+def check_margin(name: str, value: float) -> float:
+    """Return ``value`` when it is a margin a deployment may set (:data:`MARGIN_RANGE`).
+
+    Raises:
+        ValueError: naming ``name`` (the option or parameter the value came from).
+    """
+    lo, hi = MARGIN_RANGE
+    if not (math.isfinite(value) and lo <= value <= hi):
+        raise ValueError(f'{name} must be in [{lo:g}, {hi:g}] s, got {value}')
+    return value
+
+
 @dataclass(frozen=True)
 class GateConfig:
     """Parameters of the gate (SI units).

@@ -15,7 +15,6 @@ with a warning.
 from __future__ import annotations
 
 import json
-import math
 import sys
 import tempfile
 import time
@@ -44,7 +43,7 @@ from tmaml_planner.recorded.replay import (
     summarize_open_loop,
 )
 from tmaml_planner.recorded.transitions import RecordingError
-from tmaml_planner.safety_gate import MARGIN_RANGE, GateConfig, SafetyGate
+from tmaml_planner.safety_gate import GateConfig, SafetyGate, check_margin
 
 PROG = 'bag_eval'
 EXIT_BAD_INPUT = 2
@@ -100,9 +99,10 @@ class ClosedLoopCommand(_Common):
         """Return the gate the policies drive through (None with ``--no-safety-gate``)."""
         for flag, value in (('--gate-margin-before', self.gate_margin_before),
                             ('--gate-margin-after', self.gate_margin_after)):
-            if not (math.isfinite(value) and MARGIN_RANGE[0] <= value <= MARGIN_RANGE[1]):
-                raise BadInputError(f"{flag} must be in [0, 10] s (as planner_node's "
-                                    f'gate margins), got {value}')
+            try:
+                check_margin(flag, value)
+            except ValueError as exc:
+                raise BadInputError(f"{exc} (as planner_node's gate margins)") from None
         if not self.safety_gate:
             return None
         return SafetyGate(GateConfig(margin_before=self.gate_margin_before,

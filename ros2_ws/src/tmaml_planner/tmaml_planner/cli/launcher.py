@@ -33,6 +33,7 @@ from intersection_sim.layout import parse_layouts
 from tmaml_planner.metrics import format_table, summarize
 from tmaml_planner.policies import DEFAULT_POLICY
 from tmaml_planner.rollout import DEMO_BANK_SEED
+from tmaml_planner.safety_gate import GateConfig, check_margin
 
 PROG = 'launch_stack'
 # ROS 2 accepts domain ids 0-232; 0-101 are the ones safe on every Linux host.
@@ -197,6 +198,9 @@ class LaunchOptions:
         bag: record the run into <out>/bag.
         timeout_s: give up when the run takes longer than this.
         safety_gate: the planner's safety gate (planner_node's safety_gate parameter).
+        gate_margin_before: s, the gate's margin before a vehicle enters a conflict zone
+            (planner_node's gate_margin_before_s).
+        gate_margin_after: s, its margin after the vehicle has left (gate_margin_after_s).
     """
 
     policy: str = DEFAULT_POLICY
@@ -210,6 +214,8 @@ class LaunchOptions:
     bag: bool = True
     timeout_s: float = 600.0
     safety_gate: bool = True
+    gate_margin_before: float = GateConfig().margin_before
+    gate_margin_after: float = GateConfig().margin_after
 
 
 def _shown(path: Path) -> Path:
@@ -238,6 +244,8 @@ def launch(opts: LaunchOptions, prog: str = PROG, runs_dir: Path = Path('runs'))
         if opts.domain_id is not None and not 0 <= opts.domain_id <= MAX_DOMAIN_ID:
             raise ValueError(f'--domain-id must be in 0-{MAX_DOMAIN_ID} (0-101 on any Linux '
                              f'host), got {opts.domain_id}')
+        check_margin('--gate-margin-before', opts.gate_margin_before)
+        check_margin('--gate-margin-after', opts.gate_margin_after)
     except ValueError as exc:
         print(f'{prog}: error: {exc}', file=sys.stderr)
         return 2
@@ -247,9 +255,12 @@ def launch(opts: LaunchOptions, prog: str = PROG, runs_dir: Path = Path('runs'))
     domain = int(env['ROS_DOMAIN_ID'])
     t0 = time.monotonic()
     where = f' in namespace {namespace}' if namespace else ''
+    gate = (f' with the safety gate (margins {opts.gate_margin_before:g} s / '
+            f'{opts.gate_margin_after:g} s)' if opts.safety_gate else
+            ' without the safety gate')
     print(f'{prog}: {opts.episodes} scenarios (seeds {opts.seed}..'
           f'{opts.seed + opts.episodes - 1}), layouts {opts.layouts}, policy {opts.policy}'
-          f'{" with the safety gate" if opts.safety_gate else " without the safety gate"}, '
+          f'{gate}, '
           f'sim_node + planner_node over DDS in {opts.mode}{where}, ROS domain {domain}',
           flush=True)
     try:
@@ -257,7 +268,10 @@ def launch(opts: LaunchOptions, prog: str = PROG, runs_dir: Path = Path('runs'))
                                   seed=opts.seed, layouts=opts.layouts, mode=opts.mode,
                                   namespace=namespace, timeout=opts.timeout_s, env=env,
                                   extra_sim_params={'bag_path': str(bag)} if opts.bag else None,
-                                  extra_planner_params={'safety_gate': opts.safety_gate})
+                                  extra_planner_params={
+                                      'safety_gate': opts.safety_gate,
+                                      'gate_margin_before_s': float(opts.gate_margin_before),
+                                      'gate_margin_after_s': float(opts.gate_margin_after)})
     except LaunchError as exc:
         print(f'{prog} failed: {exc}', file=sys.stderr)
         return 1
@@ -273,6 +287,8 @@ def launch(opts: LaunchOptions, prog: str = PROG, runs_dir: Path = Path('runs'))
     summary['bag'] = str(_shown(bag)) if opts.bag else None
     summary['ros_domain_id'] = domain
     summary['safety_gate'] = opts.safety_gate
+    summary['gate_margin_before_s'] = opts.gate_margin_before
+    summary['gate_margin_after_s'] = opts.gate_margin_after
     print(format_table([summary]))
     print(f'wall time {summary["wall_time_s"]:.1f} s; ROS domain {domain}; '
           f'logs in {_shown(out)}')

@@ -45,7 +45,7 @@ from tmaml_planner.learning.agents import (
 from tmaml_planner.learning.task_adaptation import TaskMetaIteration, adapt_policy, task_data
 from tmaml_planner.rollout import TEST_BANK_SEED, Episode, run_episodes, state_dim, training_seed
 from tmaml_planner.rule_based import RULE_POLICIES, GapAcceptancePolicy, rule_config
-from tmaml_planner.safety_gate import MARGIN_RANGE, GateConfig, SafetyGate
+from tmaml_planner.safety_gate import GateConfig, SafetyGate, check_margin
 
 GATE_MARGINS = ('margin_before', 'margin_after')
 """The gate's fields a run may train behind other values of (planner_node's parameters
@@ -161,9 +161,7 @@ class TrainConfig:
             raise ValueError(f"only the gate's margins ({', '.join(GATE_MARGINS)}) can be "
                              f'trained behind, as planner_node deploys them; got {other}')
         for name in GATE_MARGINS:
-            value = getattr(self.gate, name)
-            if not (math.isfinite(value) and MARGIN_RANGE[0] <= value <= MARGIN_RANGE[1]):
-                raise ValueError(f'gate.{name} must be in [0, 10] s, got {value}')
+            check_margin(f'gate.{name}', getattr(self.gate, name))
         if not 0 <= self.train_tasks <= 10_000:
             raise ValueError(f'train_tasks must be in [0, 10000], got {self.train_tasks}')
         if (self.algorithm == 't_maml_ddpg' and self.maml.adaptation == 'task_critic'
