@@ -277,3 +277,24 @@ def test_save_checkpoint_refuses_non_finite_tensors(tmp_path) -> None:
         save_checkpoint(path, {'note': 'bad'}, {'w': torch.tensor([1.0, float('inf')])})
     assert path.read_bytes() == before
     assert [p.name for p in tmp_path.iterdir()] == ['x.pt']      # no temp file left
+
+
+def test_a_checkpoint_says_which_gate_its_actor_was_trained_behind(tmp_path):
+    """The planner core flags a gate-trained actor deployed without its gate."""
+    from tmaml_planner.planner_core import PlannerCore
+    from tmaml_planner.safety_gate import GateConfig, SafetyGate
+    zero = GateConfig(margin_before=0.0, margin_after=0.0)
+    write(tmp_path / 'gated.pt', train_config={
+        'train_gate': True, 'gate': {'margin_before': 0.0, 'margin_after': 0.0}})
+    write(tmp_path / 'plain.pt', train_config={'train_gate': False})
+    gated, plain = ActorPolicy(tmp_path / 'gated.pt'), ActorPolicy(tmp_path / 'plain.pt')
+    assert gated.trained_gate == zero and plain.trained_gate is None
+    assert ActorPolicy(policies.resolve_checkpoint('t_ddpg')).trained_gate is None
+    core = PlannerCore(gated, gate=SafetyGate(zero))
+    assert core.deployment_warning() is None
+    core.gate = SafetyGate()
+    assert 'trained behind the safety gate with margins 0 s / 0 s' in core.deployment_warning()
+    core.gate = None
+    assert 'runs here without it' in core.deployment_warning()
+    core.set_policy(plain)
+    assert core.deployment_warning() is None

@@ -300,3 +300,45 @@ def test_planner_gate_margins_reach_the_gate_and_are_checked() -> None:
             node.destroy_node()
     finally:
         rclpy.shutdown()
+
+
+def test_planner_flags_a_gate_trained_policy_deployed_without_its_gate(tmp_path) -> None:
+    """At start, and after each change of the gate or the policy (warnings in the log)."""
+    from rclpy.parameter import Parameter
+
+    from tmaml_planner.checkpoint import make_metadata, save_checkpoint
+    from tmaml_planner.features import FRAME_SIZE
+    from tmaml_planner.learning.networks import Actor
+    from tmaml_planner.nodes.planner_node import PlannerNode
+    path = tmp_path / 'gated.pt'
+    meta = make_metadata('t_ddpg', k=4, hidden=(8,), activation='tanh', name='gated')
+    meta['train_config'] = {'train_gate': True, 'gate': {'margin_before': 0.0,
+                                                         'margin_after': 0.0}}
+    save_checkpoint(path, meta, {'actor': Actor(4 * FRAME_SIZE, (8,), 'tanh').state_dict()})
+    rclpy.init(args=['test_config', '--ros-args', '-p', f'policy:={path}'],
+               domain_id=random.randint(1, 100))
+    try:
+        node = PlannerNode()
+        warnings: list[str] = []
+        logger = node.get_logger()
+        real = logger.warning
+        logger.warning = lambda msg, **kw: (warnings.append(msg), real(msg, **kw))[1]
+        try:
+            # Started behind the default gate: flagged at start (before the hook, so check
+            # the core), then each change is checked again.
+            assert 'behind margins 1 s / 0.5 s' in node.core.deployment_warning()
+            assert node.set_parameters([Parameter('gate_margin_before_s', value=0.0),
+                                        Parameter('gate_margin_after_s', value=0.0)])[1].successful
+            assert node.core.deployment_warning() is None
+            assert node.set_parameters([Parameter('safety_gate', value=False)])[0].successful
+            assert 'runs here without it' in warnings[-1]
+            assert node.set_parameters([Parameter('policy', value='rule_based')])[0].successful
+            assert node.core.deployment_warning() is None
+            n = len(warnings)
+            assert node.set_parameters([Parameter('safety_gate', value=True)])[0].successful
+            assert len(warnings) == n
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.shutdown()
+

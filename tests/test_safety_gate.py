@@ -10,7 +10,13 @@ from intersection_sim.layout import ROUTE_STRAIGHT, get_layout
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN
 from intersection_sim.scenario import Driver, Task, VehicleSpec
 from intersection_sim.state import Outcome
-from tmaml_planner.safety_gate import GateConfig, SafetyGate, arrival_time
+from tmaml_planner.safety_gate import (
+    GateConfig,
+    SafetyGate,
+    arrival_time,
+    deployment_warning,
+    trained_gate,
+)
 
 LENGTH = 4.6
 EGO_HALF = 4.5 / 2
@@ -216,3 +222,32 @@ def test_a_gated_rollout_executes_the_gates_commands_and_records_the_proposals()
         np.testing.assert_array_equal(again.actions, sent.astype(np.float32))
     assert vetoed > 0
     assert all(ep.vetoes == 0 for ep in run_episodes(seeds[:3], rush, 4))
+
+
+@pytest.mark.parametrize(('metadata', 'gate'), [
+    ({}, None),                                                  # a rule, a bag-trained actor
+    ({'train_config': {'train_gate': False, 'gate': {'margin_before': 0.0}}}, None),
+    ({'train_config': {'train_gate': True}}, GateConfig()),     # before the margins were set
+    ({'train_config': {'train_gate': True, 'gate': {'margin_before': 0, 'margin_after': 0.0,
+                                                    'speed_cap': 10.0}}},
+     GateConfig(margin_before=0.0, margin_after=0.0)),
+])
+def test_the_gate_a_checkpoint_was_trained_behind(metadata, gate):
+    assert trained_gate(metadata) == gate
+
+
+def test_a_policy_trained_behind_the_gate_is_flagged_when_deployed_otherwise():
+    zero = GateConfig(margin_before=0.0, margin_after=0.0)
+    # Trained ungated: any deployment is as measured.
+    for deployed in (None, GateConfig(), zero):
+        assert deployment_warning('p', None, deployed) is None
+    # Trained behind 0 s / 0 s: behind that gate, fine; without it or behind others, not.
+    assert deployment_warning('p', zero, zero) is None
+    assert deployment_warning('p', zero, GateConfig(margin_before=0, margin_after=0,
+                                                    speed_cap=8.0)) is None
+    off = deployment_warning('p', zero, None)
+    assert off is not None and 'runs here without it' in off
+    assert off.endswith('set safety_gate:=true gate_margin_before_s:=0 gate_margin_after_s:=0')
+    other = deployment_warning('p', zero, GateConfig())
+    assert other is not None and 'behind margins 1 s / 0.5 s' in other
+    assert other.endswith('set gate_margin_before_s:=0 gate_margin_after_s:=0')

@@ -39,7 +39,7 @@ from intersection_sim.state import (
 )
 from tmaml_planner.features import FrameBuffer, make_frame_ids
 from tmaml_planner.policies import Policy
-from tmaml_planner.safety_gate import SafetyGate
+from tmaml_planner.safety_gate import SafetyGate, deployment_warning
 
 
 def stamp_age(now_ns: int, sec: int, nanosec: int) -> float:
@@ -92,6 +92,16 @@ class PlannerCore:
         # A step 0 of the current episode was answered stale or future: the simulator may
         # have restarted, so an older step than the last answered is not out of order.
         self._restarted = False
+
+    def deployment_warning(self) -> str | None:
+        """Why the policy does not run here as it was trained, or None.
+
+        A policy trained behind the safety gate (its checkpoint says so) should run behind
+        that gate with the same margins (:func:`~tmaml_planner.safety_gate.deployment_warning`);
+        a policy without a ``trained_gate`` attribute counts as trained ungated.
+        """
+        return deployment_warning(self.policy.name, getattr(self.policy, 'trained_gate', None),
+                                  None if self.gate is None else self.gate.config)
 
     def set_policy(self, policy: Policy) -> None:
         """Swap the policy between two states.

@@ -26,6 +26,7 @@ from tmaml_planner.rule_based import (
     GapAcceptancePolicy,
     rule_config,
 )
+from tmaml_planner.safety_gate import GateConfig, trained_gate
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / 'checkpoints'
 DEFAULT_POLICY = 't_maml_ddpg'   # the shipped T-MAML-DDPG checkpoint
@@ -37,6 +38,7 @@ class Policy(Protocol):
     name: str
     k: int   # frames in the state it expects
     stable_slots: bool   # its states keep a vehicle in one slot (features.FrameBuffer)
+    trained_gate: GateConfig | None   # the safety gate it was trained behind (None: none)
 
     def reset(self) -> None:
         """Start a new episode."""
@@ -54,6 +56,7 @@ class RuleBasedPolicy:
 
     k = 1
     stable_slots = False
+    trained_gate: GateConfig | None = None
 
     def __init__(self, name: str = 'rule_based') -> None:
         """Create the rule policy ``name``.
@@ -98,6 +101,7 @@ class ActorPolicy:
         self.k = int(meta['k'])
         # Recorded since the option exists; a checkpoint without it stacks per frame.
         self.stable_slots = bool(meta.get('stable_slots', False))
+        self.trained_gate = trained_gate(meta)
         self.name = str(meta.get('name', meta['algorithm']))
         state_dict = data.get('actor')
         if not isinstance(state_dict, dict):

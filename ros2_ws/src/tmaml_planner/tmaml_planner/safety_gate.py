@@ -23,7 +23,9 @@ A clear road (no pending conflict) is never vetoed. Every veto carries a one-lin
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 from intersection_sim.layout import ConflictZone
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN
@@ -33,6 +35,8 @@ from tmaml_planner.rule_based import occupancy
 
 MARGIN_RANGE = (0.0, 10.0)
 """s: the margins a deployment or a training run may set (planner_node, bag_eval, train)."""
+GATE_MARGINS = ('margin_before', 'margin_after')
+"""The :class:`GateConfig` fields a deployment sets, and so the only ones training may vary."""
 
 
 def check_margin(name: str, value: float) -> float:
@@ -203,3 +207,42 @@ class SafetyGate:
         target = min(v, math.sqrt(2.0 * 1.5 * gap))
         accel = min(1.5 * (target - v), -v * v / (2.0 * max(gap, 0.2)))
         return max(min(accel, 0.0), ACTION_MIN)
+
+
+def trained_gate(metadata: Mapping[str, Any]) -> GateConfig | None:
+    """Return the gate a policy checkpoint's actor was trained behind (None: trained ungated).
+
+    Read from the checkpoint's ``train_config`` (``train_gate`` and its ``gate`` margins;
+    a checkpoint from before the margins could be set trained behind the defaults). None
+    too for a checkpoint without a training configuration (a rule, a bag-trained actor).
+    """
+    cfg = metadata.get('train_config')
+    if not isinstance(cfg, Mapping) or not cfg.get('train_gate'):
+        return None
+    margins = cfg.get('gate')
+    margins = margins if isinstance(margins, Mapping) else {}
+    return GateConfig(**{k: float(margins[k]) for k in GATE_MARGINS if k in margins})
+
+
+def deployment_warning(name: str, trained: GateConfig | None,
+                       deployed: GateConfig | None) -> str | None:
+    """Return why policy ``name`` does not run as it was trained, or None when it does.
+
+    A policy trained behind the gate has learned to rely on it (ungated, the learning grid's
+    gate-trained runs collide in about a fifth of the scenarios), so running it without the
+    gate, or behind other margins, is a deployment it was never trained or measured for. A
+    policy trained without the gate runs behind any gate as measured.
+    """
+    if trained is None:
+        return None
+    want = ' '.join(f'gate_{k}_s:={getattr(trained, k):g}' for k in GATE_MARGINS)
+    was = f'margins {trained.margin_before:g} s / {trained.margin_after:g} s'
+    if deployed is None:
+        return (f'policy {name!r} was trained behind the safety gate ({was}) and runs here '
+                f'without it: it has learned to rely on the gate and is unsafe without it; set '
+                f'safety_gate:=true {want}')
+    if any(getattr(deployed, k) != getattr(trained, k) for k in GATE_MARGINS):
+        return (f'policy {name!r} was trained behind the safety gate with {was} and runs '
+                f'here behind margins {deployed.margin_before:g} s / '
+                f'{deployed.margin_after:g} s; set {want}')
+    return None

@@ -45,11 +45,7 @@ from tmaml_planner.learning.agents import (
 from tmaml_planner.learning.task_adaptation import TaskMetaIteration, adapt_policy, task_data
 from tmaml_planner.rollout import TEST_BANK_SEED, Episode, run_episodes, state_dim, training_seed
 from tmaml_planner.rule_based import RULE_POLICIES, GapAcceptancePolicy, rule_config
-from tmaml_planner.safety_gate import GateConfig, SafetyGate, check_margin
-
-GATE_MARGINS = ('margin_before', 'margin_after')
-"""The gate's fields a run may train behind other values of (planner_node's parameters
-``gate_margin_before_s`` / ``gate_margin_after_s`` deploy them)."""
+from tmaml_planner.safety_gate import GATE_MARGINS, GateConfig, SafetyGate, check_margin
 
 
 @dataclass(frozen=True)
@@ -99,7 +95,8 @@ class TrainConfig:
             runs gated too, as such a policy is deployed.
         gate: the parameters of that gate (:class:`~tmaml_planner.safety_gate.GateConfig`;
             default: the planner node's). Only with ``train_gate``, and only its margins
-            (:data:`GATE_MARGINS`, 0 to 10 s) may differ from the defaults.
+            (:data:`~tmaml_planner.safety_gate.GATE_MARGINS`, 0 to 10 s) may differ from
+            the defaults.
         reward_scale: rewards are multiplied by this before they enter the replay (the
             critic's targets); logged returns are not. The paper's episode returns are
             of order -50 to -1000, so 0.01 gives the critic returns of order one.

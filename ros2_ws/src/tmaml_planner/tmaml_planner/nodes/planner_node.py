@@ -72,6 +72,13 @@ class PlannerNode(Node):
         self.get_logger().info(f'policy {self.core.policy.name!r} (k={self.core.policy.k}), '
                                f'max state age {age:.2f} s, lead {lead:.2f} s, safety gate '
                                f'{self._gate_text(gated)}')
+        self._warn_if_not_as_trained()
+
+    def _warn_if_not_as_trained(self) -> None:
+        """Log a warning when the policy runs without the gate it was trained behind."""
+        warning = self.core.deployment_warning()
+        if warning:
+            self.get_logger().warning(warning)
 
     def _gate_text(self, on: bool) -> str:
         g = self.gate_config
@@ -112,6 +119,8 @@ class PlannerNode(Node):
             g = self.gate_config
             self.get_logger().info(f'safety gate {"on" if on else "off"}, margins '
                                    f'{g.margin_before:g} s / {g.margin_after:g} s')
+        if gate_changed or loaded is not None:
+            self._warn_if_not_as_trained()
         return SetParametersResult(successful=True)
 
     def _use(self, loaded: LoadedPolicy) -> None:
@@ -139,6 +148,7 @@ class PlannerNode(Node):
             self._use(loaded)
             response.message = (f'reloaded {loaded.path}: policy {name!r} -> '
                                 f'{loaded.policy.name!r}')
+            self._warn_if_not_as_trained()
         self.get_logger().info(response.message)
         return response
 
