@@ -95,6 +95,10 @@ def test_bags_adapt_as_the_simulator_protocol_does(state, tmp_path):
     policy = ActorPolicy(out)
     assert policy.metadata['support_episodes'] == 3 and policy.name == 't_maml_ddpg_adapted_k3'
     assert policy.metadata['adapted_from'] == str(state)
+    # It keeps the run's training configuration, so the planner knows which gate (here
+    # none) the actor it came from was trained behind.
+    assert policy.metadata['train_config']['algorithm'] == 't_maml_ddpg'
+    assert policy.trained_gate is None
     with torch.no_grad():
         assert torch.allclose(policy.actor(s), actor(s))
 

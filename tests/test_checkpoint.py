@@ -298,3 +298,7 @@ def test_a_checkpoint_says_which_gate_its_actor_was_trained_behind(tmp_path):
     assert 'runs here without it' in core.deployment_warning()
     core.set_policy(plain)
     assert core.deployment_warning() is None
+    # A damaged record of the gate is refused like any other damaged metadata.
+    write(tmp_path / 'bad.pt', train_config={'train_gate': True, 'gate': {'margin_after': 'x'}})
+    with pytest.raises(CheckpointError, match=r'bad.pt: train_config.gate: margins must be'):
+        ActorPolicy(tmp_path / 'bad.pt')

@@ -312,6 +312,27 @@ def test_launcher_refuses_bad_options_before_starting_anything(argv, needle, tmp
     assert not (tmp_path / 'run').exists()
 
 
+def test_launcher_warns_of_a_gate_trained_policy_run_without_its_gate(tmp_path, capsys) -> None:
+    from tmaml_planner.checkpoint import make_metadata, save_checkpoint
+    from tmaml_planner.features import FRAME_SIZE
+    from tmaml_planner.learning.networks import Actor
+    path = tmp_path / 'gated.pt'
+    meta = make_metadata('t_ddpg', k=4, hidden=(8,), activation='tanh', name='gated',
+                         train_config={'train_gate': True, 'gate': {'margin_before': 0.0,
+                                                                    'margin_after': 0.0}})
+    save_checkpoint(path, meta, {'actor': Actor(4 * FRAME_SIZE, (8,), 'tanh').state_dict()})
+    opts = launcher.LaunchOptions(policy=str(path), safety_gate=False)
+    warning = launcher.warn_if_not_as_trained(opts, 'demo')
+    assert warning is not None and 'runs here without it' in warning
+    assert capsys.readouterr().err == f'demo: warning: {warning}\n'
+    for ok in (launcher.LaunchOptions(policy=str(path), gate_margin_before=0.0,
+                                      gate_margin_after=0.0),
+               launcher.LaunchOptions(policy='t_ddpg', safety_gate=False),
+               launcher.LaunchOptions(policy=str(tmp_path / 'missing.pt'))):
+        assert launcher.warn_if_not_as_trained(ok, 'demo') is None
+    assert capsys.readouterr().err == ''
+
+
 @pytest.mark.parametrize(('text', 'ns'), [('', ''), ('/', ''), ('robot1', '/robot1'),
                                           ('/fleet/robot_2/', '/fleet/robot_2')])
 def test_ros_namespace(text, ns) -> None:

@@ -302,43 +302,56 @@ def test_planner_gate_margins_reach_the_gate_and_are_checked() -> None:
         rclpy.shutdown()
 
 
-def test_planner_flags_a_gate_trained_policy_deployed_without_its_gate(tmp_path) -> None:
-    """At start, and after each change of the gate or the policy (warnings in the log)."""
+def test_planner_flags_a_gate_trained_policy_deployed_without_its_gate(tmp_path,
+                                                                      monkeypatch) -> None:
+    """A warning in the log at start and after each change of the gate, the policy or its file."""
+    from rclpy.impl.rcutils_logger import RcutilsLogger
     from rclpy.parameter import Parameter
+    from std_srvs.srv import Trigger
 
     from tmaml_planner.checkpoint import make_metadata, save_checkpoint
     from tmaml_planner.features import FRAME_SIZE
     from tmaml_planner.learning.networks import Actor
     from tmaml_planner.nodes.planner_node import PlannerNode
+
+    def write(margin: float) -> None:
+        meta = make_metadata('t_ddpg', k=4, hidden=(8,), activation='tanh', name='gated')
+        meta['train_config'] = {'train_gate': True, 'gate': {'margin_before': margin,
+                                                             'margin_after': 0.0}}
+        save_checkpoint(path, meta, {'actor': Actor(4 * FRAME_SIZE, (8,), 'tanh').state_dict()})
     path = tmp_path / 'gated.pt'
-    meta = make_metadata('t_ddpg', k=4, hidden=(8,), activation='tanh', name='gated')
-    meta['train_config'] = {'train_gate': True, 'gate': {'margin_before': 0.0,
-                                                         'margin_after': 0.0}}
-    save_checkpoint(path, meta, {'actor': Actor(4 * FRAME_SIZE, (8,), 'tanh').state_dict()})
+    write(0.0)
+    warnings: list[str] = []
+    real = RcutilsLogger.warning
+    monkeypatch.setattr(RcutilsLogger, 'warning',
+                        lambda self, msg, **kw: (warnings.append(msg), real(self, msg, **kw))[1])
     rclpy.init(args=['test_config', '--ros-args', '-p', f'policy:={path}'],
                domain_id=random.randint(1, 100))
     try:
         node = PlannerNode()
-        warnings: list[str] = []
-        logger = node.get_logger()
-        real = logger.warning
-        logger.warning = lambda msg, **kw: (warnings.append(msg), real(msg, **kw))[1]
         try:
-            # Started behind the default gate: flagged at start (before the hook, so check
-            # the core), then each change is checked again.
-            assert 'behind margins 1 s / 0.5 s' in node.core.deployment_warning()
-            assert node.set_parameters([Parameter('gate_margin_before_s', value=0.0),
-                                        Parameter('gate_margin_after_s', value=0.0)])[1].successful
-            assert node.core.deployment_warning() is None
+            # Started behind the default gate.
+            assert len(warnings) == 1 and 'behind margins 1 s / 0.5 s' in warnings[0]
+            assert warnings[0].endswith('set gate_margin_before_s:=0 gate_margin_after_s:=0')
+            assert node.set_parameters_atomically([Parameter('gate_margin_before_s', value=0.0),
+                                                   Parameter('gate_margin_after_s', value=0.0)]
+                                                  ).successful
+            assert node.core.deployment_warning() is None and len(warnings) == 1
             assert node.set_parameters([Parameter('safety_gate', value=False)])[0].successful
-            assert 'runs here without it' in warnings[-1]
+            assert len(warnings) == 2 and 'runs here without it' in warnings[1]
+            # To the rule (trained ungated: nothing to say) and back to the gated actor.
             assert node.set_parameters([Parameter('policy', value='rule_based')])[0].successful
-            assert node.core.deployment_warning() is None
-            n = len(warnings)
+            assert len(warnings) == 2
+            assert node.set_parameters([Parameter('policy', value=str(path))])[0].successful
+            assert len(warnings) == 3 and 'runs here without it' in warnings[2]
             assert node.set_parameters([Parameter('safety_gate', value=True)])[0].successful
-            assert len(warnings) == n
+            assert len(warnings) == 3
+            # The trainer rewrites the file, trained behind other margins: ~/reload says so.
+            write(0.25)
+            response = node._on_reload(Trigger.Request(), Trigger.Response())
+            assert response.success and 'reloaded' in response.message
+            assert len(warnings) == 4 and 'with margins 0.25 s / 0 s' in warnings[3]
         finally:
             node.destroy_node()
     finally:
         rclpy.shutdown()
-

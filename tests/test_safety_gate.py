@@ -236,6 +236,18 @@ def test_the_gate_a_checkpoint_was_trained_behind(metadata, gate):
     assert trained_gate(metadata) == gate
 
 
+def test_a_bag_trained_actor_ran_no_gate_and_a_bad_gate_record_is_named():
+    gated = {'train_gate': True, 'gate': {'margin_before': 0.0}}
+    assert trained_gate({'source': 'bags', 'train_config': gated}) is None
+    assert trained_gate({'source': 'adapted', 'train_config': gated}) == GateConfig(
+        margin_before=0.0)
+    for gate, needle in (('fast', 'must be a mapping'),
+                         ({'margin_before': 'soon'}, 'margins must be numbers'),
+                         ({'margin_after': -1.0}, 'train_config.gate.margin_after must be in')):
+        with pytest.raises(ValueError, match=needle):
+            trained_gate({'train_config': {'train_gate': True, 'gate': gate}})
+
+
 def test_a_policy_trained_behind_the_gate_is_flagged_when_deployed_otherwise():
     zero = GateConfig(margin_before=0.0, margin_after=0.0)
     # Trained ungated: any deployment is as measured.
@@ -251,3 +263,7 @@ def test_a_policy_trained_behind_the_gate_is_flagged_when_deployed_otherwise():
     other = deployment_warning('p', zero, GateConfig())
     assert other is not None and 'behind margins 1 s / 0.5 s' in other
     assert other.endswith('set gate_margin_before_s:=0 gate_margin_after_s:=0')
+    # The advice is exact: a margin that :g would round is given in full.
+    odd = GateConfig(margin_before=0.1234567891, margin_after=0.5)
+    assert deployment_warning('p', odd, GateConfig()).endswith(
+        'set gate_margin_before_s:=0.1234567891 gate_margin_after_s:=0.5')

@@ -101,7 +101,10 @@ class ActorPolicy:
         self.k = int(meta['k'])
         # Recorded since the option exists; a checkpoint without it stacks per frame.
         self.stable_slots = bool(meta.get('stable_slots', False))
-        self.trained_gate = trained_gate(meta)
+        try:
+            self.trained_gate = trained_gate(meta)
+        except ValueError as exc:
+            raise CheckpointError(f'checkpoint {path}: {exc}') from None
         self.name = str(meta.get('name', meta['algorithm']))
         state_dict = data.get('actor')
         if not isinstance(state_dict, dict):

@@ -34,7 +34,8 @@ from intersection_sim.state import TrafficSnapshot
 from tmaml_planner.rule_based import occupancy
 
 MARGIN_RANGE = (0.0, 10.0)
-"""s: the margins a deployment or a training run may set (planner_node, bag_eval, train)."""
+"""s: the margins a deployment or a training run may set (planner_node, the launcher,
+bag_eval, gate_eval.py, training)."""
 GATE_MARGINS = ('margin_before', 'margin_after')
 """The :class:`GateConfig` fields a deployment sets, and so the only ones training may vary."""
 
@@ -212,16 +213,38 @@ class SafetyGate:
 def trained_gate(metadata: Mapping[str, Any]) -> GateConfig | None:
     """Return the gate a policy checkpoint's actor was trained behind (None: trained ungated).
 
-    Read from the checkpoint's ``train_config`` (``train_gate`` and its ``gate`` margins;
-    a checkpoint from before the margins could be set trained behind the defaults). None
-    too for a checkpoint without a training configuration (a rule, a bag-trained actor).
+    Read from the checkpoint's ``train_config`` (``train_gate`` and its ``gate`` margins; a
+    checkpoint from before the margins could be set was trained behind the defaults). An
+    actor adapted from such a run (``source`` 'adapted') inherits its gate. None for a
+    checkpoint without a training configuration (a rule) and for a bag-trained actor
+    (``source`` 'bags'): bag training learns from the recorded commands and runs no gate.
+
+    Raises:
+        ValueError: ``train_config`` records a gate that is not a mapping of margins in
+            :data:`MARGIN_RANGE`.
     """
     cfg = metadata.get('train_config')
-    if not isinstance(cfg, Mapping) or not cfg.get('train_gate'):
+    if (metadata.get('source') == 'bags' or not isinstance(cfg, Mapping)
+            or not cfg.get('train_gate')):
         return None
-    margins = cfg.get('gate')
-    margins = margins if isinstance(margins, Mapping) else {}
-    return GateConfig(**{k: float(margins[k]) for k in GATE_MARGINS if k in margins})
+    margins = cfg.get('gate', {})
+    if not isinstance(margins, Mapping):
+        raise ValueError(f"train_config.gate must be a mapping of the gate's fields, got "
+                         f'{margins!r}')
+    try:
+        values = {k: float(margins[k]) for k in GATE_MARGINS if k in margins}
+    except (TypeError, ValueError):
+        raise ValueError(f'train_config.gate: margins must be numbers, got {dict(margins)}'
+                         ) from None
+    for k, v in values.items():
+        check_margin(f'train_config.gate.{k}', v)
+    return GateConfig(**values)
+
+
+def _exact(value: float) -> str:
+    """``value`` short (``0``, ``0.5``), but never rounded: what to set to match it exactly."""
+    short = f'{value:g}'
+    return short if float(short) == value else repr(value)
 
 
 def deployment_warning(name: str, trained: GateConfig | None,
@@ -235,7 +258,7 @@ def deployment_warning(name: str, trained: GateConfig | None,
     """
     if trained is None:
         return None
-    want = ' '.join(f'gate_{k}_s:={getattr(trained, k):g}' for k in GATE_MARGINS)
+    want = ' '.join(f'gate_{k}_s:={_exact(getattr(trained, k))}' for k in GATE_MARGINS)
     was = f'margins {trained.margin_before:g} s / {trained.margin_after:g} s'
     if deployed is None:
         return (f'policy {name!r} was trained behind the safety gate ({was}) and runs here '

@@ -30,10 +30,11 @@ from typing import Any, Literal
 import tyro
 
 from intersection_sim.layout import parse_layouts
+from tmaml_planner.checkpoint import CheckpointError
 from tmaml_planner.metrics import format_table, summarize
-from tmaml_planner.policies import DEFAULT_POLICY
+from tmaml_planner.policies import DEFAULT_POLICY, load_policy
 from tmaml_planner.rollout import DEMO_BANK_SEED
-from tmaml_planner.safety_gate import GateConfig, check_margin
+from tmaml_planner.safety_gate import GateConfig, check_margin, deployment_warning
 
 PROG = 'launch_stack'
 # ROS 2 accepts domain ids 0-232; 0-101 are the ones safe on every Linux host.
@@ -226,6 +227,24 @@ def _shown(path: Path) -> Path:
         return path
 
 
+def warn_if_not_as_trained(opts: LaunchOptions, prog: str) -> str | None:
+    """Print (stderr) and return planner_node's warning for a policy run without its gate.
+
+    A checkpoint that cannot be loaded says nothing here: planner_node refuses it and the
+    run fails with its log named.
+    """
+    try:
+        policy = load_policy(opts.policy).policy
+    except CheckpointError:
+        return None
+    gate = GateConfig(margin_before=opts.gate_margin_before,
+                      margin_after=opts.gate_margin_after) if opts.safety_gate else None
+    warning = deployment_warning(policy.name, policy.trained_gate, gate)
+    if warning:
+        print(f'{prog}: warning: {warning}', file=sys.stderr, flush=True)
+    return warning
+
+
 def launch(opts: LaunchOptions, prog: str = PROG, runs_dir: Path = Path('runs')) -> int:
     """Run the closed loop of ``opts``, print the table and the JSON path last; exit code.
 
@@ -249,6 +268,7 @@ def launch(opts: LaunchOptions, prog: str = PROG, runs_dir: Path = Path('runs'))
     except ValueError as exc:
         print(f'{prog}: error: {exc}', file=sys.stderr)
         return 2
+    warn_if_not_as_trained(opts, prog)
     out = opts.out or runs_dir / f'{prog}-{time.strftime("%Y%m%d-%H%M%S")}'
     bag = out / 'bag'
     env = isolated_env(opts.domain_id)

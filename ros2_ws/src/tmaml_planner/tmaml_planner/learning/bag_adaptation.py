@@ -29,6 +29,7 @@ from tmaml_planner.learning.agents import MAMLConfig
 from tmaml_planner.learning.bag_training import BagReport, read_bag_transitions
 from tmaml_planner.learning.few_shot import load_trained
 from tmaml_planner.learning.networks import Actor
+from tmaml_planner.learning.sim_training import _jsonable
 from tmaml_planner.learning.task_adaptation import adapt_policy, gradient_steps, task_data
 from tmaml_planner.recorded.transitions import Transitions
 
@@ -122,7 +123,8 @@ class BagAdapter:
                              support_transitions=self.transitions,
                              gradient_steps=self.updates, seed=cfg.seed,
                              stable_slots=cfg.stable_slots,
-                             adaptation={k: v for k, v in asdict(self.maml).items()})
+                             adaptation={k: v for k, v in asdict(self.maml).items()},
+                             train_config=_jsonable(asdict(cfg)))
         return save_checkpoint(path, meta, {'actor': self.actor.state_dict()})
 
 
