@@ -1132,6 +1132,9 @@ def _plot_group(ax: Any, curves: dict[str, list[dict[str, np.ndarray]]], labels:
         else:
             # With two seeds a t-interval is 12.7 standard errors wide: show the range.
             lo, hi, band = y.min(axis=0), y.max(axis=0), 'range'
+        if key.endswith('_rate'):
+            # A rate's t-interval can reach past 0 or 1 with 3 seeds; no rate can.
+            lo, hi = np.clip(lo, 0.0, 1.0), np.clip(hi, 0.0, 1.0)
         ax.plot(x, m, label=f'{label} ({len(runs)} seeds, band: {band})')
         if len(runs) > 1:
             ax.fill_between(x, lo, hi, alpha=0.25)
@@ -1180,7 +1183,8 @@ def make_figures(curves: dict[str, list[dict[str, np.ndarray]]], out: Path,
         fig, ax = plt.subplots(figsize=(8, 4.5))
         _plot_group(ax, curves, labels, key)
         ax.set_title(f'{title} [{preset}]')
-        ax.set_ylabel('test return' if 'return' in key else key.replace('_', ' '))
+        ax.set_ylabel('test return' if 'return' in key else
+                      f'{key.replace("_", " ")} (bands clipped to [0, 1])')
         fig.tight_layout()
         fig.savefig(out / fname, dpi=110)
         plt.close(fig)
