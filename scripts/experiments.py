@@ -5,7 +5,10 @@
     python scripts/experiments.py report --preset full   # evaluation, table, figures
 
 Training runs are resumable: run the same command again after an interrupt and finished
-runs are skipped, interrupted ones resume from their last checkpoint.
+runs are skipped, interrupted ones resume from their last checkpoint. Runs work in
+runs/experiments/<preset>/; each finished run's policy, config and logs are also archived in
+docs/results/<preset>/runs/ (kept in git), so a fresh checkout reports them and skips them
+without training them again.
 
 The grid runs as Ray tasks (requirements/experiments.txt): by default on a local Ray that the
 runner starts with this machine's cores; on a cluster with ``--address`` (or ``RAY_ADDRESS``),
@@ -21,6 +24,7 @@ import json
 import logging
 import math
 import os
+import shutil
 import socket
 import sys
 import time
@@ -53,6 +57,13 @@ from tmaml_planner.rollout import FINAL_BANK_100_SEED, FINAL_BANK_1000_SEED
 
 ROOT = Path(__file__).resolve().parents[1]
 RUNS = ROOT / 'runs' / 'experiments'
+RESULTS = ROOT / 'docs' / 'results'
+# A finished run's outputs kept in git under RESULTS/<preset>/runs/<run> (:func:`sync_archive`):
+# what the report, the status and a resumed grid read of it. runs/ is a work folder that does
+# not outlive the machine; these files do. Not kept: train_state.pt (the replay buffers, up to
+# hundreds of MB), train.log and the evaluation caches. policy.pt last: a folder holding one is
+# a finished run.
+ARCHIVE_FILES = ('config.json', 'progress.csv', 'tests.csv', 'policy.pt')
 # Resources a Ray task asks for. A training run is one process with one torch thread
 # (TrainConfig.torch_threads, 1 by default; a run overriding torch_threads asks for as many
 # CPUs); an evaluation of one policy on one bank is one process with one thread too.
@@ -336,6 +347,64 @@ def run_dir(preset: str, run: Run) -> Path:
     return RUNS / preset / run.name
 
 
+def archive_dir(preset: str, run: Run) -> Path:
+    """Where a finished run's :data:`ARCHIVE_FILES` are kept in git."""
+    return RESULTS / preset / 'runs' / run.name
+
+
+def _copy_run(src: Path, dst: Path) -> None:
+    """Copy the :data:`ARCHIVE_FILES` that ``src`` has into ``dst``, policy.pt last.
+
+    Each file is written under a temporary name and renamed, so a copy cut off leaves no
+    half-written file and, without its policy.pt, no folder that reads as finished.
+    """
+    dst.mkdir(parents=True, exist_ok=True)
+    for name in ARCHIVE_FILES:
+        if (src / name).exists():
+            tmp = dst / f'.{name}.tmp'
+            shutil.copyfile(src / name, tmp)
+            os.replace(tmp, dst / name)
+
+
+def sync_archive(preset: str, runs: Sequence[Run]) -> tuple[list[str], list[str]]:
+    """Keep finished runs both in runs/ and in the archive; return (archived, restored).
+
+    A run finished in its run folder whose policy.pt the archive lacks or holds in other
+    bytes (trained again) is archived. A run finished only in the archive is restored into
+    its run folder (over the logs of an unfinished run of the same name there), so that a
+    fresh checkout reports it, and train skips it, without training it again.
+    """
+    archived, restored = [], []
+    for run in runs:
+        work, kept = run_dir(preset, run), archive_dir(preset, run)
+        if (work / 'policy.pt').exists():
+            if not (kept / 'policy.pt').exists() or \
+                    (kept / 'policy.pt').read_bytes() != (work / 'policy.pt').read_bytes():
+                _copy_run(work, kept)
+                archived.append(run.name)
+        elif (kept / 'policy.pt').exists():
+            _copy_run(kept, work)
+            restored.append(run.name)
+    if archived or restored:
+        print(f'[archive] {len(archived)} finished runs archived in '
+              f'{_shown(RESULTS / preset / "runs")}, {len(restored)} restored from it into '
+              f'{_shown(RUNS / preset)}', flush=True)
+    return archived, restored
+
+
+def _shown(path: Path) -> str:
+    """Return a path as printed: relative to the checkout where it is inside it."""
+    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
+
+
+def finished_dir(preset: str, run: Run) -> Path:
+    """Return the folder to read a run from: its run folder, else its finished archive."""
+    work = run_dir(preset, run)
+    if not (work / 'policy.pt').exists() and (archive_dir(preset, run) / 'policy.pt').exists():
+        return archive_dir(preset, run)
+    return work
+
+
 class RaySession:
     """The Ray the grid runs on, started (or joined) on first use, shut down by ``close``.
 
@@ -534,14 +603,17 @@ def plan_tasks(runs: Sequence[Run], population: bool = True) -> list[list[Run]]:
 
 
 def train_grid(runs: Sequence[Run], root: Path, session: RaySession,
-               population: bool = True) -> list[TrainOutcome]:
+               population: bool = True,
+               finished: Callable[[list[Run]], Any] | None = None) -> list[TrainOutcome]:
     """Train every run not finished yet under ``root``, as Ray tasks; report as they end.
 
     Finished runs (a ``policy.pt``) are skipped here without starting Ray; the others start
     or resume in a task (:func:`plan_tasks`: with ``population`` the unfinished seeds of a
     configuration together; :func:`task_cpus`: 1 CPU by default). Raises SystemExit naming
-    the failed runs once every task has ended.
+    the failed runs once every task has ended. ``finished`` is called with the runs of each
+    task that ends without a failure, as it ends (the runner archives them).
     """
+    by_name = {run.name: run for run in runs}
     outcomes = []
     todo = []
     for run in runs:
@@ -567,6 +639,8 @@ def train_grid(runs: Sequence[Run], root: Path, session: RaySession,
                 outcomes.append(o)
                 if o.rc:
                     failed.append(o.name)
+            if finished is not None:
+                finished([by_name[o.name] for o in results if not o.rc])
     if failed:
         raise SystemExit(f'training failed: {", ".join(failed)}; see train.log in '
                          f'{root}/<run>')
@@ -587,23 +661,27 @@ def cmd_train(preset_name: str, session: RaySession,
         runs = [r for r in runs if r.label in labels]
     if seeds:
         runs = [r for r in runs if r.seed in seeds]
+    sync_archive(preset_name, runs)     # archived runs are done here too
     t0 = time.monotonic()
-    train_grid(runs, RUNS / preset_name, session, population=preset.population)
+    train_grid(runs, RUNS / preset_name, session, population=preset.population,
+               finished=lambda done: sync_archive(preset_name, done))
     print(f'[train] all runs done in {time.monotonic() - t0:.0f} s', flush=True)
 
 
 def run_status(preset_name: str) -> list[dict[str, Any]]:
     """Per run of the preset, in grid order: how far it trained and its last test.
 
-    Read from the run folders only (no Ray, nothing loaded): ``trained`` (its policy.pt is
-    written), ``episodes`` (training episodes logged in progress.csv; an interrupted run
-    resumes from its last checkpoint at or below this), and the last deterministic test
-    of tests.csv (its episode, pass and collision rates), None where there is none yet.
+    Read from the run folders only, or a run's archive where only that has it finished
+    (:func:`finished_dir`; no Ray, nothing loaded, nothing written): ``trained`` (its
+    policy.pt is written), ``episodes`` (training episodes logged in progress.csv; an
+    interrupted run resumes from its last checkpoint at or below this), and the last
+    deterministic test of tests.csv (its episode, pass and collision rates), None where
+    there is none yet.
     """
     preset = make_preset(preset_name)
     rows = []
     for run in preset.runs:
-        d = run_dir(preset_name, run)
+        d = finished_dir(preset_name, run)
         episodes, test = 0, None
         if (d / 'progress.csv').exists():
             with (d / 'progress.csv').open() as f:
@@ -697,8 +775,9 @@ def cmd_report(preset_name: str, session: RaySession,
     import matplotlib
     matplotlib.use('Agg')
     preset = make_preset(preset_name)
-    out = ROOT / 'docs' / 'results' / preset_name
+    out = RESULTS / preset_name
     out.mkdir(parents=True, exist_ok=True)
+    sync_archive(preset_name, preset.runs)
     t0 = time.monotonic()
     banks = {n: bank(FINAL_BANK_100_SEED if n == 100 else FINAL_BANK_1000_SEED, n)
              for n in preset.bank_sizes}

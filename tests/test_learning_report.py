@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import shutil
 from pathlib import Path
 
 import pytest
@@ -268,3 +269,71 @@ def test_a_run_is_measured_behind_the_gate_it_trained_behind(ex, tmp_path, monke
     g.pop('torch_threads')
     assert g == summary('rule', evaluate('rule_based', seeds, gate=SafetyGate(
         replace(GateConfig(), margin_before=0.0, margin_after=0.0))))
+
+
+def test_finished_runs_are_archived_and_a_fresh_checkout_restores_them(
+        ex, tmp_path, monkeypatch, capsys):
+    """A finished run outlives runs/: archived in git, restored, skipped by train."""
+    monkeypatch.setattr(ex, 'RUNS', tmp_path / 'runs')
+    monkeypatch.setattr(ex, 'RESULTS', tmp_path / 'results')
+    runs = ex.make_preset('learning').runs
+    done, unfinished = runs[0], runs[1]
+    d = ex.run_dir('learning', done)
+    d.mkdir(parents=True)
+    for name, text in (('config.json', '{}\n'), ('progress.csv', 'episode,return\n1,-5\n'),
+                       ('tests.csv', 'episode,pass_rate,collision_rate\n0,0.5,0.1\n'),
+                       ('policy.pt', 'weights'), ('train_state.pt', 'replay'),
+                       ('train.log', 'log')):
+        (d / name).write_text(text)
+    u = ex.run_dir('learning', unfinished)
+    u.mkdir(parents=True)
+    (u / 'train_state.pt').write_text('half way')
+    assert ex.sync_archive('learning', runs) == ([done.name], [])
+    kept = ex.archive_dir('learning', done)
+    assert sorted(p.name for p in kept.iterdir()) == sorted(ex.ARCHIVE_FILES)
+    assert (kept / 'policy.pt').read_text() == 'weights'
+    assert not ex.archive_dir('learning', unfinished).exists()
+    assert ex.sync_archive('learning', runs) == ([], [])        # nothing new
+    # Trained again: the new policy replaces the archived one.
+    (d / 'policy.pt').write_text('weights 2')
+    assert ex.sync_archive('learning', runs) == ([done.name], [])
+    assert (kept / 'policy.pt').read_text() == 'weights 2'
+    # A fresh checkout: runs/ is gone. Status reads the archive without writing anything.
+    shutil.rmtree(tmp_path / 'runs')
+    rows = ex.run_status('learning')
+    assert rows[0]['trained'] and rows[0]['episodes'] == 1
+    assert rows[0]['last_test'] == {'episode': 0, 'pass_rate': 0.5, 'collision_rate': 0.1}
+    assert not rows[1]['trained']
+    assert not (tmp_path / 'runs').exists()
+    # Train restores it and skips it, without starting Ray (the session is never used).
+    ex.cmd_train('learning', None, labels=[done.label], seeds=[done.seed])
+    out = capsys.readouterr().out
+    assert f'[train] {done.name}: skipped (done)' in out
+    assert '1 restored' in out
+    assert (d / 'policy.pt').read_text() == 'weights 2'
+    assert not (d / 'train_state.pt').exists()
+
+
+def test_a_grid_archives_each_task_as_it_finishes(ex, tmp_path, monkeypatch):
+    """train_grid calls back with the runs of each task that ended without a failure."""
+    runs = [r for r in ex.make_preset('learning').runs if r.label == 'T-DDPG +TD3']
+
+    class Session:
+        def remote(self, fn, **options):
+            class Task:
+                def options(self, **o):
+                    return self
+
+                def remote(self, group, root):
+                    return group
+            return Task()
+
+        def wait_all(self, refs):
+            for group in refs:
+                yield group, [ex.TrainOutcome(r.name, 1.0, int(r.seed == 1))
+                              for r, _ in group]
+
+    seen = []
+    with pytest.raises(SystemExit, match='training failed'):
+        ex.train_grid(runs, tmp_path, Session(), population=True, finished=seen.append)
+    assert seen == [[runs[0], runs[2]]]
