@@ -190,11 +190,12 @@ LEARNING_ALONE = (
 )
 
 
-# Rows that branch off a stacked row with one more change, compared with that row alone:
-# (label, the stacked row it starts from, change, compared gated). Training behind the gate
-# (added after the baseline's results, before any of its runs): the whole stack, its
-# warm-up the rule's demonstrations, learning what to propose when the gate is part of its
-# environment. It is deployed gated, so the comparison is of both rows behind the gate.
+# Rows that branch off a stacked row (or an earlier branch) with one more change, compared
+# with that row alone: (label, the row it starts from, change, compared gated). Training
+# behind the gate (added after the baseline's results, before any of its runs): the whole
+# stack, its warm-up the rule's demonstrations, learning what to propose when the gate is
+# part of its environment. It is deployed gated, so the comparison is of both rows behind
+# the gate.
 #
 # The product reward's collision cost sized on discounted returns (added after the results of
 # the first three rows, before any run of it): ``scripts/reward_stakes.py`` shows that under
@@ -212,13 +213,24 @@ LEARNING_BRANCHES = (
     ('T-DDPG +TD3 +OU +slots +product +yielding +rule warm-up +trained behind the 0 s / 0 s '
      'gate', LEARNING_STEPS[-1][0],
      (('train_gate', True), ('gate.margin_before', 0.0), ('gate.margin_after', 0.0)), True),
+    # Behind that gate always-go is faster (9.52 s on validation, scripts/tune_gate.py) than
+    # the policy trained there from the tuned rule's demonstrations (10.07 s): the rule's
+    # warm-up teaches waiting the gate makes needless. This branch of the 0 s / 0 s branch
+    # replaces them with always-go's (full acceleration proposed, the gate vetoing); compared
+    # with it, both behind that gate. Added after the 0 s / 0 s results, before any run of it.
+    ('T-DDPG +TD3 +OU +slots +product +yielding +always-go warm-up +trained behind the '
+     '0 s / 0 s gate',
+     'T-DDPG +TD3 +OU +slots +product +yielding +rule warm-up +trained behind the 0 s / 0 s '
+     'gate', (('warmup_policy', 'always_go'),), True),
 )
 
 
 def branch_gate(label: str) -> tuple[tuple[str, Any], ...]:
     """Return the gate changes (as :attr:`Run.gate`) of a branch row; () for other rows."""
-    return next((gate_of(change) for name, _, change, _ in LEARNING_BRANCHES
-                 if name == label), ())
+    for name, base, change, _ in LEARNING_BRANCHES:
+        if name == label:       # a branch of a branch keeps its start's gate
+            return tuple({**dict(branch_gate(base)), **dict(gate_of(change))}.items())
+    return ()
 
 
 def with_changes(overrides: tuple[tuple[str, Any], ...],
@@ -249,8 +261,9 @@ def learning_runs(seeds: Sequence[int], ep: tuple[tuple[str, Any], ...]) -> list
         for label, change in LEARNING_STEPS:
             stack = stacks[label] = (*stack, *change)
             runs.append(Run('learning', label, 't_ddpg', s, stack))
-        for label, base, change, _ in LEARNING_BRANCHES:
-            runs.append(Run('learning', label, 't_ddpg', s, with_changes(stacks[base], change)))
+        for label, base, change, _ in LEARNING_BRANCHES:    # from a stacked row or a branch
+            stacks[label] = with_changes(stacks[base], change)
+            runs.append(Run('learning', label, 't_ddpg', s, stacks[label]))
         for label, change in LEARNING_ALONE:
             runs.append(Run('learning', label, 't_ddpg', s, (*ep, *change)))
         for label, algorithm in (('T-MAML-DDPG', 't_maml_ddpg'), ('DDPG', 'ddpg')):

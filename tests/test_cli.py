@@ -251,8 +251,12 @@ def test_learning_preset_stacks_one_change_per_row() -> None:
                                                   ).overrides]
     assert experiments.with_changes((('a', 1), ('b', 2)), (('c', 3), ('a', 4))) == (
         ('a', 4), ('b', 2), ('c', 3))
+    # Always-go's demonstrations replace the rule's in the 0 s / 0 s gate branch.
+    go = by_label[experiments.LEARNING_BRANCHES[3][0]]
+    assert go['warmup_policy'] == 'always_go' and go['gate.margin_before'] == 0.0
+    assert list(go) == list(by_label[experiments.LEARNING_BRANCHES[2][0]])
     tasks = experiments.plan_tasks(learning.runs, learning.population)
-    assert len(tasks) == 17 and all(len(t) == 3 for t in tasks)
+    assert len(tasks) == 18 and all(len(t) == 3 for t in tasks)
     assert len({r.name for r in learning.runs}) == len(learning.runs)
     # Folder names fit the file system; a name only as long as the limit is kept whole.
     assert all(len(r.name) <= experiments.NAME_LIMIT == 255 for r in learning.runs)

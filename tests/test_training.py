@@ -296,16 +296,30 @@ def test_rule_warmup_drives_the_warmup_episodes_with_the_rule(tmp_path):
     # The rule's driving passes where uniform-random driving does not.
     passed = int(Outcome.PASSED)
     assert sum(o == passed for _, o, *_ in noisy) > sum(o == passed for _, o, *_ in uniform)
-    with pytest.raises(ValueError, match="warmup_policy must be 'uniform' or one of"):
+    with pytest.raises(ValueError, match='warmup_policy must be one of'):
         tiny('t_ddpg', warmup_policy='expert')
+    with pytest.raises(ValueError, match='set train_gate too'):
+        tiny('t_ddpg', warmup_policy='always_go')
     # Trained behind the gate: the episodes are the gated rule's, and the test curve is
     # gated too (an actor that always rushes is vetoed there).
+    from tmaml_planner.evaluation import run_banked
     from tmaml_planner.safety_gate import SafetyGate
     gated = episodes('gated', warmup_policy='rule_tuned', train_gate=True,
                      ddpg={**TINY['ddpg'], 'exploration_noise': 0.0})
     rule = evaluate('rule_tuned', [seed for seed, *_ in gated], gate=SafetyGate())
     assert [(o, n) for _, o, n, _ in gated] == [(int(e.outcome), e.steps) for e in rule]
     assert [r for *_, r in gated] == pytest.approx([e.episode_return for e in rule], abs=1e-3)
+    # Always-go demonstrations: full acceleration proposed, the gated rusher's episodes
+    # (scripts/tune_gate.py); the replay keeps the proposals.
+    rush = episodes('always_go', warmup_policy='always_go', train_gate=True,
+                    ddpg={**TINY['ddpg'], 'exploration_noise': 0.0})
+    seeds = [seed for seed, *_ in rush]
+    rusher = run_banked(seeds, lambda n: lambda states, snaps: np.full(len(states), 3.0), 1,
+                        None, 64, SafetyGate())
+    assert [(o, n) for _, o, n, _ in rush] == [(int(e.outcome), e.steps) for e in rusher]
+    assert [r for *_, r in rush] == pytest.approx([e.episode_return for e in rusher],
+                                                  abs=1e-3)
+    assert [(o, n) for _, o, n, _ in rush] != [(o, n) for _, o, n, _ in gated]
     for gate, name in ((True, 'rush_gated'), (False, 'rush')):
         tr = Trainer(tiny('t_ddpg', **warm, train_gate=gate), tmp_path / name,
                      tensorboard=False)

@@ -47,6 +47,10 @@ from tmaml_planner.rollout import TEST_BANK_SEED, Episode, run_episodes, state_d
 from tmaml_planner.rule_based import RULE_POLICIES, GapAcceptancePolicy, rule_config
 from tmaml_planner.safety_gate import GATE_MARGINS, GateConfig, SafetyGate, check_margin
 
+ALWAYS_GO = 'always_go'
+WARMUP_POLICIES = ('uniform', *RULE_POLICIES, ALWAYS_GO)
+"""What may drive the warm-up episodes (``TrainConfig.warmup_policy``, :class:`WarmUp`)."""
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -60,9 +64,12 @@ class TrainConfig:
         warmup_steps: the warm-up's actions (``warmup_policy``) for this many environment
             steps; no updates during them.
         warmup_policy: what drives the warm-up episodes: ``uniform`` (uniform-random
-            actions, CleanRL's warm-up) or a rule of
+            actions, CleanRL's warm-up), a rule of
             :data:`~tmaml_planner.rule_based.RULE_POLICIES` (``rule_tuned``: the tuned
-            rule's demonstrations, :class:`WarmUp`).
+            rule's demonstrations, :class:`WarmUp`) or ``always_go`` (full acceleration
+            proposed at every step: behind the gate, which vetoes what is unsafe, the
+            demonstrations of the fastest gated policy found by scripts/tune_gate.py;
+            only with ``train_gate``).
         updates_per_step: gradient updates per collected environment step.
         replay_size: replay capacity in transitions.
         parallel_episodes: episodes collected side by side between updates.
@@ -141,9 +148,13 @@ class TrainConfig:
             raise ValueError(f'algorithm must be one of {ALGORITHMS}, got {self.algorithm!r}')
         if self.k < 0 or self.episodes < 1 or self.eval_every < 1:
             raise ValueError('k >= 0, episodes >= 1 and eval_every >= 1 are required')
-        if self.warmup_policy not in ('uniform', *RULE_POLICIES):
-            raise ValueError(f"warmup_policy must be 'uniform' or one of {RULE_POLICIES}, "
+        if self.warmup_policy not in WARMUP_POLICIES:
+            raise ValueError(f'warmup_policy must be one of {WARMUP_POLICIES}, '
                              f'got {self.warmup_policy!r}')
+        if self.warmup_policy == ALWAYS_GO and not self.train_gate:
+            raise ValueError(f'warmup_policy {ALWAYS_GO!r} demonstrates driving behind the '
+                             f'safety gate (ungated it drives into traffic): set train_gate '
+                             f'too, or use a rule ({", ".join(RULE_POLICIES)})')
         if self.reward not in REWARDS:
             raise ValueError(f'reward must be one of {sorted(REWARDS)}, got {self.reward!r}')
         if not (math.isfinite(self.reward_scale) and self.reward_scale > 0):
@@ -188,20 +199,24 @@ class WarmUp:
     ``uniform``: uniform-random actions. A rule: every episode is driven by its own
     instance of the rule (it is stateful), with the run's exploration noise on its
     actions, so that the replay starts with the rule's demonstrations and actions near
-    them; they are trained on like any other transition.
+    them; they are trained on like any other transition. ``always_go``: full acceleration
+    with the run's exploration noise (clipped to the action range, so at or below it).
     """
 
     def __init__(self, policy: str) -> None:
         """Prepare the warm-up of one batch; ``policy`` as ``TrainConfig.warmup_policy``."""
-        self.params = None if policy == 'uniform' else rule_config(policy)
+        self.policy = policy
+        self.params = None if policy in ('uniform', ALWAYS_GO) else rule_config(policy)
         self._rules: dict[int, GapAcceptancePolicy] = {}
 
     def actions(self, snaps: Any, rows: Sequence[int] | np.ndarray,
                 rng: np.random.Generator, noise: Exploration) -> np.ndarray:
         """Return the actions of the states at ``rows`` of this step (``snaps``: all)."""
-        if self.params is None:
+        if self.policy == 'uniform':
             return rng.uniform(ACTION_MIN, ACTION_MAX, size=len(rows))
         episodes = [int(snaps.episode_indices[j]) for j in rows]
+        if self.params is None:         # always_go
+            return noise.noisy(np.full(len(rows), ACTION_MAX), episodes, rng)
         rules = [self._rules.setdefault(e, GapAcceptancePolicy(self.params)) for e in episodes]
         a = np.array([rule.act(snaps[j]) for rule, j in zip(rules, rows, strict=True)])
         return noise.noisy(a, episodes, rng)
