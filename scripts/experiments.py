@@ -214,10 +214,11 @@ LEARNING_BRANCHES = (
      'gate', LEARNING_STEPS[-1][0],
      (('train_gate', True), ('gate.margin_before', 0.0), ('gate.margin_after', 0.0)), True),
     # Behind that gate always-go is faster (9.52 s on validation, scripts/tune_gate.py) than
-    # the policy trained there from the tuned rule's demonstrations (10.07 s). The hypothesis:
-    # the rule's warm-up teaches waiting that the gate makes needless. This branch of the 0 s / 0 s branch
-    # replaces them with always-go's (full acceleration proposed, the gate vetoing); compared
-    # with it, both behind that gate. Added after the 0 s / 0 s results, before any run of it.
+    # the policy trained there from the tuned rule's demonstrations (10.07 s). The
+    # hypothesis: the rule's warm-up teaches waiting that the gate makes needless. This
+    # branch of the 0 s / 0 s branch replaces them with always-go's (full acceleration
+    # proposed, the gate vetoing); compared with it, both behind that gate. Added after the
+    # 0 s / 0 s results, before any run of it.
     ('T-DDPG +TD3 +OU +slots +product +yielding +always-go warm-up +trained behind the '
      '0 s / 0 s gate',
      'T-DDPG +TD3 +OU +slots +product +yielding +rule warm-up +trained behind the 0 s / 0 s '

@@ -341,3 +341,17 @@ def test_a_grid_archives_each_task_as_it_finishes(ex, tmp_path, monkeypatch):
     with pytest.raises(SystemExit, match='training failed'):
         ex.train_grid(runs, tmp_path, Session(), population=True, finished=seen.append)
     assert seen == [[runs[0], runs[2]]]
+
+
+def test_the_run_archive_is_not_ignored_by_git(ex):
+    """The archive is committed with the results: .gitignore must not match it."""
+    import subprocess
+    if shutil.which('git') is None or not (ROOT / '.git').exists():
+        pytest.skip('not a git checkout')
+    run = ex.make_preset('learning').runs[0]
+    kept = ex.archive_dir('learning', run) / 'policy.pt'
+    check = ['git', '-C', str(ROOT), 'check-ignore', '-q', '--no-index']
+    assert subprocess.run([*check, str(kept.relative_to(ROOT))]).returncode == 1
+    # The work folder is (as a folder or, on a development machine, a symlink).
+    work = ex.RUNS.relative_to(ROOT).parts[0]
+    assert subprocess.run([*check, work]).returncode == 0
