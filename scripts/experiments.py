@@ -654,7 +654,11 @@ def train_grid(runs: Sequence[Run], root: Path, session: RaySession,
                 if o.rc:
                     failed.append(o.name)
             if finished is not None:
-                finished([by_name[o.name] for o in results if not o.rc])
+                try:
+                    finished([by_name[o.name] for o in results if not o.rc])
+                except OSError as e:    # the runs are in their folders; the grid goes on
+                    print(f'[train] could not archive {[o.name for o in results]}: {e}; '
+                          f'the same command (or report) archives them later', flush=True)
     if failed:
         raise SystemExit(f'training failed: {", ".join(failed)}; see train.log in '
                          f'{root}/<run>')

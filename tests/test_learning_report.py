@@ -318,7 +318,7 @@ def test_finished_runs_are_archived_and_a_fresh_checkout_restores_them(
     assert not (d / 'train_state.pt').exists()
 
 
-def test_a_grid_archives_each_task_as_it_finishes(ex, tmp_path, monkeypatch):
+def test_a_grid_archives_each_task_as_it_finishes(ex, tmp_path, capsys):
     """train_grid calls back with the runs of each task that ended without a failure."""
     runs = [r for r in ex.make_preset('learning').runs if r.label == 'T-DDPG +TD3']
 
@@ -341,6 +341,13 @@ def test_a_grid_archives_each_task_as_it_finishes(ex, tmp_path, monkeypatch):
     with pytest.raises(SystemExit, match='training failed'):
         ex.train_grid(runs, tmp_path, Session(), population=True, finished=seen.append)
     assert seen == [[runs[0], runs[2]]]
+
+    # An archive that cannot be written stops nothing: the runs stay in their folders.
+    def full(done):
+        raise OSError(28, 'No space left on device')
+    with pytest.raises(SystemExit, match='training failed'):
+        ex.train_grid(runs, tmp_path, Session(), population=True, finished=full)
+    assert 'could not archive' in capsys.readouterr().out
 
 
 def test_the_run_archive_is_not_ignored_by_git(ex):
