@@ -850,11 +850,26 @@ def cmd_report(preset_name: str, session: RaySession,
         results['few_shot'] = few
         results['figures'] += few['figures']
         results['claims'] = meta_claims(few, learning)
+    remove_stale_figures(out, results['figures'])
     (out / 'results.json').write_text(json.dumps(results, indent=2) + '\n')
     (out / 'results.md').write_text(markdown(results))
     print(markdown(results))
     print(out / 'results.json')
     return results
+
+
+def remove_stale_figures(out: Path, figures: Sequence[str]) -> list[str]:
+    """Remove the PNGs in ``out`` that are not ``figures``; return their names.
+
+    A report's folder shows that report only: a figure an earlier report made from runs
+    that are not in this one (not trained here, or a row no longer plotted) would otherwise
+    be left next to results it does not belong to.
+    """
+    stale = sorted(p.name for p in out.glob('*.png') if p.name not in set(figures))
+    for name in stale:
+        (out / name).unlink()
+        print(f'[report] removed {name}: not made by this report', flush=True)
+    return stale
 
 
 @dataclass(frozen=True)

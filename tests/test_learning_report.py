@@ -184,6 +184,7 @@ def test_learning_figures_follow_the_trained_rows(ex, tmp_path):
 def test_status_reads_how_far_each_run_trained(ex, tmp_path, monkeypatch, capsys):
     """``experiments.py status``: from the run folders alone, in grid order."""
     monkeypatch.setattr(ex, 'RUNS', tmp_path)
+    monkeypatch.setattr(ex, 'RESULTS', tmp_path / 'results')    # not the committed archive
     runs = ex.make_preset('learning').runs
     first, second = runs[0], runs[1]
     d = ex.run_dir('learning', first)
@@ -362,3 +363,10 @@ def test_the_run_archive_is_not_ignored_by_git(ex):
     # The work folder is (as a folder or, on a development machine, a symlink).
     work = ex.RUNS.relative_to(ROOT).parts[0]
     assert subprocess.run([*check, work]).returncode == 0
+
+
+def test_a_report_removes_the_figures_it_did_not_make(ex, tmp_path):
+    for name in ('kept.png', 'stale.png', 'results.md'):
+        (tmp_path / name).write_text('x')
+    assert ex.remove_stale_figures(tmp_path, ['kept.png']) == ['stale.png']
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['kept.png', 'results.md']
