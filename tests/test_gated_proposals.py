@@ -1,0 +1,53 @@
+"""scripts/gated_proposals.py: a checkpoint's proposals behind the gate against always-go."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from script_loader import load_script
+
+from intersection_sim.state import Outcome
+
+
+@pytest.fixture(scope='module')
+def gp():
+    return load_script('gated_proposals')
+
+
+def test_the_figures_are_those_of_the_episodes_and_proposals(gp):
+    class E:
+        def __init__(self, outcome, duration, vetoes=0):
+            self.outcome, self.duration, self.vetoes = int(outcome), duration, vetoes
+    p, c = Outcome.PASSED, Outcome.COLLISION
+    mine = [E(p, 10.0, 4), E(p, 9.0, 2), E(c, 3.0, 0), E(p, 8.0, 0)]
+    rush = [E(p, 9.0, 6), E(p, 9.0, 6), E(p, 9.0, 6), E(p, 9.5, 6)]
+    proposals = np.array([3.0, 2.95, 1.0, -1.0, 0.0])
+    speeds = np.array([2.0, 9.8, 5.0, 3.0, 10.0])
+    r = gp.compare(mine, proposals, speeds, rush)
+    assert r['scenarios_both_passed'] == 3          # the collision is left out
+    assert r['mean_time_s'] == pytest.approx(9.0)
+    assert r['always_go_mean_time_s'] == pytest.approx(27.5 / 3)
+    assert r['slower_share'] == pytest.approx(1 / 3) and r['faster_share'] == pytest.approx(1 / 3)
+    assert r['vetoes_per_episode'] == 1.5 and r['always_go_vetoes_per_episode'] == 6
+    assert r['full_acceleration_share'] == pytest.approx(2 / 5)
+    assert r['braking_share'] == pytest.approx(2 / 5)
+    assert r['mean_proposal_under_cap'] == pytest.approx(1.0)    # 3.0, 1.0, -1.0
+
+
+def test_a_shipped_checkpoint_on_three_scenarios(gp, capsys):
+    out = gp.main(['--policies', 't_ddpg', '--scenarios', '3'])
+    last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert last == json.loads(json.dumps(out))
+    r = out['policies']['t_ddpg']
+    assert out['scenarios'] == 3 and out['gate'] == [0.0, 0.0]
+    assert 0 <= r['full_acceleration_share'] <= 1 and 0 <= r['braking_share'] <= 1
+    assert r['always_go_vetoes_per_episode'] > 0       # always-go is vetoed somewhere
+
+
+def test_bad_input_is_refused_with_the_option_named(gp):
+    with pytest.raises(SystemExit, match='--gate-margin-before must be in'):
+        gp.main(['--policies', 't_ddpg', '--gate-margin-before', '-1'])
+    with pytest.raises(SystemExit, match='not a checkpoint'):
+        gp.main(['--policies', 'rule_tuned', '--scenarios', '1'])
