@@ -61,7 +61,7 @@ RESULTS = ROOT / 'docs' / 'results'
 # A finished run's outputs kept in git under RESULTS/<preset>/runs/<run> (:func:`sync_archive`):
 # what the report, the status and a resumed grid read of it. runs/ is a work folder that does
 # not outlive the machine; these files do. Not kept: train_state.pt (the replay buffers, up to
-# hundreds of MB), train.log and the evaluation caches. policy.pt last: a folder holding one is
+# 0.77 GB a member), train.log and the evaluation caches. policy.pt last: a folder holding one is
 # a finished run.
 ARCHIVE_FILES = ('config.json', 'progress.csv', 'tests.csv', 'policy.pt')
 # Resources a Ray task asks for. A training run is one process with one torch thread

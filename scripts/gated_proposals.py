@@ -36,11 +36,10 @@ sys.path[:0] = [str(_SRC / 'intersection_sim'), str(_SRC / 'tmaml_planner')]
 
 import torch  # noqa: E402
 
-from intersection_sim.reward import ACTION_MAX  # noqa: E402
 from intersection_sim.state import Outcome  # noqa: E402
 from tmaml_planner.evaluation import BANKS  # noqa: E402
 from tmaml_planner.policies import ActorPolicy, make_policy  # noqa: E402
-from tmaml_planner.rollout import Episode, run_episodes  # noqa: E402
+from tmaml_planner.rollout import Episode, always_go, run_episodes  # noqa: E402
 from tmaml_planner.safety_gate import GateConfig, SafetyGate, check_margin  # noqa: E402
 
 FULL = 2.9          # m/s^2: a proposal at or above this counts as full acceleration
@@ -115,8 +114,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     gate = SafetyGate(GateConfig(margin_before=opts.gate_margin_before,
                                  margin_after=opts.gate_margin_after))
     seeds = BANKS['validation'].seeds()[:opts.scenarios]
-    rush = run_episodes(seeds, lambda states, snaps: np.full(len(states), ACTION_MAX), 1,
-                        gate=gate)
+    rush = run_episodes(seeds, always_go, 1, gate=gate)
     out: dict[str, Any] = {'gate': [opts.gate_margin_before, opts.gate_margin_after],
                            'scenarios': len(seeds), 'policies': {}}
     print(f'behind the {opts.gate_margin_before:g} s / {opts.gate_margin_after:g} s gate, '

@@ -48,7 +48,6 @@ ROOT = Path(__file__).resolve().parents[1]
 _SRC = ROOT / 'ros2_ws' / 'src'
 sys.path[:0] = [str(_SRC / 'intersection_sim'), str(_SRC / 'tmaml_planner')]
 
-from intersection_sim.reward import ACTION_MAX  # noqa: E402
 from tmaml_planner.evaluation import (  # noqa: E402
     BANKS,
     CHECK_BANKS,
@@ -59,6 +58,7 @@ from tmaml_planner.evaluation import (  # noqa: E402
     summary,
 )
 from tmaml_planner.policies import policy_digest  # noqa: E402
+from tmaml_planner.rollout import always_go  # noqa: E402
 from tmaml_planner.safety_gate import GateConfig, SafetyGate  # noqa: E402
 
 MARGIN_BEFORE = (0.0, 0.25, 0.5, 1.0)
@@ -99,12 +99,6 @@ def grid() -> list[GateConfig]:
             for b, a in itertools.product(MARGIN_BEFORE, MARGIN_AFTER)]
 
 
-def _rush(n: int) -> Callable[[np.ndarray, Any], np.ndarray]:
-    def act(states: np.ndarray, snaps: Any) -> np.ndarray:
-        return np.full(len(states), ACTION_MAX)
-    return act
-
-
 def measure(spec: str, gate: GateConfig, bank: NamedBank, code: str) -> dict[str, Any]:
     """Evaluate ``spec`` through a gate of ``gate`` on ``bank`` (cached)."""
     digest = '' if spec == RUSHER else policy_digest(spec)
@@ -113,7 +107,8 @@ def measure(spec: str, gate: GateConfig, bank: NamedBank, code: str) -> dict[str
     if path.exists():
         return dict(json.loads(path.read_text()))
     if spec == RUSHER:
-        eps = run_banked(bank.seeds(), _rush, 1, bank.config(), 64, SafetyGate(gate))
+        eps = run_banked(bank.seeds(), lambda n: always_go, 1, bank.config(), 64,
+                         SafetyGate(gate))
     else:
         eps = evaluate(spec, bank.seeds(), config=bank.config(), gate=SafetyGate(gate))
     s = summary(spec, eps)

@@ -144,10 +144,11 @@ def test_the_planner_core_sends_the_gates_command_with_its_reason():
 
 def test_gated_bank_evaluation_counts_vetoes_and_removes_the_rushers_collisions():
     from tmaml_planner.evaluation import run_banked, summary
+    from tmaml_planner.rollout import always_go
     seeds = list(range(1000, 1040))
 
     def make(n):
-        return lambda states, snaps: np.full(len(states), ACTION_MAX)
+        return always_go
 
     plain = summary('rush', run_banked(seeds, make, 1, None, 64, None))
     gated = summary('rush', run_banked(seeds, make, 1, None, 16, SafetyGate()))
@@ -188,7 +189,7 @@ def test_a_gated_rollout_executes_the_gates_commands_and_records_the_proposals()
     the recorded transitions keep the policy's proposals, and ``vetoes`` counts the steps
     where the two differ.
     """
-    from tmaml_planner.rollout import run_episodes
+    from tmaml_planner.rollout import always_go, run_episodes
     seeds = list(range(1000, 1012))
     commands: dict[int, list[float]] = {}
 
@@ -200,10 +201,7 @@ def test_a_gated_rollout_executes_the_gates_commands_and_records_the_proposals()
             commands.setdefault(snap.episode_id, []).append(d.acceleration)
             return d
 
-    def rush(states, snaps):
-        return np.full(len(states), ACTION_MAX)
-
-    gated = run_episodes(seeds, rush, 4, record=True, gate=Logging())
+    gated = run_episodes(seeds, always_go, 4, record=True, gate=Logging())
     assert [e.seed for e in gated] == seeds
     vetoed = 0
     for i, ep in enumerate(gated):
@@ -221,7 +219,7 @@ def test_a_gated_rollout_executes_the_gates_commands_and_records_the_proposals()
         np.testing.assert_array_equal(again.states, ep.states)
         np.testing.assert_array_equal(again.actions, sent.astype(np.float32))
     assert vetoed > 0
-    assert all(ep.vetoes == 0 for ep in run_episodes(seeds[:3], rush, 4))
+    assert all(ep.vetoes == 0 for ep in run_episodes(seeds[:3], always_go, 4))
 
 
 @pytest.mark.parametrize(('metadata', 'gate'), [

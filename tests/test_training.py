@@ -303,6 +303,7 @@ def test_rule_warmup_drives_the_warmup_episodes_with_the_rule(tmp_path):
     # Trained behind the gate: the episodes are the gated rule's, and the test curve is
     # gated too (an actor that always rushes is vetoed there).
     from tmaml_planner.evaluation import run_banked
+    from tmaml_planner.rollout import always_go
     from tmaml_planner.safety_gate import SafetyGate
     gated = episodes('gated', warmup_policy='rule_tuned', train_gate=True,
                      ddpg={**TINY['ddpg'], 'exploration_noise': 0.0})
@@ -314,8 +315,7 @@ def test_rule_warmup_drives_the_warmup_episodes_with_the_rule(tmp_path):
     rush = episodes('always_go', warmup_policy='always_go', train_gate=True,
                     ddpg={**TINY['ddpg'], 'exploration_noise': 0.0})
     seeds = [seed for seed, *_ in rush]
-    rusher = run_banked(seeds, lambda n: lambda states, snaps: np.full(len(states), 3.0), 1,
-                        None, 64, SafetyGate())
+    rusher = run_banked(seeds, lambda n: always_go, 1, None, 64, SafetyGate())
     assert [(o, n) for _, o, n, _ in rush] == [(int(e.outcome), e.steps) for e in rusher]
     assert [r for *_, r in rush] == pytest.approx([e.episode_return for e in rusher],
                                                   abs=1e-3)

@@ -15,6 +15,7 @@ from typing import Any, Protocol, overload
 import numpy as np
 
 from intersection_sim.engine import BatchedIntersectionEnv, SimConfig
+from intersection_sim.reward import ACTION_MAX
 from intersection_sim.scenario import ScenarioConfig
 from intersection_sim.state import EpisodeResult, TrafficSnapshot
 from intersection_sim.tasks import TrafficTask
@@ -49,6 +50,11 @@ def task_episodes(pairs: Sequence[tuple[TrafficTask, int]],
 
 # policy(states (B, D) float32, snapshots) -> accelerations (B,)
 BatchPolicy = Callable[[np.ndarray, Sequence[TrafficSnapshot]], np.ndarray]
+
+
+def always_go(states: np.ndarray, snaps: Sequence[TrafficSnapshot]) -> np.ndarray:
+    """Propose full acceleration in every state: the rusher, as a :data:`BatchPolicy`."""
+    return np.full(len(states), ACTION_MAX)
 
 
 class Gate(Protocol):

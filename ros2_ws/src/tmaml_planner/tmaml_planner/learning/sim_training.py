@@ -215,7 +215,7 @@ class WarmUp:
         if self.policy == 'uniform':
             return rng.uniform(ACTION_MIN, ACTION_MAX, size=len(rows))
         episodes = [int(snaps.episode_indices[j]) for j in rows]
-        if self.params is None:         # always_go
+        if self.policy == ALWAYS_GO:
             return noise.noisy(np.full(len(rows), ACTION_MAX), episodes, rng)
         rules = [self._rules.setdefault(e, GapAcceptancePolicy(self.params)) for e in episodes]
         a = np.array([rule.act(snaps[j]) for rule, j in zip(rules, rows, strict=True)])
