@@ -255,8 +255,17 @@ def test_learning_preset_stacks_one_change_per_row() -> None:
     go = by_label[experiments.LEARNING_BRANCHES[3][0]]
     assert go['warmup_policy'] == 'always_go' and go['gate.margin_before'] == 0.0
     assert list(go) == list(by_label[experiments.LEARNING_BRANCHES[2][0]])
+    # The actor-cap branch widens the saturation margin behind that gate; the reward x0.1
+    # branch of it replaces the stack's x0.01 in place.
+    cap = by_label[experiments.LEARNING_BRANCHES[4][0]]
+    assert cap['ddpg.saturation_margin'] == 3.0 and cap['gate.margin_after'] == 0.0
+    scaled = by_label[experiments.LEARNING_BRANCHES[5][0]]
+    assert scaled['reward_scale'] == 0.1 and scaled['ddpg.saturation_margin'] == 3.0
+    assert list(scaled) == list(cap)
+    assert experiments.branch_gate(experiments.LEARNING_BRANCHES[5][0]) == (
+        ('margin_before', 0.0), ('margin_after', 0.0))
     tasks = experiments.plan_tasks(learning.runs, learning.population)
-    assert len(tasks) == 18 and all(len(t) == 3 for t in tasks)
+    assert len(tasks) == 20 and all(len(t) == 3 for t in tasks)
     assert len({r.name for r in learning.runs}) == len(learning.runs)
     # Folder names fit the file system; a name only as long as the limit is kept whole.
     assert all(len(r.name) <= experiments.NAME_LIMIT == 255 for r in learning.runs)
