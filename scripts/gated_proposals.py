@@ -10,12 +10,19 @@ acceleration (3 m/s^2) drive the same scenarios. Printed per checkpoint:
   50th and 90th percentiles of the difference);
 * vetoes per episode, its and the rusher's;
 * its proposals over every decision step: the mean, the share at or above 2.9 m/s^2 (full
-  acceleration is 3.0), the share at or below 0, and the mean below 9.5 m/s (under the
-  gate's 10 m/s speed cap, where full acceleration is what the rusher does).
+  acceleration is 3.0), the share at or below 0, the mean below 9.5 m/s (under the
+  gate's 10 m/s speed cap, where full acceleration is what the rusher does), and the
+  median, 90th percentile and largest proposal (an actor whose saturation penalty starts
+  at pre-tanh 2 cannot go much beyond tanh(2) * 4.5 - 1.5 = 2.84 m/s^2).
+
+With ``--rushers``, rushers proposing those constant accelerations drive the same scenarios
+too, and their mean episode time, pass and collision rates and vetoes are printed beside
+always-go's: what a cap on the proposal alone costs behind the gate.
 
 The last line printed is a JSON object with these figures per checkpoint.
 
-    scripts/in_env.sh python scripts/gated_proposals.py --policies a/policy.pt b/policy.pt
+    scripts/in_env.sh python scripts/gated_proposals.py --policies a/policy.pt b/policy.pt \
+        --rushers 2.84
 """
 
 from __future__ import annotations
@@ -36,6 +43,7 @@ sys.path[:0] = [str(_SRC / 'intersection_sim'), str(_SRC / 'tmaml_planner')]
 
 import torch  # noqa: E402
 
+from intersection_sim.reward import ACTION_MAX, ACTION_MIN  # noqa: E402
 from intersection_sim.state import Outcome  # noqa: E402
 from tmaml_planner.evaluation import BANKS  # noqa: E402
 from tmaml_planner.policies import ActorPolicy, make_policy  # noqa: E402
@@ -56,12 +64,15 @@ class Options:
         gate_margin_before: s, the gate's margin before a vehicle (planner_node's
             ``gate_margin_before_s``).
         gate_margin_after: s, its margin after a vehicle (``gate_margin_after_s``).
+        rushers: m/s^2, constant proposals also driven behind the gate besides always-go's
+            3 m/s^2.
     """
 
-    policies: tuple[str, ...]
+    policies: tuple[str, ...] = ()
     scenarios: int = 300
     gate_margin_before: float = 0.0
     gate_margin_after: float = 0.0
+    rushers: tuple[float, ...] = ()
 
 
 def compare(episodes: Sequence[Episode], proposals: np.ndarray, speeds: np.ndarray,
@@ -84,7 +95,25 @@ def compare(episodes: Sequence[Episode], proposals: np.ndarray, speeds: np.ndarr
             'mean_proposal': float(proposals.mean()),
             'full_acceleration_share': float((proposals >= FULL).mean()),
             'braking_share': float((proposals <= 0).mean()),
-            'mean_proposal_under_cap': float(under.mean()) if len(under) else None}
+            'mean_proposal_under_cap': float(under.mean()) if len(under) else None,
+            'proposal_quantiles': [float(q) for q in np.quantile(proposals, [0.5, 0.9, 1.0])]}
+
+
+def rusher_figures(episodes: Sequence[Episode]) -> dict[str, float]:
+    """Mean episode time (timeouts at the limit), pass and collision rates, vetoes."""
+    outcomes = np.array([e.outcome for e in episodes])
+    return {'mean_episode_time_s': float(np.mean([e.duration for e in episodes])),
+            'pass_rate': float((outcomes == int(Outcome.PASSED)).mean()),
+            'collision_rate': float((outcomes == int(Outcome.COLLISION)).mean()),
+            'vetoes_per_episode': float(np.mean([e.vetoes for e in episodes]))}
+
+
+def constant(accel: float) -> Any:
+    """Return a rusher that proposes ``accel`` in every state, as a batch policy."""
+
+    def act(states: np.ndarray, snaps: Any) -> np.ndarray:
+        return np.full(len(states), accel)
+    return act
 
 
 def drive(policy: ActorPolicy, seeds: Sequence[int], gate: SafetyGate
@@ -111,14 +140,28 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         check_margin('--gate-margin-after', opts.gate_margin_after)
     except ValueError as e:
         raise SystemExit(str(e)) from None
+    if not opts.policies and not opts.rushers:
+        raise SystemExit('nothing to compare: pass --policies (checkpoints) or --rushers '
+                         '(constant accelerations)')
+    bad = [a for a in opts.rushers if not ACTION_MIN <= a <= ACTION_MAX]
+    if bad:
+        raise SystemExit(f'--rushers must be accelerations in [{ACTION_MIN:g}, '
+                         f'{ACTION_MAX:g}] m/s^2, got {bad}')
     gate = SafetyGate(GateConfig(margin_before=opts.gate_margin_before,
                                  margin_after=opts.gate_margin_after))
     seeds = BANKS['validation'].seeds()[:opts.scenarios]
     rush = run_episodes(seeds, always_go, 1, gate=gate)
     out: dict[str, Any] = {'gate': [opts.gate_margin_before, opts.gate_margin_after],
-                           'scenarios': len(seeds), 'policies': {}}
+                           'scenarios': len(seeds), 'policies': {}, 'rushers': {}}
     print(f'behind the {opts.gate_margin_before:g} s / {opts.gate_margin_after:g} s gate, '
           f'validation seeds {seeds[0]}-{seeds[-1]}')
+    for accel in (ACTION_MAX, *opts.rushers):
+        eps = rush if accel == ACTION_MAX else run_episodes(seeds, constant(accel), 1,
+                                                             gate=gate)
+        f = out['rushers'][f'{accel:g}'] = rusher_figures(eps)
+        print(f'rusher at {accel:g} m/s^2: mean episode time {f["mean_episode_time_s"]:.2f} s, '
+              f'pass {100 * f["pass_rate"]:.1f} %, collisions {100 * f["collision_rate"]:.1f} '
+              f'%, vetoes per episode {f["vetoes_per_episode"]:.1f}', flush=True)
     for spec in opts.policies:
         policy = make_policy(spec)
         if not isinstance(policy, ActorPolicy):
@@ -136,7 +179,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
               f'  proposals: mean {r["mean_proposal"]:+.2f} m/s^2, at full acceleration '
               f'{100 * r["full_acceleration_share"]:.1f} %, braking '
               f'{100 * r["braking_share"]:.0f} %, mean below {UNDER_CAP} m/s '
-              f'{r["mean_proposal_under_cap"]:+.2f}', flush=True)
+              f'{r["mean_proposal_under_cap"]:+.2f}; median, p90, largest '
+              f'{", ".join(f"{q:+.3f}" for q in r["proposal_quantiles"])}', flush=True)
     print(json.dumps(out))
     return out
 

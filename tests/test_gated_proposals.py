@@ -34,6 +34,24 @@ def test_the_figures_are_those_of_the_episodes_and_proposals(gp):
     assert r['full_acceleration_share'] == pytest.approx(2 / 5)
     assert r['braking_share'] == pytest.approx(2 / 5)
     assert r['mean_proposal_under_cap'] == pytest.approx(1.0)    # 3.0, 1.0, -1.0
+    assert r['proposal_quantiles'] == pytest.approx([1.0, 2.98, 3.0])
+    f = gp.rusher_figures(mine)
+    assert f['mean_episode_time_s'] == pytest.approx(7.5)
+    assert f['pass_rate'] == 0.75 and f['collision_rate'] == 0.25
+    assert f['vetoes_per_episode'] == 1.5
+
+
+def test_rushers_are_driven_behind_the_gate(gp, capsys):
+    out = gp.main(['--rushers', '2.84', '0', '--scenarios', '2'])
+    assert out['policies'] == {} and list(out['rushers']) == ['3', '2.84', '0']
+    # Ungated, coasting at the start speed passes these scenarios (in about 19 s); behind the
+    # gate, proposing 0 is vetoed (the gate brakes) and a stopped ego proposing 0 never moves
+    # again: timeouts.
+    stopped = out['rushers']['0']
+    assert stopped['pass_rate'] == 0 and stopped['mean_episode_time_s'] == pytest.approx(30.0)
+    assert stopped['vetoes_per_episode'] > 0
+    assert out['rushers']['3']['pass_rate'] == 1.0
+    assert 'rusher at 2.84 m/s^2' in capsys.readouterr().out
 
 
 def test_a_shipped_checkpoint_on_three_scenarios(gp, capsys):
@@ -49,5 +67,9 @@ def test_a_shipped_checkpoint_on_three_scenarios(gp, capsys):
 def test_bad_input_is_refused_with_the_option_named(gp):
     with pytest.raises(SystemExit, match='--gate-margin-before must be in'):
         gp.main(['--policies', 't_ddpg', '--gate-margin-before', '-1'])
+    with pytest.raises(SystemExit, match=r'--rushers must be accelerations in \[-6, 3\]'):
+        gp.main(['--rushers', '3.5'])
+    with pytest.raises(SystemExit, match='nothing to compare'):
+        gp.main([])
     with pytest.raises(SystemExit, match='not a checkpoint'):
         gp.main(['--policies', 'rule_tuned', '--scenarios', '1'])
