@@ -223,10 +223,10 @@ LEARNING_BRANCHES = (
      '0 s / 0 s gate',
      'T-DDPG +TD3 +OU +slots +product +yielding +rule warm-up +trained behind the 0 s / 0 s '
      'gate', (('warmup_policy', 'always_go'),), True),
-    # scripts/gated_proposals.py: the 0 s / 0 s branch's actors propose 2.84 m/s^2 at most,
-    # the acceleration at the saturation penalty's margin (|z| = 2: tanh(2) * 4.5 - 1.5),
-    # where 60-83 % of their proposals sit; a rusher proposing 2.84 instead of 3 m/s^2 loses
-    # 0.14 s of the 0.6 s by which they trail always-go (300 validation scenarios). Margin
+    # scripts/gated_proposals.py: the 0 s / 0 s branch's actors propose 2.83-2.86 m/s^2 at
+    # most (median 2.81-2.84), the acceleration at the saturation penalty's margin (|z| = 2:
+    # tanh(2) * 4.5 - 1.5 = 2.84); a rusher proposing 2.84 instead of 3 m/s^2 loses 0.14 s of
+    # the 0.6 s by which they trail always-go (300 validation scenarios). Margin
     # 3 caps the actor at 2.98 m/s^2. And behind the gate the returns the critic learns are
     # of order 0.1 at reward x0.01 (about 10 s at -0.1 a step, no collision), so 0.5 s is a
     # Q difference of 0.005; reward x0.1 makes them of order one. Each compared with the row
