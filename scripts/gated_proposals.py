@@ -46,8 +46,9 @@ import torch  # noqa: E402
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN  # noqa: E402
 from intersection_sim.state import Outcome  # noqa: E402
 from tmaml_planner.evaluation import BANKS  # noqa: E402
+from tmaml_planner.metrics import summarize  # noqa: E402
 from tmaml_planner.policies import ActorPolicy, make_policy  # noqa: E402
-from tmaml_planner.rollout import Episode, always_go, run_episodes  # noqa: E402
+from tmaml_planner.rollout import Episode, constant, run_episodes  # noqa: E402
 from tmaml_planner.safety_gate import GateConfig, SafetyGate, check_margin  # noqa: E402
 
 FULL = 2.9          # m/s^2: a proposal at or above this counts as full acceleration
@@ -99,21 +100,17 @@ def compare(episodes: Sequence[Episode], proposals: np.ndarray, speeds: np.ndarr
             'proposal_quantiles': [float(q) for q in np.quantile(proposals, [0.5, 0.9, 1.0])]}
 
 
+RUSHER_FIGURES = ('mean_episode_time_s', 'pass_rate', 'collision_rate', 'vetoes_per_episode')
+
+
 def rusher_figures(episodes: Sequence[Episode]) -> dict[str, float]:
-    """Mean episode time (timeouts at the limit), pass and collision rates, vetoes."""
-    outcomes = np.array([e.outcome for e in episodes])
-    return {'mean_episode_time_s': float(np.mean([e.duration for e in episodes])),
-            'pass_rate': float((outcomes == int(Outcome.PASSED)).mean()),
-            'collision_rate': float((outcomes == int(Outcome.COLLISION)).mean()),
-            'vetoes_per_episode': float(np.mean([e.vetoes for e in episodes]))}
+    """Mean episode time (timeouts at the limit), pass and collision rates, vetoes.
 
-
-def constant(accel: float) -> Any:
-    """Return a rusher that proposes ``accel`` in every state, as a batch policy."""
-
-    def act(states: np.ndarray, snaps: Any) -> np.ndarray:
-        return np.full(len(states), accel)
-    return act
+    The figures of :func:`tmaml_planner.metrics.summarize` of the episodes.
+    """
+    s = summarize(({'outcome': e.outcome, 'duration': e.duration, 'vetoes': e.vetoes}
+                   for e in episodes), policy='rusher')
+    return {k: float(s[k]) for k in RUSHER_FIGURES}
 
 
 def drive(policy: ActorPolicy, seeds: Sequence[int], gate: SafetyGate
@@ -150,14 +147,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     gate = SafetyGate(GateConfig(margin_before=opts.gate_margin_before,
                                  margin_after=opts.gate_margin_after))
     seeds = BANKS['validation'].seeds()[:opts.scenarios]
-    rush = run_episodes(seeds, always_go, 1, gate=gate)
+    rushers = {a: run_episodes(seeds, constant(a), 1, gate=gate)
+               for a in dict.fromkeys((ACTION_MAX, *opts.rushers))}
+    rush = rushers[ACTION_MAX]      # always-go: what each checkpoint is compared with
     out: dict[str, Any] = {'gate': [opts.gate_margin_before, opts.gate_margin_after],
                            'scenarios': len(seeds), 'policies': {}, 'rushers': {}}
     print(f'behind the {opts.gate_margin_before:g} s / {opts.gate_margin_after:g} s gate, '
           f'validation seeds {seeds[0]}-{seeds[-1]}')
-    for accel in (ACTION_MAX, *opts.rushers):
-        eps = rush if accel == ACTION_MAX else run_episodes(seeds, constant(accel), 1,
-                                                             gate=gate)
+    for accel, eps in rushers.items():
         f = out['rushers'][f'{accel:g}'] = rusher_figures(eps)
         print(f'rusher at {accel:g} m/s^2: mean episode time {f["mean_episode_time_s"]:.2f} s, '
               f'pass {100 * f["pass_rate"]:.1f} %, collisions {100 * f["collision_rate"]:.1f} '

@@ -52,9 +52,16 @@ def task_episodes(pairs: Sequence[tuple[TrafficTask, int]],
 BatchPolicy = Callable[[np.ndarray, Sequence[TrafficSnapshot]], np.ndarray]
 
 
-def always_go(states: np.ndarray, snaps: Sequence[TrafficSnapshot]) -> np.ndarray:
-    """Propose full acceleration in every state: the rusher, as a :data:`BatchPolicy`."""
-    return np.full(len(states), ACTION_MAX)
+def constant(accel: float) -> BatchPolicy:
+    """Return a :data:`BatchPolicy` that proposes ``accel`` (m/s^2) in every state."""
+
+    def act(states: np.ndarray, snaps: Sequence[TrafficSnapshot]) -> np.ndarray:
+        return np.full(len(states), accel)
+    return act
+
+
+always_go: BatchPolicy = constant(ACTION_MAX)
+"""Propose full acceleration in every state: the rusher."""
 
 
 class Gate(Protocol):
