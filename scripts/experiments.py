@@ -239,6 +239,25 @@ LEARNING_BRANCHES = (
      'gate +actor cap 2.98 m/s^2 +reward x0.1',
      'T-DDPG +TD3 +OU +slots +product +yielding +rule warm-up +trained behind the 0 s / 0 s '
      'gate +actor cap 2.98 m/s^2', (('reward_scale', 0.1),), True),
+    # The cap branch's actors still fall short of full acceleration between 5 and 9.5 m/s
+    # (7-10 % of their steps more than 0.5 m/s^2 below a rusher that accelerates fully up
+    # to the 10 m/s limit, 300 validation scenarios behind the 0 s / 0 s gate). Without the
+    # saturation penalty nothing in the actor's loss but the critic pulls a proposal below
+    # the range's end. Compared with the cap branch, both behind that gate. Added after
+    # the fifth results, before any run of it.
+    ('T-DDPG +TD3 +OU +slots +product +yielding +rule warm-up +trained behind the 0 s / 0 s '
+     'gate +no saturation penalty',
+     'T-DDPG +TD3 +OU +slots +product +yielding +rule warm-up +trained behind the 0 s / 0 s '
+     'gate +actor cap 2.98 m/s^2', (('ddpg.saturation_penalty', 0.0),), True),
+)
+
+# Rows trained on more seeds than the grid's three: (label, the extra seeds). The cap
+# branch's gain over the 0 s / 0 s branch (-0.12 s [-0.32, +0.08] with 3 seeds, fifth
+# results) is measured again with seeds 3 and 4 added (Welch, 5 seeds against 3). Added
+# after those results, as a follow-up they named; the 3-seed figures stay in the README.
+LEARNING_MORE_SEEDS = (
+    ('T-DDPG +TD3 +OU +slots +product +yielding +rule warm-up +trained behind the 0 s / 0 s '
+     'gate +actor cap 2.98 m/s^2', (3, 4)),
 )
 
 
@@ -269,7 +288,7 @@ def learning_runs(seeds: Sequence[int], ep: tuple[tuple[str, Any], ...]) -> list
     (:data:`LEARNING_STEPS`), each row the one before plus one change; four changes alone
     (:data:`LEARNING_ALONE`), so that a stacked row's gain is not read as its change's
     alone; the branches off stacked rows (:data:`LEARNING_BRANCHES`); and the whole stack
-    on DDPG and T-MAML-DDPG.
+    on DDPG and T-MAML-DDPG. Rows of :data:`LEARNING_MORE_SEEDS` get their extra seeds too.
     """
     runs = []
     for s in seeds:
@@ -285,6 +304,9 @@ def learning_runs(seeds: Sequence[int], ep: tuple[tuple[str, Any], ...]) -> list
             runs.append(Run('learning', label, 't_ddpg', s, (*ep, *change)))
         for label, algorithm in (('T-MAML-DDPG', 't_maml_ddpg'), ('DDPG', 'ddpg')):
             runs.append(Run('learning', f'{label} all changes', algorithm, s, stack))
+    by_label = {r.label: r for r in runs if r.seed == seeds[0]}
+    runs += [replace(by_label[label], seed=s) for label, more in LEARNING_MORE_SEEDS
+             for s in more if s not in seeds]
     return runs
 
 

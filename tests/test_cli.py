@@ -220,7 +220,13 @@ def test_learning_preset_stacks_one_change_per_row() -> None:
     """Issue 10's grid: each stacked row is the row before plus its change; 3 seeds."""
     experiments = _script('experiments')
     learning = experiments.make_preset('learning')
-    assert {r.seed for r in learning.runs} == {0, 1, 2}
+    assert {r.seed for r in learning.runs} == {0, 1, 2, 3, 4}
+    # Every row has seeds 0-2; the rows of LEARNING_MORE_SEEDS have their extra seeds too.
+    seeds = {}
+    for r in learning.runs:
+        seeds.setdefault(r.label, set()).add(r.seed)
+    more = dict(experiments.LEARNING_MORE_SEEDS)
+    assert more and all(seeds[label] == {0, 1, 2, *more.get(label, ())} for label in seeds)
     by_label = {r.label: dict(r.overrides) for r in learning.runs if r.seed == 0}
     base = by_label['T-DDPG']
     assert base['updates_per_step'] == 1.0 and base['warmup_steps'] == 10_000
@@ -264,8 +270,16 @@ def test_learning_preset_stacks_one_change_per_row() -> None:
     assert list(scaled) == list(cap)
     assert experiments.branch_gate(experiments.LEARNING_BRANCHES[5][0]) == (
         ('margin_before', 0.0), ('margin_after', 0.0))
+    # The penalty-free branch of the cap branch: the penalty off, the rest the cap branch's.
+    free = by_label[experiments.LEARNING_BRANCHES[6][0]]
+    assert free == {**cap, 'ddpg.saturation_penalty': 0.0}
+    # An extra seed of a row is that row's run on another seed, in the same population.
+    (cap3,) = [r for r in learning.runs if r.label == experiments.LEARNING_BRANCHES[4][0]
+               and r.seed == 3]
+    assert dict(cap3.overrides) == cap and cap3.name.endswith('-s3')
     tasks = experiments.plan_tasks(learning.runs, learning.population)
-    assert len(tasks) == 20 and all(len(t) == 3 for t in tasks)
+    assert len(tasks) == 21
+    assert sorted(len(t) for t in tasks) == [3] * 20 + [5]
     assert len({r.name for r in learning.runs}) == len(learning.runs)
     # Folder names fit the file system; a name only as long as the limit is kept whole.
     assert all(len(r.name) <= experiments.NAME_LIMIT == 255 for r in learning.runs)
