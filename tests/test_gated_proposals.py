@@ -67,9 +67,45 @@ def test_a_shipped_checkpoint_on_three_scenarios(gp, capsys):
 def test_bad_input_is_refused_with_the_option_named(gp):
     with pytest.raises(SystemExit, match='--gate-margin-before must be in'):
         gp.main(['--policies', 't_ddpg', '--gate-margin-before', '-1'])
-    with pytest.raises(SystemExit, match=r'--rushers must be accelerations in \[-6, 3\]'):
+    with pytest.raises(SystemExit, match=r'--limited-rushers must be accelerations in \[-6, 3'):
         gp.main(['--rushers', '3.5'])
+    with pytest.raises(SystemExit, match=r'must be accelerations in \[-6, 3\] m/s\^2, got \[-7'):
+        gp.main(['--limited-rushers', '-7'])
+    with pytest.raises(SystemExit, match="--bank 'tests' is not a bank; one of validation"):
+        gp.main(['--rushers', '2', '--bank', 'tests'])
+    with pytest.raises(SystemExit, match='--speed-limit must be a speed above 0'):
+        gp.main(['--limited-rushers', '2', '--speed-limit', '0'])
     with pytest.raises(SystemExit, match='nothing to compare'):
         gp.main([])
     with pytest.raises(SystemExit, match='not a checkpoint'):
         gp.main(['--policies', 'rule_tuned', '--scenarios', '1'])
+
+
+def test_a_limited_rusher_holds_the_speed_limit(gp, capsys):
+    """Held up to the limit: never above it, and the product reward charges always-go."""
+    out = gp.main(['--limited-rushers', '3', '--scenarios', '4'])
+    free, held = out['rushers']['3'], out['rushers']['3 up to 10 m/s']
+    assert held['over_limit_share'] == 0 and held['pass_rate'] == 1.0
+    # Always-go speeds past 10 m/s where no conflict is pending, and pays for it.
+    assert free['over_limit_share'] > 0
+    assert held['mean_episode_time_s'] >= free['mean_episode_time_s']
+    assert held['product_return'] > free['product_return']
+    assert 'rusher at 3 m/s^2 up to 10 m/s:' in capsys.readouterr().out
+
+
+def test_the_limited_constant_policy_in_closed_form(gp):
+    from tmaml_planner.rollout import constant
+
+    class Ego:
+        def __init__(self, speed):
+            self.speed = speed
+
+    class Snap:
+        def __init__(self, speed):
+            self.ego = Ego(speed)
+    snaps = [Snap(v) for v in (0.0, 9.85, 10.0, 12.0, 80.0)]
+    a = constant(3.0, up_to=10.0)(np.zeros((5, 1)), snaps)
+    # Full acceleration far below the limit; what reaches it in 0.1 s near it; braking back
+    # above it, at most at -6 m/s^2.
+    assert a == pytest.approx([3.0, 1.5, 0.0, -6.0, -6.0])
+    assert constant(3.0)(np.zeros((5, 1)), snaps) == pytest.approx([3.0] * 5)

@@ -15,7 +15,7 @@ from typing import Any, Protocol, overload
 import numpy as np
 
 from intersection_sim.engine import BatchedIntersectionEnv, SimConfig
-from intersection_sim.reward import ACTION_MAX
+from intersection_sim.reward import ACTION_MAX, ACTION_MIN, EpisodeLimits
 from intersection_sim.scenario import ScenarioConfig
 from intersection_sim.state import EpisodeResult, TrafficSnapshot
 from intersection_sim.tasks import TrafficTask
@@ -52,11 +52,22 @@ def task_episodes(pairs: Sequence[tuple[TrafficTask, int]],
 BatchPolicy = Callable[[np.ndarray, Sequence[TrafficSnapshot]], np.ndarray]
 
 
-def constant(accel: float) -> BatchPolicy:
-    """Return a :data:`BatchPolicy` that proposes ``accel`` (m/s^2) in every state."""
+def constant(accel: float, up_to: float | None = None,
+             dt: float = EpisodeLimits().dt) -> BatchPolicy:
+    """Return a :data:`BatchPolicy` that proposes ``accel`` (m/s^2) in every state.
+
+    With ``up_to`` (m/s), never more than reaches that speed within one decision period
+    ``dt`` (s): ``min(accel, (up_to - v) / dt)`` at ego speed ``v``, so the ego accelerates
+    up to the speed and holds it there (braking back to it from above, at most at
+    ``ACTION_MIN``).
+    """
 
     def act(states: np.ndarray, snaps: Sequence[TrafficSnapshot]) -> np.ndarray:
-        return np.full(len(states), accel)
+        out = np.full(len(states), accel)
+        if up_to is None:
+            return out
+        v = np.array([snaps[j].ego.speed for j in range(len(states))])
+        return np.minimum(out, np.maximum((up_to - v) / dt, ACTION_MIN))
     return act
 
 
