@@ -239,12 +239,12 @@ LEARNING_BRANCHES = (
      'gate +actor cap 2.98 m/s^2 +reward x0.1',
      'T-DDPG +TD3 +OU +slots +product +yielding +rule warm-up +trained behind the 0 s / 0 s '
      'gate +actor cap 2.98 m/s^2', (('reward_scale', 0.1),), True),
-    # The cap branch's actors still fall short of full acceleration between 5 and 9.5 m/s
-    # (7-10 % of their steps more than 0.5 m/s^2 below a rusher that accelerates fully up
-    # to the 10 m/s limit, 300 validation scenarios behind the 0 s / 0 s gate). Without the
-    # saturation penalty nothing in the actor's loss but the critic pulls a proposal below
-    # the range's end. Compared with the cap branch, both behind that gate. Added after
-    # the fifth results, before any run of it.
+    # The cap branch's actors still brake in 6-12 % of their proposals and propose
+    # 2.00-2.55 m/s^2 on average below 9.5 m/s (scripts/gated_proposals.py, 300 validation
+    # scenarios behind the 0 s / 0 s gate), where a rusher held at the 10 m/s limit
+    # accelerates fully. Without the saturation penalty nothing in the actor's loss but the
+    # critic pulls a proposal below the range's end. Compared with the cap branch, both
+    # behind that gate. Added after the fifth results, before any run of it.
     ('T-DDPG +TD3 +OU +slots +product +yielding +rule warm-up +trained behind the 0 s / 0 s '
      'gate +no saturation penalty',
      'T-DDPG +TD3 +OU +slots +product +yielding +rule warm-up +trained behind the 0 s / 0 s '
