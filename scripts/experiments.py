@@ -249,6 +249,20 @@ LEARNING_BRANCHES = (
      'gate +no saturation penalty',
      'T-DDPG +TD3 +OU +slots +product +yielding +rule warm-up +trained behind the 0 s / 0 s '
      'gate +actor cap 2.98 m/s^2', (('ddpg.saturation_penalty', 0.0),), True),
+    # scripts/critic_gap.py on the cap branch's critics: where the held rusher's action is
+    # more than 0.5 m/s^2 above the actor's (10-18 % of the states the actor meets behind
+    # the gate), the critic values the actor's action more in 50-62 % of them, by a median
+    # 0.011-0.026 s: it cannot tell which of the two is faster. One 0.1 s decision changes
+    # the return by about that much, so its sign is lost in the critic's error (the
+    # action gap shrinks with the decision period: Baird 1994; Tallec et al. 2019). Held
+    # for 0.3 s (action_repeat 3, the discount per decision 0.99^3 for the same 10 s
+    # horizon), a decision moves the return three times as much. Deployed deciding every
+    # 0.1 s as trained runs are. Compared with the cap branch, both behind that gate.
+    # Added after the fifth results, before any run of it.
+    ('T-DDPG +TD3 +OU +slots +product +yielding +rule warm-up +trained behind the 0 s / 0 s '
+     'gate +actor cap 2.98 m/s^2 +decisions held 0.3 s',
+     'T-DDPG +TD3 +OU +slots +product +yielding +rule warm-up +trained behind the 0 s / 0 s '
+     'gate +actor cap 2.98 m/s^2', (('action_repeat', 3), ('ddpg.gamma', 0.970299)), True),
 )
 
 # Rows trained on more seeds than the grid's three: (label, the extra seeds). The cap

@@ -29,7 +29,7 @@ from tmaml_planner.features import (
     make_frames,
     make_frames_ids,
 )
-from tmaml_planner.rollout import Episode, run_episodes
+from tmaml_planner.rollout import Episode, held_transitions, run_episodes
 from tmaml_planner.rule_based import GapAcceptancePolicy
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -366,3 +366,59 @@ def test_run_episodes_rule_based_policy_reads_snapshots():
     for a, b in zip(new, old, strict=True):
         assert_episodes_close(a, b)
     assert any(e.outcome == Outcome.PASSED for e in new)
+
+
+def test_held_transitions_merge_each_decision_by_hand():
+    steps = [(np.full(2, float(t)), 1.0 + (t // 3), -0.5 * t, np.full(2, t + 1.0),
+              float(t == 6)) for t in range(7)]
+    held = held_transitions(steps, 3)
+    assert len(held) == 3                              # decisions of 3, 3 and 1 steps
+    assert [h[0][0] for h in held] == [0.0, 3.0, 6.0]  # the decision's first state
+    assert [h[1] for h in held] == [1.0, 2.0, 3.0]     # its (held) action
+    assert [h[2] for h in held] == [-1.5, -6.0, -3.0]  # its steps' rewards summed
+    assert [h[3][0] for h in held] == [3.0, 6.0, 7.0]  # the state after its last step
+    assert [h[4] for h in held] == [0.0, 0.0, 1.0]     # whether that step ended it
+    assert held_transitions(steps, 1) == steps
+
+
+def test_a_held_decision_is_the_policy_asked_every_hold_steps():
+    """hold=3 drives as a policy that answers anew every third step; one transition each."""
+    k = 2
+    w = np.random.default_rng(1).normal(size=k * FRAME_SIZE)
+
+    def policy(states, snaps):
+        return 3.0 * np.tanh(states @ w)
+
+    calls = []
+
+    def counted(states, snaps):
+        calls.append(len(states))
+        return policy(states, snaps)
+
+    step, last = [0], {}
+
+    def every_third(states, snaps):       # asked every step, answers anew every third
+        ids = [snaps[j].episode_id for j in range(len(states))]
+        if step[0] % 3 == 0:
+            last.update(zip(ids, policy(states, snaps), strict=True))
+        step[0] += 1
+        return np.array([last[i] for i in ids])
+
+    seeds = list(range(700, 705))
+    held = run_episodes(seeds, counted, k, record=True, hold=3)
+    per_step = run_episodes(seeds, every_third, k, record=True)
+    assert len(calls) == math.ceil(max(e.steps for e in held) / 3)
+    for h, p in zip(held, per_step, strict=True):
+        assert (h.outcome, h.steps, h.duration, h.episode_return) == (
+            p.outcome, p.steps, p.duration, p.episode_return)
+        steps = list(zip(p.states, p.actions, p.rewards, p.next_states, p.terminals,
+                         strict=True))
+        merged = held_transitions(steps, 3)
+        assert len(h.actions) == len(merged) == math.ceil(p.steps / 3)
+        np.testing.assert_array_equal(h.states, np.stack([m[0] for m in merged]))
+        np.testing.assert_array_equal(h.next_states, np.stack([m[3] for m in merged]))
+        np.testing.assert_allclose(h.actions, [m[1] for m in merged], rtol=1e-6)
+        np.testing.assert_allclose(h.rewards, [m[2] for m in merged], rtol=1e-5, atol=1e-6)
+        np.testing.assert_array_equal(h.terminals, [m[4] for m in merged])
+    with pytest.raises(ValueError, match='hold must be a whole number'):
+        run_episodes(seeds, policy, k, hold=0)

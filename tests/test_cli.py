@@ -273,13 +273,17 @@ def test_learning_preset_stacks_one_change_per_row() -> None:
     # The penalty-free branch of the cap branch: the penalty off, the rest the cap branch's.
     free = by_label[experiments.LEARNING_BRANCHES[6][0]]
     assert free == {**cap, 'ddpg.saturation_penalty': 0.0}
+    # Decisions held 0.3 s: the discount per decision keeps the 10 s horizon of 0.99 a step.
+    held = by_label[experiments.LEARNING_BRANCHES[7][0]]
+    assert held == {**cap, 'action_repeat': 3, 'ddpg.gamma': 0.970299}
+    assert held['ddpg.gamma'] == pytest.approx(0.99 ** 3)
     # An extra seed of a row is that row's run on another seed, in the same population.
     (cap3,) = [r for r in learning.runs if r.label == experiments.LEARNING_BRANCHES[4][0]
                and r.seed == 3]
     assert dict(cap3.overrides) == cap and cap3.name.endswith('-s3')
     tasks = experiments.plan_tasks(learning.runs, learning.population)
-    assert len(tasks) == 21
-    assert sorted(len(t) for t in tasks) == [3] * 20 + [5]
+    assert len(tasks) == 22
+    assert sorted(len(t) for t in tasks) == [3] * 21 + [5]
     assert len({r.name for r in learning.runs}) == len(learning.runs)
     # Folder names fit the file system; a name only as long as the limit is kept whole.
     assert all(len(r.name) <= experiments.NAME_LIMIT == 255 for r in learning.runs)

@@ -61,15 +61,16 @@ def test_every_change_of_the_grid_is_compared(ex):
     # Training behind a gate is compared with its starting row, both behind that gate; the
     # discounted collision cost with its starting row, ungated.
     ((gate_row, start), (cost_row, cost_start), (tuned_row, tuned_start), (go_row, go_start),
-     (cap_row, cap_start), (scaled_row, scaled_start), (free_row, free_start)) = (
-        b[:2] for b in ex.LEARNING_BRANCHES)
+     (cap_row, cap_start), (scaled_row, scaled_start), (free_row, free_start),
+     (held_row, held_start)) = (b[:2] for b in ex.LEARNING_BRANCHES)
     assert [t for t in triples if t[2]] == [(start, gate_row, True),
                                             (tuned_start, tuned_row, True),
                                             (tuned_row, go_row, True),
                                             (tuned_row, cap_row, True),
                                             (cap_row, scaled_row, True),
-                                            (cap_row, free_row, True)]
-    assert cap_start == tuned_row and scaled_start == cap_row == free_start
+                                            (cap_row, free_row, True),
+                                            (cap_row, held_row, True)]
+    assert cap_start == tuned_row and scaled_start == cap_row == free_start == held_start
     assert ex.branch_gate(scaled_row) == ex.branch_gate(tuned_row) == ex.branch_gate(free_row)
     # A branch of a branch: always-go's demonstrations against the rule's, behind the same
     # 0 s / 0 s gate.

@@ -74,7 +74,8 @@ def test_member_of_a_population_is_the_same_run_as_alone(tmp_path, algorithm, bc
     elif td3:     # with the other learning options of issue 10 too
         # The rule's warm-up episodes pass in fewer steps: more updates per step.
         kw.update(ddpg={**TINY['ddpg'], **TD3}, reward='product', reward_scale=0.01,
-                  warmup_policy='rule_tuned', updates_per_step=2.0, train_gate=True)
+                  warmup_policy='rule_tuned', updates_per_step=2.0, train_gate=True,
+                  action_repeat=3 if algorithm == 't_ddpg' else 1)
     cfg = tiny(algorithm, **kw)
     alone = PopulationTrainer(cfg, [0], [tmp_path / 'alone'], bc_alpha=bc_alpha)
     alone.train(progress=False)

@@ -239,6 +239,27 @@ def test_reward_scale_scales_the_replay_only_and_product_reward_is_trained_on(tm
         tiny('t_ddpg', reward_scale=0.0)
 
 
+def test_action_repeat_holds_the_actions_and_keeps_one_transition_per_decision(tmp_path):
+    """Each decision is held 3 steps; the replay keeps one transition per decision."""
+    import csv
+    import math
+    warm = {'episodes': 4, 'warmup_steps': 10_000, 'eval_every': 4}
+    held = Trainer(tiny('t_ddpg', action_repeat=3, **warm), tmp_path / 'held',
+                   tensorboard=False)
+    held.train(progress=False)
+    with open(tmp_path / 'held' / 'progress.csv') as f:
+        steps = [int(r['steps']) for r in csv.DictReader(f)]
+    assert held.state.env_steps == sum(steps)          # counted in decision periods
+    assert held.replay.size == sum(math.ceil(n / 3) for n in steps)
+    # The warm-up's uniform-random actions, one per decision: no two decisions equal.
+    a = held.replay.action[:held.replay.size]
+    assert len(np.unique(a)) == len(a)
+    for bad in (0, 51):
+        with pytest.raises(ValueError, match=r'action_repeat must be a whole number of '
+                           r'decision periods in \[1, 50\]'):
+            tiny('t_ddpg', action_repeat=bad)
+
+
 def test_a_stable_slot_policy_is_deployed_with_the_states_it_was_trained_on(tmp_path):
     """stable_slots goes into the policy checkpoint; the planner and the evaluation use it."""
     from tmaml_planner.evaluation import evaluate

@@ -51,6 +51,9 @@ def task_episodes(pairs: Sequence[tuple[TrafficTask, int]],
 # policy(states (B, D) float32, snapshots) -> accelerations (B,)
 BatchPolicy = Callable[[np.ndarray, Sequence[TrafficSnapshot]], np.ndarray]
 
+Transition = tuple[np.ndarray, float, float, np.ndarray, float]
+"""(state, action, reward, next state, terminal) of one recorded step or decision."""
+
 
 def constant(accel: float, up_to: float | None = None,
              dt: float = EpisodeLimits().dt) -> BatchPolicy:
@@ -138,7 +141,7 @@ def run_episodes(seeds: Sequence[int], policy: BatchPolicy, k: int, *,
                  reset_hook: Callable[[int], None] | None = None,
                  stable_slots: bool = False,
                  scenarios: Sequence[ScenarioConfig] | None = None,
-                 gate: Gate | None = None) -> list[Episode]:
+                 gate: Gate | None = None, hold: int = 1) -> list[Episode]:
     """Run one episode per seed, all side by side, and return them in seed order.
 
     Args:
@@ -159,9 +162,17 @@ def run_episodes(seeds: Sequence[int], policy: BatchPolicy, k: int, *,
             counts the commands that differ from the proposal. Recorded transitions keep
             the proposal, so a learner trained on them learns what to propose behind the
             gate (the gate is part of its environment).
+        hold: decide every ``hold`` decision periods: the policy is asked at steps 0,
+            hold, 2 hold, ... of the episodes (all start together) and its actions are
+            held in between (behind the gate, each step's command is the gate's for the
+            held proposal). Recorded transitions are then one per decision: its state and
+            action, the rewards of its steps summed, the state after its last step, and
+            whether that step ended the episode.
     """
     if not seeds:
         return []
+    if hold < 1:
+        raise ValueError(f'hold must be a whole number of decision periods >= 1, got {hold}')
     if scenarios is not None and len(scenarios) != len(seeds):
         raise ValueError(f'{len(scenarios)} scenarios for {len(seeds)} seeds')
     env = BatchedIntersectionEnv(len(seeds), config)
@@ -175,16 +186,20 @@ def run_episodes(seeds: Sequence[int], policy: BatchPolicy, k: int, *,
             reset_hook(i)
     frames, ids = make_frames_ids(env, range(len(seeds)))
     states = [bufs[i].push(frames[i], i, ids[i]) for i in range(len(seeds))]
-    traj: list[list[tuple[np.ndarray, float, float, np.ndarray, float]]] = [[] for _ in seeds]
+    traj: list[list[Transition]] = [[] for _ in seeds]
     out: list[Episode | None] = [None] * len(seeds)
     running = list(range(len(seeds)))
     vetoes = [0] * len(seeds)
+    full = np.zeros(env.num_envs)
+    step = 0
     while running:
-        batch = np.stack([states[i] for i in running])
         snaps = LazySnapshots(env, running)
-        actions = np.asarray(policy(batch, snaps), dtype=np.float64)
-        full = np.zeros(env.num_envs)
-        full[running] = actions.reshape(len(running))
+        if step % hold == 0:
+            batch = np.stack([states[i] for i in running])
+            actions = np.asarray(policy(batch, snaps), dtype=np.float64)
+            full = np.zeros(env.num_envs)
+            full[running] = actions.reshape(len(running))
+        step += 1
         command = full
         if gate is not None:
             command = full.copy()
@@ -203,12 +218,31 @@ def run_episodes(seeds: Sequence[int], policy: BatchPolicy, k: int, *,
                                 float(term)))
             states[i] = nxt
             if term or res.truncated[i]:
-                out[i] = _episode(int(seeds[i]), env.episode_metrics(i), traj[i], nveh[i],
+                full[i] = 0.0       # an ended slot is not driven on (as before a decision)
+                out[i] = _episode(int(seeds[i]), env.episode_metrics(i),
+                                  held_transitions(traj[i], hold), nveh[i],
                                   env.layout_names[int(env.layout_index[i])], vetoes[i])
             else:
                 still.append(i)
         running = still
     return [e for e in out if e is not None]
+
+
+def held_transitions(steps: Sequence[Transition], hold: int) -> list[Transition]:
+    """Merge an episode's recorded steps into one transition per decision of ``hold`` steps.
+
+    Each decision keeps its first step's state and action (held over its steps), the sum
+    of its steps' rewards, its last step's next state and terminal flag. The last
+    decision of an episode may have fewer steps. ``hold`` 1 returns the steps.
+    """
+    if hold == 1:
+        return list(steps)
+    out = []
+    for d in range(0, len(steps), hold):
+        part = steps[d:d + hold]
+        out.append((part[0][0], part[0][1], float(sum(t[2] for t in part)), part[-1][3],
+                    part[-1][4]))
+    return out
 
 
 def _episode(seed: int, m: dict, traj: list, nveh: int, layout: str,

@@ -816,7 +816,7 @@ class PopulationTrainer:
         scenarios = [self._scenarios.pop(s) for s in flat] if self.tasks else None
         eps = run_episodes(flat, policy, self.cfg.frames, config=self.sim_config, record=True,
                            stable_slots=self.cfg.stable_slots, scenarios=scenarios,
-                           gate=training_gate(self.cfg))
+                           gate=training_gate(self.cfg), hold=self.cfg.action_repeat)
         out = [eps[i * per:(i + 1) * per] for i in range(self.n)]
         for m, mine in zip(self.members, out, strict=True):
             for ep in mine:

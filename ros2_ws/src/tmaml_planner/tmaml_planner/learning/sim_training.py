@@ -107,6 +107,15 @@ class TrainConfig:
         reward_scale: rewards are multiplied by this before they enter the replay (the
             critic's targets); logged returns are not. The paper's episode returns are
             of order -50 to -1000, so 0.01 gives the critic returns of order one.
+        action_repeat: in the training episodes, each action (the warm-up's and the
+            explorer's) is held for this many decision periods
+            (:func:`~tmaml_planner.rollout.run_episodes`' ``hold``), and the replay keeps
+            one transition per held decision with its steps' rewards summed, so one
+            decision moves the return by ``action_repeat`` times as much. ``ddpg.gamma``
+            is then the discount per held decision (0.99 ** 3 keeps the 10 s horizon at
+            3). Environment steps (warm-up, updates per step) are still counted in
+            decision periods. The test curve and every evaluation decide at every period,
+            as planner_node does. 1: the paper's.
         train_tasks: 0: every episode is a scenario of the simulator's generator, and
             T-MAML-DDPG's task is one scenario (support and query episodes share its
             seed). N > 0: train on the first N tasks of the ``train`` set of
@@ -135,6 +144,7 @@ class TrainConfig:
     stable_slots: bool = False
     reward: str = 'paper'
     reward_scale: float = 1.0
+    action_repeat: int = 1
     yield_share: tuple[float, float] | None = None
     train_gate: bool = False
     gate: GateConfig = field(default_factory=GateConfig)
@@ -159,6 +169,9 @@ class TrainConfig:
             raise ValueError(f'reward must be one of {sorted(REWARDS)}, got {self.reward!r}')
         if not (math.isfinite(self.reward_scale) and self.reward_scale > 0):
             raise ValueError(f'reward_scale must be a positive number, got {self.reward_scale}')
+        if not 1 <= self.action_repeat <= 50:
+            raise ValueError(f'action_repeat must be a whole number of decision periods in '
+                             f'[1, 50], got {self.action_repeat}')
         if self.gate != GateConfig() and not self.train_gate:
             raise ValueError('gate settings only apply behind the gate: set train_gate too '
                              '(--train-gate), or leave gate at its defaults')
@@ -452,7 +465,7 @@ class Trainer:
         eps = run_episodes(seeds, self._explore_policy(actors), self.cfg.frames,
                            config=self.sim_config, record=True,
                            stable_slots=self.cfg.stable_slots, scenarios=scenarios,
-                           gate=training_gate(self.cfg))
+                           gate=training_gate(self.cfg), hold=self.cfg.action_repeat)
         for ep in eps:
             self.replay.add(ep.states, ep.actions, ep.rewards * self.cfg.reward_scale,
                             ep.next_states, ep.terminals)
