@@ -254,6 +254,15 @@ def test_action_repeat_holds_the_actions_and_keeps_one_transition_per_decision(t
     # The warm-up's uniform-random actions, one per decision: no two decisions equal.
     a = held.replay.action[:held.replay.size]
     assert len(np.unique(a)) == len(a)
+    # Correlated exploration is drawn once per decision: its correlation time stays 2 s.
+    from tmaml_planner.learning.agents import Exploration
+    from tmaml_planner.learning.population import PopulationTrainer
+    cfg = tiny('t_ddpg', action_repeat=3, ddpg={**TINY['ddpg'],
+                                                'exploration_correlation_s': 2.0})
+    assert Trainer(cfg, tmp_path / 'ou', tensorboard=False)._dt == pytest.approx(0.3)
+    pop = PopulationTrainer(cfg, [0], [tmp_path / 'pop'])
+    assert pop._exploration()[0].c == pytest.approx(Exploration.of(cfg.ddpg, 0.3).c)
+    assert Exploration.of(cfg.ddpg, 0.3).c != pytest.approx(Exploration.of(cfg.ddpg, 0.1).c)
     for bad in (0, 51):
         with pytest.raises(ValueError, match=r'action_repeat must be a whole number of '
                            r'decision periods in \[1, 50\]'):

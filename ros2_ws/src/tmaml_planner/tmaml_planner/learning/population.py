@@ -744,7 +744,7 @@ class PopulationTrainer:
 
     def _exploration(self) -> list[Exploration]:
         """One :class:`Exploration` per member for a batch of episodes (as the single run)."""
-        dt = (self.sim_config or SimConfig()).limits.dt
+        dt = (self.sim_config or SimConfig()).limits.dt * self.cfg.action_repeat  # a decision
         return [Exploration.of(self.cfg.ddpg, dt) for _ in self.members]
 
     def _explore_policy(self, per_member: int) -> Any:

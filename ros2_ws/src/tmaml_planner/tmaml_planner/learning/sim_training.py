@@ -113,9 +113,10 @@ class TrainConfig:
             one transition per held decision with its steps' rewards summed, so one
             decision moves the return by ``action_repeat`` times as much. ``ddpg.gamma``
             is then the discount per held decision (0.99 ** 3 keeps the 10 s horizon at
-            3). Environment steps (warm-up, updates per step) are still counted in
-            decision periods. The test curve and every evaluation decide at every period,
-            as planner_node does. 1: the paper's.
+            3). Exploration noise is drawn once per decision (its correlation time
+            stays in seconds). Environment steps (warm-up, updates per step) are still
+            counted in decision periods. The test curve and every evaluation decide at
+            every period, as planner_node does. 1: the paper's.
         train_tasks: 0: every episode is a scenario of the simulator's generator, and
             T-MAML-DDPG's task is one scenario (support and query episodes share its
             seed). N > 0: train on the first N tasks of the ``train`` set of
@@ -451,8 +452,12 @@ class Trainer:
 
     @property
     def _dt(self) -> float:
-        """s, the decision period of the training episodes."""
-        return (self.sim_config or SimConfig()).limits.dt
+        """s, the decision period of the training episodes (``action_repeat`` periods).
+
+        Exploration's correlated noise is drawn once per decision, so its correlation time
+        stays in seconds whatever the hold.
+        """
+        return (self.sim_config or SimConfig()).limits.dt * self.cfg.action_repeat
 
     def _greedy_policy(self) -> Callable:
         def policy(states: np.ndarray, snaps: object) -> np.ndarray:
