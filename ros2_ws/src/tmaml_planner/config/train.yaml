@@ -20,6 +20,7 @@ flush_denormal: false       # true: flush subnormal floats to zero (faster Adam;
 stable_slots: false         # true: a vehicle keeps its slot across the frames of a state
 reward: paper               # paper | product (time under a speed limit, see reward.PRODUCT_REWARD)
 reward_scale: 1.0           # rewards x this in the replay (0.01: returns of order one)
+action_repeat: 1            # N: each training decision held N periods (with ddpg.gamma per decision)
 yield_share: null           # [lo, hi]: each episode's share of yielding drivers drawn from it
 train_gate: false           # true: train (and test) behind the safety gate; the replay keeps the proposals
 train_tasks: 0              # N > 0: train on the first N tasks of intersection_sim.tasks' train set
