@@ -50,11 +50,11 @@ import torch  # noqa: E402
 
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN, REWARDS, EpisodeLimits  # noqa: E402
 from tmaml_planner.checkpoint import CheckpointError  # noqa: E402
-from tmaml_planner.evaluation import BANKS  # noqa: E402
+from tmaml_planner.evaluation import BANKS, actor_policy  # noqa: E402
 from tmaml_planner.learning.agents import DDPG  # noqa: E402
 from tmaml_planner.learning.few_shot import load_trained  # noqa: E402
 from tmaml_planner.learning.sim_training import TrainConfig  # noqa: E402
-from tmaml_planner.rollout import run_episodes  # noqa: E402
+from tmaml_planner.rollout import accel_up_to, ego_speeds, run_episodes  # noqa: E402
 from tmaml_planner.safety_gate import GateConfig, SafetyGate  # noqa: E402
 
 GRID = np.round(np.linspace(ACTION_MIN, ACTION_MAX, 91), 6)   # m/s^2, 0.1 apart
@@ -80,7 +80,7 @@ class Options:
 def held_rusher(speeds: np.ndarray, limit: float, dt: float = EpisodeLimits().dt
                 ) -> np.ndarray:
     """Return the held rusher's action at these speeds (``rollout.constant(3, up_to=limit)``)."""
-    return np.minimum(ACTION_MAX, np.maximum((limit - speeds) / dt, ACTION_MIN))
+    return accel_up_to(ACTION_MAX, speeds, limit, dt)
 
 
 def seconds_per_q(cfg: TrainConfig) -> float | None:
@@ -134,12 +134,12 @@ def drive(agent: DDPG, cfg: TrainConfig, seeds: Sequence[int]
     states: list[np.ndarray] = []
     speeds: list[np.ndarray] = []
 
+    actor = actor_policy(agent.actor)
+
     def act(s: np.ndarray, snaps: Any) -> np.ndarray:
-        with torch.no_grad():
-            a = agent.actor(torch.as_tensor(s))[:, 0].numpy()
         states.append(s.copy())
-        speeds.append(np.array([snaps[j].ego.speed for j in range(len(s))]))
-        return a
+        speeds.append(ego_speeds(snaps, len(s)))
+        return actor(s, snaps)
     run_episodes(seeds, act, cfg.frames, stable_slots=cfg.stable_slots, gate=gate)
     return np.concatenate(states), np.concatenate(speeds)
 

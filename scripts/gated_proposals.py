@@ -49,15 +49,19 @@ ROOT = Path(__file__).resolve().parents[1]
 _SRC = ROOT / 'ros2_ws' / 'src'
 sys.path[:0] = [str(_SRC / 'intersection_sim'), str(_SRC / 'tmaml_planner')]
 
-import torch  # noqa: E402
-
 from intersection_sim.engine import SimConfig  # noqa: E402
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN, PRODUCT_REWARD  # noqa: E402
 from intersection_sim.state import Outcome  # noqa: E402
-from tmaml_planner.evaluation import BANKS  # noqa: E402
+from tmaml_planner.evaluation import BANKS, actor_policy  # noqa: E402
 from tmaml_planner.metrics import summarize  # noqa: E402
 from tmaml_planner.policies import ActorPolicy, make_policy  # noqa: E402
-from tmaml_planner.rollout import BatchPolicy, Episode, constant, run_episodes  # noqa: E402
+from tmaml_planner.rollout import (  # noqa: E402
+    BatchPolicy,
+    Episode,
+    constant,
+    ego_speeds,
+    run_episodes,
+)
 from tmaml_planner.safety_gate import GateConfig, SafetyGate, check_margin  # noqa: E402
 
 FULL = 2.9          # m/s^2: a proposal at or above this counts as full acceleration
@@ -149,19 +153,10 @@ def drive(policy: BatchPolicy, k: int, seeds: Sequence[int], gate: SafetyGate,
     def act(states: np.ndarray, snaps: Any) -> np.ndarray:
         a = np.asarray(policy(states, snaps), dtype=np.float64)
         proposals.append(a)
-        speeds.append(np.array([snaps[j].ego.speed for j in range(len(a))]))
+        speeds.append(ego_speeds(snaps, len(a)))
         return a
     eps = run_episodes(seeds, act, k, config=config, stable_slots=stable_slots, gate=gate)
     return eps, np.concatenate(proposals), np.concatenate(speeds)
-
-
-def actor(policy: ActorPolicy) -> BatchPolicy:
-    """Return the deterministic actor of a checkpoint as a :data:`BatchPolicy`."""
-
-    def act(states: np.ndarray, snaps: Any) -> np.ndarray:
-        with torch.no_grad():
-            return policy.actor(torch.as_tensor(states)).numpy()[:, 0]
-    return act
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -216,7 +211,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         policy = make_policy(spec)
         if not isinstance(policy, ActorPolicy):
             raise SystemExit(f'{spec}: not a checkpoint; pass .pt files or shipped names')
-        eps, proposals, speeds = drive(actor(policy), policy.k, seeds, gate, config,
+        eps, proposals, speeds = drive(actor_policy(policy.actor), policy.k, seeds, gate, config,
                                        policy.stable_slots)
         r = (compare(eps, proposals, speeds, rush) | rusher_figures(eps)
              | reward_figures(eps, speeds, opts.speed_limit))

@@ -22,6 +22,7 @@ from tmaml_planner.rollout import (
     FINAL_BANK_3000_SEED,
     STRESS_BANK_SEED,
     VALIDATION_BANK_SEED,
+    BatchPolicy,
     Episode,
     run_episodes,
 )
@@ -121,14 +122,18 @@ def evaluate(policy_spec: str, seeds: Sequence[int], config: SimConfig | None = 
     if isinstance(policy, RuleBasedPolicy):
         return evaluate_rule(policy.config, seeds, config=config, chunk=chunk, gate=gate)
     assert isinstance(policy, ActorPolicy)
-    actor = policy.actor
+    act = actor_policy(policy.actor)
+    return run_banked(seeds, lambda n: act, policy.k, config, chunk, gate,
+                      stable_slots=policy.stable_slots)
+
+
+def actor_policy(actor: torch.nn.Module) -> BatchPolicy:
+    """Return a deterministic actor network as a :data:`~tmaml_planner.rollout.BatchPolicy`."""
 
     def act(states: np.ndarray, snaps: Any) -> np.ndarray:
         with torch.no_grad():
             return actor(torch.as_tensor(states)).numpy()[:, 0]
-
-    return run_banked(seeds, lambda n: act, policy.k, config, chunk, gate,
-                       stable_slots=policy.stable_slots)
+    return act
 
 
 def evaluate_rule(params: GapAcceptanceConfig, seeds: Sequence[int],

@@ -55,22 +55,34 @@ Transition = tuple[np.ndarray, float, float, np.ndarray, float]
 """(state, action, reward, next state, terminal) of one recorded step or decision."""
 
 
+def ego_speeds(snaps: Sequence[TrafficSnapshot], n: int) -> np.ndarray:
+    """Return the ego speeds (m/s) of the first ``n`` snapshots of a batch."""
+    return np.array([snaps[j].ego.speed for j in range(n)])
+
+
+def accel_up_to(accel: float, speeds: np.ndarray, up_to: float,
+                dt: float = EpisodeLimits().dt) -> np.ndarray:
+    """Return ``accel`` (m/s^2) at these ego speeds, but never more than reaches ``up_to``.
+
+    ``min(accel, (up_to - v) / dt)`` at ego speed ``v``: within one decision period ``dt``
+    (s) the ego reaches the speed and then holds it (braking back to it from above, at most
+    at ``ACTION_MIN``).
+    """
+    return np.minimum(accel, np.maximum((up_to - speeds) / dt, ACTION_MIN))
+
+
 def constant(accel: float, up_to: float | None = None,
              dt: float = EpisodeLimits().dt) -> BatchPolicy:
     """Return a :data:`BatchPolicy` that proposes ``accel`` (m/s^2) in every state.
 
     With ``up_to`` (m/s), never more than reaches that speed within one decision period
-    ``dt`` (s): ``min(accel, (up_to - v) / dt)`` at ego speed ``v``, so the ego accelerates
-    up to the speed and holds it there (braking back to it from above, at most at
-    ``ACTION_MIN``).
+    ``dt`` (s) (:func:`accel_up_to`): the ego accelerates up to the speed and holds it.
     """
 
     def act(states: np.ndarray, snaps: Sequence[TrafficSnapshot]) -> np.ndarray:
-        out = np.full(len(states), accel)
         if up_to is None:
-            return out
-        v = np.array([snaps[j].ego.speed for j in range(len(states))])
-        return np.minimum(out, np.maximum((up_to - v) / dt, ACTION_MIN))
+            return np.full(len(states), accel)
+        return accel_up_to(accel, ego_speeds(snaps, len(states)), up_to, dt)
     return act
 
 
