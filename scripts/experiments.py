@@ -252,9 +252,10 @@ LEARNING_BRANCHES = (
     # scripts/critic_gap.py on the cap branch's critics: where the held rusher's action is
     # more than 0.5 m/s^2 above the actor's (10-18 % of the states the actor meets behind
     # the gate), the critic values the actor's action more in 50-62 % of them, by a median
-    # 0.011-0.026 s: it cannot tell which of the two is faster. One 0.1 s decision changes
-    # the return by about that much, so its sign is lost in the critic's error (the
-    # action gap shrinks with the decision period: Baird 1994; Tallec et al. 2019). Held
+    # 0.011-0.026 s: its preference between the two is close to even. The hypothesis: one
+    # 0.1 s decision changes the return by about that much, too little for the critic to
+    # resolve (the action gap shrinks with the decision period: Baird 1994; Tallec et al.
+    # 2019). Held
     # for 0.3 s (action_repeat 3, the discount per decision 0.99^3 for the same 10 s
     # horizon), a decision moves the return three times as much. Deployed deciding every
     # 0.1 s as trained runs are. Compared with the cap branch, both behind that gate.
