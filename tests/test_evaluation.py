@@ -1,15 +1,21 @@
 """Evaluation helpers: the learning-curve statistics and bank evaluation."""
 
 import math
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
 
 import pytest
 
 from intersection_sim.env import IntersectionEnv
 from tmaml_planner.evaluation import (
+    code_of,
     convergence_test_index,
     early_test_return,
     evaluate,
     relative_improvement,
+    source_fingerprint,
 )
 from tmaml_planner.rule_based import GapAcceptancePolicy
 
@@ -108,3 +114,59 @@ def test_named_banks_are_disjoint_and_change_only_their_traffic():
             assert BANKS['validation'].first_seed < b.first_seed < BANKS['3000'].first_seed
     assert BANKS['late-stop'].config().yield_intrusion == 1.5
     assert BANKS['no-yield'].changes() == {'yield_probability': 0.0}
+
+
+def test_the_fingerprint_ignores_comments_and_docstrings_not_code():
+    base = code_of('"""Module."""\nimport math\n\n\ndef f(x):\n    """Doc."""\n'
+                   '    return math.sqrt(x)  # root\n')
+    reworded = code_of('"""Another text."""\nimport math\n\n\n# a comment\ndef f(x):\n'
+                       '    """Other doc."""\n\n    return math.sqrt(x)\n')
+    docless = code_of('import math\ndef f(x):\n    return math.sqrt(x)\n')
+    assert base == reworded == docless
+    assert code_of('import math\ndef f(x):\n    return math.sqrt(x + 1)\n') != base
+    assert code_of('import math\ndef f(x):\n    return "a string"\n') != code_of(
+        'import math\ndef f(x):\n    return "another string"\n')
+    assert code_of('class A:\n    """Only a docstring."""\n') == code_of('class A:\n    pass\n')
+
+
+def test_evaluations_import_nothing_the_fingerprint_leaves_out():
+    """A policy, gated or not, and a trained run's loader use no module of FINGERPRINT_SKIPS."""
+    src = Path(__file__).resolve().parents[1] / 'ros2_ws' / 'src'
+    script = textwrap.dedent(f"""
+        import sys
+        sys.path[:0] = [{str(src / 'intersection_sim')!r}, {str(src / 'tmaml_planner')!r}]
+        from tmaml_planner.evaluation import FINGERPRINT_SKIPS, evaluate
+        from tmaml_planner.learning.few_shot import load_trained
+        from tmaml_planner.safety_gate import SafetyGate
+        for policy in ('rule_tuned', 't_maml_ddpg', 't_ddpg'):
+            evaluate(policy, [800000, 800001])
+            evaluate(policy, [800000], gate=SafetyGate())
+        used = sorted(m for m in sys.modules for pkg in ('intersection_sim', 'tmaml_planner')
+                      for skip in FINGERPRINT_SKIPS if m.startswith(f'{{pkg}}.{{skip}}'))
+        print(used)
+    """)
+    out = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True,
+                         check=True, timeout=240)
+    assert out.stdout.strip() == '[]', out.stdout + out.stderr
+
+
+def test_the_fingerprint_follows_the_core_code_not_the_node_adapters(tmp_path, monkeypatch):
+    import shutil
+
+    import intersection_sim
+    import tmaml_planner
+    for pkg in (intersection_sim, tmaml_planner):
+        copy = tmp_path / pkg.__name__
+        shutil.copytree(Path(str(pkg.__file__)).parent, copy,
+                        ignore=shutil.ignore_patterns('__pycache__', '*.pt', '*.json'))
+        monkeypatch.setattr(pkg, '__file__', str(copy / '__init__.py'))
+    base = source_fingerprint()
+    engine = tmp_path / 'intersection_sim' / 'engine.py'
+    text = engine.read_text()
+    engine.write_text(text.replace('"""', '"""Reworded. ', 1) + '\n# a comment\n')
+    assert source_fingerprint() == base
+    spin = tmp_path / 'intersection_sim' / 'nodes' / 'spin.py'
+    spin.write_text(spin.read_text() + '\nPOLL_S = 0.5\n')
+    assert source_fingerprint() == base              # a node adapter: no evaluation runs it
+    engine.write_text(text + '\nEXTRA = 1\n')
+    assert source_fingerprint() != base

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import hashlib
 import math
 from collections.abc import Callable, Sequence
@@ -34,11 +35,35 @@ CONVERGENCE_WINDOW = 5        # tests in the moving average
 CONVERGENCE_TAIL = 10         # last tests that define the final level
 
 
+# Subpackages of the two packages that no evaluation runs: the ROS node adapters and the
+# command-line front ends (tests/test_evaluation.py checks that evaluating a policy, a
+# gated one and a trained run imports none of them).
+FINGERPRINT_SKIPS = frozenset({'nodes', 'cli'})
+
+
+def code_of(source: str) -> str:
+    """Return the syntax tree of Python ``source`` without docstrings, as text.
+
+    Comments, blank lines, formatting and docstrings do not change it; any change to what
+    the code does does (``ast.dump`` without line numbers).
+    """
+    tree = ast.parse(source)
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)):
+            body = node.body
+            if (body and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant)
+                    and isinstance(body[0].value.value, str)):
+                node.body = body[1:] or [ast.Pass()]
+    return ast.dump(tree)
+
+
 def source_fingerprint() -> str:
-    """Return a SHA-256 of every module of the simulator and the planner (cache keys).
+    """Return a SHA-256 of the code of the simulator and the planner (cache keys).
 
     Cached evaluations keyed by it are recomputed after any change to the code that made
-    them, subpackages (the actor's network, the engine's rules) included.
+    them, subpackages (the actor's network, the engine's rules) included. Hashed is each
+    module's :func:`code_of`, so a change to a comment or a docstring keeps the caches, and
+    the modules under :data:`FINGERPRINT_SKIPS` are left out.
     """
     import intersection_sim
     import tmaml_planner
@@ -46,7 +71,11 @@ def source_fingerprint() -> str:
     for pkg in (intersection_sim, tmaml_planner):
         root = Path(str(pkg.__file__)).resolve().parent
         for path in sorted(root.rglob('*.py')):
-            h.update(str(path.relative_to(root)).encode() + path.read_bytes())
+            rel = path.relative_to(root)
+            if rel.parts[0] in FINGERPRINT_SKIPS:
+                continue
+            h.update(f'{pkg.__name__}/{rel.as_posix()}'.encode() + b'\0')
+            h.update(code_of(path.read_text()).encode())
     return h.hexdigest()
 
 
