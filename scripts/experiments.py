@@ -270,9 +270,16 @@ LEARNING_BRANCHES = (
 # branch's gain over the 0 s / 0 s branch (-0.12 s [-0.32, +0.08] with 3 seeds, fifth
 # results) is measured again with seeds 3 and 4 added (Welch, 5 seeds against 3). Added
 # after those results, as a follow-up they named; the 3-seed figures stay in the README.
+# The decisions-held branch's seed 1 is the best gated run of the report with 20 runs (9.83 s
+# / 9.70 s on the test banks), but its gain over the cap branch is -0.04 s [-0.27, +0.19]
+# on 3 seeds against 5: its seeds 3 and 4 measure that gain with 5 seeds a side. Added after
+# that report, before any run of them; the 3-seed figures stay in the README, and the
+# validation choices are made again among all runs.
 LEARNING_MORE_SEEDS = (
     ('T-DDPG +TD3 +OU +slots +product +yielding +rule warm-up +trained behind the 0 s / 0 s '
      'gate +actor cap 2.98 m/s^2', (3, 4)),
+    ('T-DDPG +TD3 +OU +slots +product +yielding +rule warm-up +trained behind the 0 s / 0 s '
+     'gate +actor cap 2.98 m/s^2 +decisions held 0.3 s', (3, 4)),
 )
 
 
