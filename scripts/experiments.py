@@ -283,11 +283,31 @@ LEARNING_MORE_SEEDS = (
 )
 
 
+# The product's planner is T-MAML-DDPG behind the gate (issue 10, item 7), so the gated
+# stack that gave the fastest gated runs is also trained on it: T-MAML-DDPG with the cap
+# branch's changes, behind the same 0 s / 0 s gate, compared with the cap branch (what
+# meta-training the actor buys or costs there). The cap branch rather than the
+# decisions-held one: their difference is -0.04 s [-0.27, +0.19], and the held
+# transitions would be a second change to the meta-learner. Added after the report with 20
+# runs, before any run of it.
+LEARNING_GATED_MODELS = (
+    ('T-MAML-DDPG +the gated stack +actor cap 2.98 m/s^2', 't_maml_ddpg',
+     'T-DDPG +TD3 +OU +slots +product +yielding +rule warm-up +trained behind the 0 s / 0 s '
+     'gate +actor cap 2.98 m/s^2'),
+)
+
+
 def branch_gate(label: str) -> tuple[tuple[str, Any], ...]:
-    """Return the gate changes (as :attr:`Run.gate`) of a branch row; () for other rows."""
+    """Return the gate changes (as :attr:`Run.gate`) of a branch row; () for other rows.
+
+    A row of :data:`LEARNING_GATED_MODELS` has the gate of the branch whose stack it takes.
+    """
     for name, base, change, _ in LEARNING_BRANCHES:
         if name == label:       # a branch of a branch keeps its start's gate
             return tuple({**dict(branch_gate(base)), **dict(gate_of(change))}.items())
+    for name, _, base in LEARNING_GATED_MODELS:
+        if name == label:
+            return branch_gate(base)
     return ()
 
 
@@ -326,6 +346,8 @@ def learning_runs(seeds: Sequence[int], ep: tuple[tuple[str, Any], ...]) -> list
             runs.append(Run('learning', label, 't_ddpg', s, (*ep, *change)))
         for label, algorithm in (('T-MAML-DDPG', 't_maml_ddpg'), ('DDPG', 'ddpg')):
             runs.append(Run('learning', f'{label} all changes', algorithm, s, stack))
+        for label, algorithm, base in LEARNING_GATED_MODELS:
+            runs.append(Run('learning', label, algorithm, s, stacks[base]))
     by_label = {r.label: r for r in runs if r.seed == seeds[0]}
     runs += [replace(by_label[label], seed=s) for label, more in LEARNING_MORE_SEEDS
              for s in more if s not in seeds]
@@ -1128,6 +1150,7 @@ def learning_comparisons() -> list[tuple[str, str, bool]]:
     pairs += [('T-DDPG', label, False) for label, _ in LEARNING_ALONE]
     pairs += [(start, label, gated) for label, start, _, gated in LEARNING_BRANCHES]
     pairs += [(before, f'{model} all changes', False) for model in ('T-MAML-DDPG', 'DDPG')]
+    pairs += [(base, label, True) for label, _, base in LEARNING_GATED_MODELS]
     return pairs
 
 

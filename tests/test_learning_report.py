@@ -63,13 +63,22 @@ def test_every_change_of_the_grid_is_compared(ex):
     ((gate_row, start), (cost_row, cost_start), (tuned_row, tuned_start), (go_row, go_start),
      (cap_row, cap_start), (scaled_row, scaled_start), (free_row, free_start),
      (held_row, held_start)) = (b[:2] for b in ex.LEARNING_BRANCHES)
+    # The product's model on the cap branch's gated stack, against that branch, behind its
+    # gate, trained with the very same overrides.
+    ((maml_row, algorithm, maml_base),) = ex.LEARNING_GATED_MODELS
+    assert maml_base == cap_row and algorithm == 't_maml_ddpg'
+    assert ex.branch_gate(maml_row) == ex.branch_gate(cap_row)
+    by_label = {r.label: r for r in ex.make_preset('learning').runs if r.seed == 0}
+    assert by_label[maml_row].overrides == by_label[cap_row].overrides
+    assert by_label[maml_row].algorithm == 't_maml_ddpg'
     assert [t for t in triples if t[2]] == [(start, gate_row, True),
                                             (tuned_start, tuned_row, True),
                                             (tuned_row, go_row, True),
                                             (tuned_row, cap_row, True),
                                             (cap_row, scaled_row, True),
                                             (cap_row, free_row, True),
-                                            (cap_row, held_row, True)]
+                                            (cap_row, held_row, True),
+                                            (cap_row, maml_row, True)]
     assert cap_start == tuned_row and scaled_start == cap_row == free_start == held_start
     assert ex.branch_gate(scaled_row) == ex.branch_gate(tuned_row) == ex.branch_gate(free_row)
     # A branch of a branch: always-go's demonstrations against the rule's, behind the same
