@@ -329,8 +329,10 @@ def learning_runs(seeds: Sequence[int], ep: tuple[tuple[str, Any], ...]) -> list
     The baseline (T-DDPG at CleanRL's ratio); the changes stacked one by one
     (:data:`LEARNING_STEPS`), each row the one before plus one change; four changes alone
     (:data:`LEARNING_ALONE`), so that a stacked row's gain is not read as its change's
-    alone; the branches off stacked rows (:data:`LEARNING_BRANCHES`); and the whole stack
-    on DDPG and T-MAML-DDPG. Rows of :data:`LEARNING_MORE_SEEDS` get their extra seeds too.
+    alone; the branches off stacked rows (:data:`LEARNING_BRANCHES`); the whole stack on
+    DDPG and T-MAML-DDPG; and a branch's stack on another model
+    (:data:`LEARNING_GATED_MODELS`). Rows of :data:`LEARNING_MORE_SEEDS` get their extra
+    seeds too.
     """
     runs = []
     for s in seeds:
@@ -1140,7 +1142,7 @@ def learning_comparisons() -> list[tuple[str, str, bool]]:
     second on, against the baseline (what the stack so far bought); each change alone
     against the baseline; each branch against the stacked row it starts from (behind the
     gate where ``gated``); the whole stack's other models against T-DDPG with the whole
-    stack.
+    stack; a branch's stack on another model against that branch, behind its gate.
     """
     pairs, before = [], 'T-DDPG'
     for label, _ in LEARNING_STEPS:
