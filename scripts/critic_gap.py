@@ -1,7 +1,9 @@
 """Does a trained critic see what full acceleration buys? Its Q against a rusher's action.
 
-A diagnosis, not a benchmark or a test. For a run's ``train_state.pt`` (the actor and the
-critic; planner checkpoints hold no critic), the actor drives the first ``--scenarios``
+A diagnosis, not a benchmark or a test. For a run's ``networks.pt`` (archived with every
+finished run in ``docs/results/<preset>/runs/<run>/``) or its ``train_state.pt`` (in
+``runs/``; either holds the actor and the critics, planner checkpoints no critic), the
+actor drives the first ``--scenarios``
 seeds of the validation bank (800000-; no test bank shares them) behind the gate it
 trained behind (the planner node's default gate for a run trained without one). In every
 state it met, three actions are put to its first critic:
@@ -21,13 +23,10 @@ of its own critic's maximum); and the same shares between 5 and 9.5 m/s. Q diffe
 also given in seconds of the run's reward when it has a time cost (the product
 rewards: ``time_cost / dt`` per second, times ``reward_scale``).
 
-Training is deterministic per seed, so a run's ``train_state.pt`` comes back by training
-it again (``train_state.pt`` is not archived with the run, for its replay buffer).
-
 The last line printed is a JSON object with these figures per run.
 
     scripts/in_env.sh python scripts/critic_gap.py \
-        --states runs/experiments/learning/<run>/train_state.pt
+        --states docs/results/learning/runs/<run>/networks.pt
 """
 
 from __future__ import annotations
@@ -52,7 +51,7 @@ from intersection_sim.reward import ACTION_MAX, ACTION_MIN, REWARDS, EpisodeLimi
 from tmaml_planner.checkpoint import CheckpointError  # noqa: E402
 from tmaml_planner.evaluation import BANKS, actor_policy  # noqa: E402
 from tmaml_planner.learning.agents import DDPG  # noqa: E402
-from tmaml_planner.learning.few_shot import load_trained  # noqa: E402
+from tmaml_planner.learning.few_shot import load_networks  # noqa: E402
 from tmaml_planner.learning.sim_training import TrainConfig  # noqa: E402
 from tmaml_planner.rollout import accel_up_to, ego_speeds, run_episodes  # noqa: E402
 from tmaml_planner.safety_gate import GateConfig, SafetyGate  # noqa: E402
@@ -67,7 +66,7 @@ class Options:
     """What to look at.
 
     Attributes:
-        states: runs' ``train_state.pt`` files.
+        states: runs' ``networks.pt`` or ``train_state.pt`` files.
         scenarios: the first this many seeds of the validation bank.
         speed_limit: m/s, the held rusher's speed.
     """
@@ -152,7 +151,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     """Run the diagnosis and print it."""
     opts = tyro.cli(Options, description=__doc__, args=argv)
     if not opts.states:
-        raise SystemExit("nothing to look at: pass --states (runs' train_state.pt files)")
+        raise SystemExit("nothing to look at: pass --states (runs' networks.pt or "
+                         "train_state.pt files)")
     if not opts.speed_limit > 0:
         raise SystemExit(f'--speed-limit must be a speed above 0 m/s, got {opts.speed_limit}')
     seeds = BANKS['validation'].seeds()[:opts.scenarios]
@@ -160,7 +160,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                            'runs': {}}
     for path in opts.states:
         try:
-            agent, cfg = load_trained(path)
+            agent, cfg = load_networks(path)
         except (ValueError, OSError, CheckpointError) as e:
             raise SystemExit(str(e) if str(path) in str(e) else f'{path}: {e}') from None
         states, speeds = drive(agent, cfg, seeds)

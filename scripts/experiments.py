@@ -61,9 +61,10 @@ RESULTS = ROOT / 'docs' / 'results'
 # A finished run's outputs kept in git under RESULTS/<preset>/runs/<run> (:func:`sync_archive`):
 # what the report, the status and a resumed grid read of it. runs/ is a work folder that does
 # not outlive the machine; these files do. Not kept: train_state.pt (the replay buffers, up to
-# 0.77 GB a member), train.log and the evaluation caches. policy.pt last: a folder holding one is
-# a finished run.
-ARCHIVE_FILES = ('config.json', 'progress.csv', 'tests.csv', 'policy.pt')
+# 0.77 GB a member), train.log and the evaluation caches; networks.pt is the actor and critics
+# taken from train_state.pt (few_shot.export_networks, about 0.7 MB), for diagnoses such as
+# scripts/critic_gap.py. policy.pt last: a folder holding one is a finished run.
+ARCHIVE_FILES = ('config.json', 'progress.csv', 'tests.csv', 'networks.pt', 'policy.pt')
 # Resources a Ray task asks for. A training run is one process with one torch thread
 # (TrainConfig.torch_threads, 1 by default; a run overriding torch_threads asks for as many
 # CPUs); an evaluation of one policy on one bank is one process with one thread too.
@@ -453,22 +454,31 @@ def archive_dir(preset: str, run: Run) -> Path:
 def _copy_run(src: Path, dst: Path) -> None:
     """Copy the :data:`ARCHIVE_FILES` that ``src`` has into ``dst``, policy.pt last.
 
-    Each file is written under a temporary name and renamed, so a copy cut off leaves no
-    half-written file and, without its policy.pt, no folder that reads as finished.
+    networks.pt is exported from ``src``'s train_state.pt where it has one (a run folder),
+    else copied (an archive). Each file is written under a temporary name and renamed, so a
+    copy cut off leaves no half-written file and, without its policy.pt, no folder that
+    reads as finished.
     """
+    from tmaml_planner.learning.few_shot import export_networks
     dst.mkdir(parents=True, exist_ok=True)
     for name in ARCHIVE_FILES:
-        if (src / name).exists():
-            tmp = dst / f'.{name}.tmp'
+        tmp = dst / f'.{name}.tmp'
+        if name == 'networks.pt' and (src / 'train_state.pt').exists():
+            export_networks(src / 'train_state.pt', tmp)
+        elif (src / name).exists():
             shutil.copyfile(src / name, tmp)
-            os.replace(tmp, dst / name)
+        else:
+            continue
+        os.replace(tmp, dst / name)
 
 
 def sync_archive(preset: str, runs: Sequence[Run]) -> tuple[list[str], list[str]]:
     """Keep finished runs both in runs/ and in the archive; return (archived, restored).
 
     A run finished in its run folder whose policy.pt the archive lacks or holds in other
-    bytes (trained again) is archived. A run finished only in the archive is restored into
+    bytes (trained again) is archived, and so is one whose archive lacks the networks its
+    train_state.pt has (archived before networks.pt was). A run finished only in the
+    archive is restored into
     its run folder (over the logs of an unfinished run of the same name there), so that a
     fresh checkout reports it, and train skips it, without training it again.
     """
@@ -477,7 +487,8 @@ def sync_archive(preset: str, runs: Sequence[Run]) -> tuple[list[str], list[str]
         work, kept = run_dir(preset, run), archive_dir(preset, run)
         if (work / 'policy.pt').exists():
             if not (kept / 'policy.pt').exists() or \
-                    (kept / 'policy.pt').read_bytes() != (work / 'policy.pt').read_bytes():
+                    (kept / 'policy.pt').read_bytes() != (work / 'policy.pt').read_bytes() or \
+                    ((work / 'train_state.pt').exists() and not (kept / 'networks.pt').exists()):
                 _copy_run(work, kept)
                 archived.append(run.name)
         elif (kept / 'policy.pt').exists():

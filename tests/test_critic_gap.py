@@ -13,7 +13,7 @@ from tmaml_planner.learning.sim_training import Trainer, config_from_dict
 TINY = {'episodes': 4, 'warmup_steps': 200, 'eval_every': 4, 'test_bank_size': 2,
         'parallel_episodes': 2, 'replay_size': 5_000, 'updates_per_step': 0.05,
         'algorithm': 't_ddpg', 'reward': 'product', 'reward_scale': 0.01,
-        'train_gate': True, 'ddpg': {'hidden': [16, 16], 'batch_size': 16}}
+        'train_gate': True, 'ddpg': {'hidden': [16, 16], 'batch_size': 16, 'td3': True}}
 
 
 @pytest.fixture(scope='module')
@@ -75,7 +75,24 @@ def test_bad_input_is_refused_with_the_problem_named(cg, state):
         cg.main([])
     with pytest.raises(SystemExit, match='no_such/train_state.pt does not exist'):
         cg.main(['--states', str(state / 'no_such' / 'train_state.pt')])
-    with pytest.raises(SystemExit, match='planner checkpoints do not hold'):
+    with pytest.raises(SystemExit, match='holds no critic'):
         cg.main(['--states', str(state / 'policy.pt')])
     with pytest.raises(SystemExit, match='--speed-limit must be a speed above 0'):
         cg.main(['--states', str(state / 'train_state.pt'), '--speed-limit', '-1'])
+
+
+def test_the_archived_networks_give_the_figures_of_the_training_state(cg, state, tmp_path):
+    """networks.pt (about 0.7 MB for a real run) stands in for train_state.pt (0.6 GB)."""
+    from tmaml_planner.checkpoint import load_checkpoint
+    from tmaml_planner.learning.few_shot import export_networks
+    full = str(state / 'train_state.pt')
+    slim = str(export_networks(full, tmp_path / 'networks.pt'))
+    kept = load_checkpoint(slim)
+    assert kept['metadata']['kind'] == 'networks'
+    assert sorted(kept) == ['agent', 'metadata']
+    assert sorted(kept['agent']) == ['actor', 'critic', 'critic2']
+    a = cg.main(['--states', full, '--scenarios', '2'])['runs'][full]
+    b = cg.main(['--states', slim, '--scenarios', '2'])['runs'][slim]
+    assert a == b
+    with pytest.raises(ValueError, match='not a training state'):
+        export_networks(slim, tmp_path / 'again.pt')

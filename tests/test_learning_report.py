@@ -297,6 +297,11 @@ def test_finished_runs_are_archived_and_a_fresh_checkout_restores_them(
     """A finished run outlives runs/: archived in git, restored, skipped by train."""
     monkeypatch.setattr(ex, 'RUNS', tmp_path / 'runs')
     monkeypatch.setattr(ex, 'RESULTS', tmp_path / 'results')
+    from tmaml_planner.learning import few_shot
+
+    def export(state, out):     # the real one is tested on a real state (test_critic_gap)
+        Path(out).write_text(f'networks of {Path(state).read_text()}')
+    monkeypatch.setattr(few_shot, 'export_networks', export)
     runs = ex.make_preset('learning').runs
     done, unfinished = runs[0], runs[1]
     d = ex.run_dir('learning', done)
@@ -313,8 +318,13 @@ def test_finished_runs_are_archived_and_a_fresh_checkout_restores_them(
     kept = ex.archive_dir('learning', done)
     assert sorted(p.name for p in kept.iterdir()) == sorted(ex.ARCHIVE_FILES)
     assert (kept / 'policy.pt').read_text() == 'weights'
+    assert (kept / 'networks.pt').read_text() == 'networks of replay'
     assert not ex.archive_dir('learning', unfinished).exists()
     assert ex.sync_archive('learning', runs) == ([], [])        # nothing new
+    # Archived before networks.pt was: archived again for it, the policy unchanged.
+    (kept / 'networks.pt').unlink()
+    assert ex.sync_archive('learning', runs) == ([done.name], [])
+    assert (kept / 'networks.pt').exists() and (kept / 'policy.pt').read_text() == 'weights'
     # Trained again: the new policy replaces the archived one.
     (d / 'policy.pt').write_text('weights 2')
     assert ex.sync_archive('learning', runs) == ([done.name], [])
@@ -332,6 +342,7 @@ def test_finished_runs_are_archived_and_a_fresh_checkout_restores_them(
     assert f'[train] {done.name}: skipped (done)' in out
     assert '1 restored' in out
     assert (d / 'policy.pt').read_text() == 'weights 2'
+    assert (d / 'networks.pt').read_text() == 'networks of replay'
     assert not (d / 'train_state.pt').exists()
 
 

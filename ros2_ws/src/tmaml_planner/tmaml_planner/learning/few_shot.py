@@ -31,7 +31,7 @@ import torch
 
 from intersection_sim.engine import SimConfig
 from intersection_sim.tasks import TrafficTask
-from tmaml_planner.checkpoint import load_checkpoint
+from tmaml_planner.checkpoint import load_checkpoint, save_checkpoint
 from tmaml_planner.learning.agents import DDPG, Exploration, MAMLConfig, make_agent
 from tmaml_planner.learning.networks import Actor
 from tmaml_planner.learning.sim_training import (
@@ -69,6 +69,62 @@ def load_trained(path: str | Path) -> tuple[DDPG, TrainConfig]:
     agent = make_agent(cfg.algorithm, state_dim(cfg.frames), ddpg=cfg.ddpg, maml=cfg.maml,
                        seed=cfg.seed)
     agent.load_state_dict(data['agent'])
+    return agent, cfg
+
+
+NETWORKS = ('actor', 'critic', 'critic2')
+"""What :func:`export_networks` keeps of an agent: the actor and its (one or two) critics."""
+
+
+def export_networks(state: str | Path, out: str | Path) -> Path:
+    """Write the actor and critics of a run's ``train_state.pt`` into ``out`` (``networks.pt``).
+
+    Kept: the metadata (``kind`` ``networks``, the training config) and the networks of
+    :data:`NETWORKS`; left out: the replay buffer, the optimisers, the target networks and
+    the random generators. About 0.7 MB instead of 0.6 GB, so that a finished run's critic
+    can be kept in git and looked at again (``scripts/critic_gap.py``) without training it
+    again. Not enough to resume training or to adapt (:func:`load_trained`).
+
+    Raises:
+        ValueError: ``state`` is not a training state of the online trainer.
+    """
+    data = load_checkpoint(state)
+    meta = data['metadata']
+    if meta.get('kind') != 'train_state' or 'agent' not in data:
+        raise ValueError(f'{state} is not a training state of the online trainer '
+                         f'(train_state.pt, kind {meta.get("kind")!r})')
+    agent = {k: v for k, v in data['agent'].items() if k in NETWORKS}
+    return save_checkpoint(out, {**meta, 'kind': 'networks'}, {'agent': agent})
+
+
+def load_networks(path: str | Path) -> tuple[DDPG, TrainConfig]:
+    """Load a run's actor and critics from its ``networks.pt`` or its ``train_state.pt``.
+
+    The agent's other parts (target networks, optimisers) are freshly built, so use it to
+    evaluate its actor and critics, not to train or adapt it (:func:`load_trained`).
+
+    Raises:
+        ValueError: the file holds neither (a planner checkpoint has no critic), or no
+            training config.
+    """
+    data = load_checkpoint(path)
+    meta = data['metadata']
+    if meta.get('kind') not in ('train_state', 'networks') or 'agent' not in data:
+        raise ValueError(f'{path} holds no critic (kind {meta.get("kind")!r}): pass a '
+                         f"run's networks.pt or train_state.pt, not a planner checkpoint")
+    saved = meta.get('train_config')
+    if not isinstance(saved, dict):
+        raise ValueError(f'{path} has no train_config in its metadata')
+    cfg = config_from_dict(saved)
+    agent = make_agent(cfg.algorithm, state_dim(cfg.frames), ddpg=cfg.ddpg, maml=cfg.maml,
+                       seed=cfg.seed)
+    for name in NETWORKS:
+        net = getattr(agent, name, None)
+        if net is None:
+            continue
+        if name not in data['agent']:
+            raise ValueError(f'{path} has no {name} network, but its config builds one')
+        net.load_state_dict(data['agent'][name])
     return agent, cfg
 
 
