@@ -62,14 +62,19 @@ def load_trained(path: str | Path) -> tuple[DDPG, TrainConfig]:
                          f'(train_state.pt, kind {meta.get("kind")!r}): adaptation needs the '
                          f'critic and the training config, which planner checkpoints do not '
                          f'hold')
+    agent, cfg = _untrained_agent(path, meta)
+    agent.load_state_dict(data['agent'])
+    return agent, cfg
+
+
+def _untrained_agent(path: str | Path, meta: dict[str, Any]) -> tuple[DDPG, TrainConfig]:
+    """Build the agent a run's metadata describes, with fresh weights, and its config."""
     saved = meta.get('train_config')
     if not isinstance(saved, dict):
         raise ValueError(f'{path} has no train_config in its metadata')
     cfg = config_from_dict(saved)
-    agent = make_agent(cfg.algorithm, state_dim(cfg.frames), ddpg=cfg.ddpg, maml=cfg.maml,
-                       seed=cfg.seed)
-    agent.load_state_dict(data['agent'])
-    return agent, cfg
+    return make_agent(cfg.algorithm, state_dim(cfg.frames), ddpg=cfg.ddpg, maml=cfg.maml,
+                      seed=cfg.seed), cfg
 
 
 NETWORKS = ('actor', 'critic', 'critic2')
@@ -112,12 +117,7 @@ def load_networks(path: str | Path) -> tuple[DDPG, TrainConfig]:
     if meta.get('kind') not in ('train_state', 'networks') or 'agent' not in data:
         raise ValueError(f'{path} holds no critic (kind {meta.get("kind")!r}): pass a '
                          f"run's networks.pt or train_state.pt, not a planner checkpoint")
-    saved = meta.get('train_config')
-    if not isinstance(saved, dict):
-        raise ValueError(f'{path} has no train_config in its metadata')
-    cfg = config_from_dict(saved)
-    agent = make_agent(cfg.algorithm, state_dim(cfg.frames), ddpg=cfg.ddpg, maml=cfg.maml,
-                       seed=cfg.seed)
+    agent, cfg = _untrained_agent(path, meta)
     for name in NETWORKS:
         net = getattr(agent, name, None)
         if net is None:
