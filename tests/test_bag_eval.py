@@ -118,7 +118,10 @@ def test_open_loop_at_the_recorded_rate(recorded, tmp_path) -> None:
     (row,) = json.loads(out.read_text())['rows']
     assert row['states'] == sum(r['steps'] for r in results)
     assert row['answered'] + row['unanswered'] == row['states']
-    assert row['answered'] > row['states'] // 2 and row['fallbacks'] == 0
+    # How many states a planner answers in time at the recorded rate depends on the
+    # machine's load (216 of 612 once, in a check beside three training runs), so it is
+    # not asserted here: the pace is measured by benchmarks, this checks the accounting.
+    assert row['answered'] > 0 and row['fallbacks'] == 0
     assert 0 <= row['late_at_recorded_rate'] <= row['answered']
 
 
