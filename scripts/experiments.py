@@ -478,9 +478,9 @@ def sync_archive(preset: str, runs: Sequence[Run]) -> tuple[list[str], list[str]
     A run finished in its run folder whose policy.pt the archive lacks or holds in other
     bytes (trained again) is archived, and so is one whose archive lacks the networks its
     train_state.pt has (archived before networks.pt was). A run finished only in the
-    archive is restored into
-    its run folder (over the logs of an unfinished run of the same name there), so that a
-    fresh checkout reports it, and train skips it, without training it again.
+    archive is restored into its run folder (over the logs of an unfinished run of the same
+    name there), so that a fresh checkout reports it, and train skips it, without training
+    it again.
     """
     archived, restored = [], []
     for run in runs:
