@@ -3,10 +3,9 @@
 A diagnosis, not a benchmark or a test. For a run's ``networks.pt`` (archived with every
 finished run in ``docs/results/<preset>/runs/<run>/``) or its ``train_state.pt`` (in
 ``runs/``; either holds the actor and the critics, planner checkpoints no critic), the
-actor drives the first ``--scenarios``
-seeds of the validation bank (800000-; no test bank shares them) behind the gate it
-trained behind (the planner node's default gate for a run trained without one). In every
-state it met, three actions are put to its first critic:
+actor drives the first ``--scenarios`` seeds of the validation bank (800000-; no test bank
+shares them) behind the gate it trained behind (the planner node's default gate for a run
+trained without one). In every state it met, three actions are put to its first critic:
 
 * the actor's own, ``pi(s)``;
 * the held rusher's, ``min(3, (limit - v) / dt)``: full acceleration up to the speed limit

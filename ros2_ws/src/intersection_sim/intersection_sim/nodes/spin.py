@@ -75,13 +75,8 @@ class StopRequest:
 
     def __init__(self) -> None:
         """Nothing requested; no handler installed yet."""
-        self.signum: int | None = None
+        self.signum: int | None = None      # the signal that asked the node to stop
         self._previous: dict[int, object] = {}
-
-    @property
-    def requested(self) -> bool:
-        """Whether a signal asked the node to stop."""
-        return self.signum is not None
 
     def install(self) -> StopRequest:
         """Handle :attr:`SIGNALS` (only the main thread can; elsewhere nothing changes)."""
@@ -152,7 +147,7 @@ def run_node(make: Callable[[], N], args: list[str] | None, *, name: str, packag
             raise SystemExit(2) from None
         done = until(node) if until is not None else None
         executor.add_node(node)
-        while not stop.requested and rclpy.ok() and (done is None or not done.done()):
+        while stop.signum is None and rclpy.ok() and (done is None or not done.done()):
             executor.spin_once(timeout_sec=POLL_S)
         if stop.signum is not None:
             node.get_logger().info(f'{signal.Signals(stop.signum).name} received: stopping')
