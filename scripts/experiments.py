@@ -25,8 +25,10 @@ import logging
 import math
 import os
 import shutil
+import signal
 import socket
 import sys
+import threading
 import time
 import traceback
 from collections.abc import Callable, Sequence
@@ -514,6 +516,11 @@ def finished_dir(preset: str, run: Run) -> Path:
     return work
 
 
+def _interrupt(signum: int, frame: Any) -> None:
+    """Raise KeyboardInterrupt, as Python does for SIGINT (Ray re-raises it bare)."""
+    raise KeyboardInterrupt
+
+
 class RaySession:
     """The Ray the grid runs on, started (or joined) on first use, shut down by ``close``.
 
@@ -561,6 +568,11 @@ class RaySession:
                  logging_level=logging.WARNING,
                  runtime_env={'env_vars': {'PYTHONPATH': env_path}}, **kw)
         self.started = True
+        if threading.current_thread() is threading.main_thread():
+            # ray.init made SIGTERM a bare sys.exit; make it a Ctrl-C instead, so one
+            # SIGTERM (the way to stop a grid started with nohup, which ignores SIGINT)
+            # shuts this Ray down with its workers and says how to resume.
+            signal.signal(signal.SIGTERM, _interrupt)
         cpus = ray.cluster_resources().get('CPU', 0)
         where = 'local Ray' if self.address == 'local' else f'Ray cluster {self.address}'
         print(f'[ray] {where}: {cpus:g} CPUs', flush=True)

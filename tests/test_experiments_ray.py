@@ -83,8 +83,8 @@ def _episodes(path: Path) -> list[int]:
         return [int(r['episode']) for r in csv.DictReader(f)]
 
 
-def _interrupt_a_runner(run, root: Path) -> None:
-    """Train ``run`` under ``root`` in a runner process; Ctrl-C it after a checkpoint.
+def _interrupt_a_runner(run, root: Path, signum: int = signal.SIGINT) -> None:
+    """Train ``run`` under ``root`` in a runner process; signal it after a checkpoint.
 
     The runner and every process of its local Ray are gone afterwards.
     """
@@ -102,7 +102,7 @@ def _interrupt_a_runner(run, root: Path) -> None:
     assert proc.poll() is None, proc.communicate()[0].decode()
     below = _descendants(proc.pid)
     assert below, 'the runner has its local Ray below it'
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(signum)
     out = proc.communicate(timeout=60)[0].decode()
     assert proc.returncode != 0 and 'KeyboardInterrupt' in out, out
     deadline = time.monotonic() + 15
@@ -232,3 +232,19 @@ def test_tiny_grid_on_a_local_ray_trains_skips_resumes_and_evaluates(tmp_path):
     assert not again.started
     assert mtimes == [(tmp_path / r.name / 'policy.pt').stat().st_mtime_ns for r in runs]
     print(f'first invocation (Ray start, 2 runs): {first_s:.1f} s')
+
+
+@pytest.mark.timeout(120)
+def test_one_sigterm_stops_a_runner_and_its_ray(tmp_path):
+    """SIGTERM (how a grid started with nohup is stopped) acts as Ctrl-C: no Ray left over.
+
+    ``ray.init`` makes SIGTERM a bare ``sys.exit``; the runner turns it into the interrupt
+    whose cleanup shuts its local Ray down, and the run stays resumable.
+    """
+    pytest.importorskip('ray')
+    ex = _experiments()
+    long = tuple((k, 30 if k == 'episodes' else v) for k, v in TINY)
+    run = ex.Run('main', 'T-DDPG', 't_ddpg', 5, long)
+    _interrupt_a_runner(run, tmp_path, signal.SIGTERM)
+    assert (tmp_path / run.name / 'train_state.pt').exists()
+    assert not (tmp_path / run.name / 'policy.pt').exists()
