@@ -534,6 +534,7 @@ class RaySession:
         self.address = address or os.environ.get('RAY_ADDRESS') or 'local'
         self.num_cpus = num_cpus
         self.started = False
+        self._sigterm: Any = None       # SIGTERM's handler before ray.init (close restores it)
 
     def remote(self, fn: Callable[..., Any], **options: Any) -> Any:
         """``fn`` as a Ray remote function with ``options`` (resources), Ray started first."""
@@ -564,15 +565,18 @@ class RaySession:
         if self.address == 'local':
             kw['num_cpus'] = self.num_cpus or len(os.sched_getaffinity(0))
             os.environ.setdefault('RAY_USAGE_STATS_ENABLED', '0')
+        main_thread = threading.current_thread() is threading.main_thread()
+        before = signal.getsignal(signal.SIGTERM) if main_thread else None
         ray.init(address=self.address, include_dashboard=False, log_to_driver=False,
                  logging_level=logging.WARNING,
                  runtime_env={'env_vars': {'PYTHONPATH': env_path}}, **kw)
         self.started = True
-        if threading.current_thread() is threading.main_thread():
+        if main_thread:
             # ray.init made SIGTERM a bare sys.exit; make it a Ctrl-C instead, so one
             # SIGTERM (the way to stop a grid started with nohup, which ignores SIGINT)
             # shuts this Ray down with its workers and says how to resume.
             signal.signal(signal.SIGTERM, _interrupt)
+            self._sigterm = signal.SIG_DFL if before is None else before
         cpus = ray.cluster_resources().get('CPU', 0)
         where = 'local Ray' if self.address == 'local' else f'Ray cluster {self.address}'
         print(f'[ray] {where}: {cpus:g} CPUs', flush=True)
@@ -594,6 +598,9 @@ class RaySession:
             import ray
             ray.shutdown()
             self.started = False
+        if self._sigterm is not None:
+            signal.signal(signal.SIGTERM, self._sigterm)
+            self._sigterm = None
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,7 @@ from experiments import RESULTS, ROOT, archive_dir, make_preset, run_dir
 
 from tmaml_planner.checkpoint import file_sha256
 from tmaml_planner.evaluation import bank, evaluate, summary
-from tmaml_planner.policies import make_policy
+from tmaml_planner.policies import RULE_POLICIES, make_policy
 from tmaml_planner.rollout import FINAL_BANK_100_SEED
 from tmaml_planner.safety_gate import SafetyGate
 
@@ -88,6 +88,9 @@ def gated_choice(report: Path, label: str | None) -> str:
                          f'--preset learning first')
     runs = {r.name: r for r in make_preset('learning').runs}
     ranking = json.loads(report.read_text())['targets']['selected_gated']['ranking']
+    if label is None and ranking[0]['run'] not in runs:
+        raise SystemExit(f'the report ranks first {ranking[0]["run"]}, which the learning '
+                         f'preset no longer has: run experiments.py report --preset learning')
     for row in ranking:     # best first
         run = runs.get(row['run'])
         if run is not None and label in (None, run.label):
@@ -99,9 +102,11 @@ def gated_choice(report: Path, label: str | None) -> str:
 def ship_learning_run(name: str, label: str | None,
                       report: Path = RESULTS / 'learning' / 'results.json') -> dict[str, dict]:
     """Ship the learning report's gated choice (among ``label``'s rows) as ``name``."""
-    if name in NAMES.values() or not re.fullmatch(r'[a-z][a-z0-9_]*', name):
-        raise SystemExit(f'--name {name!r}: give a new lower-case name (letters, digits, '
-                         f'_); {sorted(NAMES.values())} belong to the paper reproduction')
+    if not re.fullmatch(r'[a-z][a-z0-9_]*', name):
+        raise SystemExit(f'--name {name!r}: give a new lower-case name (letters, digits, _)')
+    if name in NAMES.values() or name in RULE_POLICIES:
+        raise SystemExit(f'--name {name!r}: give a new name; {sorted(NAMES.values())} belong '
+                         f'to the paper reproduction, {sorted(RULE_POLICIES)} are the rules')
     runs = {r.name: r for r in make_preset('learning').runs}
     run = runs[gated_choice(report, label)]
     src = archive_dir('learning', run) / 'policy.pt'

@@ -130,6 +130,7 @@ def test_tiny_grid_on_a_local_ray_trains_skips_resumes_and_evaluates(tmp_path):
 
     session = ex.RaySession(num_cpus=2)
     before = _descendants(os.getpid())
+    sigterm = signal.getsignal(signal.SIGTERM)
     ray_pids: set[int] = set()
     try:
         t0 = time.monotonic()
@@ -214,9 +215,11 @@ def test_tiny_grid_on_a_local_ray_trains_skips_resumes_and_evaluates(tmp_path):
         assert ray.get(task.remote('Rule-based', 'rule_based', seeds[:1]))['torch_threads'] == 1
         ray_pids = _descendants(os.getpid()) - before
         assert ray_pids, 'a local Ray runs below this process'
+        assert signal.getsignal(signal.SIGTERM) is ex._interrupt    # a SIGTERM is a Ctrl-C
     finally:
         session.close()
     assert not session.started
+    assert signal.getsignal(signal.SIGTERM) == sigterm     # and only while Ray runs
 
     # Ray leaves nothing behind.
     deadline = time.monotonic() + 15

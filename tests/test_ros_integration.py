@@ -468,7 +468,8 @@ def test_realtime_sim_waits_for_a_planner_before_episode_0(bed: RosTestbed) -> N
     # above; before the first answer was awaited, the first 10 steps were lost here). Later
     # steps may still be driven by a stop when the machine is loaded and an answer misses
     # its 25 ms (6 of them in one CI run): how many is a timing, not asserted. What is
-    # asserted is the accounting: every fallback step here is one whose answer came late.
+    # asserted is the accounting: every late answer is counted against a step a fallback
+    # drove, never against one a command drove.
     assert end.late_commands <= end.fallback_steps, end
     assert end.rejected_commands == 0 and end.mismatched_commands == 0, end
     assert end.policy == 'rule_based' and end.outcome == EpisodeEvent.OUTCOME_PASSED

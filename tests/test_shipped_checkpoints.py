@@ -104,6 +104,8 @@ def test_shipping_refuses_the_reproductions_names_and_unknown_labels(monkeypatch
     ship = _ship(monkeypatch, tmp_path)
     with pytest.raises(SystemExit, match='the paper reproduction'):
         ship.ship_learning_run('t_maml_ddpg', None)
+    with pytest.raises(SystemExit, match='are the rules'):
+        ship.ship_learning_run('rule_tuned', None)
     with pytest.raises(SystemExit, match='new lower-case name'):
         ship.ship_learning_run('Bad Name', None)
     with pytest.raises(SystemExit, match="no run of 'no such row'"):
