@@ -10,7 +10,8 @@ bank and fails if its pass rate dropped. ``full`` and ``quick`` ship each main m
 policy of one seed under the model's name (the paper's reproduction). ``learning`` ships
 one run of issue 10's grid: the gated validation choice of the committed learning report
 (``docs/results/learning/results.json``, among the rows with ``label`` when given), from
-the archive in git, under a new ``name``; its entry records the gate it was trained behind
+the archive in git, under a new ``name`` (also written into its metadata, the name the
+planner reports); its entry records the gate it was trained behind
 and its figures on the small bank behind that gate too.
 """
 
@@ -27,7 +28,7 @@ from typing import Literal
 import tyro
 from experiments import RESULTS, ROOT, archive_dir, make_preset, run_dir
 
-from tmaml_planner.checkpoint import file_sha256
+from tmaml_planner.checkpoint import file_sha256, load_checkpoint, save_checkpoint
 from tmaml_planner.evaluation import bank, evaluate, summary
 from tmaml_planner.policies import RULE_POLICIES, make_policy
 from tmaml_planner.rollout import FINAL_BANK_100_SEED
@@ -113,7 +114,10 @@ def ship_learning_run(name: str, label: str | None,
     if not src.exists():
         src = run_dir('learning', run) / 'policy.pt'
     dst = SOURCE_DIR / f'{name}.pt'
-    shutil.copyfile(src, dst)
+    # The run's policy under its shipped name, which the planner then reports (commands'
+    # and episodes' ``policy``, the demo's table); the weights and the rest as trained.
+    data = load_checkpoint(src)
+    save_checkpoint(dst, {**data.pop('metadata'), 'name': name}, data)
     gate_cfg = make_policy(str(dst)).trained_gate
     gate = None if gate_cfg is None else {'margin_before': gate_cfg.margin_before,
                                           'margin_after': gate_cfg.margin_after}

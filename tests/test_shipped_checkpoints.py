@@ -4,10 +4,11 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 from script_loader import load_script
 
 from intersection_sim.state import SOURCE_POLICY
-from tmaml_planner.checkpoint import file_sha256
+from tmaml_planner.checkpoint import file_sha256, load_checkpoint
 from tmaml_planner.evaluation import bank, evaluate, summary
 from tmaml_planner.planner_core import PlannerCore
 from tmaml_planner.policies import CHECKPOINT_DIR, make_policy
@@ -92,8 +93,12 @@ def test_shipping_a_learning_run_takes_the_reports_gated_choice(monkeypatch, tmp
     assert name == 'x_gated' and entry['run'] == label_runs[0] != ranking[0]['run']
     assert entry['label'] == last.label and entry['training_seed'] == runs[entry['run']].seed
     dst = tmp_path / 'x_gated.pt'
-    archived = ROOT / 'docs/results/learning/runs' / entry['run'] / 'policy.pt'
-    assert dst.read_bytes() == archived.read_bytes()
+    archived = load_checkpoint(ROOT / 'docs/results/learning/runs' / entry['run'] / 'policy.pt')
+    shipped = load_checkpoint(dst)
+    assert shipped['metadata'] == {**archived['metadata'], 'name': 'x_gated'}
+    assert set(shipped) == set(archived) and all(
+        torch.equal(shipped['actor'][k], v) for k, v in archived['actor'].items())
+    assert make_policy(str(dst)).name == 'x_gated'      # what the planner reports
     assert entry['sha256'] == file_sha256(dst)
     assert entry['trained_gate'] == {'margin_before': 0.0, 'margin_after': 0.0}
     assert {'gated_pass_rate', 'gated_collision_rate', 'pass_rate'} <= set(entry)
