@@ -11,8 +11,8 @@ policy of one seed under the model's name (the paper's reproduction). ``learning
 one run of issue 10's grid: the gated validation choice of the committed learning report
 (``docs/results/learning/results.json``, among the rows with ``label`` when given), from
 the archive in git, under a new ``name`` (also written into its metadata, the name the
-planner reports); its entry records the gate it was trained behind
-and its figures on the small bank behind that gate too.
+planner reports); its entry records the gate it was trained behind and its figures on the
+small bank behind that gate too.
 """
 
 from __future__ import annotations
