@@ -26,6 +26,8 @@ ROOT = Path(__file__).resolve().parents[1]
 TINY = (('episodes', 8), ('warmup_steps', 200), ('eval_every', 4), ('test_bank_size', 2),
         ('checkpoint_every', 2), ('parallel_episodes', 2), ('replay_size', 5000),
         ('updates_per_step', 0.05), ('ddpg.hidden', (16, 16)), ('ddpg.batch_size', 16))
+# Long enough to be interrupted after its first checkpoint.
+LONGER = tuple((k, 30 if k == 'episodes' else v) for k, v in TINY)
 
 
 # A runner process training one run: argv script, source paths, repr of the run, root.
@@ -121,8 +123,7 @@ def test_tiny_grid_on_a_local_ray_trains_skips_resumes_and_evaluates(tmp_path):
     from tmaml_planner.evaluation import bank
 
     ex = _experiments()
-    long = tuple((k, 30 if k == 'episodes' else v) for k, v in TINY)
-    runs = [ex.Run('main', 'T-DDPG', 't_ddpg', 0, TINY), ex.Run('main', 'DDPG', 'ddpg', 1, long)]
+    runs = [ex.Run('main', 'T-DDPG', 't_ddpg', 0, TINY), ex.Run('main', 'DDPG', 'ddpg', 1, LONGER)]
     interrupted = tmp_path / runs[1].name
     _interrupt_a_runner(runs[1], tmp_path)
     assert (interrupted / 'train_state.pt').exists()
@@ -246,8 +247,7 @@ def test_one_sigterm_stops_a_runner_and_its_ray(tmp_path):
     """
     pytest.importorskip('ray')
     ex = _experiments()
-    long = tuple((k, 30 if k == 'episodes' else v) for k, v in TINY)
-    run = ex.Run('main', 'T-DDPG', 't_ddpg', 5, long)
+    run = ex.Run('main', 'T-DDPG', 't_ddpg', 5, LONGER)
     _interrupt_a_runner(run, tmp_path, signal.SIGTERM)
     assert (tmp_path / run.name / 'train_state.pt').exists()
     assert not (tmp_path / run.name / 'policy.pt').exists()
