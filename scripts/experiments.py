@@ -300,15 +300,36 @@ LEARNING_GATED_MODELS = (
 )
 
 
+# scripts/maml_inner_step.py on that row's final training states: MAML's meta-loss scores
+# only the actor after the inner step, and behind the gate one step (lr 0.05 on the loss
+# normalised by mean |Q|) turns any of its actors into full acceleration: the adapted actors
+# of its seeds 1 and 2 propose +3.00 m/s^2 in 99-100 % of the steps and drive exactly as
+# always-go (100 % pass, 9.47 s on 300 validation scenarios; scripts/gated_proposals.py),
+# while the actors the planner deploys, unadapted, brake in 68 % of them (mean -1.7 m/s^2;
+# 44.7 % and 58.7 % pass). Nothing in the meta-loss asks the deployed actor to be a policy,
+# so it drifts: the swing of its test curve. The branch adds the unadapted actor's own
+# query loss to the meta-loss (weight 1, the adapted one's). Compared with the row it
+# starts from, behind its gate. Added after that diagnosis, before any run of it.
+LEARNING_MODEL_BRANCHES = (
+    ('T-MAML-DDPG +the gated stack +actor cap 2.98 m/s^2 +unadapted actor in the meta-loss',
+     'T-MAML-DDPG +the gated stack +actor cap 2.98 m/s^2',
+     (('maml.unadapted_weight', 1.0),)),
+)
+
+
 def branch_gate(label: str) -> tuple[tuple[str, Any], ...]:
     """Return the gate changes (as :attr:`Run.gate`) of a branch row; () for other rows.
 
-    A row of :data:`LEARNING_GATED_MODELS` has the gate of the branch whose stack it takes.
+    A row of :data:`LEARNING_GATED_MODELS` has the gate of the branch whose stack it takes;
+    one of :data:`LEARNING_MODEL_BRANCHES` the gate of the row it starts from.
     """
     for name, base, change, _ in LEARNING_BRANCHES:
         if name == label:       # a branch of a branch keeps its start's gate
             return tuple({**dict(branch_gate(base)), **dict(gate_of(change))}.items())
     for name, _, base in LEARNING_GATED_MODELS:
+        if name == label:
+            return branch_gate(base)
+    for name, base, _ in LEARNING_MODEL_BRANCHES:
         if name == label:
             return branch_gate(base)
     return ()
@@ -333,8 +354,9 @@ def learning_runs(seeds: Sequence[int], ep: tuple[tuple[str, Any], ...]) -> list
     (:data:`LEARNING_STEPS`), each row the one before plus one change; four changes alone
     (:data:`LEARNING_ALONE`), so that a stacked row's gain is not read as its change's
     alone; the branches off stacked rows (:data:`LEARNING_BRANCHES`); the whole stack on
-    DDPG and T-MAML-DDPG; and a branch's stack on another model
-    (:data:`LEARNING_GATED_MODELS`). Rows of :data:`LEARNING_MORE_SEEDS` get their extra
+    DDPG and T-MAML-DDPG; a branch's stack on another model
+    (:data:`LEARNING_GATED_MODELS`) and the branches off those
+    (:data:`LEARNING_MODEL_BRANCHES`). Rows of :data:`LEARNING_MORE_SEEDS` get their extra
     seeds too.
     """
     runs = []
@@ -352,7 +374,12 @@ def learning_runs(seeds: Sequence[int], ep: tuple[tuple[str, Any], ...]) -> list
         for label, algorithm in (('T-MAML-DDPG', 't_maml_ddpg'), ('DDPG', 'ddpg')):
             runs.append(Run('learning', f'{label} all changes', algorithm, s, stack))
         for label, algorithm, base in LEARNING_GATED_MODELS:
+            stacks[label] = stacks[base]
             runs.append(Run('learning', label, algorithm, s, stacks[base]))
+        for label, base, change in LEARNING_MODEL_BRANCHES:
+            start = next(r for r in reversed(runs) if r.label == base)
+            runs.append(Run('learning', label, start.algorithm, s,
+                            with_changes(stacks[base], change)))
     by_label = {r.label: r for r in runs if r.seed == seeds[0]}
     runs += [replace(by_label[label], seed=s) for label, more in LEARNING_MORE_SEEDS
              for s in more if s not in seeds]
@@ -1172,7 +1199,8 @@ def learning_comparisons() -> list[tuple[str, str, bool]]:
     second on, against the baseline (what the stack so far bought); each change alone
     against the baseline; each branch against the stacked row it starts from (behind the
     gate where ``gated``); the whole stack's other models against T-DDPG with the whole
-    stack; a branch's stack on another model against that branch, behind its gate.
+    stack; a branch's stack on another model against that branch, behind its gate, and a
+    branch of that row against it.
     """
     pairs, before = [], 'T-DDPG'
     for label, _ in LEARNING_STEPS:
@@ -1183,6 +1211,7 @@ def learning_comparisons() -> list[tuple[str, str, bool]]:
     pairs += [(start, label, gated) for label, start, _, gated in LEARNING_BRANCHES]
     pairs += [(before, f'{model} all changes', False) for model in ('T-MAML-DDPG', 'DDPG')]
     pairs += [(base, label, True) for label, _, base in LEARNING_GATED_MODELS]
+    pairs += [(base, label, True) for label, base, _ in LEARNING_MODEL_BRANCHES]
     return pairs
 
 

@@ -187,6 +187,29 @@ def test_meta_loss_carries_the_saturation_term_of_the_unadapted_actor():
     assert agent.meta_loss(tasks).item() > base + 100.0
 
 
+def test_unadapted_weight_adds_the_deployed_actors_own_query_loss():
+    """maml.unadapted_weight w: the meta-loss plus w times the unadapted actor's query loss."""
+    tasks = _tasks()
+    paper = MAMLDDPG(DIM, SMALL, MAMLConfig(inner_lr=0.5), seed=3)
+    anchored = MAMLDDPG(DIM, SMALL, MAMLConfig(inner_lr=0.5, unadapted_weight=0.7), seed=3)
+    anchored.actor = paper.actor           # one actor: both losses differentiate its params
+    params = dict(paper.actor.named_parameters())
+    own = sum(paper.inner_loss(params, q, paper._frozen_critic()) for _, q in tasks)
+    assert abs(float(own)) > 0.1          # the term is not zero here
+    assert float(anchored.meta_loss(tasks)) == pytest.approx(
+        float(paper.meta_loss(tasks)) + 0.7 * float(own), rel=1e-6)
+    # Its gradient reaches the actor: the meta-gradient moves by w times the own loss's.
+    def grad(loss):
+        return torch.cat([g.flatten() for g in torch.autograd.grad(
+            loss, list(params.values()), retain_graph=True)])
+    own_grad = grad(own)
+    assert float(own_grad.norm()) > 1e-3
+    shift = grad(anchored.meta_loss(tasks)) - grad(paper.meta_loss(tasks))
+    assert torch.allclose(shift, 0.7 * own_grad, atol=1e-5)
+    with pytest.raises(ValueError, match='unadapted_weight'):
+        MAMLConfig(unadapted_weight=-1.0)
+
+
 def test_td3_bc_actor_loss_takes_the_recorded_actions_from_the_batch():
     agent = DDPGBC(DIM, SMALL, seed=0, bc_alpha=2.5)
     batch = fixed_batch()

@@ -282,8 +282,8 @@ def test_learning_preset_stacks_one_change_per_row() -> None:
                and r.seed == 3]
     assert dict(cap3.overrides) == cap and cap3.name.endswith('-s3')
     tasks = experiments.plan_tasks(learning.runs, learning.population)
-    assert len(tasks) == 23
-    assert sorted(len(t) for t in tasks) == [3] * 21 + [5, 5]
+    assert len(tasks) == 24
+    assert sorted(len(t) for t in tasks) == [3] * 22 + [5, 5]
     assert len({r.name for r in learning.runs}) == len(learning.runs)
     # Folder names fit the file system; a name only as long as the limit is kept whole.
     assert all(len(r.name) <= experiments.NAME_LIMIT == 255 for r in learning.runs)

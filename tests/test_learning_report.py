@@ -71,6 +71,12 @@ def test_every_change_of_the_grid_is_compared(ex):
     by_label = {r.label: r for r in ex.make_preset('learning').runs if r.seed == 0}
     assert by_label[maml_row].overrides == by_label[cap_row].overrides
     assert by_label[maml_row].algorithm == 't_maml_ddpg'
+    # Its branch: the same run but for the unadapted actor's loss, behind the same gate.
+    ((anchor_row, anchor_start, anchor_change),) = ex.LEARNING_MODEL_BRANCHES
+    assert anchor_start == maml_row and anchor_change == (('maml.unadapted_weight', 1.0),)
+    assert by_label[anchor_row].algorithm == 't_maml_ddpg'
+    assert by_label[anchor_row].overrides == (*by_label[maml_row].overrides, *anchor_change)
+    assert ex.branch_gate(anchor_row) == ex.branch_gate(maml_row)
     assert [t for t in triples if t[2]] == [(start, gate_row, True),
                                             (tuned_start, tuned_row, True),
                                             (tuned_row, go_row, True),
@@ -78,7 +84,8 @@ def test_every_change_of_the_grid_is_compared(ex):
                                             (cap_row, scaled_row, True),
                                             (cap_row, free_row, True),
                                             (cap_row, held_row, True),
-                                            (cap_row, maml_row, True)]
+                                            (cap_row, maml_row, True),
+                                            (maml_row, anchor_row, True)]
     assert cap_start == tuned_row and scaled_start == cap_row == free_start == held_start
     assert ex.branch_gate(scaled_row) == ex.branch_gate(tuned_row) == ex.branch_gate(free_row)
     # A branch of a branch: always-go's demonstrations against the rule's, behind the same

@@ -178,11 +178,11 @@ def test_population_of_one_is_the_single_trainer_up_to_rounding(tmp_path):
     assert bank is not None and list(bank.bank) == list(tr.task_meta.bank)
 
 
-@pytest.mark.parametrize('first_order', [False, True])
-def test_meta_update_is_each_members_own_second_order_update(first_order):
+@pytest.mark.parametrize('first_order,unadapted', [(False, 0.0), (True, 0.0), (False, 0.7)])
+def test_meta_update_is_each_members_own_second_order_update(first_order, unadapted):
     """One meta-update of a population of 2 is MAMLDDPG.meta_update of each member."""
     cfg, maml = DDPGConfig(hidden=(16, 16), activation='silu'), MAMLConfig(
-        task_states=8, first_order=first_order, inner_lr=0.5)
+        task_states=8, first_order=first_order, inner_lr=0.5, unadapted_weight=unadapted)
     singles = [MAMLDDPG(48, cfg, maml, seed=s) for s in (4, 5)]
     pop = PopulationAgent('t_maml_ddpg', 48, cfg, [4, 5], torch.device('cpu'), maml=maml)
     g = torch.Generator().manual_seed(1)
@@ -197,18 +197,19 @@ def test_meta_update_is_each_members_own_second_order_update(first_order):
     # The second-order term matters here (smooth critic, large inner step): the orders differ.
     other = PopulationAgent('t_maml_ddpg', 48, cfg, [4, 5], torch.device('cpu'),
                             maml=MAMLConfig(task_states=8, first_order=not first_order,
-                                            inner_lr=0.5))
+                                            inner_lr=0.5, unadapted_weight=unadapted))
     other.meta_update(sup, qry, torch.ones(2, 2), np.ones(2, bool))
     assert close({k: v.detach() for k, v in pop.actor.items()},
                  {k: v.detach() for k, v in other.actor.items()}) > 1e-6
 
 
-@pytest.mark.parametrize('first_order', [False, True])
-def test_task_critic_meta_update_is_each_members_own(first_order):
+@pytest.mark.parametrize('first_order,unadapted', [(False, 0.0), (True, 0.0), (False, 0.7)])
+def test_task_critic_meta_update_is_each_members_own(first_order, unadapted):
     """With per-task critics: one meta-update of a population is task_meta_loss's step."""
     from tmaml_planner.learning.task_adaptation import TaskData, task_meta_loss
     cfg, maml = DDPGConfig(hidden=(16, 16), activation='silu'), MAMLConfig(
-        task_states=8, first_order=first_order, inner_lr=0.5, adaptation='task_critic')
+        task_states=8, first_order=first_order, inner_lr=0.5, adaptation='task_critic',
+        unadapted_weight=unadapted)
     singles = [MAMLDDPG(48, cfg, maml, seed=s) for s in (4, 5)]
     pop = PopulationAgent('t_maml_ddpg', 48, cfg, [4, 5], torch.device('cpu'), maml=maml)
     g = torch.Generator().manual_seed(1)

@@ -162,6 +162,24 @@ def test_meta_gradient_reaches_the_actor_only_and_second_order_changes_it():
     assert float((g2 - g1).norm() / g1.norm()) > 1e-4
 
 
+def test_unadapted_weight_adds_the_unadapted_actors_loss_under_the_query_critic():
+    agent = MAMLDDPG(DIM, SMALL, TASK, seed=6)
+    pairs = _pairs(2)
+    critics = _critics(agent, pairs)
+    paper = float(task_meta_loss(agent, pairs, critics))
+    params = dict(agent.actor.named_parameters())
+    own = 0.0
+    for i, (_, q) in enumerate(pairs):
+        from torch.func import functional_call
+        qv = functional_call(agent.critic, critics(i)[1],
+                             (q.state, functional_call(agent.actor, params, (q.state,))))
+        own += float(-qv.mean() / (qv.abs().mean() + 1e-6))
+    assert abs(own) > 0.1
+    agent.maml = replace(TASK, unadapted_weight=2.0)
+    assert float(task_meta_loss(agent, pairs, critics)) == pytest.approx(paper + 2.0 * own,
+                                                                         rel=1e-5)
+
+
 def test_first_order_meta_gradient_is_the_query_gradient_at_the_adapted_actor():
     """First order: d(query loss)/d(adapted) taken as the gradient of the initial actor."""
     agent = MAMLDDPG(DIM, SMALL, replace(TASK, first_order=True), seed=5)

@@ -50,6 +50,7 @@ maml:
   critic_fit_steps: 10      # Adam steps of a task critic's fit (task_critic)
   critic_fit_lr: 0.001
   task_bank: 64             # tasks the meta-batches are drawn from (task_critic)
+  unadapted_weight: 0.0     # the unadapted actor's own query loss in the meta-loss (0: MAML's)
 gate:                       # the gate trained behind (train_gate); default: the planner node's
   margin_before: 1.0        # s clear of a zone before a vehicle enters it
   margin_after: 0.5         # s after the vehicle has left it

@@ -469,6 +469,11 @@ class MAMLConfig:
         critic_fit_lr: their learning rate.
         task_bank: tasks whose latest data the meta-batches are drawn from
             (``task_critic``).
+        unadapted_weight: weight in the meta-loss of the unadapted actor's own query loss
+            (the inner loss of the actor before the step, on each task's query states,
+            scored by the critic that scores the adapted one). 0, MAML's meta-loss as the
+            paper's: only the adapted actors are scored, so nothing asks the actor the
+            planner deploys (adapted on nothing) to be a policy itself.
     """
 
     inner_lr: float = 0.05
@@ -480,9 +485,13 @@ class MAMLConfig:
     critic_fit_steps: int = 10
     critic_fit_lr: float = 1e-3
     task_bank: int = 64
+    unadapted_weight: float = 0.0
 
     def __post_init__(self) -> None:
         """Check the values."""
+        if not self.unadapted_weight >= 0:
+            raise ValueError(f'maml.unadapted_weight must be a weight >= 0, got '
+                             f'{self.unadapted_weight}')
         if self.adaptation not in ADAPTATIONS:
             raise ValueError(f'maml.adaptation must be one of {ADAPTATIONS}, got '
                              f'{self.adaptation!r}')
@@ -546,7 +555,8 @@ class MAMLDDPG(DDPG):
     def meta_loss(self, tasks: list[Task]) -> torch.Tensor:
         """Sum over tasks of the query loss after adapting on that task's support.
 
-        Plus the saturation term of the (deployed, unadapted) actor on the query states.
+        Plus the saturation term of the (deployed, unadapted) actor on the query states,
+        and its own query loss at ``maml.unadapted_weight``.
         """
         critic = self._frozen_critic()
         params: Params = dict(self.actor.named_parameters())
@@ -556,6 +566,9 @@ class MAMLDDPG(DDPG):
                                  create_graph=not self.maml.first_order)
             total = total + self.inner_loss(adapted, query, critic)
             total = total + self.saturation_loss(self.actor.net(query))
+            if self.maml.unadapted_weight:
+                total = total + self.maml.unadapted_weight * self.inner_loss(params, query,
+                                                                             critic)
         return total
 
     def meta_update(self, tasks: list[Task]) -> float:

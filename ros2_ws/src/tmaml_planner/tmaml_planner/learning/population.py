@@ -469,6 +469,9 @@ class PopulationAgent:
             adapted = self.adapt(params, s, c_support, create_graph=not self.maml.first_order)
             total = total + w * self.inner_losses(adapted, q, c_query)
             total = total + w * self.saturation_losses(self.actor_pre(params, q))
+            if self.maml.unadapted_weight:
+                total = total + w * self.maml.unadapted_weight * self.inner_losses(params, q,
+                                                                                   c_query)
         grads = torch.autograd.grad(total.sum(), list(params.values()))
         self.actor_opt.step(grads, mask)
         self.actor_updates = self.actor_updates + mask

@@ -223,7 +223,8 @@ def task_meta_loss(agent: MAMLDDPG, tasks: Sequence[TaskPair],
 
     ``critics(i)`` gives task ``i``'s support critic (the inner step) and query critic
     (fitted on support and query; it scores the adapted actor). Plus the saturation term
-    of the deployed actor on the query states, as in ``shared_critic``.
+    of the deployed actor on the query states and its own query loss (query critic) at
+    ``maml.unadapted_weight``, as in ``shared_critic``.
     """
     maml = agent.maml
     params: Params = dict(agent.actor.named_parameters())
@@ -234,6 +235,9 @@ def task_meta_loss(agent: MAMLDDPG, tasks: Sequence[TaskPair],
                                create_graph=not maml.first_order)
         total = total + _inner_loss(agent, adapted, query.state, c_query)
         total = total + agent.saturation_loss(agent.actor.net(query.state))
+        if maml.unadapted_weight:
+            total = total + maml.unadapted_weight * _inner_loss(agent, params, query.state,
+                                                                c_query)
     return total
 
 
