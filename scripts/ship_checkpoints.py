@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Literal
 
 import tyro
-from experiments import RESULTS, ROOT, archive_dir, make_preset, run_dir
+from experiments import RESULTS, ROOT, Run, archive_dir, make_preset, run_dir
 
 from tmaml_planner.checkpoint import file_sha256, load_checkpoint, save_checkpoint
 from tmaml_planner.evaluation import bank, evaluate, summary
@@ -82,12 +82,14 @@ def ship_models(preset_name: str, seed: int) -> dict[str, dict]:
     return entries
 
 
-def gated_choice(report: Path, label: str | None) -> str:
-    """Return the run the learning report ranks first behind the gate (of ``label``'s rows)."""
+def gated_choice(report: Path, label: str | None, runs: dict[str, Run]) -> str:
+    """Return the run the learning report ranks first behind the gate (of ``label``'s rows).
+
+    ``runs``: the learning preset's runs by name.
+    """
     if not report.exists():
         raise SystemExit(f'no learning report at {report}: run experiments.py report '
                          f'--preset learning first')
-    runs = {r.name: r for r in make_preset('learning').runs}
     ranking = json.loads(report.read_text())['targets']['selected_gated']['ranking']
     if label is None and ranking[0]['run'] not in runs:
         raise SystemExit(f'the report ranks first {ranking[0]["run"]}, which the learning '
@@ -109,7 +111,7 @@ def ship_learning_run(name: str, label: str | None,
         raise SystemExit(f'--name {name!r}: give a new name; {sorted(NAMES.values())} belong '
                          f'to the paper reproduction, {sorted(RULE_POLICIES)} are the rules')
     runs = {r.name: r for r in make_preset('learning').runs}
-    run = runs[gated_choice(report, label)]
+    run = runs[gated_choice(report, label, runs)]
     src = archive_dir('learning', run) / 'policy.pt'
     if not src.exists():
         src = run_dir('learning', run) / 'policy.pt'

@@ -102,7 +102,7 @@ def test_shipping_a_learning_run_takes_the_reports_gated_choice(monkeypatch, tmp
     assert entry['sha256'] == file_sha256(dst)
     assert entry['trained_gate'] == {'margin_before': 0.0, 'margin_after': 0.0}
     assert {'gated_pass_rate', 'gated_collision_rate', 'pass_rate'} <= set(entry)
-    assert ship.gated_choice(report, None) == ranking[0]['run']
+    assert ship.gated_choice(report, None, runs) == ranking[0]['run']
 
 
 def test_shipping_refuses_the_reproductions_names_and_unknown_labels(monkeypatch, tmp_path):
