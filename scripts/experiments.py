@@ -1200,7 +1200,7 @@ def learning_comparisons() -> list[tuple[str, str, bool]]:
     against the baseline; each branch against the stacked row it starts from (behind the
     gate where ``gated``); the whole stack's other models against T-DDPG with the whole
     stack; a branch's stack on another model against that branch, behind its gate, and a
-    branch of that row against it.
+    branch of that row against it and against that branch.
     """
     pairs, before = [], 'T-DDPG'
     for label, _ in LEARNING_STEPS:
@@ -1212,6 +1212,10 @@ def learning_comparisons() -> list[tuple[str, str, bool]]:
     pairs += [(before, f'{model} all changes', False) for model in ('T-MAML-DDPG', 'DDPG')]
     pairs += [(base, label, True) for label, _, base in LEARNING_GATED_MODELS]
     pairs += [(base, label, True) for label, base, _ in LEARNING_MODEL_BRANCHES]
+    # And against the T-DDPG branch whose stack both take (what meta-training buys there with
+    # the change; added after the branch's results).
+    stack_of = {label: base for label, _, base in LEARNING_GATED_MODELS}
+    pairs += [(stack_of[base], label, True) for label, base, _ in LEARNING_MODEL_BRANCHES]
     return pairs
 
 

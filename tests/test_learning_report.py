@@ -85,7 +85,8 @@ def test_every_change_of_the_grid_is_compared(ex):
                                             (cap_row, free_row, True),
                                             (cap_row, held_row, True),
                                             (cap_row, maml_row, True),
-                                            (maml_row, anchor_row, True)]
+                                            (maml_row, anchor_row, True),
+                                            (cap_row, anchor_row, True)]
     assert cap_start == tuned_row and scaled_start == cap_row == free_start == held_start
     assert ex.branch_gate(scaled_row) == ex.branch_gate(tuned_row) == ex.branch_gate(free_row)
     # A branch of a branch: always-go's demonstrations against the rule's, behind the same
