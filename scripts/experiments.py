@@ -302,9 +302,9 @@ LEARNING_GATED_MODELS = (
 
 # scripts/maml_inner_step.py on that row's final training states: MAML's meta-loss scores
 # only the actor after the inner step, and behind the gate one step (lr 0.05 on the loss
-# normalised by mean |Q|) turns any of its actors into full acceleration: the adapted actors
-# of its seeds 1 and 2 propose +3.00 m/s^2 in 99-100 % of the steps and drive exactly as
-# always-go (100 % pass, 9.47 s on 300 validation scenarios; scripts/gated_proposals.py),
+# normalised by mean |Q|) moves its actors most of the way to full acceleration: the adapted
+# actors of its seeds 1 and 2 propose +3.00 m/s^2 in 99-100 % of the steps and drive exactly
+# as always-go (100 % pass, 9.47 s on 300 validation scenarios; scripts/gated_proposals.py),
 # while the actors the planner deploys, unadapted, brake in 68 % of them (mean -1.7 m/s^2;
 # 44.7 % and 58.7 % pass). Nothing in the meta-loss asks the deployed actor to be a policy,
 # so it drifts: the swing of its test curve. The branch adds the unadapted actor's own
