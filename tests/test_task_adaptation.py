@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 from script_loader import load_script
+from torch.func import functional_call
 
 from tmaml_planner.learning.agents import DDPG, MAMLDDPG, DDPGConfig, MAMLConfig
 from tmaml_planner.learning.networks import Critic
@@ -162,18 +163,21 @@ def test_meta_gradient_reaches_the_actor_only_and_second_order_changes_it():
     assert float((g2 - g1).norm() / g1.norm()) > 1e-4
 
 
+def _query_loss(agent, params, critic, states):
+    """Return the inner loss by hand: ``-mean Q / mean|Q|`` of ``params`` under ``critic``."""
+    qv = functional_call(agent.critic, critic,
+                         (states, functional_call(agent.actor, params, (states,))))
+    return -qv.mean() / (qv.abs().mean().detach() + 1e-6)
+
+
 def test_unadapted_weight_adds_the_unadapted_actors_loss_under_the_query_critic():
     agent = MAMLDDPG(DIM, SMALL, TASK, seed=6)
     pairs = _pairs(2)
     critics = _critics(agent, pairs)
     paper = float(task_meta_loss(agent, pairs, critics))
     params = dict(agent.actor.named_parameters())
-    own = 0.0
-    for i, (_, q) in enumerate(pairs):
-        from torch.func import functional_call
-        qv = functional_call(agent.critic, critics(i)[1],
-                             (q.state, functional_call(agent.actor, params, (q.state,))))
-        own += float(-qv.mean() / (qv.abs().mean() + 1e-6))
+    own = sum(float(_query_loss(agent, params, critics(i)[1], q.state))
+              for i, (_, q) in enumerate(pairs))
     assert abs(own) > 0.1
     agent.maml = replace(TASK, unadapted_weight=2.0)
     assert float(task_meta_loss(agent, pairs, critics)) == pytest.approx(paper + 2.0 * own,
@@ -192,10 +196,7 @@ def test_first_order_meta_gradient_is_the_query_gradient_at_the_adapted_actor():
     params = {k: v.detach().requires_grad_(True) for k, v in agent.actor.named_parameters()}
     adapted = adapt_params(agent, params, s.state, cs, TASK.inner_lr, 1, create_graph=False)
     adapted = {k: v.detach().requires_grad_(True) for k, v in adapted.items()}
-    from torch.func import functional_call
-    a = functional_call(agent.actor, adapted, (q.state,))
-    qv = functional_call(agent.critic, cq, (q.state, a))
-    loss = -qv.mean() / (qv.abs().mean().detach() + 1e-6)
+    loss = _query_loss(agent, adapted, cq, q.state)
     want = torch.autograd.grad(loss, list(adapted.values()))
     # Plus the saturation term of the unadapted actor (zero here: inside the margin).
     for g, w in zip(got, want, strict=True):
