@@ -63,14 +63,20 @@ def test_cli_closed_loop_with_a_shipped_checkpoint(recorded, tmp_path) -> None:
     bag, results = recorded
     out, plot = tmp_path / 'cl.json', tmp_path / 'cl.png'
     res = bag_eval('closed-loop', bag, '--policy', 'rule_based', '--policy', 't_maml_ddpg',
-                   '--json', out, '--plot', plot)
+                   '--policy', 't_maml_ddpg_gated', '--json', out, '--plot', plot)
     assert res.returncode == 0, res.stdout + res.stderr
     lines = res.stdout.strip().splitlines()
     assert Path(lines[-1]) == out and plot.stat().st_size > 1000
     report = json.loads(out.read_text())
-    log, rule, tmaml = report['rows']
+    log, rule, tmaml, _ = report['rows']
     assert [r['policy'] for r in report['rows']] == ['log (rule_based)', 'rule_based',
-                                                     't_maml_ddpg']
+                                                     't_maml_ddpg', 't_maml_ddpg_gated']
+    # Each policy drove behind its own gate: the checkpoint trained behind the 0 s / 0 s
+    # gate behind that one (gate_as_trained), the others behind the default margins.
+    default = {'margin_before_s': 1.0, 'margin_after_s': 0.5}
+    assert report['gates'] == {'rule_based': default, 't_maml_ddpg': default,
+                               't_maml_ddpg_gated': {'margin_before_s': 0.0,
+                                                     'margin_after_s': 0.0}}
     for row in (log, rule):
         assert row['scenarios'] == EPISODES
         assert row['pass_rate'] == sum(r['outcome'] == 1 for r in results) / EPISODES
@@ -224,6 +230,14 @@ def test_closed_loop_drives_through_the_gate_margins_it_is_given(tmp_path, capsy
     assert args.gate().config == GateConfig(margin_before=0.0, margin_after=0.25)
     assert parse_args(['closed-loop', str(tmp_path / 'x')]).gate().config == GateConfig()
     assert parse_args(['closed-loop', str(tmp_path / 'x'), '--no-safety-gate']).gate() is None
+    # A checkpoint trained behind the 0 s / 0 s gate drives behind it, unless
+    # --no-gate-as-trained says every policy takes the margins given.
+    gated, ungated = make_policy('t_maml_ddpg_gated'), make_policy('t_maml_ddpg')
+    assert args.gate(gated).config == GateConfig(margin_before=0.0, margin_after=0.0)
+    assert args.gate(ungated).config == args.gate().config
+    given = parse_args(['closed-loop', str(tmp_path / 'x'), '--gate-margin-before', '0',
+                        '--gate-margin-after', '0.25', '--no-gate-as-trained'])
+    assert given.gate(gated).config == GateConfig(margin_before=0.0, margin_after=0.25)
     # Checked before any bag is read: the missing bag is not what is reported.
     assert run(['closed-loop', str(tmp_path / 'missing'), '--gate-margin-after', '-1']) == 2
     err = capsys.readouterr().err

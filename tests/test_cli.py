@@ -343,25 +343,35 @@ def test_launcher_refuses_bad_options_before_starting_anything(argv, needle, tmp
     assert not (tmp_path / 'run').exists()
 
 
-def test_launcher_warns_of_a_gate_trained_policy_run_without_its_gate(tmp_path, capsys) -> None:
+def test_launcher_runs_a_policy_behind_the_gate_it_was_trained_behind(tmp_path) -> None:
     from tmaml_planner.checkpoint import make_metadata, save_checkpoint
     from tmaml_planner.features import FRAME_SIZE
     from tmaml_planner.learning.networks import Actor
     path = tmp_path / 'gated.pt'
     meta = make_metadata('t_ddpg', k=4, hidden=(8,), activation='tanh', name='gated',
-                         train_config={'train_gate': True, 'gate': {'margin_before': 0.0,
-                                                                    'margin_after': 0.0}})
+                         train_config={'train_gate': True, 'gate': {'margin_before': 0.25,
+                                                                    'margin_after': 0.75}})
     save_checkpoint(path, meta, {'actor': Actor(4 * FRAME_SIZE, (8,), 'tanh').state_dict()})
-    opts = launcher.LaunchOptions(policy=str(path), safety_gate=False)
-    warning = launcher.warn_if_not_as_trained(opts, 'demo')
-    assert warning is not None and 'runs here without it' in warning
-    assert capsys.readouterr().err == f'demo: warning: {warning}\n'
-    for ok in (launcher.LaunchOptions(policy=str(path), gate_margin_before=0.0,
-                                      gate_margin_after=0.0),
-               launcher.LaunchOptions(policy='t_ddpg', safety_gate=False),
-               launcher.LaunchOptions(policy=str(tmp_path / 'missing.pt'))):
-        assert launcher.warn_if_not_as_trained(ok, 'demo') is None
-    assert capsys.readouterr().err == ''
+
+    def margins(**kw):
+        gate, warning = launcher.planner_gate(launcher.LaunchOptions(**kw))
+        return (None if gate is None else (gate.margin_before, gate.margin_after)), warning
+
+    # By default a gate-trained policy runs behind its training margins, not the options'.
+    assert margins(policy=str(path), gate_margin_before=2.0) == ((0.25, 0.75), None)
+    # A policy trained without the gate runs behind the options' margins.
+    assert margins(policy='t_ddpg', gate_margin_before=2.0, gate_margin_after=1.5) == (
+        (2.0, 1.5), None)
+    # --no-gate-as-trained: the options' margins for every policy, and planner_node's warning.
+    got, warning = margins(policy=str(path), gate_as_trained=False)
+    assert got == (1.0, 0.5)
+    assert warning is not None and 'runs here behind margins 1 s / 0.5 s' in warning
+    assert 'gate_margin_before_s:=0.25 gate_margin_after_s:=0.75' in warning
+    got, warning = margins(policy=str(path), safety_gate=False)
+    assert got is None and warning is not None and 'runs here without it' in warning
+    assert margins(policy='t_ddpg', safety_gate=False) == (None, None)
+    # A checkpoint that cannot be loaded: the options' margins; planner_node will refuse it.
+    assert margins(policy=str(tmp_path / 'missing.pt')) == ((1.0, 0.5), None)
 
 
 @pytest.mark.parametrize(('text', 'ns'), [('', ''), ('/', ''), ('robot1', '/robot1'),

@@ -49,7 +49,8 @@ NODES = {
 CHANGED = {
     'sim_node': {'seed': 7, 'max_vehicles': 4, 'layouts': 'A,B', 'rate_hz': 20.0,
                  'exit_on_finish': False},
-    'planner_node': {'max_state_age_s': 0.25, 'torch_threads': 2, 'gate_margin_before_s': 0.0},
+    'planner_node': {'max_state_age_s': 0.25, 'torch_threads': 2, 'gate_margin_before_s': 0.0,
+                     'gate_as_trained': False},
     'trainer_node': {'seed': 3, 'updates_per_bag': 500, 'bc_alpha': 2.5,
                      'algorithm': 'ddpg', 'exit_when_done': False},
 }
@@ -207,7 +208,7 @@ def test_params_files_run_the_closed_loop(tmp_path: Path) -> None:
     episodes = read_results(results)
     assert len(episodes) == 1
     assert episodes[0]['seed'] == 0          # the file's seed
-    assert episodes[0]['policy'] == 't_maml_ddpg'   # the file's (default) policy
+    assert episodes[0]['policy'] == 't_maml_ddpg_gated'   # the file's (default) policy
 
 
 FLOAT_PARAMS = {'sim_node': ('rate_hz', 'lockstep_resend_s'),
@@ -304,7 +305,10 @@ def test_planner_gate_margins_reach_the_gate_and_are_checked() -> None:
 
 def test_planner_flags_a_gate_trained_policy_deployed_without_its_gate(tmp_path,
                                                                       monkeypatch) -> None:
-    """A warning in the log at start and after each change of the gate, the policy or its file."""
+    """A warning in the log at start and after each change of the gate, the policy or its file.
+
+    With ``gate_as_trained`` false: every policy runs behind the margin parameters.
+    """
     from rclpy.impl.rcutils_logger import RcutilsLogger
     from rclpy.parameter import Parameter
     from std_srvs.srv import Trigger
@@ -325,8 +329,8 @@ def test_planner_flags_a_gate_trained_policy_deployed_without_its_gate(tmp_path,
     real = RcutilsLogger.warning
     monkeypatch.setattr(RcutilsLogger, 'warning',
                         lambda self, msg, **kw: (warnings.append(msg), real(self, msg, **kw))[1])
-    rclpy.init(args=['test_config', '--ros-args', '-p', f'policy:={path}'],
-               domain_id=random.randint(1, 100))
+    rclpy.init(args=['test_config', '--ros-args', '-p', f'policy:={path}',
+                     '-p', 'gate_as_trained:=false'], domain_id=random.randint(1, 100))
     try:
         node = PlannerNode()
         try:
@@ -351,6 +355,101 @@ def test_planner_flags_a_gate_trained_policy_deployed_without_its_gate(tmp_path,
             response = node._on_reload(Trigger.Request(), Trigger.Response())
             assert response.success and 'reloaded' in response.message
             assert len(warnings) == 4 and 'with margins 0.25 s / 0 s' in warnings[3]
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.shutdown()
+
+
+def test_planner_runs_each_policy_behind_the_gate_it_was_trained_behind(tmp_path,
+                                                                       monkeypatch) -> None:
+    """``gate_as_trained`` (the default): the margins follow the policy, at start and on change.
+
+    A gate-trained checkpoint runs behind its training margins, whatever the margin
+    parameters say; a policy trained without the gate runs behind the parameters; a switch,
+    a reload, or ``gate_as_trained`` itself changes the gate with nothing to warn about
+    until the margins differ from the training ones.
+    """
+    from rclpy.impl.rcutils_logger import RcutilsLogger
+    from rclpy.parameter import Parameter
+    from std_srvs.srv import Trigger
+
+    from tmaml_planner.checkpoint import make_metadata, save_checkpoint
+    from tmaml_planner.features import FRAME_SIZE
+    from tmaml_planner.learning.networks import Actor
+    from tmaml_planner.nodes.planner_node import PlannerNode
+
+    def write(margin: float) -> None:
+        meta = make_metadata('t_ddpg', k=4, hidden=(8,), activation='tanh', name='gated')
+        meta['train_config'] = {'train_gate': True, 'gate': {'margin_before': margin,
+                                                             'margin_after': 0.0}}
+        save_checkpoint(path, meta, {'actor': Actor(4 * FRAME_SIZE, (8,), 'tanh').state_dict()})
+
+    def margins(node: PlannerNode) -> tuple[float, float] | None:
+        gate = node.core.gate
+        return None if gate is None else (gate.config.margin_before, gate.config.margin_after)
+
+    def set_ok(node: PlannerNode, name: str, value: object) -> None:
+        result = node.set_parameters([Parameter(name, value=value)])[0]
+        assert result.successful, result.reason
+
+    path = tmp_path / 'gated.pt'
+    write(0.25)
+    warnings: list[str] = []
+    real = RcutilsLogger.warning
+    monkeypatch.setattr(RcutilsLogger, 'warning',
+                        lambda self, msg, **kw: (warnings.append(msg), real(self, msg, **kw))[1])
+    rclpy.init(args=['test_config', '--ros-args', '-p', f'policy:={path}',
+                     '-p', 'gate_margin_before_s:=2'], domain_id=random.randint(1, 100))
+    try:
+        node = PlannerNode()
+        try:
+            assert node.get_parameter('gate_as_trained').value is True
+            assert margins(node) == (0.25, 0.0) and warnings == []
+            # Trained without the gate: the margin parameters, as given at start.
+            set_ok(node, 'policy', 'rule_based')
+            assert margins(node) == (2.0, 0.5)
+            set_ok(node, 'gate_margin_after_s', 1.5)
+            assert margins(node) == (2.0, 1.5)
+            # Back to the gated actor, then its file rewritten with other margins.
+            set_ok(node, 'policy', str(path))
+            assert margins(node) == (0.25, 0.0)
+            write(0.75)
+            response = node._on_reload(Trigger.Request(), Trigger.Response())
+            assert response.success and 'reloaded' in response.message
+            assert margins(node) == (0.75, 0.0) and warnings == []
+            # Off and on again: still as trained.
+            set_ok(node, 'safety_gate', False)
+            assert margins(node) is None and len(warnings) == 1
+            set_ok(node, 'safety_gate', True)
+            assert margins(node) == (0.75, 0.0) and len(warnings) == 1
+            # gate_as_trained false: the parameters for every policy, and the warning.
+            set_ok(node, 'gate_as_trained', False)
+            assert margins(node) == (2.0, 1.5)
+            assert len(warnings) == 2 and 'behind margins 2 s / 1.5 s' in warnings[1]
+            bad = node.set_parameters([Parameter('gate_as_trained', value='yes')])[0]
+            assert not bad.successful and 'BOOL' in bad.reason   # rclpy's type check
+            assert margins(node) == (2.0, 1.5)
+            set_ok(node, 'gate_as_trained', True)
+            assert margins(node) == (0.75, 0.0) and len(warnings) == 2
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.shutdown()
+
+
+def test_planner_default_is_the_gated_t_maml_ddpg_behind_its_training_gate() -> None:
+    """No parameters: the shipped gate-trained T-MAML-DDPG, behind the 0 s / 0 s gate."""
+    from tmaml_planner.nodes.planner_node import PlannerNode
+    rclpy.init(args=['test_config'], domain_id=random.randint(1, 100))
+    try:
+        node = PlannerNode()
+        try:
+            assert node.get_parameter('policy').value == 't_maml_ddpg_gated'
+            gate = node.core.gate
+            assert gate is not None
+            assert (gate.config.margin_before, gate.config.margin_after) == (0.0, 0.0)
+            assert node.core.deployment_warning() is None
         finally:
             node.destroy_node()
     finally:

@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 pytestmark = [pytest.mark.ros, pytest.mark.timeout(120)]
 
 
-@pytest.mark.parametrize('policy', ['rule_based', 't_maml_ddpg'])
+@pytest.mark.parametrize('policy', ['rule_based', 't_maml_ddpg_gated'])
 def test_demo_prints_the_table_and_the_json_path_last(tmp_path, policy):
     domain = 60 + (policy == 'rule_based')
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain))
@@ -50,6 +50,12 @@ def test_demo_prints_the_table_and_the_json_path_last(tmp_path, policy):
     assert head.split()[-1] == 'vetoes/ep' and data['safety_gate'] is True
     assert data['vetoes_per_episode'] == pytest.approx(sum(e.vetoes for e in ends) / 3)
     assert table.split()[-1] == f'{data["vetoes_per_episode"]:.2f}'
+    # Each behind its own gate (gate_as_trained): the default policy, trained behind the
+    # 0 s / 0 s gate, behind that one; the rule behind the default margins.
+    want = (0.0, 0.0) if policy == 't_maml_ddpg_gated' else (1.0, 0.5)
+    assert (data['gate_margin_before_s'], data['gate_margin_after_s']) == want
+    assert data['gate_as_trained'] is True
+    assert f'with the safety gate (margins {want[0]:g} s / {want[1]:g} s)' in lines[0]
 
 
 def test_demo_prints_the_random_domain_it_picked(tmp_path):
@@ -69,4 +75,4 @@ def test_demo_prints_the_random_domain_it_picked(tmp_path):
     assert 'with the safety gate (margins 0 s / 0.25 s)' in lines[0]
     assert (data['gate_margin_before_s'], data['gate_margin_after_s']) == (0, 0.25)
     log = (tmp_path / 'd' / 'planner_node.log').read_text()
-    assert 'safety gate on (margins 0 s / 0.25 s)' in log
+    assert 'safety gate on (margins 0 s / 0.25 s, gate_margin_*_s)' in log

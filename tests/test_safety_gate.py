@@ -14,6 +14,7 @@ from tmaml_planner.safety_gate import (
     GateConfig,
     SafetyGate,
     arrival_time,
+    deployed_gate,
     deployment_warning,
     trained_gate,
 )
@@ -265,3 +266,16 @@ def test_a_policy_trained_behind_the_gate_is_flagged_when_deployed_otherwise():
     odd = GateConfig(margin_before=0.1234567891, margin_after=0.5)
     assert deployment_warning('p', odd, GateConfig()).endswith(
         'set gate_margin_before_s:=0.1234567891 gate_margin_after_s:=0.5')
+
+
+def test_a_policy_runs_behind_its_training_margins_unless_told_otherwise():
+    """deployed_gate: the training margins under as_trained, the deployment's otherwise."""
+    configured = GateConfig(margin_before=2.0, margin_after=1.5, speed_cap=8.0)
+    trained = GateConfig(margin_before=0.0, margin_after=0.25)
+    assert deployed_gate(configured, trained) == GateConfig(margin_before=0.0,
+                                                            margin_after=0.25, speed_cap=8.0)
+    assert deployed_gate(configured, trained, as_trained=False) == configured
+    for as_trained in (True, False):     # trained ungated: the deployment's margins
+        assert deployed_gate(configured, None, as_trained) == configured
+    # Each policy so run is as trained: nothing to warn about.
+    assert deployment_warning('p', trained, deployed_gate(configured, trained)) is None

@@ -66,12 +66,15 @@ def test_shipped_checkpoint_drives_the_planner_core(name):
     assert -6.0 <= cmd.acceleration <= 3.0
 
 
-def test_the_planner_default_is_the_shipped_t_maml_ddpg_checkpoint():
+def test_the_planner_default_is_the_shipped_gate_trained_t_maml_ddpg_checkpoint():
     from tmaml_planner.policies import DEFAULT_POLICY, ActorPolicy
-    assert DEFAULT_POLICY == 't_maml_ddpg'
+    from tmaml_planner.safety_gate import GateConfig
+    assert DEFAULT_POLICY == 't_maml_ddpg_gated'
     policy = make_policy(DEFAULT_POLICY)
     assert isinstance(policy, ActorPolicy)
     assert policy.metadata['algorithm'] == 't_maml_ddpg' and policy.k == 4
+    # A meta-trained actor, trained behind the gate it runs behind by default.
+    assert policy.trained_gate == GateConfig(margin_before=0.0, margin_after=0.0)
 
 
 def _ship(monkeypatch, tmp_path):

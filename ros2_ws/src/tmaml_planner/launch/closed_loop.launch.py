@@ -22,7 +22,7 @@ def generate_launch_description() -> LaunchDescription:
     args = [
         DeclareLaunchArgument('mode', default_value='lockstep', choices=['lockstep', 'realtime'],
                               description='sim_node stepping mode'),
-        DeclareLaunchArgument('policy', default_value='t_maml_ddpg',
+        DeclareLaunchArgument('policy', default_value='t_maml_ddpg_gated',
                               description="'rule_based', a shipped checkpoint name or a .pt path"),
         DeclareLaunchArgument('num_episodes', default_value='30',
                               description='episodes to run (0 = forever)'),

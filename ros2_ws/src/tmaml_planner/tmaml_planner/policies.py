@@ -29,7 +29,9 @@ from tmaml_planner.rule_based import (
 from tmaml_planner.safety_gate import GateConfig, trained_gate
 
 CHECKPOINT_DIR = Path(__file__).resolve().parent / 'checkpoints'
-DEFAULT_POLICY = 't_maml_ddpg'   # the shipped T-MAML-DDPG checkpoint
+# The shipped T-MAML-DDPG checkpoint trained behind the safety gate (0 s / 0 s margins), the
+# one the planner runs by default; 't_maml_ddpg' is the paper's configuration, trained ungated.
+DEFAULT_POLICY = 't_maml_ddpg_gated'
 
 
 class Policy(Protocol):

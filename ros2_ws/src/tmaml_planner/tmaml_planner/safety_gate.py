@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from intersection_sim.layout import ConflictZone
@@ -239,6 +239,21 @@ def trained_gate(metadata: Mapping[str, Any]) -> GateConfig | None:
     for k, v in values.items():
         check_margin(f'train_config.gate.{k}', v)
     return GateConfig(**values)
+
+
+def deployed_gate(configured: GateConfig, trained: GateConfig | None,
+                  as_trained: bool = True) -> GateConfig:
+    """Return the gate a policy runs behind: ``configured``, or the margins it was trained with.
+
+    With ``as_trained`` a policy trained behind the gate (``trained``, from
+    :func:`trained_gate`) runs behind that gate's margins, and ``configured`` (the
+    deployment's margins: planner_node's ``gate_margin_*_s``) holds for every policy trained
+    without it. Without ``as_trained`` every policy runs behind ``configured``. Only the
+    margins (:data:`GATE_MARGINS`) come from training; the other fields are ``configured``'s.
+    """
+    if not as_trained or trained is None:
+        return configured
+    return replace(configured, **{k: getattr(trained, k) for k in GATE_MARGINS})
 
 
 def _exact(value: float) -> str:

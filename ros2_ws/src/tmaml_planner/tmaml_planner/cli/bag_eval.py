@@ -43,7 +43,7 @@ from tmaml_planner.recorded.replay import (
     summarize_open_loop,
 )
 from tmaml_planner.recorded.transitions import RecordingError
-from tmaml_planner.safety_gate import GateConfig, SafetyGate, check_margin
+from tmaml_planner.safety_gate import GateConfig, SafetyGate, check_margin, deployed_gate
 
 PROG = 'bag_eval'
 EXIT_BAD_INPUT = 2
@@ -63,7 +63,7 @@ class _Common:
     Attributes:
         bags: bag directories (or .mcap files), one or more.
         policy: 'rule_based', a shipped checkpoint name or a .pt path; repeat for several
-            (none given: t_maml_ddpg, the default policy).
+            (none given: t_maml_ddpg_gated, the default policy).
         json: write the figures as JSON to this path (printed last).
         plot: write a figure (PNG) to this path.
         torch_threads: torch intra-op threads.
@@ -88,15 +88,22 @@ class ClosedLoopCommand(_Common):
         gate_margin_before: s, the gate's margin before a vehicle enters a zone (as
             planner_node's ``gate_margin_before_s``).
         gate_margin_after: s, its margin after the vehicle has left (``gate_margin_after_s``).
+        gate_as_trained: a policy trained behind the gate drives behind the margins it was
+            trained with, the two margins above holding for the others (as planner_node's
+            ``gate_as_trained``); --no-gate-as-trained: every policy behind the margins above.
     """
 
     name: ClassVar[str] = 'closed-loop'
     safety_gate: bool = True
     gate_margin_before: float = GateConfig().margin_before
     gate_margin_after: float = GateConfig().margin_after
+    gate_as_trained: bool = True
 
-    def gate(self) -> SafetyGate | None:
-        """Return the gate the policies drive through (None with ``--no-safety-gate``)."""
+    def gate(self, policy: Policy | None = None) -> SafetyGate | None:
+        """Return the gate ``policy`` drives through (None with ``--no-safety-gate``).
+
+        Without a policy: the options' margins, checked.
+        """
         for flag, value in (('--gate-margin-before', self.gate_margin_before),
                             ('--gate-margin-after', self.gate_margin_after)):
             try:
@@ -105,8 +112,10 @@ class ClosedLoopCommand(_Common):
                 raise BadInputError(f"{exc} (as planner_node's gate margins)") from None
         if not self.safety_gate:
             return None
-        return SafetyGate(GateConfig(margin_before=self.gate_margin_before,
-                                     margin_after=self.gate_margin_after))
+        configured = GateConfig(margin_before=self.gate_margin_before,
+                                margin_after=self.gate_margin_after)
+        trained = None if policy is None else getattr(policy, 'trained_gate', None)
+        return SafetyGate(deployed_gate(configured, trained, self.gate_as_trained))
 
 
 @dataclass(frozen=True)
@@ -184,10 +193,14 @@ def _closed_loop(args: ClosedLoopCommand, data: ReplayData,
     rows = [summarize_closed_loop(logged, f'log ({",".join(names) or "recorded"})')]
     episodes: dict[str, list[dict[str, Any]]] = {'log': [r.as_dict() for r in logged]}
     runs: dict[str, list[ClosedLoopResult]] = {}
-    gate = args.gate()
+    gates: dict[str, dict[str, float] | None] = {}
     for spec, policy in zip(specs, policies, strict=True):
+        gate = args.gate(policy)
         results = closed_loop(data, policy, gate=gate)
         label = _label(spec)
+        gates[label] = None if gate is None else {
+            'margin_before_s': gate.config.margin_before,
+            'margin_after_s': gate.config.margin_after}
         rows.append(summarize_closed_loop(results, label))
         episodes[label] = [r.as_dict() for r in results]
         runs[label] = results
@@ -198,7 +211,7 @@ def _closed_loop(args: ClosedLoopCommand, data: ReplayData,
           f'logged ego')
     if args.plot is not None:
         _plot_closed_loop(args.plot, data, runs)
-    return {'rows': rows, 'episodes': episodes}
+    return {'rows': rows, 'gates': gates, 'episodes': episodes}
 
 
 def _open_loop(args: OpenLoopCommand, data: ReplayData,

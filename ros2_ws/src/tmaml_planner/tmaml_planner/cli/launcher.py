@@ -34,7 +34,12 @@ from tmaml_planner.checkpoint import CheckpointError
 from tmaml_planner.metrics import format_table, summarize
 from tmaml_planner.policies import DEFAULT_POLICY, load_policy
 from tmaml_planner.rollout import DEMO_BANK_SEED
-from tmaml_planner.safety_gate import GateConfig, check_margin, deployment_warning
+from tmaml_planner.safety_gate import (
+    GateConfig,
+    check_margin,
+    deployed_gate,
+    deployment_warning,
+)
 
 PROG = 'launch_stack'
 # ROS 2 accepts domain ids 0-232; 0-101 are the ones safe on every Linux host.
@@ -202,6 +207,9 @@ class LaunchOptions:
         gate_margin_before: s, the gate's margin before a vehicle enters a conflict zone
             (planner_node's gate_margin_before_s).
         gate_margin_after: s, its margin after the vehicle has left (gate_margin_after_s).
+        gate_as_trained: a policy trained behind the gate runs behind the margins it was
+            trained with, the two margins above holding for the others (planner_node's
+            gate_as_trained); --no-gate-as-trained: every policy behind the margins above.
     """
 
     policy: str = DEFAULT_POLICY
@@ -217,6 +225,7 @@ class LaunchOptions:
     safety_gate: bool = True
     gate_margin_before: float = GateConfig().margin_before
     gate_margin_after: float = GateConfig().margin_after
+    gate_as_trained: bool = True
 
 
 def _shown(path: Path) -> Path:
@@ -227,22 +236,24 @@ def _shown(path: Path) -> Path:
         return path
 
 
-def warn_if_not_as_trained(opts: LaunchOptions, prog: str) -> str | None:
-    """Print (stderr) and return planner_node's warning for a policy run without its gate.
+def planner_gate(opts: LaunchOptions) -> tuple[GateConfig | None, str | None]:
+    """Return the gate planner_node runs ``opts.policy`` behind (None: none), and its warning.
 
-    A checkpoint that cannot be loaded says nothing here: planner_node refuses it and the
-    run fails with its log named.
+    The gate is :func:`~tmaml_planner.safety_gate.deployed_gate` of the options and the
+    policy's training gate; the warning is planner_node's for a policy run without the gate
+    it was trained behind (None when it runs as trained). A checkpoint that cannot be loaded
+    gets the options' margins and no warning here: planner_node refuses it and the run fails
+    with its log named.
     """
+    configured = GateConfig(margin_before=opts.gate_margin_before,
+                            margin_after=opts.gate_margin_after)
     try:
         policy = load_policy(opts.policy).policy
     except CheckpointError:
-        return None
-    gate = GateConfig(margin_before=opts.gate_margin_before,
-                      margin_after=opts.gate_margin_after) if opts.safety_gate else None
-    warning = deployment_warning(policy.name, policy.trained_gate, gate)
-    if warning:
-        print(f'{prog}: warning: {warning}', file=sys.stderr, flush=True)
-    return warning
+        return (configured if opts.safety_gate else None), None
+    gate = (deployed_gate(configured, policy.trained_gate, opts.gate_as_trained)
+            if opts.safety_gate else None)
+    return gate, deployment_warning(policy.name, policy.trained_gate, gate)
 
 
 def launch(opts: LaunchOptions, prog: str = PROG, runs_dir: Path = Path('runs')) -> int:
@@ -268,15 +279,17 @@ def launch(opts: LaunchOptions, prog: str = PROG, runs_dir: Path = Path('runs'))
     except ValueError as exc:
         print(f'{prog}: error: {exc}', file=sys.stderr)
         return 2
-    warn_if_not_as_trained(opts, prog)
+    gate_cfg, warning = planner_gate(opts)
+    if warning:
+        print(f'{prog}: warning: {warning}', file=sys.stderr, flush=True)
     out = opts.out or runs_dir / f'{prog}-{time.strftime("%Y%m%d-%H%M%S")}'
     bag = out / 'bag'
     env = isolated_env(opts.domain_id)
     domain = int(env['ROS_DOMAIN_ID'])
     t0 = time.monotonic()
     where = f' in namespace {namespace}' if namespace else ''
-    gate = (f' with the safety gate (margins {opts.gate_margin_before:g} s / '
-            f'{opts.gate_margin_after:g} s)' if opts.safety_gate else
+    gate = (f' with the safety gate (margins {gate_cfg.margin_before:g} s / '
+            f'{gate_cfg.margin_after:g} s)' if gate_cfg is not None else
             ' without the safety gate')
     print(f'{prog}: {opts.episodes} scenarios (seeds {opts.seed}..'
           f'{opts.seed + opts.episodes - 1}), layouts {opts.layouts}, policy {opts.policy}'
@@ -291,7 +304,8 @@ def launch(opts: LaunchOptions, prog: str = PROG, runs_dir: Path = Path('runs'))
                                   extra_planner_params={
                                       'safety_gate': opts.safety_gate,
                                       'gate_margin_before_s': float(opts.gate_margin_before),
-                                      'gate_margin_after_s': float(opts.gate_margin_after)})
+                                      'gate_margin_after_s': float(opts.gate_margin_after),
+                                      'gate_as_trained': opts.gate_as_trained})
     except LaunchError as exc:
         print(f'{prog} failed: {exc}', file=sys.stderr)
         return 1
@@ -307,8 +321,12 @@ def launch(opts: LaunchOptions, prog: str = PROG, runs_dir: Path = Path('runs'))
     summary['bag'] = str(_shown(bag)) if opts.bag else None
     summary['ros_domain_id'] = domain
     summary['safety_gate'] = opts.safety_gate
-    summary['gate_margin_before_s'] = opts.gate_margin_before
-    summary['gate_margin_after_s'] = opts.gate_margin_after
+    # The margins the planner ran behind (the policy's training gate under gate_as_trained).
+    ran = gate_cfg or GateConfig(margin_before=opts.gate_margin_before,
+                                 margin_after=opts.gate_margin_after)
+    summary['gate_margin_before_s'] = ran.margin_before
+    summary['gate_margin_after_s'] = ran.margin_after
+    summary['gate_as_trained'] = opts.gate_as_trained
     print(format_table([summary]))
     print(f'wall time {summary["wall_time_s"]:.1f} s; ROS domain {domain}; '
           f'logs in {_shown(out)}')

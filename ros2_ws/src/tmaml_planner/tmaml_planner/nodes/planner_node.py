@@ -18,7 +18,7 @@ from tmaml_msgs.msg import AccelCommand, TrafficState
 from tmaml_planner.checkpoint import CheckpointError
 from tmaml_planner.planner_core import PlannerCore
 from tmaml_planner.policies import DEFAULT_POLICY, LoadedPolicy, load_policy, reload_policy
-from tmaml_planner.safety_gate import MARGIN_RANGE, GateConfig, SafetyGate
+from tmaml_planner.safety_gate import MARGIN_RANGE, GateConfig, SafetyGate, deployed_gate
 
 AGE_RANGE = (0.01, 60.0)     # s, max_state_age_s
 LEAD_RANGE = (0.0, 3600.0)   # s, max_state_lead_s
@@ -34,6 +34,12 @@ class PlannerNode(Node):
     The policy changes between two states, with no gap in the commands, when the ``policy``
     parameter is set or when ``~/reload`` (std_srvs/Trigger) finds that the current policy's
     checkpoint file changed (a trainer wrote a new one to the same path).
+
+    The gate's margins: with ``gate_as_trained`` (the default) a policy whose checkpoint was
+    trained behind the gate runs behind the margins it was trained with, on start and after
+    every switch or reload; ``gate_margin_before_s`` / ``gate_margin_after_s`` hold for the
+    policies trained without the gate (the rules, the paper's checkpoints), and for every
+    policy once ``gate_as_trained`` is false.
     """
 
     def __init__(self) -> None:
@@ -49,8 +55,12 @@ class PlannerNode(Node):
                               *LEAD_RANGE)
         self.threads = p('torch_threads', 1, ParameterDescriptor(
             description='torch intra-op threads (1 avoids contention on small machines)')).value
-        gated = p('safety_gate', True, ParameterDescriptor(
+        self.gate_on = p('safety_gate', True, ParameterDescriptor(
             description='run every policy command through the safety gate')).value
+        self.gate_as_trained = p('gate_as_trained', True, ParameterDescriptor(
+            description='a policy trained behind the safety gate runs behind the margins it '
+                        'was trained with; gate_margin_*_s hold for the other policies (all '
+                        'of them when false)')).value
         default = GateConfig()
         self.gate_config = GateConfig(
             margin_before=declare_number(
@@ -62,8 +72,8 @@ class PlannerNode(Node):
                 "the gate's margin: enter a conflict zone no sooner than this after a "
                 'vehicle has left it, s', *MARGIN_RANGE))
         self.loaded = load_policy(spec, threads=self.threads)
-        self.core = PlannerCore(self.loaded.policy, max_state_age=age, max_state_lead=lead,
-                                gate=SafetyGate(self.gate_config) if gated else None)
+        self.core = PlannerCore(self.loaded.policy, max_state_age=age, max_state_lead=lead)
+        self._apply_gate()
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.create_service(Trigger, '~/reload', self._on_reload)
         self.pub = self.create_publisher(AccelCommand, 'accel_cmd', RELIABLE)
@@ -71,7 +81,7 @@ class PlannerNode(Node):
                                  raw=True)
         self.get_logger().info(f'policy {self.core.policy.name!r} (k={self.core.policy.k}), '
                                f'max state age {age:.2f} s, lead {lead:.2f} s, safety gate '
-                               f'{self._gate_text(gated)}')
+                               f'{self._gate_text()}')
         self._warn_if_not_as_trained()
 
     def _warn_if_not_as_trained(self) -> None:
@@ -80,9 +90,31 @@ class PlannerNode(Node):
         if warning:
             self.get_logger().warning(warning)
 
-    def _gate_text(self, on: bool) -> str:
-        g = self.gate_config
-        return f'on (margins {g.margin_before:g} s / {g.margin_after:g} s)' if on else 'off'
+    def _apply_gate(self) -> bool:
+        """Put the gate the parameters and the policy call for around the policy.
+
+        Returns:
+            whether the gate changed (on, off, or its margins).
+        """
+        old = self.core.gate
+        if not self.gate_on:
+            self.core.gate = None
+            return old is not None
+        cfg = deployed_gate(self.gate_config, getattr(self.core.policy, 'trained_gate', None),
+                            self.gate_as_trained)
+        if old is not None and old.config == cfg:
+            return False
+        self.core.gate = SafetyGate(cfg)
+        return True
+
+    def _gate_text(self) -> str:
+        gate = self.core.gate
+        if gate is None:
+            return 'off'
+        g = gate.config
+        trained = getattr(self.core.policy, 'trained_gate', None) is not None
+        why = 'as trained' if trained and self.gate_as_trained else 'gate_margin_*_s'
+        return f'on (margins {g.margin_before:g} s / {g.margin_after:g} s, {why})'
 
     def _on_set_parameters(self, params: list) -> SetParametersResult:
         """Check every parameter of the set first, then apply them all (or none)."""
@@ -97,10 +129,10 @@ class PlannerNode(Node):
                 problem = number_problem(prm.name, prm.value, *NUMBER_RANGES[prm.name])
                 if problem:
                     return SetParametersResult(successful=False, reason=problem)
-            elif prm.name == 'safety_gate' and not isinstance(prm.value, bool):
+            elif (prm.name in ('safety_gate', 'gate_as_trained')
+                  and not isinstance(prm.value, bool)):
                 return SetParametersResult(successful=False,
-                                           reason='safety_gate must be true or false')
-        gate_changed, on = False, self.core.gate is not None
+                                           reason=f'{prm.name} must be true or false')
         for prm in params:
             if prm.name == 'policy' and loaded is not None:
                 self._use(loaded)
@@ -111,17 +143,20 @@ class PlannerNode(Node):
             elif prm.name in ('gate_margin_before_s', 'gate_margin_after_s'):
                 field = prm.name.removeprefix('gate_').removesuffix('_s')
                 self.gate_config = replace(self.gate_config, **{field: float(prm.value)})
-                gate_changed = True
             elif prm.name == 'safety_gate':
-                on, gate_changed = prm.value, True
-        if gate_changed:
-            self.core.gate = SafetyGate(self.gate_config) if on else None
-            g = self.gate_config
-            self.get_logger().info(f'safety gate {"on" if on else "off"}, margins '
-                                   f'{g.margin_before:g} s / {g.margin_after:g} s')
-        if gate_changed or loaded is not None:
-            self._warn_if_not_as_trained()
+                self.gate_on = prm.value
+            elif prm.name == 'gate_as_trained':
+                self.gate_as_trained = prm.value
+        self._after_change(loaded is not None)
         return SetParametersResult(successful=True)
+
+    def _after_change(self, switched: bool) -> None:
+        """Follow a parameter change or a reload: the gate it calls for, logged, and checked."""
+        changed = self._apply_gate()
+        if changed:
+            self.get_logger().info(f'safety gate {self._gate_text()}')
+        if changed or switched:
+            self._warn_if_not_as_trained()
 
     def _use(self, loaded: LoadedPolicy) -> None:
         old = self.core.policy.name
@@ -148,7 +183,7 @@ class PlannerNode(Node):
             self._use(loaded)
             response.message = (f'reloaded {loaded.path}: policy {name!r} -> '
                                 f'{loaded.policy.name!r}')
-            self._warn_if_not_as_trained()
+            self._after_change(True)
         self.get_logger().info(response.message)
         return response
 

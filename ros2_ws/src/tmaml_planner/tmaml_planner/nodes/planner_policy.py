@@ -49,8 +49,8 @@ class SetCommand:
     """Set the planner's ``policy``: it loads and checks the new one before switching.
 
     Attributes:
-        policy: 'rule_based', a shipped checkpoint name (ddpg, t_ddpg, t_maml_ddpg) or a .pt
-            path.
+        policy: 'rule_based', a shipped checkpoint name (t_maml_ddpg_gated, t_ddpg_gated,
+            ddpg, t_ddpg, t_maml_ddpg) or a .pt path.
         node: the planner's full name (e.g. /car1/planner_node under a namespace).
         wait_s: s to wait for the planner to answer (loading a checkpoint included).
     """
