@@ -203,7 +203,7 @@ def run(opts: Options) -> dict[str, Any]:
     if not runs:
         raise SystemExit(f'no trained runs of {opts.labels} in the {opts.preset} preset: run '
                          f'`experiments.py train --preset {opts.preset}` first')
-    code = experiments.source_fingerprint()
+    code = experiments.source_fingerprint(training=True)
     protocol = {'settings': [s.name for s in SETTINGS], 'shots': list(SHOTS),
                 'tasks': opts.tasks, 'eval': opts.eval,
                 'adaptation': repr(experiments.FEW_SHOT_ADAPTATION)}

@@ -1604,7 +1604,7 @@ def few_shot_report(preset_name: str, preset: Preset, session: RaySession,
     from tmaml_planner.checkpoint import file_sha256
     from tmaml_planner.learning.few_shot import SHOTS
     assert set(FEW_SHOT_SETS) <= set(HELD_OUT_SETS)
-    code = source_fingerprint()
+    code = source_fingerprint(training=True)
     protocol = {'tasks': FEW_SHOT_TASKS, 'eval': FEW_SHOT_EVAL, 'shots': list(SHOTS),
                 'steps': list(FEW_SHOT_STEPS), 'adaptation': repr(FEW_SHOT_ADAPTATION)}
     jobs, keys, out_rows = [], [], {}

@@ -130,24 +130,44 @@ def test_the_fingerprint_ignores_comments_and_docstrings_not_code():
 
 
 def test_evaluations_import_nothing_the_fingerprint_leaves_out():
-    """A policy, gated or not, and a trained run's loader use no module of FINGERPRINT_SKIPS."""
+    """What each fingerprint leaves out, its caches' computations never import.
+
+    Evaluating a policy, gated or not, imports no module of FINGERPRINT_SKIPS and of the
+    training package only EVALUATED_LEARNING; a trained run's loader (the few-shot
+    adaptation, keyed by the training fingerprint) none of FINGERPRINT_SKIPS.
+    """
     src = Path(__file__).resolve().parents[1] / 'ros2_ws' / 'src'
     script = textwrap.dedent(f"""
         import sys
         sys.path[:0] = [{str(src / 'intersection_sim')!r}, {str(src / 'tmaml_planner')!r}]
-        from tmaml_planner.evaluation import FINGERPRINT_SKIPS, evaluate
-        from tmaml_planner.learning.few_shot import load_trained
+        from tmaml_planner.evaluation import (EVALUATED_LEARNING, FINGERPRINT_SKIPS,
+                                              TRAINING_PACKAGE, evaluate)
         from tmaml_planner.safety_gate import SafetyGate
-        for policy in ('rule_tuned', 't_maml_ddpg', 't_ddpg'):
+
+        def used(training):
+            skipped = [f'{{pkg}}.{{skip}}' for pkg in ('intersection_sim', 'tmaml_planner')
+                       for skip in FINGERPRINT_SKIPS]
+            kept = [f'tmaml_planner.{{TRAINING_PACKAGE}}.{{m.removesuffix(".py")}}'
+                    for m in EVALUATED_LEARNING if m != '__init__.py']
+            if not training:
+                skipped.append(f'tmaml_planner.{{TRAINING_PACKAGE}}.')
+            return sorted(m for m in sys.modules if m not in kept
+                          and any(m.startswith(s) for s in skipped))
+
+        for policy in ('rule_tuned', 't_maml_ddpg', 't_ddpg', 't_maml_ddpg_gated'):
             evaluate(policy, [800000, 800001])
             evaluate(policy, [800000], gate=SafetyGate())
-        used = sorted(m for m in sys.modules for pkg in ('intersection_sim', 'tmaml_planner')
-                      for skip in FINGERPRINT_SKIPS if m.startswith(f'{{pkg}}.{{skip}}'))
-        print(used)
+        print(used(False))
+        from tmaml_planner.learning.few_shot import load_trained  # noqa: F401
+        print(used(True))
     """)
     out = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True,
                          check=True, timeout=240)
-    assert out.stdout.strip() == '[]', out.stdout + out.stderr
+    assert out.stdout.split('\n')[:2] == ['[]', '[]'], out.stdout + out.stderr
+    # The check can fail: the loader does import training code the evaluation leaves out.
+    assert 'tmaml_planner.learning.agents' in subprocess.run(
+        [sys.executable, '-c', script.replace('print(used(True))', 'print(used(False))')],
+        capture_output=True, text=True, check=True, timeout=240).stdout.split('\n')[1]
 
 
 def test_the_fingerprint_follows_the_core_code_not_the_node_adapters(tmp_path, monkeypatch):
@@ -160,13 +180,24 @@ def test_the_fingerprint_follows_the_core_code_not_the_node_adapters(tmp_path, m
         shutil.copytree(Path(str(pkg.__file__)).parent, copy,
                         ignore=shutil.ignore_patterns('__pycache__', '*.pt', '*.json'))
         monkeypatch.setattr(pkg, '__file__', str(copy / '__init__.py'))
-    base = source_fingerprint()
+    base, train = source_fingerprint(), source_fingerprint(training=True)
+    assert base != train
     engine = tmp_path / 'intersection_sim' / 'engine.py'
     text = engine.read_text()
     engine.write_text(text.replace('"""', '"""Reworded. ', 1) + '\n# a comment\n')
-    assert source_fingerprint() == base
+    assert (source_fingerprint(), source_fingerprint(training=True)) == (base, train)
     spin = tmp_path / 'intersection_sim' / 'nodes' / 'spin.py'
     spin.write_text(spin.read_text() + '\nPOLL_S = 0.5\n')
     assert source_fingerprint() == base              # a node adapter: no evaluation runs it
+    # Training code: only the training fingerprint follows it.
+    agents = tmp_path / 'tmaml_planner' / 'learning' / 'agents.py'
+    agents.write_text(agents.read_text() + '\nEXTRA = 1\n')
+    assert source_fingerprint() == base and source_fingerprint(training=True) != train
+    train = source_fingerprint(training=True)
+    # The actor's network: both.
+    networks = tmp_path / 'tmaml_planner' / 'learning' / 'networks.py'
+    networks.write_text(networks.read_text() + '\nEXTRA = 1\n')
+    assert source_fingerprint() != base and source_fingerprint(training=True) != train
+    base = source_fingerprint()
     engine.write_text(text + '\nEXTRA = 1\n')
     assert source_fingerprint() != base

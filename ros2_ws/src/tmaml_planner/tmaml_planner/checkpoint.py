@@ -16,8 +16,12 @@ from typing import Any
 import torch
 
 from tmaml_planner.features import FRAME_LAYOUT_VERSION, FRAME_SIZE
-from tmaml_planner.learning.agents import ALGORITHMS
 from tmaml_planner.learning.networks import ACTIVATIONS
+
+# Here, not with the agents (learning.agents), so that loading a checkpoint to evaluate it
+# runs none of the training code: evaluation.source_fingerprint leaves that code out.
+ALGORITHMS = ('ddpg', 't_ddpg', 't_maml_ddpg')
+"""The learned models: DDPG (k = 1), T-DDPG (k stacked frames) and T-MAML-DDPG."""
 
 CHECKPOINT_FORMAT = 'tmaml-checkpoint'
 CHECKPOINT_VERSION = 1

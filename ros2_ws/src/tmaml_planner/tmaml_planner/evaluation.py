@@ -39,6 +39,12 @@ CONVERGENCE_TAIL = 10         # last tests that define the final level
 # command-line front ends (tests/test_evaluation.py checks that evaluating a policy, a
 # gated one and a trained run imports none of them).
 FINGERPRINT_SKIPS = frozenset({'nodes', 'cli'})
+# Of tmaml_planner.learning an evaluation runs only the networks (an actor checkpoint is an
+# Actor); the agents, the training loops and the adaptation are left out of the evaluation
+# fingerprint, so that a change to training code keeps the cached evaluations of the
+# checkpoints it made (tests/test_evaluation.py checks the imports here too).
+TRAINING_PACKAGE = 'learning'
+EVALUATED_LEARNING = frozenset({'__init__.py', 'networks.py'})
 
 
 def code_of(source: str) -> str:
@@ -57,13 +63,19 @@ def code_of(source: str) -> str:
     return ast.dump(tree)
 
 
-def source_fingerprint() -> str:
+def source_fingerprint(training: bool = False) -> str:
     """Return a SHA-256 of the code of the simulator and the planner (cache keys).
 
     Cached evaluations keyed by it are recomputed after any change to the code that made
     them, subpackages (the actor's network, the engine's rules) included. Hashed is each
     module's :func:`code_of`, so a change to a comment or a docstring keeps the caches, and
     the modules under :data:`FINGERPRINT_SKIPS` are left out.
+
+    Args:
+        training: also hash the training code (``tmaml_planner.learning`` beyond
+            :data:`EVALUATED_LEARNING`): the key of a cached result that runs it (the
+            few-shot adaptation of a trained run). Without it the key of an evaluation of
+            a policy, which runs none of it.
     """
     import intersection_sim
     import tmaml_planner
@@ -73,6 +85,10 @@ def source_fingerprint() -> str:
         for path in sorted(root.rglob('*.py')):
             rel = path.relative_to(root)
             if rel.parts[0] in FINGERPRINT_SKIPS:
+                continue
+            if (not training and pkg is tmaml_planner and rel.parts[0] == TRAINING_PACKAGE
+                    and rel.as_posix().removeprefix(f'{TRAINING_PACKAGE}/')
+                    not in EVALUATED_LEARNING):
                 continue
             h.update(f'{pkg.__name__}/{rel.as_posix()}'.encode() + b'\0')
             h.update(code_of(path.read_text()).encode())

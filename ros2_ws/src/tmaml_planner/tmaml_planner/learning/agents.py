@@ -46,6 +46,7 @@ from torch import nn
 from torch.func import functional_call
 
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN
+from tmaml_planner.checkpoint import ALGORITHMS
 from tmaml_planner.learning.networks import Actor, Critic
 
 Params = dict[str, torch.Tensor]
@@ -746,10 +747,7 @@ class MetaIteration:
         return losses
 
 
-# ==== The algorithm names ===================================================================
-ALGORITHMS = ('ddpg', 't_ddpg', 't_maml_ddpg')
-"""The learned models: DDPG (k = 1), T-DDPG (k stacked frames) and T-MAML-DDPG."""
-
+# ==== The agent of each algorithm ===========================================================
 
 def make_agent(algorithm: str, state_dim: int, *, ddpg: DDPGConfig | None = None,
                maml: MAMLConfig | None = None, seed: int = 0,

@@ -31,9 +31,8 @@ from intersection_sim.reward import ACTION_MAX, ACTION_MIN, REWARDS
 from intersection_sim.scenario import ScenarioConfig
 from intersection_sim.state import Outcome
 from intersection_sim.tasks import EVAL_EPISODE_OFFSET, TrafficTask, task_set
-from tmaml_planner.checkpoint import load_checkpoint, make_metadata, save_checkpoint
+from tmaml_planner.checkpoint import ALGORITHMS, load_checkpoint, make_metadata, save_checkpoint
 from tmaml_planner.learning.agents import (
-    ALGORITHMS,
     MAMLDDPG,
     DDPGConfig,
     Exploration,
