@@ -15,6 +15,7 @@ import torch
 
 from intersection_sim.engine import SimConfig
 from intersection_sim.scenario import ScenarioConfig
+from intersection_sim.tasks import task_set
 from tmaml_planner.metrics import summarize
 from tmaml_planner.policies import ActorPolicy, RuleBasedPolicy, make_policy
 from tmaml_planner.rollout import (
@@ -26,6 +27,7 @@ from tmaml_planner.rollout import (
     BatchPolicy,
     Episode,
     run_episodes,
+    task_episodes,
 )
 from tmaml_planner.rule_based import GapAcceptanceConfig, GapAcceptancePolicy
 from tmaml_planner.safety_gate import SafetyGate
@@ -156,20 +158,44 @@ BANKS.update({f'validation-{name}': replace(BANKS[name], first_seed=VALIDATION_B
               for i, name in enumerate(STRESS_BANKS)})
 
 
+@dataclass(frozen=True)
+class TaskBank:
+    """The evaluation episodes of the first ``tasks`` tasks of a task set, ``episodes`` each.
+
+    The episodes the meta report evaluates a run on at K = 0 (``few_shot``: each task's
+    :meth:`~intersection_sim.tasks.TrafficTask.eval_episodes`), for a policy file: a held-out
+    set (``intersection_sim.tasks.HELD_OUT_SETS``: new driver populations, 5 vehicles,
+    layouts B and C) is traffic, or an intersection, the policy was not trained on.
+    """
+
+    set_name: str
+    tasks: int = 4
+    episodes: int = 200
+
+    def episodes_of(self) -> tuple[list[int], list[ScenarioConfig]]:
+        """Return the seeds and their scenario generators, task after task."""
+        return task_episodes([(t, j) for t in task_set(self.set_name, self.tasks)
+                              for j in t.eval_episodes(self.episodes)])
+
+
 def evaluate(policy_spec: str, seeds: Sequence[int], config: SimConfig | None = None,
-             chunk: int = 64, gate: SafetyGate | None = None) -> list[Episode]:
+             chunk: int = 64, gate: SafetyGate | None = None,
+             scenarios: Sequence[ScenarioConfig] | None = None) -> list[Episode]:
     """Run the policy deterministically on every seed, ``chunk`` episodes side by side.
 
     With ``gate``, every action goes through the safety gate first, as in the planner
-    node; each episode's ``vetoes`` counts the actions it changed.
+    node; each episode's ``vetoes`` counts the actions it changed. ``scenarios``: one
+    scenario generator per seed (the episodes of tasks, :class:`TaskBank`), in place of
+    ``config``'s.
     """
     policy = make_policy(policy_spec, threads=None)
     if isinstance(policy, RuleBasedPolicy):
-        return evaluate_rule(policy.config, seeds, config=config, chunk=chunk, gate=gate)
+        return evaluate_rule(policy.config, seeds, config=config, chunk=chunk, gate=gate,
+                             scenarios=scenarios)
     assert isinstance(policy, ActorPolicy)
     act = actor_policy(policy.actor)
     return run_banked(seeds, lambda n: act, policy.k, config, chunk, gate,
-                      stable_slots=policy.stable_slots)
+                      stable_slots=policy.stable_slots, scenarios=scenarios)
 
 
 def actor_policy(actor: torch.nn.Module) -> BatchPolicy:
@@ -183,7 +209,8 @@ def actor_policy(actor: torch.nn.Module) -> BatchPolicy:
 
 def evaluate_rule(params: GapAcceptanceConfig, seeds: Sequence[int],
                   config: SimConfig | None = None, chunk: int = 64,
-                  gate: SafetyGate | None = None) -> list[Episode]:
+                  gate: SafetyGate | None = None,
+                  scenarios: Sequence[ScenarioConfig] | None = None) -> list[Episode]:
     """Run the gap-acceptance rule with ``params`` on every seed, ``chunk`` side by side.
 
     The rule is stateful: each episode gets its own instance, so the episodes are those of
@@ -196,19 +223,23 @@ def evaluate_rule(params: GapAcceptanceConfig, seeds: Sequence[int],
             return np.array([rules[e].act(snaps[j]) for j, e in enumerate(snaps.episode_indices)])
         return act
 
-    return run_banked(seeds, make, 1, config, chunk, gate)
+    return run_banked(seeds, make, 1, config, chunk, gate, scenarios=scenarios)
 
 
 def run_banked(seeds: Sequence[int], make: Callable[[int], Callable[[np.ndarray, Any],
                                                                      np.ndarray]],
                k: int, config: SimConfig | None, chunk: int,
-               gate: SafetyGate | None, stable_slots: bool = False) -> list[Episode]:
+               gate: SafetyGate | None, stable_slots: bool = False,
+               scenarios: Sequence[ScenarioConfig] | None = None) -> list[Episode]:
     """Run ``seeds`` in chunks with the policy ``make(chunk size)``, gated if asked."""
+    if scenarios is not None and len(scenarios) != len(seeds):
+        raise ValueError(f'{len(scenarios)} scenario generators for {len(seeds)} seeds')
     out: list[Episode] = []
     for i in range(0, len(seeds), chunk):
         part = list(seeds[i:i + chunk])
         out += run_episodes(part, make(len(part)), k, config=config, stable_slots=stable_slots,
-                            gate=gate)
+                            gate=gate,
+                            scenarios=None if scenarios is None else scenarios[i:i + chunk])
     return out
 
 
