@@ -3,12 +3,18 @@
 Generated from commit 779e394 (the single-scenario ``IntersectionEnv`` of ``env.py``, before
 the engine merge of issue 7); ``tests/test_engine_reference.py`` checks that the engine
 reproduces every recorded value exactly. Run it again only to extend the bank, from a
-checkout of that commit::
+checkout of that commit, with numpy's SIMD kernels pinned to the x86-64 baseline
+(:data:`PINNED_NUMPY_KERNELS`: the last bits of sin, cos and others differ between the
+kernels numpy picks per CPU, AVX-512 ones included)::
 
-    git worktree add /tmp/ref 779e394 && python /tmp/ref/tests/data/make_engine_reference.py
+    git worktree add /tmp/ref 779e394
+    NPY_DISABLE_CPU_FEATURES="X86_V3 X86_V4 AVX512_ICL AVX512_SPR" \
+        python /tmp/ref/tests/data/make_engine_reference.py
 
 (this file did not exist at that commit: copy it there first; the docstrings were
-reworded after the JSON was written). The bank: ``SEEDS_PER_LAYOUT``
+reworded after the JSON was written). The JSON of 2026-12-23 was written so, on numpy
+2.4.6; the one before it had been written with the kernels of an AVX-512 machine and
+held on no other. The bank: ``SEEDS_PER_LAYOUT``
 seeds on each of the layouts A, B and C, each driven by every driver of ``DRIVERS``.
 """
 
@@ -32,6 +38,8 @@ from intersection_sim.state import TrafficSnapshot  # noqa: E402
 from tmaml_planner.rule_based import GapAcceptancePolicy  # noqa: E402
 
 OUT = Path(__file__).with_name('engine_reference.json')
+# NPY_DISABLE_CPU_FEATURES for the reference: numpy's x86-64 baseline kernels on every CPU.
+PINNED_NUMPY_KERNELS = 'X86_V3 X86_V4 AVX512_ICL AVX512_SPR'
 LAYOUTS = ('A', 'B', 'C')
 SEEDS_PER_LAYOUT = 40
 FIRST_SEED = 7000
@@ -108,6 +116,10 @@ def run(env_factory: Callable[[str], object], layout: str, seed: int, driver: st
 
 def main() -> None:
     """Run the bank on the single env of this checkout and write the JSON."""
+    import os
+    if os.environ.get('NPY_DISABLE_CPU_FEATURES') != PINNED_NUMPY_KERNELS:
+        raise SystemExit(f'run with NPY_DISABLE_CPU_FEATURES="{PINNED_NUMPY_KERNELS}" '
+                         f'(the kernels the reference is checked with)')
     from intersection_sim.env import IntersectionEnv, SimConfig
 
     def factory(layout: str) -> IntersectionEnv:
@@ -115,8 +127,9 @@ def main() -> None:
 
     episodes = [run(factory, *key) for key in bank()]
     outcomes = sorted({e['outcome'] for e in episodes})
-    OUT.write_text(json.dumps({'generated_from': '779e394', 'episodes': episodes},
-                              indent=1) + '\n')
+    OUT.write_text(json.dumps({'generated_from': '779e394', 'numpy': np.__version__,
+                               'numpy_kernels': 'x86-64 baseline',
+                               'episodes': episodes}, indent=1) + '\n')
     print(f'{len(episodes)} episodes, outcomes {outcomes} -> {OUT.name}')
 
 
