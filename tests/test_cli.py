@@ -174,6 +174,7 @@ def test_bench_help(name, capsys) -> None:
                                                ('tune_rule', 'TuneOptions'),
                                                ('gate_eval', 'GateEvalOptions'),
                                                ('tune_gate', 'TuneGateOptions'),
+                                               ('held_out_eval', 'HeldOutOptions'),
                                                ('maml_inner_step', 'DiagnoseOptions')])
 def test_other_script_help(name, options, capsys, monkeypatch) -> None:
     monkeypatch.syspath_prepend(str(ROOT / 'scripts'))      # ship_checkpoints imports experiments
