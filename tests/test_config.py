@@ -396,9 +396,13 @@ def test_planner_runs_each_policy_behind_the_gate_it_was_trained_behind(tmp_path
     path = tmp_path / 'gated.pt'
     write(0.25)
     warnings: list[str] = []
-    real = RcutilsLogger.warning
+    infos: list[str] = []
+    real, real_info = RcutilsLogger.warning, RcutilsLogger.info
     monkeypatch.setattr(RcutilsLogger, 'warning',
                         lambda self, msg, **kw: (warnings.append(msg), real(self, msg, **kw))[1])
+    monkeypatch.setattr(RcutilsLogger, 'info',
+                        lambda self, msg, **kw: (infos.append(msg),
+                                                 real_info(self, msg, **kw))[1])
     rclpy.init(args=['test_config', '--ros-args', '-p', f'policy:={path}',
                      '-p', 'gate_margin_before_s:=2'], domain_id=random.randint(1, 100))
     try:
@@ -414,6 +418,12 @@ def test_planner_runs_each_policy_behind_the_gate_it_was_trained_behind(tmp_path
             # Back to the gated actor, then its file rewritten with other margins.
             set_ok(node, 'policy', str(path))
             assert margins(node) == (0.25, 0.0)
+            # A margin set now is kept for the other policies; the log says it changes nothing.
+            set_ok(node, 'gate_margin_after_s', 1.25)
+            assert margins(node) == (0.25, 0.0)
+            assert infos[-1] == ('gate_margin_*_s set to 2 s / 1.25 s; the safety gate stays '
+                                 'on (margins 0.25 s / 0 s, as trained) (gate_as_trained)')
+            set_ok(node, 'gate_margin_after_s', 1.5)
             write(0.75)
             response = node._on_reload(Trigger.Request(), Trigger.Response())
             assert response.success and 'reloaded' in response.message

@@ -147,14 +147,24 @@ class PlannerNode(Node):
                 self.gate_on = prm.value
             elif prm.name == 'gate_as_trained':
                 self.gate_as_trained = prm.value
-        self._after_change(loaded is not None)
+        margins = {prm.name for prm in params} & {'gate_margin_before_s', 'gate_margin_after_s'}
+        self._after_change(loaded is not None, bool(margins))
         return SetParametersResult(successful=True)
 
-    def _after_change(self, switched: bool) -> None:
-        """Follow a parameter change or a reload: the gate it calls for, logged, and checked."""
+    def _after_change(self, switched: bool, margins_set: bool = False) -> None:
+        """Follow a parameter change or a reload: the gate it calls for, logged, and checked.
+
+        A margin set while the policy runs behind its training margins changes nothing
+        now; the log says so.
+        """
         changed = self._apply_gate()
         if changed:
             self.get_logger().info(f'safety gate {self._gate_text()}')
+        elif (margins_set and self.core.gate is not None and self.gate_as_trained
+              and getattr(self.core.policy, 'trained_gate', None) is not None):
+            self.get_logger().info(f'gate_margin_*_s set to {self.gate_config.margin_before:g} '
+                                   f's / {self.gate_config.margin_after:g} s; the safety gate '
+                                   f'stays {self._gate_text()} (gate_as_trained)')
         if changed or switched:
             self._warn_if_not_as_trained()
 
