@@ -9,9 +9,9 @@ Both the one-slot ``IntersectionEnv`` and a multi-slot batch must match bit for 
 Bit for bit holds for one set of floating-point kernels: numpy picks its SIMD kernels by
 the CPU (AVX-512 ones for sin, cos and others where the CPU has them), and their last bits
 differ (a reference recorded on an earlier machine failed on an AVX2 one on every trace,
-never on an outcome). The reference was recorded, and the engine is run here, in a process with numpy's
-kernels pinned to the x86-64 baseline (:data:`PINNED`), so the check is the same on every
-x86-64 machine; elsewhere it is skipped.
+never on an outcome). The reference was recorded, and the engine is run here, in a
+process with numpy's kernels pinned to the x86-64 baseline (:data:`PINNED`), so the check
+is the same on every x86-64 machine; elsewhere it is skipped.
 """
 
 import hashlib

@@ -14,8 +14,9 @@ kernels numpy picks per CPU, AVX-512 ones included)::
 (this file did not exist at that commit: copy it there first; the docstrings were
 reworded after the JSON was written). The JSON of 2026-12-23 was written so, on numpy
 2.4.6; the one before it, written unpinned on an earlier machine, failed on an AVX2 one on
-every trace (likely that machine's AVX-512 kernels; its CPU is not on record). The bank: ``SEEDS_PER_LAYOUT``
-seeds on each of the layouts A, B and C, each driven by every driver of ``DRIVERS``.
+every trace (likely that machine's AVX-512 kernels; its CPU is not on record). The bank:
+``SEEDS_PER_LAYOUT`` seeds on each of the layouts A, B and C, each driven by every driver
+of ``DRIVERS``.
 """
 
 from __future__ import annotations
