@@ -176,13 +176,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     text = markdown(results)
     print(text)
     if args.write:
-        out = args.out()
-        out.mkdir(parents=True, exist_ok=True)
-        (out / 'results.json').write_text(json.dumps(results, indent=2) + '\n')
-        (out / 'results.md').write_text(text)
-        md = out / 'results.md'
-        print(md.relative_to(ROOT) if md.is_relative_to(ROOT) else md)
+        write_results(args.out(), results, text)
     return 0
+
+
+def write_results(out: Path, results: dict[str, Any], text: str) -> None:
+    """Write ``results.json`` and ``results.md`` (``text``) to ``out``; print the .md path."""
+    out.mkdir(parents=True, exist_ok=True)
+    (out / 'results.json').write_text(json.dumps(results, indent=2) + '\n')
+    (out / 'results.md').write_text(text)
+    md = out / 'results.md'
+    print(md.relative_to(ROOT) if md.is_relative_to(ROOT) else md)
 
 
 if __name__ == '__main__':

@@ -157,11 +157,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     text = markdown(results)
     print(text)
     if args.write:
-        OUT.mkdir(parents=True, exist_ok=True)
-        (OUT / 'results.json').write_text(json.dumps(results, indent=2) + '\n')
-        (OUT / 'results.md').write_text(text)
-        md = OUT / 'results.md'
-        print(md.relative_to(ROOT) if md.is_relative_to(ROOT) else md)
+        gate_eval.write_results(OUT, results, text)
     return 0
 
 
