@@ -67,6 +67,8 @@ RESULTS = ROOT / 'docs' / 'results'
 # taken from train_state.pt (few_shot.export_networks, about 0.7 MB), for diagnoses such as
 # scripts/critic_gap.py. policy.pt last: a folder holding one is a finished run.
 ARCHIVE_FILES = ('config.json', 'progress.csv', 'tests.csv', 'networks.pt', 'policy.pt')
+# The presets whose finished runs are archived (and may be shared: :func:`same_run_archive`).
+ARCHIVED_PRESETS = ('full', 'cleanrl', 'learning', 'meta')
 # Resources a Ray task asks for. A training run is one process with one torch thread
 # (TrainConfig.torch_threads, 1 by default; a run overriding torch_threads asks for as many
 # CPUs); an evaluation of one policy on one bank is one process with one thread too.
@@ -501,6 +503,26 @@ def _copy_run(src: Path, dst: Path) -> None:
         os.replace(tmp, dst / name)
 
 
+def same_run_archive(preset: str, run: Run) -> Path | None:
+    """Return another preset's archive of this very run, or None.
+
+    A run's name spells its algorithm, its overrides and its seed, so a finished run of the
+    same name archived by another preset that trains the same way (populations, or one run
+    per task: :attr:`Preset.population`) is the same configuration and seed, and a
+    population member's result does not depend on the other members
+    (tests/test_population.py). The ``cleanrl`` grid's T-DDPG seeds 0-2, for one, are the
+    ``learning`` grid's T-DDPG baseline.
+    """
+    population = make_preset(preset).population
+    for other in ARCHIVED_PRESETS:
+        if other == preset or make_preset(other).population != population:
+            continue
+        kept = archive_dir(other, run)
+        if (kept / 'policy.pt').exists():
+            return kept
+    return None
+
+
 def sync_archive(preset: str, runs: Sequence[Run]) -> tuple[list[str], list[str]]:
     """Keep finished runs both in runs/ and in the archive; return (archived, restored).
 
@@ -509,11 +531,18 @@ def sync_archive(preset: str, runs: Sequence[Run]) -> tuple[list[str], list[str]
     train_state.pt has (archived before networks.pt was). A run finished only in the
     archive is restored into its run folder (over the logs of an unfinished run of the same
     name there), so that a fresh checkout reports it, and train skips it, without training
-    it again.
+    it again. A run finished nowhere in this preset but archived by another
+    (:func:`same_run_archive`) is copied into this preset's archive and run folder (git
+    stores the identical files once).
     """
-    archived, restored = [], []
+    archived, restored, shared = [], [], []
     for run in runs:
         work, kept = run_dir(preset, run), archive_dir(preset, run)
+        if not (work / 'policy.pt').exists() and not (kept / 'policy.pt').exists():
+            other = same_run_archive(preset, run)
+            if other is not None:
+                _copy_run(other, kept)
+                shared.append(f'{run.name} from {_shown(other.parent.parent)}')
         if (work / 'policy.pt').exists():
             if not (kept / 'policy.pt').exists() or \
                     (kept / 'policy.pt').read_bytes() != (work / 'policy.pt').read_bytes() or \
@@ -523,6 +552,8 @@ def sync_archive(preset: str, runs: Sequence[Run]) -> tuple[list[str], list[str]
         elif (kept / 'policy.pt').exists():
             _copy_run(kept, work)
             restored.append(run.name)
+    for line in shared:
+        print(f'[archive] the same run archived by another preset: {line}', flush=True)
     if archived or restored:
         print(f'[archive] {len(archived)} finished runs archived in '
               f'{_shown(RESULTS / preset / "runs")}, {len(restored)} restored from it into '
@@ -536,11 +567,16 @@ def _shown(path: Path) -> str:
 
 
 def finished_dir(preset: str, run: Run) -> Path:
-    """Return the folder to read a run from: its run folder, else its finished archive."""
+    """Return the folder to read a run from: its run folder, else its finished archive.
+
+    Else another preset's archive of the same run (:func:`same_run_archive`), where one is.
+    """
     work = run_dir(preset, run)
-    if not (work / 'policy.pt').exists() and (archive_dir(preset, run) / 'policy.pt').exists():
+    if (work / 'policy.pt').exists():
+        return work
+    if (archive_dir(preset, run) / 'policy.pt').exists():
         return archive_dir(preset, run)
-    return work
+    return same_run_archive(preset, run) or work
 
 
 def _interrupt(signum: int, frame: Any) -> None:

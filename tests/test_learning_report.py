@@ -354,6 +354,36 @@ def test_finished_runs_are_archived_and_a_fresh_checkout_restores_them(
     assert not (d / 'train_state.pt').exists()
 
 
+def test_a_run_archived_by_another_preset_is_not_trained_again(
+        ex, tmp_path, monkeypatch, capsys):
+    """The cleanrl grid's T-DDPG seed 0 is the learning grid's: shared, not retrained."""
+    monkeypatch.setattr(ex, 'RUNS', tmp_path / 'runs')
+    monkeypatch.setattr(ex, 'RESULTS', tmp_path / 'results')
+    cleanrl = [r for r in ex.make_preset('cleanrl').runs if r.label == 'T-DDPG']
+    learning = {r.name: r for r in ex.make_preset('learning').runs}
+    shared = [r for r in cleanrl if r.name in learning]
+    assert [r.seed for r in shared] == [0, 1, 2]      # same configuration, same names
+    kept = ex.archive_dir('learning', learning[shared[0].name])
+    kept.mkdir(parents=True)
+    for name in ex.ARCHIVE_FILES:
+        (kept / name).write_text(f'{name} of the learning run')
+    # Status reads it in place, writing nothing.
+    rows = {r['run']: r for r in ex.run_status('cleanrl')}
+    assert rows[shared[0].name]['trained'] and not rows[shared[1].name]['trained']
+    assert not (tmp_path / 'results' / 'cleanrl').exists()
+    # A run of another preset that trains one run per task is not the same run.
+    full = ex.archive_dir('full', cleanrl[4])
+    full.mkdir(parents=True)
+    (full / 'policy.pt').write_text('single trainer')
+    assert ex.same_run_archive('cleanrl', cleanrl[4]) is None
+    assert ex.sync_archive('cleanrl', cleanrl) == ([], [shared[0].name])
+    out = capsys.readouterr().out
+    assert f'the same run archived by another preset: {shared[0].name} from ' in out
+    for folder in (ex.archive_dir('cleanrl', shared[0]), ex.run_dir('cleanrl', shared[0])):
+        assert (folder / 'policy.pt').read_text() == 'policy.pt of the learning run'
+    assert not ex.run_dir('cleanrl', cleanrl[4]).exists()
+    assert ex.sync_archive('cleanrl', cleanrl) == ([], [])      # nothing new
+
 def test_a_grid_archives_each_task_as_it_finishes(ex, tmp_path, capsys):
     """train_grid calls back with the runs of each task that ended without a failure."""
     runs = [r for r in ex.make_preset('learning').runs if r.label == 'T-DDPG +TD3']
