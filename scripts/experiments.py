@@ -1022,6 +1022,10 @@ def cmd_report(preset_name: str, session: RaySession,
         results['ablation'] = learning_deltas(
             evals, max(preset.bank_sizes), gated_comparison_evals(preset_name, trained, session))
         results['targets'] = learning_targets(RUNS / preset_name, trained, session)
+    base = RESULTS / RATIO_BASE / 'results.json'
+    if preset_name == 'cleanrl' and base.exists():
+        results['ratio_base'] = RATIO_BASE
+        results['ratio'] = ratio_comparison(table, learning, json.loads(base.read_text()))
     if preset_name.startswith('meta'):
         few = few_shot_report(preset_name, preset, session, trained, out)
         results['few_shot'] = few
@@ -1196,6 +1200,88 @@ def diff_ci(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float
     t = T975.get(max(1, math.floor(df)), 1.96)
     return d, d - t * se, d + t * se
 
+
+
+def summary_diff(a: Sequence[float], na: int, b: Sequence[float], nb: int
+                 ) -> tuple[float, float, float]:
+    """Return :func:`diff_ci` of two samples known only by (mean, lo, hi) of :func:`mean_ci`.
+
+    A t-interval over n seeds is mean +/- t(n - 1) sd / sqrt(n), so each side's squared
+    standard error is ((hi - mean) / t(n - 1))^2: the Welch interval of the raw seeds,
+    whose values a committed summary no longer holds.
+    """
+    d = float(b[0] - a[0])
+    if na < 2 or nb < 2:
+        return d, d, d
+    vx = ((a[2] - a[0]) / T975.get(na - 1, 1.96)) ** 2
+    vy = ((b[2] - b[0]) / T975.get(nb - 1, 1.96)) ** 2
+    if vx + vy == 0.0:
+        return d, d, d
+    df = (vx + vy) ** 2 / (vx ** 2 / (na - 1) + vy ** 2 / (nb - 1))
+    t = T975.get(max(1, math.floor(df)), 1.96)
+    se = math.sqrt(vx + vy)
+    return d, d - t * se, d + t * se
+
+
+# Issue 9, item 5: what the update ratio changes. The ``cleanrl`` report sets its rows
+# against the ``full`` preset's (0.25 updates per step) committed results of the same label.
+RATIO_BASE = 'full'
+RATIO_KEYS = ('pass_rate', 'collision_rate', 'timeout_rate', 'mean_time_to_pass_s')
+# Not the training wall time: a population member's is its whole population's.
+RATIO_LEARNING_KEYS = ('early_test_return', 'final_test_return', 'env_steps')
+
+
+def ratio_comparison(table: Sequence[dict[str, Any]], learning: dict[str, Any],
+                     base: dict[str, Any]) -> list[dict[str, Any]]:
+    """Per label of both reports, this report minus ``base`` (results.json of another preset).
+
+    On the largest bank both have: the seed mean of each side and their difference with a
+    Welch interval (:func:`summary_diff`), for :data:`RATIO_KEYS` and the learning curves'
+    :data:`RATIO_LEARNING_KEYS`. Labels only one report has are left out.
+    """
+    bank_n = max((r['bank'] for r in base['table']), default=None)
+    theirs = {r['policy']: r for r in base['table'] if r['bank'] == bank_n}
+    rows = []
+    for r in table:
+        other = theirs.get(r['policy'])
+        if r['bank'] != bank_n or other is None or r['policy'] not in learning:
+            continue
+        row: dict[str, Any] = {'policy': r['policy'], 'bank': bank_n,
+                               'seeds': [other['seeds'], r['seeds']]}
+        pairs = [(k, other.get(k), r.get(k), other['seeds'], r['seeds']) for k in RATIO_KEYS]
+        mine, old = learning[r['policy']], base['learning'].get(r['policy'], {})
+        pairs += [(k, old.get(k), mine.get(k), len(old.get('convergence_test_index', ())),
+                   len(mine['convergence_test_index'])) for k in RATIO_LEARNING_KEYS]
+        for key, x, y, nx, ny in pairs:
+            row[key] = None if x is None or y is None else {
+                'base': x[0], 'this': y[0], 'delta': summary_diff(x, nx, y, ny)}
+        rows.append(row)
+    return rows
+
+
+def ratio_markdown(rows: Sequence[dict[str, Any]], base: str) -> list[str]:
+    """Render :func:`ratio_comparison` as a Markdown table."""
+    if not rows:
+        return []
+    lines = ['', f'What the update ratio changes: this preset minus `{base}` (0.25 updates per '
+             f'step), seed means, Welch 95 % intervals, {rows[0]["bank"]} bank and test curve:',
+             '', '| model | seeds | pass % | collision % | timeout % | time to pass (s) | '
+             'early test return | final test return | environment steps |',
+             '|---|---|---|---|---|---|---|---|---|']
+    for r in rows:
+        cells = []
+        for key in (*RATIO_KEYS, *RATIO_LEARNING_KEYS):
+            v, pct = r.get(key), key.endswith('_rate')
+            if v is None:
+                cells.append('-')
+                continue
+            f = 100.0 if pct else 1.0
+            d = v['delta']
+            cells.append(f'{f * v["base"]:.1f} to {f * v["this"]:.1f}: '
+                         f'{f * d[0]:+.1f} [{f * d[1]:+.1f}, {f * d[2]:+.1f}]')
+        lines.append(f'| {r["policy"]} | {r["seeds"][0]} / {r["seeds"][1]} | '
+                     + ' | '.join(cells) + ' |')
+    return lines
 
 # Issue 10, items 3, 5 and 6: what the learning grid's report measures, fixed before any of
 # its runs was trained. The best learned policy is the run closest to the ungated target on
@@ -1852,6 +1938,8 @@ def markdown(results: dict[str, Any]) -> str:
         lines += ['', f'T-MAML-DDPG vs T-DDPG early test return: '
                   f'{100 * gain["vs_baseline"]:+.1f} % relative to T-DDPG, '
                   f'{100 * gain["paper"]:.1f} % by the paper\'s formula.']
+    if 'ratio' in results:
+        lines += ratio_markdown(results['ratio'], results['ratio_base'])
     if 'few_shot' in results:
         lines += few_shot_markdown(results)
     if 'targets' in results:

@@ -32,6 +32,44 @@ def test_welch_interval_by_hand(ex):
     assert ex.diff_ci([1.0, 1.0], [3.0, 3.0]) == (2.0, 2.0, 2.0)
 
 
+def test_a_welch_interval_from_two_summaries_equals_the_one_from_the_seeds(ex):
+    """summary_diff on mean_ci summaries gives diff_ci of the raw seed values."""
+    a, b = [0.81, 0.90, 0.95, 0.88, 0.93], [0.97, 0.99, 0.92]
+    got = ex.summary_diff(ex.mean_ci(a), len(a), ex.mean_ci(b), len(b))
+    assert got == pytest.approx(ex.diff_ci(a, b), abs=1e-12)
+    assert ex.summary_diff(ex.mean_ci([0.5]), 1, ex.mean_ci(b), 3)[1] == \
+        pytest.approx(sum(b) / 3 - 0.5)
+
+
+def test_the_cleanrl_report_sets_each_model_against_the_paper_era_ratio(ex):
+    """ratio_comparison: per label of both reports, largest bank, Welch deltas."""
+    def row(policy, bank, seeds, passes):
+        return {'policy': policy, 'bank': bank, 'seeds': len(seeds),
+                'pass_rate': ex.mean_ci(seeds), 'collision_rate': ex.mean_ci([0.0] * len(seeds)),
+                'timeout_rate': ex.mean_ci([1 - p for p in seeds]),
+                'mean_time_to_pass_s': ex.mean_ci([10.0 + p for p in passes])}
+
+    def curve(early):
+        return {'early_test_return': ex.mean_ci(early), 'final_test_return': ex.mean_ci(early),
+                'env_steps': ex.mean_ci(early), 'convergence_test_index': [1] * len(early)}
+    old_p, new_p = [0.80, 0.90, 0.85], [0.95, 0.97]
+    base = {'table': [row('T-DDPG', 100, old_p, old_p), row('T-DDPG', 1000, old_p, old_p),
+                      row('DDPG', 1000, old_p, old_p)],
+            'learning': {'T-DDPG': curve([-300.0, -320.0, -340.0]), 'DDPG': curve([-1.0])}}
+    table = [row('T-DDPG', 100, [0.1, 0.2], [0.1, 0.2]), row('T-DDPG', 1000, new_p, new_p),
+             row('Rule-based', 1000, [0.98], [0.98])]
+    got = ex.ratio_comparison(table, {'T-DDPG': curve([-200.0, -210.0])}, base)
+    assert [r['policy'] for r in got] == ['T-DDPG']     # DDPG: not in this report; rules: no curve
+    r = got[0]
+    assert r['bank'] == 1000 and r['seeds'] == [3, 2]
+    assert r['pass_rate']['base'] == pytest.approx(0.85)
+    assert r['pass_rate']['delta'] == pytest.approx(ex.diff_ci(old_p, new_p))
+    assert r['early_test_return']['delta'] == pytest.approx(
+        ex.diff_ci([-300.0, -320.0, -340.0], [-200.0, -210.0]))
+    text = '\n'.join(ex.ratio_markdown(got, 'full'))
+    assert '| T-DDPG | 3 / 2 | 85.0 to 96.0: +11.0 [' in text
+
+
 def test_selection_prefers_collisions_then_passes_then_time(ex):
     def s(p, c, t):
         return {'pass_rate': p, 'collision_rate': c, 'mean_time_to_pass_s': t}
