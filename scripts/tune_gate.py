@@ -47,6 +47,9 @@ import tyro
 ROOT = Path(__file__).resolve().parents[1]
 _SRC = ROOT / 'ros2_ws' / 'src'
 sys.path[:0] = [str(_SRC / 'intersection_sim'), str(_SRC / 'tmaml_planner')]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import gate_eval  # noqa: E402  (the results writer)
 
 from tmaml_planner.evaluation import (  # noqa: E402
     BANKS,
@@ -217,10 +220,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     text = markdown(results)
     print(text)
     if args.write:
-        OUT.mkdir(parents=True, exist_ok=True)
-        (OUT / 'results.json').write_text(json.dumps(results, indent=2) + '\n')
-        (OUT / 'results.md').write_text(text)
-        print((OUT / 'results.md').relative_to(ROOT))
+        gate_eval.write_results(OUT, results, text)
     return 0 if results['chosen'] is not None else 1
 
 
