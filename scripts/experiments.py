@@ -73,6 +73,11 @@ ARCHIVED_PRESETS = ('full', 'cleanrl', 'learning', 'meta')
 # (TrainConfig.torch_threads, 1 by default; a run overriding torch_threads asks for as many
 # CPUs); an evaluation of one policy on one bank is one process with one thread too.
 RULES = (('Rule-based', 'rule_based'), ('Rule-based (tuned)', 'rule_tuned'))
+# Issue 10, item 4: Stable-Baselines3's TD3 and DDPG (scripts/sb3_peer.py, CleanRL's ratio and
+# warm-up as ours), their policies kept in PEERS/<algo>-k<k>-s<seed>/policy.pt by
+# ``sb3_peer.py eval``; rows of the tables of the presets trained at CleanRL's ratio.
+PEERS = RESULTS / 'sb3'
+PEER_PRESETS = ('cleanrl', 'learning')
 TRAIN_TASK_CPUS = 1
 EVAL_TASK_CPUS = 1
 T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306,
@@ -996,6 +1001,10 @@ def cmd_report(preset_name: str, session: RaySession,
     # validation bank (scripts/tune_rule.py).
     jobs += [EvalJob(label, spec, tuple(seeds), RUNS / preset_name / f'{spec}_{n}.json')
              for label, spec in RULES for n, seeds in banks.items()]
+    jobs += [EvalJob(label, str(policy), tuple(seeds),
+                     RUNS / preset_name / 'sb3' / policy.parent.name / f'eval_{n}.json')
+             for label, policy in peer_runs(preset_name, preset.episodes)
+             for n, seeds in banks.items()]
     # In the grid's order: per label and bank, the seeds' summaries as before.
     for job, s in zip(jobs, evaluate_jobs(jobs, session), strict=True):
         evals.setdefault(job.label, {}).setdefault(len(job.seeds), []).append(s)
@@ -1037,6 +1046,27 @@ def cmd_report(preset_name: str, session: RaySession,
     print(markdown(results))
     print(out / 'results.json')
     return results
+
+
+def peer_runs(preset_name: str, episodes: int) -> list[tuple[str, Path]]:
+    """Return (label, policy.pt) of the SB3 runs kept in :data:`PEERS`, for a report.
+
+    For the :data:`PEER_PRESETS` only, and only runs of the preset's episode budget (their
+    checkpoint's metadata), in (algorithm, k, seed) order; the label is the algorithm and
+    k, e.g. ``SB3 TD3, k = 4``, so each algorithm's seeds make one row.
+    """
+    if preset_name not in PEER_PRESETS:
+        return []
+    from tmaml_planner.policies import ActorPolicy
+    found = []
+    for policy in PEERS.glob('*/policy.pt'):
+        meta = ActorPolicy(policy).metadata
+        if meta.get('peer') != 'stable-baselines3' or meta.get('episodes') != episodes:
+            continue
+        algo = str(meta['name']).removeprefix('sb3_')
+        found.append(((algo, int(meta['k']), int(meta['seed'])),
+                      f'SB3 {algo.upper()}, k = {meta["k"]}', policy))
+    return [(label, policy) for _, label, policy in sorted(found)]
 
 
 def remove_stale_figures(out: Path, figures: Sequence[str]) -> list[str]:

@@ -21,6 +21,8 @@ and ``experiments.py`` run it as they run ours; ``eval`` scores it on the test b
 from __future__ import annotations
 
 import json
+import os
+import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -82,7 +84,9 @@ class Eval:
     Attributes:
         policy: a policy.pt written by ``train``.
         banks: bank sizes to run (1000: seeds 600000-, 3000: seeds 900000-).
-        record: also write docs/results/sb3/<run folder>.json (the README's figures).
+        record: also write docs/results/sb3/<run folder>.json (the README's figures) and
+            keep the policy in git as docs/results/sb3/<run folder>/policy.pt, where the
+            ``cleanrl`` and ``learning`` reports find it (their SB3 rows).
     """
 
     policy: tyro.conf.Positional[Path]
@@ -144,7 +148,9 @@ def score(args: Eval) -> dict[str, object]:
     """Evaluate on the banks; print and write ``eval.json`` beside the policy.
 
     With ``record``, the same into ``docs/results/sb3/<run folder>.json``, with the run's
-    metadata (seed, episodes, steps, training wall time).
+    metadata (seed, episodes, steps, training wall time), and the policy into
+    ``docs/results/sb3/<run folder>/policy.pt`` (written under a temporary name, then
+    renamed): ``runs/`` does not outlive the machine, the archive does.
     """
     firsts = {1000: FINAL_BANK_1000_SEED, 3000: FINAL_BANK_3000_SEED}
     results = {}
@@ -163,7 +169,12 @@ def score(args: Eval) -> dict[str, object]:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps({'run': {k: meta.get(k) for k in keep}, 'banks': results},
                                   indent=2) + '\n')
-        print(out)
+        kept = RESULTS / args.policy.parent.name / 'policy.pt'
+        kept.parent.mkdir(exist_ok=True)
+        tmp = kept.with_name('.policy.pt.tmp')
+        shutil.copyfile(args.policy, tmp)
+        os.replace(tmp, kept)
+        print(out, kept, sep='\n')
     return results
 
 

@@ -73,12 +73,14 @@ def test_scenarios_come_from_the_given_seeds_in_order_or_from_resets_seed():
 
 
 @pytest.mark.parametrize('algo,k', [('td3', 4), ('ddpg', 1)])
-def test_sb3_trains_on_it_and_its_actor_is_a_planner_checkpoint(tmp_path, algo, k):
+def test_sb3_trains_on_it_and_its_actor_is_a_planner_checkpoint(tmp_path, monkeypatch,
+                                                                 algo, k):
     peer = _script('sb3_peer')
+    out = tmp_path / f'{algo}-k{k}-s1'
     path = peer.train(peer.Train(algo=algo, seed=1, episodes=2, k=k, learning_starts=150,
-                                 hidden=(32, 32), out=tmp_path))
+                                 hidden=(32, 32), out=out))
     from stable_baselines3 import DDPG, TD3
-    model = (TD3 if algo == 'td3' else DDPG).load(tmp_path / 'model.zip', device='cpu')
+    model = (TD3 if algo == 'td3' else DDPG).load(out / 'model.zip', device='cpu')
     assert model.num_timesteps > 150            # it learned after the random steps
     policy = ActorPolicy(path)
     assert (policy.k, policy.name, policy.metadata['peer']) == (k, f'sb3_{algo}',
@@ -90,3 +92,14 @@ def test_sb3_trains_on_it_and_its_actor_is_a_planner_checkpoint(tmp_path, algo, 
     assert np.ptp(ours) > 0                      # not a constant: the comparison means something
     with pytest.raises(SystemExit, match='not a test bank'):
         peer.score(peer.Eval(policy=path, banks=(5,), record=False))
+    # Recorded, the policy is kept in the results folder, where the reports at CleanRL's
+    # ratio find it: one row per algorithm and k, for runs of their episode budget.
+    ex = load_script('experiments', 'script_experiments_peer')
+    monkeypatch.setattr(peer, 'RESULTS', tmp_path / 'results')
+    monkeypatch.setattr(ex, 'PEERS', tmp_path / 'results')
+    peer.score(peer.Eval(policy=path, banks=(), record=True))
+    kept = tmp_path / 'results' / out.name / 'policy.pt'
+    assert kept.read_bytes() == path.read_bytes()
+    assert ex.peer_runs('learning', 2) == [(f'SB3 {algo.upper()}, k = {k}', kept)]
+    assert ex.peer_runs('cleanrl', 2000) == []          # another budget
+    assert ex.peer_runs('full', 2) == []                # the paper-era ratio: no peer rows
