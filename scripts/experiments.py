@@ -997,6 +997,10 @@ def cmd_report(preset_name: str, session: RaySession,
         curves.setdefault(run.label, []).append(read_tests(d / 'tests.csv'))
         jobs += [EvalJob(run.label, str(d / 'policy.pt'), tuple(seeds), d / f'eval_{n}.json')
                  for n, seeds in banks.items()]
+    if len(missing) == len(preset.runs):
+        raise SystemExit(f'no run of --preset {preset_name} is trained, so there is nothing to '
+                         f'report: {_shown(out)} is left as it is (run `experiments.py train '
+                         f'--preset {preset_name}` first)')
     # Both rules in every table: Autoware's margins and the parameters tuned on the
     # validation bank (scripts/tune_rule.py).
     jobs += [EvalJob(label, spec, tuple(seeds), RUNS / preset_name / f'{spec}_{n}.json')
@@ -1031,6 +1035,8 @@ def cmd_report(preset_name: str, session: RaySession,
         results['ablation'] = learning_deltas(
             evals, max(preset.bank_sizes), gated_comparison_evals(preset_name, trained, session))
         results['targets'] = learning_targets(RUNS / preset_name, trained, session)
+    if preset_name in ('full', 'cleanrl'):
+        results['claims'] = protocol_claims(table, learning)
     base = RESULTS / RATIO_BASE / 'results.json'
     if preset_name == 'cleanrl' and base.exists():
         results['ratio_base'] = RATIO_BASE
@@ -1915,6 +1921,118 @@ def meta_claims(few: dict[str, Any], learning: dict[str, Any]) -> list[dict[str,
     return claims
 
 
+
+PAPER_TDDPG_PASS = 0.92     # the paper's T-DDPG pass rate
+PAPER_EARLY_GAIN = 0.667    # the paper's T-MAML-DDPG early-test gain over T-DDPG (its formula)
+
+
+def protocol_claims(table: Sequence[dict[str, Any]],
+                    learning: dict[str, Any]) -> list[dict[str, Any]]:
+    """Return the paper's claims that the protocol grid measures, with verdicts.
+
+    For the ``full`` and ``cleanrl`` reports. Differences of two models are seed means with
+    a Welch 95 % interval (:func:`summary_diff`); against a rule (one deterministic
+    evaluation) or the paper's figure, the model's t-interval shifted by that value. A
+    claim holds when the interval lies above zero, is contradicted below zero, and is "not
+    shown" otherwise; the paper's 92 % is "matched" when its interval holds it. Rates on the
+    largest bank, except the 92 % (the paper's bank of 100, ours). A claim on a model with
+    fewer than :data:`MIN_CLAIM_SEEDS` seeds gets no verdict.
+    """
+    big = max((r['bank'] for r in table), default=None)
+    rows = {(r['policy'], r['bank']): r for r in table}
+    claims: list[dict[str, Any]] = []
+
+    def seeds(label: str) -> int:
+        return len(learning.get(label, {}).get('convergence_test_index', ()))
+
+    def add(claim: str, labels: Sequence[str], diff: Any, measure: str,
+            level: bool = False, at_most: bool = False) -> None:
+        short = [f'{x} {seeds(x)}' for x in labels if seeds(x) < MIN_CLAIM_SEEDS]
+        if short or diff is None:
+            verdict = (f'not measured (fewer than {MIN_CLAIM_SEEDS} seeds: '
+                       f'{", ".join(short)})')
+        elif level:
+            verdict = ('holds' if diff[1] > 0 else 'contradicted' if diff[2] < 0
+                       else 'matched')
+        elif at_most:       # "no more than": the interval at or below zero
+            verdict = 'contradicted' if diff[1] > 0 else 'holds' if diff[2] <= 0 \
+                else 'not shown'
+        else:
+            verdict = 'holds' if diff[1] > 0 else 'contradicted' if diff[2] < 0 \
+                else 'not shown'
+        claims.append({'claim': claim, 'verdict': verdict,
+                       'difference': None if diff is None else list(diff),
+                       'measure': measure})
+
+    def shifted(ci: Sequence[float] | None, by: float, sign: float = 1.0
+                ) -> tuple[float, float, float] | None:
+        if ci is None:
+            return None
+        lo, hi = sorted((sign * (ci[1] - by), sign * (ci[2] - by)))
+        return sign * (ci[0] - by), lo, hi
+
+    def between(a: str, b: str, key: str, bank: int | None = None
+                ) -> tuple[float, float, float] | None:
+        """Return ``a`` minus ``b``: a table key on ``bank``, else a learning statistic."""
+        if bank is None:
+            x, y = learning.get(a, {}).get(key), learning.get(b, {}).get(key)
+        else:
+            x = rows.get((a, bank), {}).get(key)
+            y = rows.get((b, bank), {}).get(key)
+        if x is None or y is None:
+            return None
+        return summary_diff(y, seeds(b), x, seeds(a))
+
+    t, m, d = 'T-DDPG', 'T-MAML-DDPG', 'DDPG'
+    small = min((r['bank'] for r in table), default=None)
+    add(f"T-DDPG reaches the paper's {100 * PAPER_TDDPG_PASS:.0f} % pass rate ({small} bank)",
+        [t], shifted(rows.get((t, small), {}).get('pass_rate'), PAPER_TDDPG_PASS),
+        f'pass rate minus {PAPER_TDDPG_PASS}', level=True)
+    add('T-DDPG passes more than DDPG (Fig. 1)', [t, d], between(t, d, 'pass_rate', big),
+        f'pass rate, T-DDPG minus DDPG, {big} bank')
+    add('T-DDPG learns faster than DDPG (Fig. 1)', [t, d],
+        between(t, d, 'early_test_return'), 'early test return, T-DDPG minus DDPG')
+    add('T-DDPG ends higher than DDPG (Fig. 1)', [t, d], between(t, d, 'final_test_return'),
+        'final test return, T-DDPG minus DDPG')
+    add('T-MAML-DDPG passes at least as much as T-DDPG at the end', [m, t],
+        between(m, t, 'pass_rate', big), f'pass rate, T-MAML-DDPG minus T-DDPG, {big} bank')
+    gain = learning.get('maml_vs_tddpg_early')
+    add(f'T-MAML-DDPG learns faster than T-DDPG (Fig. 6; the paper: '
+        f'{100 * PAPER_EARLY_GAIN:.1f} %)', [m, t], between(m, t, 'early_test_return'),
+        'early test return, T-MAML-DDPG minus T-DDPG'
+        + (f' ({100 * gain["paper"]:.1f} % by the paper\'s formula, '
+           f'{100 * gain["vs_baseline"]:+.1f} % relative to T-DDPG)' if gain else ''))
+    add('T-MAML-DDPG ends at least as high as T-DDPG', [m, t],
+        between(m, t, 'final_test_return'), 'final test return, T-MAML-DDPG minus T-DDPG')
+    add('second order matters (T-MAML-DDPG against first order)', [m, f'{m} first order'],
+        between(m, f'{m} first order', 'pass_rate', big),
+        f'pass rate, second minus first order, {big} bank')
+    for rule in ('Rule-based', 'Rule-based (tuned)'):
+        r = rows.get((rule, big))
+        if r is None:
+            continue
+        for label in (t, m):
+            mine = rows.get((label, big), {})
+            add(f'{label} passes faster than the {rule.lower()} baseline', [label],
+                shifted(mine.get('mean_time_to_pass_s'), r['mean_time_to_pass_s'][0], -1.0),
+                f'time to pass (s), the rule minus {label}, {big} bank')
+            add(f'{label} collides no more than the {rule.lower()} baseline', [label],
+                shifted(mine.get('collision_rate'), r['collision_rate'][0]),
+                f'collision rate, {label} minus the rule, {big} bank', at_most=True)
+    return claims
+
+
+def claims_markdown(claims: Sequence[dict[str, Any]]) -> list[str]:
+    """Render claims (:func:`protocol_claims`, :func:`meta_claims`) as a Markdown table."""
+    lines = ['', '| claim | verdict | difference (mean, 95 % interval) | measure |',
+             '|---|---|---|---|']
+    for c in claims:
+        d = c['difference']
+        diff = '-' if d is None else (f'{d[0]:.3f}' if not math.isfinite(d[1])
+                                      else f'{d[0]:.3f} [{d[1]:.3f}, {d[2]:.3f}]')
+        lines.append(f'| {c["claim"]} | {c["verdict"]} | {diff} | {c["measure"]} |')
+    return lines
+
 MIN_CLAIM_SEEDS = 3
 """Seeds a claim needs for a verdict."""
 SHOTS_FOR_CLAIMS = (0, 10)
@@ -1968,10 +2086,12 @@ def markdown(results: dict[str, Any]) -> str:
         lines += ['', f'T-MAML-DDPG vs T-DDPG early test return: '
                   f'{100 * gain["vs_baseline"]:+.1f} % relative to T-DDPG, '
                   f'{100 * gain["paper"]:.1f} % by the paper\'s formula.']
-    if 'ratio' in results:
-        lines += ratio_markdown(results['ratio'], results['ratio_base'])
     if 'few_shot' in results:
         lines += few_shot_markdown(results)
+    if 'claims' in results:
+        lines += ['', "The paper's claims:"] + claims_markdown(results['claims'])
+    if 'ratio' in results:
+        lines += ratio_markdown(results['ratio'], results['ratio_base'])
     if 'targets' in results:
         lines += learning_markdown(results)
     lines += [''] + [f'![{f}]({f})' for f in results['figures']]
@@ -2092,13 +2212,6 @@ def few_shot_markdown(results: dict[str, Any]) -> list[str]:
                      f'{_fmt_ci(r["pass_rate"], True)} | {_fmt_ci(r["collision_rate"], True)} '
                      f'| {_fmt_ci(r["mean_return"])} | {r["support_steps"][0]:.0f} |')
     lines += generalisation_markdown(few['table'])
-    lines += ['', '| claim | verdict | difference (mean, 95 % t-CI over seeds) | measure |',
-              '|---|---|---|---|']
-    for c in results.get('claims', []):
-        d = c['difference']
-        diff = '-' if d is None else (f'{d[0]:.3f}' if not math.isfinite(d[1])
-                                      else f'{d[0]:.3f} [{d[1]:.3f}, {d[2]:.3f}]')
-        lines.append(f'| {c["claim"]} | {c["verdict"]} | {diff} | {c["measure"]} |')
     return lines
 
 

@@ -41,6 +41,56 @@ def test_a_welch_interval_from_two_summaries_equals_the_one_from_the_seeds(ex):
         pytest.approx(sum(b) / 3 - 0.5)
 
 
+def test_the_protocol_claims_take_their_verdicts_from_the_intervals(ex):
+    """protocol_claims: Welch differences, shifts against rules, every verdict."""
+    def row(policy, bank, passes, collisions, times):
+        return {'policy': policy, 'bank': bank, 'seeds': len(passes),
+                'pass_rate': ex.mean_ci(passes), 'collision_rate': ex.mean_ci(collisions),
+                'mean_time_to_pass_s': ex.mean_ci(times)}
+    tddpg = ([0.95, 0.96, 0.97], [0.02, 0.03, 0.04], [12.0, 12.5, 13.0])
+    ddpg = ([0.80, 0.82, 0.84], [0.00, 0.00, 0.00], [16.0, 17.0, 18.0])
+    maml = ([0.70, 0.90, 0.99], [0.00, 0.00, 0.00], [12.0, 20.0, 13.0])
+    table = [row(label, n, *values) for n in (100, 1000) for label, values in
+             (('T-DDPG', tddpg), ('DDPG', ddpg), ('T-MAML-DDPG', maml))]
+    table += [row('Rule-based', 1000, [0.98], [0.0], [15.0]),
+              row('T-MAML-DDPG first order', 1000, [0.5, 0.6], [0.1, 0.1], [20.0, 21.0])]
+
+    def curve(early, final):
+        return {'early_test_return': ex.mean_ci(early), 'final_test_return': ex.mean_ci(final),
+                'convergence_test_index': [1] * len(early)}
+    learning = {'T-DDPG': curve([-300.0, -310.0, -320.0], [-100.0, -150.0, -200.0]),
+                'DDPG': curve([-400.0, -410.0, -420.0], [-120.0, -160.0, -190.0]),
+                'T-MAML-DDPG': curve([-500.0, -505.0, -510.0], [-100.0, -400.0, -150.0]),
+                'T-MAML-DDPG first order': curve([-1.0, -2.0], [-1.0, -2.0])}
+    got = {c['claim']: c for c in ex.protocol_claims(table, learning)}
+    v = {claim: c['verdict'] for claim, c in got.items()}
+    # 96 % [93.5, 98.5] holds 92 % - 0.92 above zero: better than "matched".
+    assert v["T-DDPG reaches the paper's 92 % pass rate (100 bank)"] == 'holds'
+    assert v['T-DDPG passes more than DDPG (Fig. 1)'] == 'holds'
+    assert got['T-DDPG passes more than DDPG (Fig. 1)']['difference'] == pytest.approx(
+        ex.diff_ci(ddpg[0], tddpg[0]))
+    assert v['T-DDPG learns faster than DDPG (Fig. 1)'] == 'holds'
+    assert v['T-DDPG ends higher than DDPG (Fig. 1)'] == 'not shown'
+    assert v['T-MAML-DDPG learns faster than T-DDPG (Fig. 6; the paper: 66.7 %)'] == \
+        'contradicted'
+    assert v['second order matters (T-MAML-DDPG against first order)'] == \
+        'not measured (fewer than 3 seeds: T-MAML-DDPG first order 2)'
+    # Against the rule (one evaluation): the model's interval shifted by the rule's value.
+    faster = got['T-DDPG passes faster than the rule-based baseline']
+    assert faster['verdict'] == 'holds'
+    m, lo, hi = ex.mean_ci(tddpg[2])
+    assert faster['difference'] == pytest.approx([15.0 - m, 15.0 - hi, 15.0 - lo])
+    assert v['T-MAML-DDPG passes faster than the rule-based baseline'] == 'not shown'
+    assert v['T-DDPG collides no more than the rule-based baseline'] == 'contradicted'
+    assert v['T-MAML-DDPG collides no more than the rule-based baseline'] == 'holds'
+    # Within its interval the paper's figure is matched.
+    table[0] = row('T-DDPG', 100, [0.85, 0.95, 0.99], *tddpg[1:])
+    got = ex.protocol_claims(table, learning)
+    assert got[0]['verdict'] == 'matched'
+    text = '\n'.join(ex.claims_markdown(got))
+    assert "| T-DDPG reaches the paper's 92 % pass rate (100 bank) | matched | " in text
+
+
 def test_the_cleanrl_report_sets_each_model_against_the_paper_era_ratio(ex):
     """ratio_comparison: per label of both reports, largest bank, Welch deltas."""
     def row(policy, bank, seeds, passes):
@@ -473,3 +523,18 @@ def test_a_report_removes_the_figures_it_did_not_make(ex, tmp_path):
         (tmp_path / name).write_text('x')
     assert ex.remove_stale_figures(tmp_path, ['kept.png']) == ['stale.png']
     assert sorted(p.name for p in tmp_path.iterdir()) == ['kept.png', 'results.md']
+
+
+def test_a_partial_report_with_nothing_trained_keeps_the_committed_results(
+        ex, tmp_path, monkeypatch):
+    """--partial on a checkout without a run of the preset: an error, nothing overwritten."""
+    monkeypatch.setattr(ex, 'RUNS', tmp_path / 'runs')
+    monkeypatch.setattr(ex, 'RESULTS', tmp_path / 'results')
+    committed = tmp_path / 'results' / 'full' / 'results.json'
+    committed.parent.mkdir(parents=True)
+    committed.write_text('{"table": "the committed one"}\n')
+    with pytest.raises(SystemExit, match='no run of --preset full is trained') as err:
+        ex.cmd_report('full', None, partial=True)   # the session is never used
+    assert 'is left as it is' in str(err.value)
+    assert committed.read_text() == '{"table": "the committed one"}\n'
+    assert sorted(p.name for p in committed.parent.iterdir()) == ['results.json']
