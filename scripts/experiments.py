@@ -2215,14 +2215,35 @@ def few_shot_markdown(results: dict[str, Any]) -> list[str]:
     return lines
 
 
+def cmd_claims(preset_name: str) -> list[dict[str, Any]]:
+    """Print the paper's claims (:func:`protocol_claims`) from a committed results.json.
+
+    Only the table and the learning statistics are read, so this gives the verdicts of a
+    results file written before the report wrote claims, without its runs.
+    """
+    if preset_name not in ('full', 'cleanrl'):
+        raise SystemExit(f'claims: --preset {preset_name} has no protocol claims; use full or '
+                         f'cleanrl')
+    path = RESULTS / preset_name / 'results.json'
+    if not path.exists():
+        raise SystemExit(f'claims: {_shown(path)} does not exist; run `experiments.py report '
+                         f'--preset {preset_name}` first')
+    results = json.loads(path.read_text())
+    claims = protocol_claims(results['table'], results['learning'])
+    print('\n'.join(claims_markdown(claims)))
+    return claims
+
+
 @dataclass(frozen=True)
 class Command:
     """Regenerate the results (train the grid, then report), or one of the two steps.
 
     Attributes:
         command: train (the training runs), report (evaluation, table, figures), all
-            (both), or status (how far each run of the preset has trained and its last
-            test, read from the run folders; starts nothing).
+            (both), status (how far each run of the preset has trained and its last
+            test, read from the run folders; starts nothing), or claims (the paper's
+            claims of the full or cleanrl preset, from its committed results.json;
+            evaluates nothing).
         preset: full (the protocol, DESIGN.md section 5, 0.25 updates per step), cleanrl
             (the same grid at 1 update per step with CleanRL's warm-up share, ablations
             with 3 seeds; populations), learning (issue 10's learning changes at that
@@ -2240,7 +2261,7 @@ class Command:
         seeds: train: only the runs of these seeds (with ``labels``: of those labels).
     """
 
-    command: tyro.conf.Positional[Literal['train', 'report', 'all', 'status']]
+    command: tyro.conf.Positional[Literal['train', 'report', 'all', 'status', 'claims']]
     preset: Literal['full', 'cleanrl', 'learning', 'meta', 'meta-quick', 'quick'] = 'full'
     partial: bool = False
     address: str | None = None
@@ -2254,6 +2275,9 @@ def main(argv: list[str] | None = None) -> None:
     args = tyro.cli(Command, description=__doc__, args=argv)
     if args.command == 'status':
         cmd_status(args.preset)
+        return
+    if args.command == 'claims':
+        cmd_claims(args.preset)
         return
     t0 = time.monotonic()
     session = RaySession(args.address, args.num_cpus)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 import shutil
 from pathlib import Path
@@ -538,3 +539,22 @@ def test_a_partial_report_with_nothing_trained_keeps_the_committed_results(
     assert 'is left as it is' in str(err.value)
     assert committed.read_text() == '{"table": "the committed one"}\n'
     assert sorted(p.name for p in committed.parent.iterdir()) == ['results.json']
+
+
+def test_claims_are_read_from_a_committed_results_file(ex, tmp_path, monkeypatch, capsys):
+    """experiments.py claims: the verdicts of a results.json, nothing evaluated."""
+    monkeypatch.setattr(ex, 'RESULTS', tmp_path / 'results')
+    with pytest.raises(SystemExit, match='has no protocol claims'):
+        ex.cmd_claims('learning')
+    with pytest.raises(SystemExit, match='does not exist; run `experiments.py report'):
+        ex.cmd_claims('full')
+    row = {'policy': 'T-DDPG', 'bank': 100, 'seeds': 3, 'pass_rate': ex.mean_ci([0.9, 0.93, 0.96])}
+    learning = {'T-DDPG': {'convergence_test_index': [1, 2, 3]}}
+    path = tmp_path / 'results' / 'full' / 'results.json'
+    path.parent.mkdir(parents=True)
+    path.write_text(json.dumps({'table': [row], 'learning': learning}))
+    got = ex.cmd_claims('full')
+    assert got == ex.protocol_claims([row], learning)
+    assert got[0]['verdict'] == 'matched'
+    assert "| T-DDPG reaches the paper's 92 % pass rate (100 bank) | matched |" in \
+        capsys.readouterr().out
