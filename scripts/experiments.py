@@ -1228,14 +1228,7 @@ def diff_ci(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float
     d = float(y.mean() - x.mean())
     if len(x) < 2 or len(y) < 2:
         return d, d, d
-    vx, vy = x.var(ddof=1) / len(x), y.var(ddof=1) / len(y)
-    se = math.sqrt(vx + vy)
-    if se == 0.0:
-        return d, d, d
-    df = (vx + vy) ** 2 / (vx ** 2 / (len(x) - 1) + vy ** 2 / (len(y) - 1))
-    t = T975.get(max(1, math.floor(df)), 1.96)
-    return d, d - t * se, d + t * se
-
+    return _welch(d, x.var(ddof=1) / len(x), len(x), y.var(ddof=1) / len(y), len(y))
 
 
 def summary_diff(a: Sequence[float], na: int, b: Sequence[float], nb: int
@@ -1249,13 +1242,17 @@ def summary_diff(a: Sequence[float], na: int, b: Sequence[float], nb: int
     d = float(b[0] - a[0])
     if na < 2 or nb < 2:
         return d, d, d
-    vx = ((a[2] - a[0]) / T975.get(na - 1, 1.96)) ** 2
-    vy = ((b[2] - b[0]) / T975.get(nb - 1, 1.96)) ** 2
-    if vx + vy == 0.0:
-        return d, d, d
-    df = (vx + vy) ** 2 / (vx ** 2 / (na - 1) + vy ** 2 / (nb - 1))
-    t = T975.get(max(1, math.floor(df)), 1.96)
+    return _welch(d, ((a[2] - a[0]) / T975.get(na - 1, 1.96)) ** 2, na,
+                  ((b[2] - b[0]) / T975.get(nb - 1, 1.96)) ** 2, nb)
+
+
+def _welch(d: float, vx: float, nx: int, vy: float, ny: int) -> tuple[float, float, float]:
+    """Return ``d`` with its Welch interval from each side's squared standard error and size."""
     se = math.sqrt(vx + vy)
+    if se == 0.0:
+        return d, d, d
+    df = (vx + vy) ** 2 / (vx ** 2 / (nx - 1) + vy ** 2 / (ny - 1))
+    t = T975.get(max(1, math.floor(df)), 1.96)
     return d, d - t * se, d + t * se
 
 
@@ -1855,6 +1852,11 @@ def _paired(a: dict[str, list[float]], b: dict[str, list[float]],
     return mean_ci([va[s] - vb[s] for s in common])
 
 
+def interval_verdict(ci: Sequence[float], across: str = 'not shown') -> str:
+    """Return a claim's verdict from its difference (mean, lo, hi): above zero it holds."""
+    return 'holds' if ci[1] > 0 else 'contradicted' if ci[2] < 0 else across
+
+
 def meta_claims(few: dict[str, Any], learning: dict[str, Any]) -> list[dict[str, Any]]:
     """Return the paper's claims, each with its numbers and whether the data supports it.
 
@@ -1868,7 +1870,7 @@ def meta_claims(few: dict[str, Any], learning: dict[str, Any]) -> list[dict[str,
     def verdict(ci: tuple[float, float, float] | None) -> str:
         if ci is None:
             return f'not measured (fewer than {MIN_CLAIM_SEEDS} seeds)'
-        return 'holds' if ci[1] > 0 else 'contradicted' if ci[2] < 0 else 'not shown'
+        return interval_verdict(ci)
 
     def get(label: str, set_name: str, k: int) -> dict[str, list[float]] | None:
         return ps.get(label, {}).get(set_name, {}).get(k)
@@ -1951,15 +1953,11 @@ def protocol_claims(table: Sequence[dict[str, Any]],
         if short or diff is None:
             verdict = (f'not measured (fewer than {MIN_CLAIM_SEEDS} seeds: '
                        f'{", ".join(short)})')
-        elif level:
-            verdict = ('holds' if diff[1] > 0 else 'contradicted' if diff[2] < 0
-                       else 'matched')
         elif at_most:       # "no more than": the interval at or below zero
             verdict = 'contradicted' if diff[1] > 0 else 'holds' if diff[2] <= 0 \
                 else 'not shown'
         else:
-            verdict = 'holds' if diff[1] > 0 else 'contradicted' if diff[2] < 0 \
-                else 'not shown'
+            verdict = interval_verdict(diff, 'matched' if level else 'not shown')
         claims.append({'claim': claim, 'verdict': verdict,
                        'difference': None if diff is None else list(diff),
                        'measure': measure})
