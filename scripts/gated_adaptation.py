@@ -52,6 +52,8 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import experiments  # noqa: E402  (the runner's presets, archive, Ray and intervals)
+from deployment_study import verdict  # noqa: E402  (helps / hurts / not shown)
+from gate_eval import write_results  # noqa: E402
 
 PRESET = 'learning'
 LABELS = {
@@ -152,13 +154,6 @@ def run_gain(rows: Sequence[dict[str, Any]], better: str, base: str, key: str,
     return float(np.mean([sign * (a[t] - b[t]) for t in a]))
 
 
-def verdict(ci: Sequence[float], seeds: int) -> str:
-    """Return ``helps`` / ``hurts`` when the interval excludes zero, else ``not shown``."""
-    if seeds < experiments.MIN_CLAIM_SEEDS:
-        return f'not measured (fewer than {experiments.MIN_CLAIM_SEEDS} seeds)'
-    return 'helps' if ci[1] > 0 else 'hurts' if ci[2] < 0 else 'not shown'
-
-
 def summarise(per_run: dict[str, list[list[dict[str, Any]]]]) -> list[dict[str, Any]]:
     """Return the table: per label and fit, levels and gains with 95 % t-intervals.
 
@@ -176,6 +171,7 @@ def summarise(per_run: dict[str, list[list[dict[str, Any]]]]) -> list[dict[str, 
             c, ctrl = variant(SET, fit), variant('control', fit)
             saved = experiments.mean_ci([run_gain(r, c, UNADAPTED, time_key, -1.0)
                                          for r in runs])
+            beyond = experiments.mean_ci([run_gain(r, c, ctrl, time_key, -1.0) for r in runs])
             table.append({
                 'policy': label, 'name': LABELS.get(label, label), 'fit': fit,
                 'seeds': len(runs),
@@ -191,15 +187,13 @@ def summarise(per_run: dict[str, list[list[dict[str, Any]]]]) -> list[dict[str, 
                 'time_saved_s': saved,
                 'control_time_saved_s': experiments.mean_ci(
                     [run_gain(r, ctrl, UNADAPTED, time_key, -1.0) for r in runs]),
-                'saved_beyond_control_s': experiments.mean_ci(
-                    [run_gain(r, c, ctrl, time_key, -1.0) for r in runs]),
+                'saved_beyond_control_s': beyond,
                 'pass_gain': experiments.mean_ci([run_gain(r, c, UNADAPTED, 'pass_rate')
                                                   for r in runs]),
                 'support_timeouts': sum(int(x['support_timeouts']) for r in runs for x in r
                                         if x['policy'] == UNADAPTED),
                 'verdict': verdict(saved, len(runs)),
-                'verdict_beyond_control': verdict(experiments.mean_ci(
-                    [run_gain(r, c, ctrl, time_key, -1.0) for r in runs]), len(runs)),
+                'verdict_beyond_control': verdict(beyond, len(runs)),
             })
     return table
 
@@ -290,11 +284,9 @@ def run(opts: Options) -> dict[str, Any]:
     per_run = {label: rows for label, rows in per_run.items() if rows}
     result = {**protocol, 'runs': [r.name for r in runs], 'table': summarise(per_run),
               'wall_time_s': round(time.monotonic() - t0, 1)}
-    out = experiments.RESULTS / 'gated_adaptation'
-    out.mkdir(parents=True, exist_ok=True)
-    (out / 'results.json').write_text(json.dumps(result, indent=2) + '\n')
-    (out / 'results.md').write_text(markdown(result))
-    print(markdown(result))
+    text = markdown(result)
+    print(text)
+    write_results(experiments.RESULTS / 'gated_adaptation', result, text)
     return result
 
 
