@@ -1051,6 +1051,7 @@ def cmd_report(preset_name: str, session: RaySession,
     (out / 'results.md').write_text(markdown(results))
     print(markdown(results))
     print(out / 'results.json')
+    update_readme(preset_name, results)
     return results
 
 
@@ -2046,17 +2047,24 @@ def _fmt_ci(v: Any, pct: bool = False) -> str:
     return f'{m:.2f} [{lo:.2f}, {hi:.2f}]'
 
 
-def markdown(results: dict[str, Any]) -> str:
-    """Render the results as Markdown (table, learning statistics, figures)."""
+def markdown_parts(results: dict[str, Any], figure_dir: str = '') -> dict[str, list[str]]:
+    """Render the results as named Markdown parts, in the order results.md has them.
+
+    The parts are ``summary`` (what was trained), ``table`` (the final evaluation),
+    ``learning`` (the learning statistics), the preset's own parts (``few_shot``,
+    ``claims``, ``ratio``, ``targets``) where it has them, and ``figures``, whose image
+    links get ``figure_dir`` in front (empty in results.md, which sits beside them).
+    README blocks are filled from these parts (:func:`sync_readme`).
+    """
     missing = results['runs_missing']
     if missing and results.get('labels_missing'):      # name the rows, not every folder
         missing = [f'{label} ({n} runs)' for label, n in results['labels_missing'].items()]
-    lines = [f'Preset `{results["preset"]}`: {results["episodes"]} training episodes per run, '
-             f'{results["runs_trained"]} runs'
-             + (f' ({len(results["runs_missing"])} not trained, left out: '
-                f'{", ".join(missing)})' if missing else '')
-             + '.',
-             '', '| policy | bank | seeds | pass % (seed mean, 95 % t-CI) | pass % pooled Wilson '
+    parts = {'summary': [
+        f'Preset `{results["preset"]}`: {results["episodes"]} training episodes per run, '
+        f'{results["runs_trained"]} runs'
+        + (f' ({len(results["runs_missing"])} not trained, left out: '
+           f'{", ".join(missing)})' if missing else '') + '.']}
+    lines = ['| policy | bank | seeds | pass % (seed mean, 95 % t-CI) | pass % pooled Wilson '
              '| collision % | collision % exact 95 % upper bound, pooled | timeout % '
              '| time to pass (s) | mean episode time (s) | min TTC (s) | max jerk (m/s^3) |',
              '|---|---|---|---|---|---|---|---|---|---|---|---|']
@@ -2070,9 +2078,10 @@ def markdown(results: dict[str, Any]) -> str:
                      f'| {_fmt_ci(r["mean_time_to_pass_s"])} | '
                      f'{_fmt_ci(r.get("mean_episode_time_s"))} | {_fmt_ci(r["mean_min_ttc_s"])} | '
                      f'{_fmt_ci(r["mean_max_abs_jerk"])} |')
-    lines += ['', '| model | early test return | convergence test index per seed | '
-              'final test return | training wall time (s) | environment steps |',
-              '|---|---|---|---|---|---|']
+    parts['table'] = lines
+    lines = ['| model | early test return | convergence test index per seed | '
+             'final test return | training wall time (s) | environment steps |',
+             '|---|---|---|---|---|---|']
     for label, s in results['learning'].items():
         if label.startswith('maml_vs'):
             continue
@@ -2084,16 +2093,83 @@ def markdown(results: dict[str, Any]) -> str:
         lines += ['', f'T-MAML-DDPG vs T-DDPG early test return: '
                   f'{100 * gain["vs_baseline"]:+.1f} % relative to T-DDPG, '
                   f'{100 * gain["paper"]:.1f} % by the paper\'s formula.']
+    parts['learning'] = lines
     if 'few_shot' in results:
-        lines += few_shot_markdown(results)
+        parts['few_shot'] = few_shot_markdown(results)[1:]
     if 'claims' in results:
-        lines += ['', "The paper's claims:"] + claims_markdown(results['claims'])
-    if 'ratio' in results:
-        lines += ratio_markdown(results['ratio'], results['ratio_base'])
+        parts['claims'] = ["The paper's claims:"] + claims_markdown(results['claims'])
+    if results.get('ratio'):
+        parts['ratio'] = ratio_markdown(results['ratio'], results['ratio_base'])[1:]
     if 'targets' in results:
-        lines += learning_markdown(results)
-    lines += [''] + [f'![{f}]({f})' for f in results['figures']]
-    return '\n'.join(lines) + '\n'
+        parts['targets'] = learning_markdown(results)[1:]
+    parts['figures'] = [f'![{f}]({figure_dir}{f})' for f in results['figures']]
+    return parts
+
+
+def markdown(results: dict[str, Any]) -> str:
+    """Render the results as Markdown (results.md: every part, blank-line separated)."""
+    return '\n\n'.join('\n'.join(part) for part in markdown_parts(results).values()) + '\n'
+
+
+README = ROOT / 'README.md'
+_BLOCK_START = '<!-- generated: experiments.py report --preset '
+_BLOCK_END = '<!-- end generated -->'
+
+
+def sync_readme(text: str, preset_name: str, parts: dict[str, list[str]]) -> tuple[str, list[str]]:
+    """Fill the README's generated blocks of one preset from its results parts.
+
+    A block is the lines between ``<!-- generated: experiments.py report --preset P: PART
+    -->`` and ``<!-- end generated -->``; the blocks of other presets are left as they
+    are. Returns the new text and the parts filled, in README order. A block naming a
+    part the results do not have, or one without its end line, stops with an error
+    that says so (the README is not half rewritten).
+    """
+    lines = text.split('\n')
+    out: list[str] = []
+    filled: list[str] = []
+    i = 0
+    while i < len(lines):
+        line = lines[i]
+        out.append(line)
+        i += 1
+        if not line.startswith(_BLOCK_START):
+            continue
+        head = line[len(_BLOCK_START):]
+        if not head.endswith(' -->') or ': ' not in head:
+            raise SystemExit(f'README line {i}: {line!r} is not a generated-block start; write '
+                             f'{_BLOCK_START}PRESET: PART -->')
+        preset, name = head[:-len(' -->')].split(': ', 1)
+        try:
+            end = lines.index(_BLOCK_END, i)
+        except ValueError:
+            raise SystemExit(f'README line {i}: the generated block {preset}: {name} has no '
+                             f'{_BLOCK_END!r} line after it; add one where the block ends'
+                             ) from None
+        if preset != preset_name:
+            out += lines[i:end]
+        elif name not in parts:
+            raise SystemExit(f'README line {i}: the results of --preset {preset} have no part '
+                             f'{name!r}; the parts are {", ".join(parts)}')
+        else:
+            out += parts[name]
+            filled.append(name)
+        out.append(_BLOCK_END)
+        i = end + 1
+    return '\n'.join(out), filled
+
+
+def update_readme(preset_name: str, results: dict[str, Any], readme: Path = README) -> list[str]:
+    """Rewrite the README's generated blocks of ``preset_name``; return the parts filled."""
+    parts = markdown_parts(results, figure_dir=f'docs/results/{preset_name}/')
+    text = readme.read_text()
+    new, filled = sync_readme(text, preset_name, parts)
+    if new != text:
+        readme.write_text(new)
+    if filled:
+        print(f'[report] README: filled the {preset_name} blocks {", ".join(filled)}'
+              + ('' if new != text else ' (unchanged)'), flush=True)
+    return filled
 
 
 def _fmt_delta(d: tuple[float, float, float] | None, scale: float = 1.0) -> str:
@@ -2232,6 +2308,23 @@ def cmd_claims(preset_name: str) -> list[dict[str, Any]]:
     return claims
 
 
+def cmd_readme(preset_name: str, readme: Path = README) -> list[str]:
+    """Fill the README's generated blocks of a preset from its committed results.json.
+
+    What ``report`` does as its last step, without evaluating anything: after a change
+    to how results are rendered, or to put a new block in place.
+    """
+    path = RESULTS / preset_name / 'results.json'
+    if not path.exists():
+        raise SystemExit(f'readme: {_shown(path)} does not exist; run `experiments.py report '
+                         f'--preset {preset_name}` first')
+    filled = update_readme(preset_name, json.loads(path.read_text()), readme)
+    if not filled:
+        print(f'[readme] {_shown(readme)} has no generated block of --preset {preset_name} '
+              f'(a block starts with {_BLOCK_START}{preset_name}: PART -->)', flush=True)
+    return filled
+
+
 @dataclass(frozen=True)
 class Command:
     """Regenerate the results (train the grid, then report), or one of the two steps.
@@ -2239,9 +2332,11 @@ class Command:
     Attributes:
         command: train (the training runs), report (evaluation, table, figures), all
             (both), status (how far each run of the preset has trained and its last
-            test, read from the run folders; starts nothing), or claims (the paper's
+            test, read from the run folders; starts nothing), claims (the paper's
             claims of the full or cleanrl preset, from its committed results.json;
-            evaluates nothing).
+            evaluates nothing), or readme (the README's generated blocks of the
+            preset, from its committed results.json, as report fills them; evaluates
+            nothing).
         preset: full (the protocol, DESIGN.md section 5, 0.25 updates per step), cleanrl
             (the same grid at 1 update per step with CleanRL's warm-up share, ablations
             with 3 seeds; populations), learning (issue 10's learning changes at that
@@ -2259,7 +2354,8 @@ class Command:
         seeds: train: only the runs of these seeds (with ``labels``: of those labels).
     """
 
-    command: tyro.conf.Positional[Literal['train', 'report', 'all', 'status', 'claims']]
+    command: tyro.conf.Positional[Literal['train', 'report', 'all', 'status', 'claims',
+                                          'readme']]
     preset: Literal['full', 'cleanrl', 'learning', 'meta', 'meta-quick', 'quick'] = 'full'
     partial: bool = False
     address: str | None = None
@@ -2276,6 +2372,9 @@ def main(argv: list[str] | None = None) -> None:
         return
     if args.command == 'claims':
         cmd_claims(args.preset)
+        return
+    if args.command == 'readme':
+        cmd_readme(args.preset)
         return
     t0 = time.monotonic()
     session = RaySession(args.address, args.num_cpus)
