@@ -207,30 +207,21 @@ def run(opts: Options) -> dict[str, Any]:
     protocol = {'settings': [s.name for s in SETTINGS], 'shots': list(SHOTS),
                 'tasks': opts.tasks, 'eval': opts.eval,
                 'adaptation': repr(experiments.FEW_SHOT_ADAPTATION)}
-    per_run: dict[tuple[str, int, str], list[dict[str, Any]]] = {}
-    jobs = []
+    where, tasks = [], []
     for r in runs:
         path = experiments.run_dir(opts.preset, r) / 'train_state.pt'
         for set_name in (SELECT_SET, *opts.sets):
-            cache = path.parent / f'deployment_{set_name}.json'
-            key = {'state': file_sha256(path), 'code': code, 'set': set_name, **protocol}
-            if cache.exists() and json.loads(cache.read_text()).get('key') == key:
-                per_run[(r.label, r.seed, set_name)] = json.loads(cache.read_text())['rows']
-            else:
-                jobs.append((r, set_name, str(path), cache, key))
+            where.append((r.label, r.seed, set_name))
+            tasks.append(experiments.CachedTask(
+                path.parent / f'deployment_{set_name}.json',
+                {'state': file_sha256(path), 'code': code, 'set': set_name, **protocol},
+                (str(path), set_name, opts.tasks, opts.eval), f'{r.name} on {set_name}: done'))
     session = experiments.RaySession(None, opts.num_cpus)
     try:
-        if jobs:
-            task = session.remote(study_task, num_cpus=experiments.EVAL_TASK_CPUS)
-            refs = [task.remote(p, set_name, opts.tasks, opts.eval)
-                    for _, set_name, p, _, _ in jobs]
-            for j, rows in session.wait_all(refs):
-                r, set_name, _, cache, key = jobs[j]
-                cache.write_text(json.dumps({'key': key, 'rows': rows}) + '\n')
-                per_run[(r.label, r.seed, set_name)] = rows
-                print(f'[deployment] {r.name} on {set_name}: done', flush=True)
+        rows = experiments.run_cached(session, study_task, tasks, log='[deployment]')
     finally:
         session.close()
+    per_run = dict(zip(where, rows, strict=True))
     result = {'preset': opts.preset, 'tasks': opts.tasks, 'eval': opts.eval,
               'runs': [r.name for r in runs], **summarise(per_run, opts.sets),
               'wall_time_s': round(time.monotonic() - t0, 1)}

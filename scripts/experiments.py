@@ -1163,6 +1163,62 @@ def eval_task(label: str, policy: str, seeds: Sequence[int], traffic: str | None
     return dict(s, torch_threads=torch.get_num_threads())
 
 
+@dataclass(frozen=True)
+class CachedTask:
+    """One Ray task whose result is kept in a JSON file under a key (:func:`run_cached`).
+
+    Attributes:
+        cache: the JSON file, next to the run it belongs to.
+        key: what the result depends on (the inputs' SHA-256, the code's fingerprint, the
+            protocol); a stored result under another key is computed again.
+        args: the task function's arguments.
+        done: what the log line says when the task has finished.
+    """
+
+    cache: Path
+    key: dict[str, Any]
+    args: tuple[Any, ...]
+    done: str
+
+
+def run_cached(session: RaySession, fn: Callable[..., Any], tasks: Sequence[CachedTask],
+               field: str = 'rows', log: str = '[report]') -> list[Any]:
+    """Results of ``fn(*task.args)`` for ``tasks``, in order: stored ones read, the rest on Ray.
+
+    Each result is written to its task's cache (``{"key": ..., field: result}``) as soon as
+    the task ends, so an interrupted run keeps what it finished. Ray starts only when some
+    result is not stored; every task asks for :data:`EVAL_TASK_CPUS` CPUs.
+    """
+    out: list[Any] = [None] * len(tasks)
+    todo = []
+    for i, t in enumerate(tasks):
+        if t.cache.exists():
+            stored = json.loads(t.cache.read_text())
+            if stored.get('key') == t.key:
+                out[i] = stored[field]
+                continue
+        todo.append(i)
+    if todo:
+        remote = session.remote(fn, num_cpus=EVAL_TASK_CPUS)
+        refs = [remote.remote(*tasks[i].args) for i in todo]
+        for j, result in session.wait_all(refs):
+            t = tasks[todo[j]]
+            t.cache.parent.mkdir(parents=True, exist_ok=True)
+            t.cache.write_text(json.dumps({'key': t.key, field: result}) + '\n')
+            out[todo[j]] = result
+            print(f'{log} {t.done}', flush=True)
+    return out
+
+
+def eval_summary_task(label: str, policy: str, seeds: Sequence[int],
+                      traffic: str | None = None, gated: bool = False,
+                      gate: tuple[tuple[str, Any], ...] = ()) -> dict[str, Any]:
+    """:func:`eval_task` without its ``torch_threads`` check: the summary a cache keeps."""
+    s = eval_task(label, policy, seeds, traffic, gated, gate)
+    s.pop('torch_threads', None)
+    return s
+
+
 def evaluate_jobs(jobs: Sequence[EvalJob], session: RaySession) -> list[dict[str, Any]]:
     """Summaries of ``jobs``, in order: cached ones read here, the others as Ray tasks.
 
@@ -1171,30 +1227,12 @@ def evaluate_jobs(jobs: Sequence[EvalJob], session: RaySession) -> list[dict[str
     evaluation is not cached.
     """
     code = source_fingerprint()
-    keys = [cache_key(job, code) for job in jobs]
-    out: list[dict[str, Any] | None] = [None] * len(jobs)
-    todo = []
-    for i, (job, key) in enumerate(zip(jobs, keys, strict=True)):
-        if job.cache.exists():
-            stored = json.loads(job.cache.read_text())
-            if stored.get('key') == key:
-                out[i] = dict(stored['summary'], policy=job.label)
-                continue
-        todo.append(i)
-    if todo:
-        task = session.remote(eval_task, num_cpus=EVAL_TASK_CPUS)
-        refs = [task.remote(jobs[i].label, jobs[i].policy, jobs[i].seeds, jobs[i].traffic,
-                            jobs[i].gated, jobs[i].gate) for i in todo]
-        for j, s in session.wait_all(refs):
-            i = todo[j]
-            s.pop('torch_threads', None)
-            jobs[i].cache.parent.mkdir(parents=True, exist_ok=True)
-            jobs[i].cache.write_text(json.dumps({'key': keys[i], 'summary': s}) + '\n')
-            out[i] = s
-            print(f'[report] evaluated {jobs[i].label} on {len(jobs[i].seeds)} scenarios '
-                  f'({jobs[i].cache.parent.name}/{jobs[i].cache.name})', flush=True)
-    assert all(s is not None for s in out)
-    return [s for s in out if s is not None]
+    tasks = [CachedTask(job.cache, cache_key(job, code),
+                        (job.label, job.policy, job.seeds, job.traffic, job.gated, job.gate),
+                        f'evaluated {job.label} on {len(job.seeds)} scenarios '
+                        f'({job.cache.parent.name}/{job.cache.name})') for job in jobs]
+    got = run_cached(session, eval_summary_task, tasks, field='summary')
+    return [dict(s, policy=job.label) for job, s in zip(jobs, got, strict=True)]
 
 
 def build_table(evals: dict[str, dict[int, list[dict[str, Any]]]],
@@ -1763,26 +1801,17 @@ def few_shot_report(preset_name: str, preset: Preset, session: RaySession,
     code = source_fingerprint(training=True)
     protocol = {'tasks': FEW_SHOT_TASKS, 'eval': FEW_SHOT_EVAL, 'shots': list(SHOTS),
                 'steps': list(FEW_SHOT_STEPS), 'adaptation': repr(FEW_SHOT_ADAPTATION)}
-    jobs, keys, out_rows = [], [], {}
+    where, tasks = [], []
     for run in trained:
         path = run_dir(preset_name, run) / 'train_state.pt'
         for set_name in FEW_SHOT_SETS:
-            cache = path.parent / f'few_shot_{set_name}.json'
-            key = {'state': file_sha256(path), 'code': code, 'set': set_name, **protocol}
-            if cache.exists() and json.loads(cache.read_text()).get('key') == key:
-                out_rows[(run, set_name)] = json.loads(cache.read_text())['rows']
-            else:
-                jobs.append((run, set_name, str(path), cache))
-                keys.append(key)
-    if jobs:
-        task = session.remote(few_shot_task, num_cpus=EVAL_TASK_CPUS)
-        refs = [task.remote(run.label, p, set_name, FEW_SHOT_TASKS, SHOTS, FEW_SHOT_EVAL)
-                for run, set_name, p, _ in jobs]
-        for j, rows in session.wait_all(refs):
-            run, set_name, _, cache = jobs[j]
-            cache.write_text(json.dumps({'key': keys[j], 'rows': rows}) + '\n')
-            out_rows[(run, set_name)] = rows
-            print(f'[report] adapted {run.name} to {set_name}', flush=True)
+            where.append((run, set_name))
+            tasks.append(CachedTask(
+                path.parent / f'few_shot_{set_name}.json',
+                {'state': file_sha256(path), 'code': code, 'set': set_name, **protocol},
+                (run.label, str(path), set_name, FEW_SHOT_TASKS, SHOTS, FEW_SHOT_EVAL),
+                f'adapted {run.name} to {set_name}'))
+    out_rows = dict(zip(where, run_cached(session, few_shot_task, tasks), strict=True))
     # per label, set, K: one value per seed (the mean over the set's tasks)
     per_seed: dict[str, dict[str, dict[int, dict[str, list[float]]]]] = {}
     for (run, set_name), all_rows in out_rows.items():

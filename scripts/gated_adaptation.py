@@ -39,7 +39,6 @@ SHA-256, the code and the protocol) and written to ``docs/results/gated_adaptati
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from collections.abc import Sequence
@@ -256,29 +255,19 @@ def run(opts: Options) -> dict[str, Any]:
     code = experiments.source_fingerprint(training=True)
     protocol = {'set': SET, 'control': CONTROL_SET, 'fits': list(FITS), 'tasks': opts.tasks,
                 'shots': opts.shots, 'eval': opts.eval}
-    got: dict[str, list[dict[str, Any]]] = {}
-    jobs = []
+    tasks = []
     for r in runs:
         path = experiments.archive_dir(PRESET, r) / 'networks.pt'
-        cache = experiments.run_dir(PRESET, r) / 'gated_adaptation.json'
-        key = {'networks': file_sha256(path), 'code': code, **protocol}
-        if cache.exists() and json.loads(cache.read_text()).get('key') == key:
-            got[r.name] = json.loads(cache.read_text())['rows']
-        else:
-            jobs.append((r, str(path), cache, key))
+        tasks.append(experiments.CachedTask(
+            experiments.run_dir(PRESET, r) / 'gated_adaptation.json',
+            {'networks': file_sha256(path), 'code': code, **protocol},
+            (str(path), opts.tasks, opts.shots, opts.eval), f'{r.name}: done'))
     session = experiments.RaySession(None, opts.num_cpus)
     try:
-        if jobs:
-            task = session.remote(study_run, num_cpus=experiments.EVAL_TASK_CPUS)
-            refs = [task.remote(p, opts.tasks, opts.shots, opts.eval) for _, p, _, _ in jobs]
-            for j, rows in session.wait_all(refs):
-                r, _, cache, key = jobs[j]
-                cache.parent.mkdir(parents=True, exist_ok=True)
-                cache.write_text(json.dumps({'key': key, 'rows': rows}) + '\n')
-                got[r.name] = rows
-                print(f'[gated_adaptation] {r.name}: done', flush=True)
+        stored = experiments.run_cached(session, study_run, tasks, log='[gated_adaptation]')
     finally:
         session.close()
+    got = {r.name: rows for r, rows in zip(runs, stored, strict=True)}
     per_run: dict[str, list[list[dict[str, Any]]]] = {
         label: [got[r.name] for r in runs if r.label == label] for label in LABELS}
     per_run = {label: rows for label, rows in per_run.items() if rows}

@@ -117,7 +117,9 @@ def _src_paths() -> list[str]:
     return [str(ROOT / 'ros2_ws' / 'src' / p) for p in ('intersection_sim', 'tmaml_planner')]
 
 
-@pytest.mark.timeout(180)
+# A guard against a hang, not a timing: the test took 170 s on the 2-core machine while two
+# training runs and a `make test` shared it, so 180 s failed there once.
+@pytest.mark.timeout(480)
 def test_tiny_grid_on_a_local_ray_trains_skips_resumes_and_evaluates(tmp_path):
     pytest.importorskip('ray')
     from tmaml_planner.evaluation import bank
