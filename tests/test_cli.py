@@ -157,7 +157,7 @@ def test_experiments_help(capsys) -> None:
     experiments = _script('experiments')
     text = _help_of(experiments.main, ['--help'], capsys)
     assert_lists_options(text, expected_options(experiments.Command))
-    assert '{train,report,all,status,claims}' in text
+    assert '{train,report,all,status,claims,readme}' in text
 
 
 @pytest.mark.parametrize('name', ['bench', 'bench_batched', 'bench_bags', 'bench_train'])
