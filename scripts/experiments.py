@@ -1589,7 +1589,8 @@ def _plot_group(ax: Any, curves: dict[str, list[dict[str, np.ndarray]]], labels:
         if key.endswith('_rate'):
             # A rate's t-interval can reach past 0 or 1 with 3 seeds; no rate can.
             lo, hi = np.clip(lo, 0.0, 1.0), np.clip(hi, 0.0, 1.0)
-        ax.plot(x, m, label=f'{label} ({len(runs)} seeds, band: {band})')
+        seeds = f'{len(runs)} seeds, band: {band}' if len(runs) > 1 else '1 seed'
+        ax.plot(x, m, label=f'{label} ({seeds})')
         if len(runs) > 1:
             ax.fill_between(x, lo, hi, alpha=0.25)
     ax.set_xlabel('test index (one deterministic test every 20 training episodes)')
@@ -2087,7 +2088,8 @@ def markdown_parts(results: dict[str, Any], figure_dir: str = '') -> dict[str, l
     """
     missing = results['runs_missing']
     if missing and results.get('labels_missing'):      # name the rows, not every folder
-        missing = [f'{label} ({n} runs)' for label, n in results['labels_missing'].items()]
+        missing = [f'{label} ({n} runs)' if n != 1 else f'{label} (1 run)'
+                   for label, n in results['labels_missing'].items()]
     parts = {'summary': [
         f'Preset `{results["preset"]}`: {results["episodes"]} training episodes per run, '
         f'{results["runs_trained"]} runs'
