@@ -1590,9 +1590,9 @@ def _plot_group(ax: Any, curves: dict[str, list[dict[str, np.ndarray]]], labels:
             # A rate's t-interval can reach past 0 or 1 with 3 seeds; no rate can.
             lo, hi = np.clip(lo, 0.0, 1.0), np.clip(hi, 0.0, 1.0)
         seeds = f'{len(runs)} seeds, band: {band}' if len(runs) > 1 else '1 seed'
-        ax.plot(x, m, label=f'{label} ({seeds})')
-        if len(runs) > 1:
-            ax.fill_between(x, lo, hi, alpha=0.25)
+        (line,) = ax.plot(x, m, label=f'{label} ({seeds})')
+        if len(runs) > 1:      # in the line's colour: the fills' own colour cycle skips rows
+            ax.fill_between(x, lo, hi, alpha=0.25, color=line.get_color())
     ax.set_xlabel('test index (one deterministic test every 20 training episodes)')
     ax.grid(alpha=0.3)
     ax.legend()
@@ -1852,8 +1852,8 @@ def few_shot_figure(table: list[dict[str, Any]], out: Path, preset_name: str) ->
                 m = np.array([r[metric][0] for r in rows])
                 lo = np.array([r[metric][1] for r in rows])
                 hi = np.array([r[metric][2] for r in rows])
-                ax.plot(x, m, marker='o', label=label)
-                ax.fill_between(x, lo, hi, alpha=0.15)
+                (line,) = ax.plot(x, m, marker='o', label=label)
+                ax.fill_between(x, lo, hi, alpha=0.15, color=line.get_color())
             ax.set_title(f'held-out {set_name}')
             ax.set_xlabel('K support episodes')
             ax.set_ylabel('pass rate' if metric == 'pass_rate' else 'return')
