@@ -2077,6 +2077,14 @@ def _fmt_ci(v: Any, pct: bool = False) -> str:
     return f'{m:.2f} [{lo:.2f}, {hi:.2f}]'
 
 
+def _no_lead(lines: list[str]) -> list[str]:
+    """Drop the blank lines a section starts with (the parts are joined by one)."""
+    i = 0
+    while i < len(lines) and not lines[i]:
+        i += 1
+    return lines[i:]
+
+
 def markdown_parts(results: dict[str, Any], figure_dir: str = '') -> dict[str, list[str]]:
     """Render the results as named Markdown parts, in the order results.md has them.
 
@@ -2126,13 +2134,13 @@ def markdown_parts(results: dict[str, Any], figure_dir: str = '') -> dict[str, l
                   f'{100 * gain["paper"]:.1f} % by the paper\'s formula.']
     parts['learning'] = lines
     if 'few_shot' in results:
-        parts['few_shot'] = few_shot_markdown(results)[1:]
+        parts['few_shot'] = _no_lead(few_shot_markdown(results))
     if 'claims' in results:
         parts['claims'] = ["The paper's claims:"] + claims_markdown(results['claims'])
     if results.get('ratio'):
-        parts['ratio'] = ratio_markdown(results['ratio'], results['ratio_base'])[1:]
+        parts['ratio'] = _no_lead(ratio_markdown(results['ratio'], results['ratio_base']))
     if 'targets' in results:
-        parts['targets'] = learning_markdown(results)[1:]
+        parts['targets'] = _no_lead(learning_markdown(results))
     parts['figures'] = [f'![{f}]({figure_dir}{f})' for f in results['figures']]
     return parts
 
