@@ -1335,7 +1335,7 @@ def ratio_markdown(rows: Sequence[dict[str, Any]], base: str) -> list[str]:
     """Render :func:`ratio_comparison` as a Markdown table."""
     if not rows:
         return []
-    lines = ['', f'What the update ratio changes: this preset minus `{base}` (0.25 updates per '
+    lines = [f'What the update ratio changes: this preset minus `{base}` (0.25 updates per '
              f'step), seed means, Welch 95 % intervals, {rows[0]["bank"]} bank and test curve:',
              '', '| model | seeds | pass % | collision % | timeout % | time to pass (s) | '
              'early test return | final test return | environment steps |',
@@ -2077,14 +2077,6 @@ def _fmt_ci(v: Any, pct: bool = False) -> str:
     return f'{m:.2f} [{lo:.2f}, {hi:.2f}]'
 
 
-def _no_lead(lines: list[str]) -> list[str]:
-    """Drop the blank lines a section starts with (the parts are joined by one)."""
-    i = 0
-    while i < len(lines) and not lines[i]:
-        i += 1
-    return lines[i:]
-
-
 def markdown_parts(results: dict[str, Any], figure_dir: str = '') -> dict[str, list[str]]:
     """Render the results as named Markdown parts, in the order results.md has them.
 
@@ -2134,13 +2126,13 @@ def markdown_parts(results: dict[str, Any], figure_dir: str = '') -> dict[str, l
                   f'{100 * gain["paper"]:.1f} % by the paper\'s formula.']
     parts['learning'] = lines
     if 'few_shot' in results:
-        parts['few_shot'] = _no_lead(few_shot_markdown(results))
+        parts['few_shot'] = few_shot_markdown(results)
     if 'claims' in results:
         parts['claims'] = ["The paper's claims:"] + claims_markdown(results['claims'])
     if results.get('ratio'):
-        parts['ratio'] = _no_lead(ratio_markdown(results['ratio'], results['ratio_base']))
+        parts['ratio'] = ratio_markdown(results['ratio'], results['ratio_base'])
     if 'targets' in results:
-        parts['targets'] = _no_lead(learning_markdown(results))
+        parts['targets'] = learning_markdown(results)
     parts['figures'] = [f'![{f}]({figure_dir}{f})' for f in results['figures']]
     return parts
 
@@ -2225,7 +2217,7 @@ def _fmt_s(x: float | None) -> str:
 def learning_markdown(results: dict[str, Any]) -> list[str]:
     """Return the learning grid's sections: what each change bought, and the targets."""
     bank_size = results['ablation'][0]['bank'] if results['ablation'] else 1000
-    lines = ['', f'What each change bought, on the {bank_size} bank (after minus before: '
+    lines = [f'What each change bought, on the {bank_size} bank (after minus before: '
              'difference of the seed means, 95 % Welch t-interval; the seeds are independent '
              'runs):', '',
              '| before | after | seeds | pass (points) | collisions (points) | '
@@ -2315,7 +2307,7 @@ def few_shot_markdown(results: dict[str, Any]) -> list[str]:
     """Return the K-shot table and the claims table as Markdown lines."""
     few = results['few_shot']
     p = few['protocol']
-    lines = ['', f'K-shot adaptation: {p["tasks"]} held-out tasks per set, {p["eval"]} fresh '
+    lines = [f'K-shot adaptation: {p["tasks"]} held-out tasks per set, {p["eval"]} fresh '
              f'episodes per task and K; per seed the mean over the tasks, then the seed mean '
              f'with its 95 % t-interval.', '',
              '| model | held-out set | K | seeds | pass % | collision % | return | '
@@ -2328,6 +2320,15 @@ def few_shot_markdown(results: dict[str, Any]) -> list[str]:
     return lines
 
 
+def committed_results(command: str, preset_name: str) -> dict[str, Any]:
+    """Read the committed results.json of a preset; a missing one stops ``command``."""
+    path = RESULTS / preset_name / 'results.json'
+    if not path.exists():
+        raise SystemExit(f'{command}: {_shown(path)} does not exist; run `experiments.py report '
+                         f'--preset {preset_name}` first')
+    return json.loads(path.read_text())
+
+
 def cmd_claims(preset_name: str) -> list[dict[str, Any]]:
     """Print the paper's claims (:func:`protocol_claims`) from a committed results.json.
 
@@ -2337,11 +2338,7 @@ def cmd_claims(preset_name: str) -> list[dict[str, Any]]:
     if preset_name not in ('full', 'cleanrl'):
         raise SystemExit(f'claims: --preset {preset_name} has no protocol claims; use full or '
                          f'cleanrl')
-    path = RESULTS / preset_name / 'results.json'
-    if not path.exists():
-        raise SystemExit(f'claims: {_shown(path)} does not exist; run `experiments.py report '
-                         f'--preset {preset_name}` first')
-    results = json.loads(path.read_text())
+    results = committed_results('claims', preset_name)
     claims = protocol_claims(results['table'], results['learning'])
     print('\n'.join(claims_markdown(claims)))
     return claims
@@ -2353,11 +2350,7 @@ def cmd_readme(preset_name: str, readme: Path = README) -> list[str]:
     What ``report`` does as its last step, without evaluating anything: after a change
     to how results are rendered, or to put a new block in place.
     """
-    path = RESULTS / preset_name / 'results.json'
-    if not path.exists():
-        raise SystemExit(f'readme: {_shown(path)} does not exist; run `experiments.py report '
-                         f'--preset {preset_name}` first')
-    filled = update_readme(preset_name, json.loads(path.read_text()), readme)
+    filled = update_readme(preset_name, committed_results('readme', preset_name), readme)
     if not filled:
         print(f'[readme] {_shown(readme)} has no generated block of --preset {preset_name} '
               f'(a block starts with {_BLOCK_START}{preset_name}: PART -->)', flush=True)
