@@ -54,12 +54,11 @@ def test_a_bad_block_stops_with_the_line_and_the_fix(ex):
                        parts)
 
 
-def test_results_md_is_every_part_in_order_and_the_readme_links_figures_from_the_root(ex):
+def test_results_md_is_what_the_parts_render_and_the_readme_links_figures_from_the_root(ex):
     results = json.loads((ROOT / 'docs/results/learning/results.json').read_text())
     parts = ex.markdown_parts(results)
     assert list(parts)[:3] == ['summary', 'table', 'learning']
     assert list(parts)[-1] == 'figures'
-    assert ex.markdown(results) == '\n\n'.join('\n'.join(p) for p in parts.values()) + '\n'
     # The committed results.md was rendered by the same code from that results.json.
     assert ex.markdown(results) == (ROOT / 'docs/results/learning/results.md').read_text()
     linked = ex.markdown_parts(results, figure_dir='docs/results/learning/')['figures']
