@@ -2082,8 +2082,9 @@ def markdown_parts(results: dict[str, Any], figure_dir: str = '') -> dict[str, l
 
     The parts are ``summary`` (what was trained), ``table`` (the final evaluation),
     ``learning`` (the learning statistics), the preset's own parts (``few_shot``,
-    ``claims``, ``ratio``, ``targets``) where it has them, and ``figures``, whose image
-    links get ``figure_dir`` in front (empty in results.md, which sits beside them).
+    ``claims``, ``ratio``, and the learning grid's ``bought`` and ``targets``) where it has
+    them, and ``figures``, whose image links get ``figure_dir`` in front (empty in
+    results.md, which sits beside them).
     README blocks are filled from these parts (:func:`sync_readme`).
     """
     missing = results['runs_missing']
@@ -2132,7 +2133,7 @@ def markdown_parts(results: dict[str, Any], figure_dir: str = '') -> dict[str, l
     if results.get('ratio'):
         parts['ratio'] = ratio_markdown(results['ratio'], results['ratio_base'])
     if 'targets' in results:
-        parts['targets'] = learning_markdown(results)
+        parts['bought'], parts['targets'] = learning_markdown(results)
     parts['figures'] = [f'![{f}]({figure_dir}{f})' for f in results['figures']]
     return parts
 
@@ -2214,8 +2215,8 @@ def _fmt_s(x: float | None) -> str:
     return '-' if x is None else f'{x:.2f} s'
 
 
-def learning_markdown(results: dict[str, Any]) -> list[str]:
-    """Return the learning grid's sections: what each change bought, and the targets."""
+def learning_markdown(results: dict[str, Any]) -> tuple[list[str], list[str]]:
+    """Return the learning grid's two parts: what each change bought, and the targets."""
     bank_size = results['ablation'][0]['bank'] if results['ablation'] else 1000
     lines = [f'What each change bought, on the {bank_size} bank (after minus before: '
              'difference of the seed means, 95 % Welch t-interval; the seeds are independent '
@@ -2234,10 +2235,11 @@ def learning_markdown(results: dict[str, Any]) -> list[str]:
                      f'{_fmt_delta(r["collision_rate"], 100)} | '
                      f'{_fmt_delta(r["mean_time_to_pass_s"])} | '
                      f'{_fmt_delta(r["mean_episode_time_s"])} |')
+    bought = lines
     t = results['targets']
     sel = t['selected']
     v = sel['validation']
-    lines += ['', f'The best learned policy, chosen on the validation bank (seeds '
+    lines = [f'The best learned policy, chosen on the validation bank (seeds '
               f'{BANKS["validation"].first_seed}-, no test bank shares them) as the run '
               f'nearest the ungated target (collisions over {100 * TARGET_COLLISIONS:g} % '
               f'first, then pass under {100 * TARGET_PASS:g} %, then time to pass), among '
@@ -2280,7 +2282,7 @@ def learning_markdown(results: dict[str, Any]) -> list[str]:
         lines.append(f'| {c.get("policy", sel["label"])} | {c["target"]} | {c["bank"]} | '
                      f'{show(c, "value")} | '
                      f'{show(c, "bound")} | {"yes" if c["met"] else "**no**"} |')
-    return lines
+    return bought, lines
 
 
 def generalisation_markdown(table: list[dict[str, Any]]) -> list[str]:

@@ -269,9 +269,11 @@ def test_markdown_states_each_target_and_what_each_change_bought(ex):
                                       {'target': 'gated mean episode time 10 % below',
                                        'bank': '1000', 'value': 9.0, 'bound': 9.5,
                                        'met': True}]}}
-    text = '\n'.join(ex.learning_markdown(results))
+    bought, targets = ex.learning_markdown(results)
     assert '| T-DDPG | T-DDPG +TD3 | 3 / 3 | +2.00 [-1.00, +5.00] | -1.00 [-2.00, +0.00] |' \
-        in text
+        in '\n'.join(bought)
+    text = '\n'.join(targets)
+    assert not any('T-DDPG +TD3, seed 2' in line for line in bought)
     assert '**T-DDPG +TD3, seed 2**' in text
     assert '| 20 (2.0 %, upper 3.00 %) |' in text
     assert '| T-DDPG +TD3 | ungated pass >= 99 % | 1000 | 97.00 % | 99.00 % | **no** |' in text
@@ -372,7 +374,7 @@ def test_a_run_is_measured_behind_the_gate_it_trained_behind(ex, tmp_path, monke
     assert len(rows) == 6 and all(r['gate'] == dict(zero) for r in rows)
     checks = [c for c in targets['checks'] if c['policy'] == label]
     assert all(c['met'] for c in checks) and len(checks) == 2 * 2 + 4
-    text = '\n'.join(ex.learning_markdown({'ablation': [], 'targets': targets}))
+    text = '\n'.join(ex.learning_markdown({'ablation': [], 'targets': targets})[1])
     assert f'| {label} | 1000 | on, 0 s / 0 s |' in text
     assert '| Rule-based (tuned) | 1000 | on |' in text
     # A gated comparison: both rows behind the branch's gate.

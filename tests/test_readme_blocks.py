@@ -95,7 +95,7 @@ def test_the_committed_readme_blocks_are_what_the_committed_results_render(ex):
     text = (ROOT / 'README.md').read_text()
     presets = sorted(set(re.findall(r'^<!-- generated: experiments\.py report --preset (\S+): ',
                                     text, re.M)))
-    assert {'full', 'cleanrl'} <= set(presets), presets     # Tab. 1, and the ratio table
+    assert {'full', 'cleanrl', 'learning'} <= set(presets), presets  # Tab. 1, ratio, targets
     for preset in presets:
         results = json.loads((ROOT / 'docs' / 'results' / preset / 'results.json').read_text())
         parts = ex.markdown_parts(results, figure_dir=f'docs/results/{preset}/')
