@@ -381,13 +381,19 @@ def test_planner_killed_and_restarted_in_realtime(bed: RosTestbed) -> None:
     # With no planner the ego stops and the episode would time out: it passed, so the new
     # planner's commands were applied. The fallbacks are those before the first planner was
     # heard, while no planner ran, and after the restart only steps whose answer came late
-    # (counted; how many is a timing of the machine, not bounded here).
+    # (counted; how many is a timing of the machine, not bounded here). Discovery is
+    # pairwise, so the probe can hear the new planner a few steps before the simulator
+    # does: those steps are fallbacks with no late answer, which this test cannot see
+    # (``discovery`` of them are allowed). In 7 runs on a 2-core machine none were
+    # needed: the fallbacks fell 2 to 48 below the bound without ``discovery``.
+    discovery = 5
     assert end.outcome == EpisodeEvent.OUTCOME_PASSED, end
     assert end.policy == 'rule_based'
     assert end.fallback_steps >= gone_to - gone_from + 1
     after = end.steps - resumed
     assert after >= 30
-    assert end.fallback_steps <= first_policy + 1 + (resumed - last) + 5 + end.late_commands, (
+    assert end.fallback_steps <= (first_policy + 1 + (resumed - last) + discovery
+                                  + end.late_commands), (
         f'fallbacks without a late answer after the restart: {end}')
     after_speeds = [r.msg.ego.speed for r in states if r.msg.step > resumed]
     assert max(after_speeds) > gone[-1][1].ego.speed + 1.0
