@@ -103,3 +103,60 @@ def test_sb3_trains_on_it_and_its_actor_is_a_planner_checkpoint(tmp_path, monkey
     assert ex.peer_runs('learning', 2) == [(f'SB3 {algo.upper()}, k = {k}', kept)]
     assert ex.peer_runs('cleanrl', 2000) == []          # another budget
     assert ex.peer_runs('full', 2) == []                # the paper-era ratio: no peer rows
+
+
+def test_an_sb3_run_killed_mid_run_resumes_to_the_run_that_was_not(tmp_path, monkeypatch,
+                                                                   capsys):
+    """A checkpoint in the warm-up, a kill one episode later; the resumed run is the same."""
+    import torch
+    from stable_baselines3 import TD3
+    from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+    peer = _script('sb3_peer')
+    # Two 300-step timeouts come first for this seed, so the checkpoint after episode 2 is
+    # inside the 700 random steps: the resumed run goes on drawing them, then learns.
+    kw = dict(algo='td3', seed=1, episodes=6, k=4, learning_starts=700, hidden=(16, 16),
+              checkpoint_every=2)
+    straight = peer.train(peer.Train(out=tmp_path / 'a', **kw))
+    real = peer._make_checkpointer
+
+    def killed_in_episode_3(*args, **kwargs):
+        class Kill(BaseCallback):
+            ended = 0
+
+            def _on_step(self) -> bool:
+                self.ended += int(np.sum(self.locals['dones']))
+                if self.ended == 3:
+                    raise KeyboardInterrupt
+                return True
+        return CallbackList([real(*args, **kwargs), Kill()])
+
+    monkeypatch.setattr(peer, '_make_checkpointer', killed_in_episode_3)
+    with pytest.raises(KeyboardInterrupt):
+        peer.train(peer.Train(out=tmp_path / 'b', **kw))
+    assert sorted(p.name for p in (tmp_path / 'b').iterdir()) == ['checkpoint-2', 'resume.json']
+    # Another run's options on that folder are refused with what differs.
+    with pytest.raises(SystemExit, match=r"another run .*'seed': \(1, 2\)"):
+        peer.train(peer.Train(out=tmp_path / 'b', **{**kw, 'seed': 2}))
+    monkeypatch.setattr(peer, '_make_checkpointer', real)
+    capsys.readouterr()
+    resumed = peer.train(peer.Train(out=tmp_path / 'b', **kw))
+    assert 'resuming after episode 2 (600 steps)' in capsys.readouterr().out
+    a, b = (torch.load(p, weights_only=False) for p in (straight, resumed))
+    assert a['metadata']['env_steps'] == b['metadata']['env_steps'] > 700
+    assert all(torch.equal(a['actor'][n], b['actor'][n]) for n in a['actor'])
+    ma, mb = (TD3.load(tmp_path / d / 'model.zip', device='cpu') for d in 'ab')
+    sa, sb = ma.policy.state_dict(), mb.policy.state_dict()     # critics and targets too
+    assert ma._n_updates == mb._n_updates > 0
+    assert all(torch.equal(sa[n], sb[n]) for n in sa)
+    # Finished: the checkpoints are gone, and the same command does not train again.
+    assert not list((tmp_path / 'b').glob('checkpoint-*'))
+    assert peer.train(peer.Train(out=tmp_path / 'b', **kw)) == resumed
+    assert 'already trained' in capsys.readouterr().out
+
+
+def test_a_damaged_sb3_resume_file_is_refused_with_the_fix(tmp_path):
+    peer = _script('sb3_peer')
+    (tmp_path / 'resume.json').write_text('{"run": {}, "episodes": 4, "folder": "checkpoint-4"}')
+    with pytest.raises(SystemExit, match=r'not a resume checkpoint .* delete .* to train the '
+                                         r'run from the start'):
+        peer.train(peer.Train(out=tmp_path, episodes=6, hidden=(16, 16)))
