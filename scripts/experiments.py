@@ -74,10 +74,16 @@ ARCHIVED_PRESETS = ('full', 'cleanrl', 'learning', 'meta')
 # CPUs); an evaluation of one policy on one bank is one process with one thread too.
 RULES = (('Rule-based', 'rule_based'), ('Rule-based (tuned)', 'rule_tuned'))
 # Issue 10, item 4: Stable-Baselines3's TD3 and DDPG (scripts/sb3_peer.py, CleanRL's ratio and
-# warm-up as ours), their policies kept in PEERS/<algo>-k<k>-s<seed>/policy.pt by
-# ``sb3_peer.py eval``; rows of the tables of the presets trained at CleanRL's ratio.
+# warm-up as ours), their policies kept in PEERS/<algo>-k<k>-s<seed>/policy.pt (by the
+# ``cleanrl`` grid's training, or ``sb3_peer.py eval``); rows of the tables of the presets
+# trained at CleanRL's ratio. The ``cleanrl`` grid trains them (PEER_ALGOS x PEER_SEEDS, its
+# budget and warm-up), each in its own task, in SB3_RUNS/<algo>-k<k>-s<seed>: sb3_peer.py's
+# own folder, so a run it started resumes here and the other way round.
 PEERS = RESULTS / 'sb3'
 PEER_PRESETS = ('cleanrl', 'learning')
+PEER_ALGOS = (('td3', 4), ('ddpg', 1))       # TD3 on T-DDPG's state, DDPG on DDPG's
+PEER_SEEDS = (0, 1, 2)
+SB3_RUNS = ROOT / 'runs' / 'sb3'
 TRAIN_TASK_CPUS = 1
 EVAL_TASK_CPUS = 1
 T975 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306,
@@ -153,13 +159,39 @@ class Run:
         return flags
 
 
+def peer_label(algo: str, k: int) -> str:
+    """Return an SB3 peer's row label, e.g. ``SB3 TD3, k = 4`` (its seeds make one row)."""
+    return f'SB3 {algo.upper()}, k = {k}'
+
+
+@dataclass(frozen=True)
+class PeerRun:
+    """One Stable-Baselines3 run a grid trains (``scripts/sb3_peer.py train``)."""
+
+    algo: str
+    k: int
+    seed: int
+    episodes: int
+    learning_starts: int
+
+    @property
+    def name(self) -> str:
+        """Return its folder name, ``sb3_peer.py``'s: ``<algo>-k<k>-s<seed>``."""
+        return f'{self.algo}-k{self.k}-s{self.seed}'
+
+    @property
+    def label(self) -> str:
+        """Return its row label (:func:`peer_label`)."""
+        return peer_label(self.algo, self.k)
+
+
 @dataclass(frozen=True)
 class Preset:
     """Size of the experiment.
 
     ``base``: overrides every run of the preset carries (after ``episodes``);
     ``population``: train the seeds of one configuration together in one task (the
-    population trainer) rather than one task per run.
+    population trainer) rather than one task per run; ``peers``: the SB3 runs it trains.
     """
 
     episodes: int
@@ -169,6 +201,7 @@ class Preset:
     runs: list[Run] = field(default_factory=list)
     base: tuple[tuple[str, Any], ...] = ()
     population: bool = True
+    peers: tuple[PeerRun, ...] = ()
 
 
 # CleanRL's DDPG/TD3 (ddpg_continuous_action.py, td3_continuous_action.py): one update per
@@ -440,7 +473,9 @@ def make_preset(name: str) -> Preset:
     if name == 'full':
         p = Preset(2000, (0, 1, 2, 3, 4), (0, 1), (100, 1000), population=False)
     elif name == 'cleanrl':
-        p = Preset(2000, (0, 1, 2, 3, 4), (0, 1, 2), (100, 1000), base=CLEANRL)
+        p = Preset(2000, (0, 1, 2, 3, 4), (0, 1, 2), (100, 1000), base=CLEANRL,
+                   peers=tuple(PeerRun(algo, k, seed, 2000, dict(CLEANRL)['warmup_steps'])
+                               for algo, k in PEER_ALGOS for seed in PEER_SEEDS))
     elif name == 'quick':
         p = Preset(200, (0, 1), (0,), (100,))
     elif name == 'learning':
@@ -784,6 +819,54 @@ def train_task(runs: Sequence[tuple[Run, str]], root: str) -> list[TrainOutcome]
     return [train_one(run, Path(out)) for run, out in runs]
 
 
+def _sb3_peer() -> Any:
+    """Import ``scripts/sb3_peer.py`` (registered, so that its dataclasses resolve)."""
+    import importlib.util
+    if 'sb3_peer' not in sys.modules:
+        spec = importlib.util.spec_from_file_location('sb3_peer', ROOT / 'scripts' / 'sb3_peer.py')
+        assert spec is not None and spec.loader is not None
+        module = importlib.util.module_from_spec(spec)
+        sys.modules['sb3_peer'] = module
+        spec.loader.exec_module(module)
+    return sys.modules['sb3_peer']
+
+
+def peer_done(peer: PeerRun) -> bool:
+    """Return whether the peer's policy is kept in :data:`PEERS` (the archive in git)."""
+    return (PEERS / peer.name / 'policy.pt').exists()
+
+
+def peer_task(peer: PeerRun, root: str) -> list[TrainOutcome]:
+    """Run the body of one Ray task: train (or resume) an SB3 peer, then keep its policy.
+
+    The run goes to :data:`SB3_RUNS` (``sb3_peer.py train``'s folder and checkpoints, its
+    output appended to train.log there); its policy is then copied to :data:`PEERS`, where
+    the reports find it. A failure, a refused checkpoint included, is logged with the run.
+    """
+    import torch
+    if not (Path(root) / 'scripts' / 'experiments.py').is_file():
+        raise RuntimeError(f'node {socket.gethostname()} does not see the checkout {root}')
+    torch.set_num_threads(TRAIN_TASK_CPUS)
+    sb3 = _sb3_peer()
+    out = SB3_RUNS / peer.name
+    out.mkdir(parents=True, exist_ok=True)
+    resumed = (out / sb3.RESUME).exists()
+    t0 = time.monotonic()
+    with (out / 'train.log').open('a') as log, contextlib.redirect_stdout(log), \
+            contextlib.redirect_stderr(log):
+        try:
+            policy = sb3.train(sb3.Train(algo=peer.algo, seed=peer.seed, episodes=peer.episodes,
+                                         k=peer.k, learning_starts=peer.learning_starts,
+                                         out=out, torch_threads=TRAIN_TASK_CPUS))
+            print(f'kept {sb3.keep_policy(policy, PEERS)}', flush=True)
+            rc = 0
+        except (Exception, SystemExit):      # logged with the run; the other runs go on
+            traceback.print_exc()
+            rc = 1
+    return [TrainOutcome(peer.name, time.monotonic() - t0, rc, resumed=resumed,
+                         torch_threads=torch.get_num_threads(), node=socket.gethostname())]
+
+
 def plan_tasks(runs: Sequence[Run], population: bool = True) -> list[list[Run]]:
     """Group the runs into Ray tasks, in the grid's order.
 
@@ -800,14 +883,17 @@ def plan_tasks(runs: Sequence[Run], population: bool = True) -> list[list[Run]]:
 
 def train_grid(runs: Sequence[Run], root: Path, session: RaySession,
                population: bool = True,
-               finished: Callable[[list[Run]], Any] | None = None) -> list[TrainOutcome]:
+               finished: Callable[[list[Run]], Any] | None = None,
+               peers: Sequence[PeerRun] = ()) -> list[TrainOutcome]:
     """Train every run not finished yet under ``root``, as Ray tasks; report as they end.
 
     Finished runs (a ``policy.pt``) are skipped here without starting Ray; the others start
     or resume in a task (:func:`plan_tasks`: with ``population`` the unfinished seeds of a
-    configuration together; :func:`task_cpus`: 1 CPU by default). Raises SystemExit naming
-    the failed runs once every task has ended. ``finished`` is called with the runs of each
-    task that ends without a failure, as it ends (the runner archives them).
+    configuration together; :func:`task_cpus`: 1 CPU by default). ``peers`` (SB3 runs)
+    follow, one 1-CPU task each (:func:`peer_task`), skipped once kept. Raises SystemExit
+    naming the failed runs once every task has ended. ``finished`` is called with the runs
+    of each task of ``runs`` that ends without a failure, as it ends (the runner archives
+    them; a peer task keeps its own policy).
     """
     by_name = {run.name: run for run in runs}
     outcomes = []
@@ -818,13 +904,23 @@ def train_grid(runs: Sequence[Run], root: Path, session: RaySession,
             outcomes.append(TrainOutcome(run.name, 0.0, 0, skipped=True))
         else:
             todo.append(run)
+    peers_todo = []
+    for peer in peers:
+        if peer_done(peer):
+            print(f'[train] sb3 {peer.name}: skipped (kept in {PEERS / peer.name})', flush=True)
+            outcomes.append(TrainOutcome(peer.name, 0.0, 0, skipped=True))
+        else:
+            peers_todo.append(peer)
     failed = []
-    if todo:
+    if todo or peers_todo:
         # A fresh worker process per task: nothing of one run's torch state reaches the next.
         task = session.remote(train_task, num_cpus=TRAIN_TASK_CPUS, max_calls=1)
         refs = [task.options(num_cpus=task_cpus(group)).remote(
                     [(r, str(root / r.name)) for r in group], str(ROOT))
                 for group in plan_tasks(todo, population)]
+        if peers_todo:
+            ptask = session.remote(peer_task, num_cpus=TRAIN_TASK_CPUS, max_calls=1)
+            refs += [ptask.remote(peer, str(ROOT)) for peer in peers_todo]
         for _, results in session.wait_all(refs):
             for o in results:
                 state = 'skipped (done)' if o.skipped else (
@@ -835,7 +931,7 @@ def train_grid(runs: Sequence[Run], root: Path, session: RaySession,
                 outcomes.append(o)
                 if o.rc:
                     failed.append(o.name)
-            if finished is not None:
+            if finished is not None and results and results[0].name in by_name:
                 try:
                     finished([by_name[o.name] for o in results if not o.rc])
                 except OSError as e:    # the runs are in their folders; the grid goes on
@@ -852,19 +948,21 @@ def cmd_train(preset_name: str, session: RaySession,
               seeds: Sequence[int] | None = None) -> None:
     """Train every run of the preset (or those with ``labels`` and ``seeds``) as Ray tasks."""
     preset = make_preset(preset_name)
-    runs = preset.runs
+    runs, peers = preset.runs, list(preset.peers)
     if labels:
-        known = sorted({r.label for r in runs})
+        known = sorted({r.label for r in runs} | {p.label for p in peers})
         bad = [label for label in labels if label not in known]
         if bad:
             raise SystemExit(f'unknown labels {bad}; the preset has {known}')
         runs = [r for r in runs if r.label in labels]
+        peers = [p for p in peers if p.label in labels]
     if seeds:
         runs = [r for r in runs if r.seed in seeds]
+        peers = [p for p in peers if p.seed in seeds]
     sync_archive(preset_name, runs)     # archived runs are done here too
     t0 = time.monotonic()
     train_grid(runs, RUNS / preset_name, session, population=preset.population,
-               finished=lambda done: sync_archive(preset_name, done))
+               finished=lambda done: sync_archive(preset_name, done), peers=peers)
     print(f'[train] all runs done in {time.monotonic() - t0:.0f} s', flush=True)
 
 
@@ -896,6 +994,14 @@ def run_status(preset_name: str) -> list[dict[str, Any]]:
         rows.append({'run': run.name, 'label': run.label, 'seed': run.seed,
                      'trained': (d / 'policy.pt').exists(), 'episodes': episodes,
                      'budget': preset.episodes, 'last_test': test})
+    for peer in preset.peers:   # SB3: episodes to its last checkpoint; no test curve
+        resume = SB3_RUNS / peer.name / 'resume.json'
+        done = peer_done(peer)
+        episodes = peer.episodes if done else (
+            int(json.loads(resume.read_text()).get('episodes', 0)) if resume.exists() else 0)
+        rows.append({'run': peer.name, 'label': peer.label, 'seed': peer.seed,
+                     'trained': done, 'episodes': episodes, 'budget': peer.episodes,
+                     'last_test': None})
     return rows
 
 
@@ -1072,7 +1178,7 @@ def peer_runs(preset_name: str, episodes: int) -> list[tuple[str, Path]]:
             continue
         algo = str(meta['name']).removeprefix('sb3_')
         found.append(((algo, int(meta['k']), int(meta['seed'])),
-                      f'SB3 {algo.upper()}, k = {meta["k"]}', policy))
+                      peer_label(algo, int(meta['k'])), policy))
     return [(label, policy) for _, label, policy in sorted(found)]
 
 

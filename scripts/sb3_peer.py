@@ -323,13 +323,23 @@ def score(args: Eval) -> dict[str, object]:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps({'run': {k: meta.get(k) for k in keep}, 'banks': results},
                                   indent=2) + '\n')
-        kept = RESULTS / args.policy.parent.name / 'policy.pt'
-        kept.parent.mkdir(exist_ok=True)
-        tmp = kept.with_name('.policy.pt.tmp')
-        shutil.copyfile(args.policy, tmp)
-        os.replace(tmp, kept)
-        print(out, kept, sep='\n')
+        print(out, keep_policy(args.policy), sep='\n')
     return results
+
+
+def keep_policy(policy: Path, results: Path | None = None) -> Path:
+    """Copy a run's policy.pt to ``<results>/<run folder>/policy.pt`` (atomically).
+
+    ``results`` is ``docs/results/sb3`` by default, where the reports at CleanRL's ratio
+    find it (their SB3 rows); ``runs/`` does not outlive the machine, the archive in git
+    does.
+    """
+    kept = (results or RESULTS) / policy.parent.name / 'policy.pt'
+    kept.parent.mkdir(parents=True, exist_ok=True)
+    tmp = kept.with_name('.policy.pt.tmp')
+    shutil.copyfile(policy, tmp)
+    os.replace(tmp, kept)
+    return kept
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -160,3 +160,43 @@ def test_a_damaged_sb3_resume_file_is_refused_with_the_fix(tmp_path):
     with pytest.raises(SystemExit, match=r'not a resume checkpoint .* delete .* to train the '
                                          r'run from the start'):
         peer.train(peer.Train(out=tmp_path, episodes=6, hidden=(16, 16)))
+
+
+def test_the_cleanrl_grid_trains_the_sb3_peers_and_keeps_their_policies(tmp_path, monkeypatch):
+    """Each peer is a 1-CPU task of the grid: trained (resumable), then kept for the reports."""
+    ex = load_script('experiments', 'script_experiments_peer_task')
+    peers = ex.make_preset('cleanrl').peers
+    assert [(p.label, p.seed) for p in peers] == [
+        (f'SB3 {a}, k = {k}', s) for a, k in (('TD3', 4), ('DDPG', 1)) for s in (0, 1, 2)]
+    assert {(p.episodes, p.learning_starts) for p in peers} == {(2000, 10_000)}
+    assert ex.make_preset('full').peers == () == ex.make_preset('learning').peers
+    monkeypatch.setattr(ex, 'SB3_RUNS', tmp_path / 'runs')
+    monkeypatch.setattr(ex, 'PEERS', tmp_path / 'results')
+    monkeypatch.setattr(ex, 'RUNS', tmp_path / 'experiments')
+    monkeypatch.setattr(ex, 'RESULTS', tmp_path / 'archive')
+    peer = ex.PeerRun('ddpg', 1, 1, 2, 150)
+    [o] = ex.peer_task(peer, str(ex.ROOT))
+    kept = tmp_path / 'results' / 'ddpg-k1-s1' / 'policy.pt'
+    assert o.rc == 0 and ex.peer_done(peer)
+    assert kept.read_bytes() == (tmp_path / 'runs' / 'ddpg-k1-s1' / 'policy.pt').read_bytes()
+    assert ex.peer_runs('cleanrl', 2) == [('SB3 DDPG, k = 1', kept)]
+    # Kept: the grid skips it without starting Ray (no session is needed).
+    [skipped] = ex.train_grid([], tmp_path / 'experiments', None, peers=[peer])
+    assert skipped.skipped and skipped.name == 'ddpg-k1-s1'
+    # A folder holding another run's checkpoint fails this task only, with the reason logged.
+    other = ex.PeerRun('td3', 4, 1, 2, 150)
+    (tmp_path / 'runs' / other.name).mkdir()
+    (tmp_path / 'runs' / other.name / 'resume.json').write_text(
+        '{"run": {"seed": 9}, "episodes": 2, "finished": true, "folder": null}')
+    [bad] = ex.peer_task(other, str(ex.ROOT))
+    assert bad.rc == 1 and not ex.peer_done(other)
+    assert 'holds a checkpoint of another run' in (
+        tmp_path / 'runs' / other.name / 'train.log').read_text()
+    # Status: a peer's episodes are those to its last checkpoint, or the budget once kept.
+    (tmp_path / 'runs' / 'td3-k4-s0').mkdir()
+    (tmp_path / 'runs' / 'td3-k4-s0' / 'resume.json').write_text(
+        '{"run": {}, "episodes": 300, "folder": "checkpoint-300"}')
+    monkeypatch.setattr(ex, 'PEERS', tmp_path / 'nothing kept')
+    rows = {r['run']: r for r in ex.run_status('cleanrl') if r['label'].startswith('SB3')}
+    assert len(rows) == 6 and not any(r['trained'] for r in rows.values())
+    assert rows['td3-k4-s0']['episodes'] == 300 and rows['td3-k4-s2']['episodes'] == 0
