@@ -473,9 +473,10 @@ def make_preset(name: str) -> Preset:
     if name == 'full':
         p = Preset(2000, (0, 1, 2, 3, 4), (0, 1), (100, 1000), population=False)
     elif name == 'cleanrl':
-        p = Preset(2000, (0, 1, 2, 3, 4), (0, 1, 2), (100, 1000), base=CLEANRL,
-                   peers=tuple(PeerRun(algo, k, seed, 2000, dict(CLEANRL)['warmup_steps'])
-                               for algo, k in PEER_ALGOS for seed in PEER_SEEDS))
+        p = Preset(2000, (0, 1, 2, 3, 4), (0, 1, 2), (100, 1000), base=CLEANRL)
+        p = replace(p, peers=tuple(PeerRun(algo, k, seed, p.episodes,
+                                           dict(p.base)['warmup_steps'])
+                                   for algo, k in PEER_ALGOS for seed in PEER_SEEDS))
     elif name == 'quick':
         p = Preset(200, (0, 1), (0,), (100,))
     elif name == 'learning':
@@ -800,6 +801,14 @@ def task_cpus(runs: Sequence[Run]) -> int:
     return max(int(dict(r.overrides).get('torch_threads', TRAIN_TASK_CPUS)) for r in runs)
 
 
+def _check_checkout(root: str) -> None:
+    """Fail a task on a node that does not see the checkout (no shared filesystem)."""
+    if not (Path(root) / 'scripts' / 'experiments.py').is_file():
+        raise RuntimeError(f'node {socket.gethostname()} does not see the checkout {root}: '
+                           f'the runner needs it on a filesystem shared by every node at '
+                           f'the same path')
+
+
 def train_task(runs: Sequence[tuple[Run, str]], root: str) -> list[TrainOutcome]:
     """Run the body of one Ray training task.
 
@@ -808,10 +817,7 @@ def train_task(runs: Sequence[tuple[Run, str]], root: str) -> list[TrainOutcome]
     filesystem) fails here instead of writing the results elsewhere.
     """
     import torch
-    if not (Path(root) / 'scripts' / 'experiments.py').is_file():
-        raise RuntimeError(f'node {socket.gethostname()} does not see the checkout {root}: '
-                           f'the runner needs it on a filesystem shared by every node at '
-                           f'the same path')
+    _check_checkout(root)
     # As many threads as the task's CPUs (the trainer sets its config's, the same number).
     torch.set_num_threads(task_cpus([run for run, _ in runs]))
     if len(runs) > 1:
@@ -844,8 +850,7 @@ def peer_task(peer: PeerRun, root: str) -> list[TrainOutcome]:
     the reports find it. A failure, a refused checkpoint included, is logged with the run.
     """
     import torch
-    if not (Path(root) / 'scripts' / 'experiments.py').is_file():
-        raise RuntimeError(f'node {socket.gethostname()} does not see the checkout {root}')
+    _check_checkout(root)
     torch.set_num_threads(TRAIN_TASK_CPUS)
     sb3 = _sb3_peer()
     out = SB3_RUNS / peer.name

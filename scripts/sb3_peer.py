@@ -195,14 +195,18 @@ def save_checkpoint_folder(out: Path, model: object, key: dict[str, object], epi
     shutil.rmtree(folder, ignore_errors=True)
     os.replace(tmp, folder)
     old = _resume_info(out)
-    info = {'run': key, 'episodes': episodes, 'folder': folder.name,
-            'wall_time_s': round(wall, 3)}
-    tmp_json = out / f'.{RESUME}.tmp'
-    tmp_json.write_text(json.dumps(info, indent=2) + '\n')
-    os.replace(tmp_json, out / RESUME)
+    _write_resume(out, {'run': key, 'episodes': episodes, 'folder': folder.name,
+                        'wall_time_s': round(wall, 3)})
     if old and old['folder'] != folder.name:
         shutil.rmtree(out / str(old['folder']), ignore_errors=True)
     return folder
+
+
+def _write_resume(out: Path, info: dict[str, object]) -> None:
+    """Replace ``resume.json`` atomically."""
+    tmp = out / f'.{RESUME}.tmp'
+    tmp.write_text(json.dumps(info, indent=2) + '\n')
+    os.replace(tmp, out / RESUME)
 
 
 def _resume_info(out: Path) -> dict[str, object] | None:
@@ -286,11 +290,8 @@ def train(args: Train) -> Path:
                         seed=args.seed, episodes=args.episodes,
                         env_steps=int(model.num_timesteps), wall_time_s=round(wall, 1))
     if args.checkpoint_every > 0 or info is not None:
-        tmp_json = out / f'.{RESUME}.tmp'
-        tmp_json.write_text(json.dumps({'run': key, 'episodes': args.episodes,
-                                        'finished': True, 'folder': None,
-                                        'wall_time_s': round(wall, 3)}, indent=2) + '\n')
-        os.replace(tmp_json, out / RESUME)
+        _write_resume(out, {'run': key, 'episodes': args.episodes, 'finished': True,
+                            'folder': None, 'wall_time_s': round(wall, 3)})
         for old in out.glob('checkpoint-*'):
             shutil.rmtree(old)
     print(f'sb3 {args.algo} seed {args.seed}: {args.episodes} episodes, '
