@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -153,10 +153,14 @@ def run_gain(rows: Sequence[dict[str, Any]], better: str, base: str, key: str,
     return float(np.mean([sign * (a[t] - b[t]) for t in a]))
 
 
-def summarise(per_run: dict[str, list[list[dict[str, Any]]]]) -> list[dict[str, Any]]:
-    """Return the table: per label and fit, levels and gains with 95 % t-intervals.
+def summarise(per_run: dict[str, list[list[dict[str, Any]]]],
+              settings: Sequence[Any] = FITS, name: Callable[[str, Any], str] = variant,
+              column: str = 'fit') -> list[dict[str, Any]]:
+    """Return the table: per label and setting, levels and gains with 95 % t-intervals.
 
-    ``per_run``: per label, one list of rows per run (seed).
+    ``per_run``: per label, one list of rows per run (seed). ``settings``: the adaptation
+    settings compared (here the critic fits); ``name(source, setting)`` names an adapted
+    actor's rows, and each table row keeps its setting under ``column``.
     """
     table = []
     time_key = 'mean_episode_time_s'
@@ -166,13 +170,13 @@ def summarise(per_run: dict[str, list[list[dict[str, Any]]]]) -> list[dict[str, 
             return experiments.mean_ci([float(np.mean(list(per_task(r, policy, key).values())))
                                         for r in rs])
 
-        for fit in FITS:
-            c, ctrl = variant(SET, fit), variant('control', fit)
+        for setting in settings:
+            c, ctrl = name(SET, setting), name('control', setting)
             saved = experiments.mean_ci([run_gain(r, c, UNADAPTED, time_key, -1.0)
                                          for r in runs])
             beyond = experiments.mean_ci([run_gain(r, c, ctrl, time_key, -1.0) for r in runs])
             table.append({
-                'policy': label, 'name': LABELS.get(label, label), 'fit': fit,
+                'policy': label, 'name': LABELS.get(label, label), column: setting,
                 'seeds': len(runs),
                 'unadapted_time': level(UNADAPTED, time_key),
                 'adapted_time': level(c, time_key),
@@ -197,20 +201,24 @@ def summarise(per_run: dict[str, list[list[dict[str, Any]]]]) -> list[dict[str, 
     return table
 
 
-def markdown(result: dict[str, Any]) -> str:
-    """Return the study's table in Markdown."""
+def markdown(result: dict[str, Any], title: str = 'Adaptation behind the gate',
+             setting: Callable[[dict[str, Any]], str] = lambda r: f'critic fit {r["fit"]} steps'
+             ) -> str:
+    """Return the study's table in Markdown; ``setting(row)`` describes a row's adaptation."""
     def s(ci: Sequence[float], unit: str = ' s') -> str:
         return f'{ci[0]:+.3f} [{ci[1]:+.3f}, {ci[2]:+.3f}]{unit}'
 
-    lines = [f'# Adaptation behind the gate, layout {SET} ({result["tasks"]} tasks, '
+    table = result['table']
+    per_label = max(1, len(table) // max(1, len({r['policy'] for r in table})))
+    lines = [f'# {title}, layout {SET} ({result["tasks"]} tasks, '
              f'K = {result["shots"]}, {result["eval"]} evaluation episodes each)', '',
-             '| model | critic fit | seeds | unadapted / adapted / always-go time (s) | '
+             '| model | adaptation | seeds | unadapted / adapted / always-go time (s) | '
              'time saved by adapting on C | by adapting on layout A (control) | C beyond the '
              'control | pass, unadapted -> adapted | verdict (C / beyond control) |',
              '|---|---|---|---|---|---|---|---|---|']
     for r in result['table']:
         lines.append(
-            f'| {r["name"]} | {r["fit"]} steps | {r["seeds"]} | '
+            f'| {r["name"]} | {setting(r)} | {r["seeds"]} | '
             f'{r["unadapted_time"][0]:.3f} / {r["adapted_time"][0]:.3f} / '
             f'{r["always_go_time"][0]:.3f} | {s(r["time_saved_s"])} | '
             f'{s(r["control_time_saved_s"])} | {s(r["saved_beyond_control_s"])} | '
@@ -221,7 +229,7 @@ def markdown(result: dict[str, Any]) -> str:
               'rate of any row: '
               f'{100 * max(r["collision_rate"] for r in result["table"]):.2f} %. Support '
               'episodes that timed out (their last value from the online networks): '
-              f'{sum(r["support_timeouts"] for r in result["table"]) // len(FITS)}. Wall '
+              f'{sum(r["support_timeouts"] for r in table) // per_label}. Wall '
               f'time {result["wall_time_s"]:.0f} s.', '']
     return '\n'.join(lines)
 
