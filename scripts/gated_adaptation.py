@@ -251,8 +251,17 @@ class Options:
     num_cpus: int | None = None
 
 
-def run(opts: Options) -> dict[str, Any]:
-    """Adapt, evaluate, summarise; write ``docs/results/gated_adaptation/``."""
+def run_study(name: str, study: Callable[..., list[dict[str, Any]]], opts: Any,
+              protocol: dict[str, Any], summarise_runs: Callable[..., list[dict[str, Any]]],
+              render: Callable[[dict[str, Any]], str],
+              key: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Run ``study`` on every archived run of :data:`LABELS`, cached; summarise and write.
+
+    One Ray task per run: ``study(networks.pt, tasks, shots, eval)``, its rows cached in
+    ``<name>.json`` in the run's folder under the file's SHA-256, the code's fingerprint,
+    ``protocol`` and ``key``. Then ``summarise_runs(per label, per run, rows)`` makes the
+    table, and ``render`` the Markdown written with it to ``docs/results/<name>/``.
+    """
     from tmaml_planner.checkpoint import file_sha256
     t0 = time.monotonic()
     preset = experiments.make_preset(PRESET)
@@ -261,30 +270,35 @@ def run(opts: Options) -> dict[str, Any]:
     if not runs:
         raise SystemExit(f'no archived run of {sorted(LABELS)} in docs/results/{PRESET}/runs')
     code = experiments.source_fingerprint(training=True)
-    protocol = {'set': SET, 'control': CONTROL_SET, 'fits': list(FITS), 'tasks': opts.tasks,
-                'shots': opts.shots, 'eval': opts.eval}
     tasks = []
     for r in runs:
         path = experiments.archive_dir(PRESET, r) / 'networks.pt'
         tasks.append(experiments.CachedTask(
-            experiments.run_dir(PRESET, r) / 'gated_adaptation.json',
-            {'networks': file_sha256(path), 'code': code, **protocol},
+            experiments.run_dir(PRESET, r) / f'{name}.json',
+            {'networks': file_sha256(path), 'code': code, **protocol, **(key or {})},
             (str(path), opts.tasks, opts.shots, opts.eval), f'{r.name}: done'))
     session = experiments.RaySession(None, opts.num_cpus)
     try:
-        stored = experiments.run_cached(session, study_run, tasks, log='[gated_adaptation]')
+        stored = experiments.run_cached(session, study, tasks, log=f'[{name}]')
     finally:
         session.close()
     got = {r.name: rows for r, rows in zip(runs, stored, strict=True)}
     per_run: dict[str, list[list[dict[str, Any]]]] = {
         label: [got[r.name] for r in runs if r.label == label] for label in LABELS}
     per_run = {label: rows for label, rows in per_run.items() if rows}
-    result = {**protocol, 'runs': [r.name for r in runs], 'table': summarise(per_run),
+    result = {**protocol, 'runs': [r.name for r in runs], 'table': summarise_runs(per_run),
               'wall_time_s': round(time.monotonic() - t0, 1)}
-    text = markdown(result)
+    text = render(result)
     print(text)
-    write_results(experiments.RESULTS / 'gated_adaptation', result, text)
+    write_results(experiments.RESULTS / name, result, text)
     return result
+
+
+def run(opts: Options) -> dict[str, Any]:
+    """Adapt, evaluate, summarise; write ``docs/results/gated_adaptation/``."""
+    protocol = {'set': SET, 'control': CONTROL_SET, 'fits': list(FITS), 'tasks': opts.tasks,
+                'shots': opts.shots, 'eval': opts.eval}
+    return run_study('gated_adaptation', study_run, opts, protocol, summarise, markdown)
 
 
 if __name__ == '__main__':

@@ -42,9 +42,7 @@ means the step makes the actor accelerate more). Results are cached per run
 from __future__ import annotations
 
 import sys
-import time
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -55,7 +53,6 @@ import tyro
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import experiments  # noqa: E402  (the runner's presets, archive, Ray and intervals)
 import gated_adaptation as ga  # noqa: E402  (the runs, the layout-C protocol, the table)
-from gate_eval import write_results  # noqa: E402
 
 from tmaml_planner.evaluation import code_of  # noqa: E402
 from tmaml_planner.learning.agents import Exploration  # noqa: E402
@@ -259,60 +256,13 @@ def markdown(result: dict[str, Any]) -> str:
     return text + '\n' + '\n'.join(lines) + '\n'
 
 
-@dataclass(frozen=True)
-class Options:
-    """The study's size (``gated_adaptation.py``'s by default).
-
-    Attributes:
-        tasks: layout-C tasks (the first of the set), each with its control task.
-        shots: support episodes K per task (and for the control).
-        eval: fresh evaluation episodes per task and actor.
-        num_cpus: CPUs of the local Ray (None: this process's cores).
-    """
-
-    tasks: int = 8
-    shots: int = 10
-    eval: int = 200
-    num_cpus: int | None = None
-
-
-def run(opts: Options) -> dict[str, Any]:
+def run(opts: ga.Options) -> dict[str, Any]:
     """Adapt, evaluate, summarise; write ``docs/results/pg_adaptation/``."""
-    from tmaml_planner.checkpoint import file_sha256
-    t0 = time.monotonic()
-    preset = experiments.make_preset(ga.PRESET)
-    runs = [r for r in preset.runs if r.label in ga.LABELS
-            and (experiments.archive_dir(ga.PRESET, r) / 'networks.pt').exists()]
-    if not runs:
-        raise SystemExit(f'no archived run of {sorted(ga.LABELS)} in '
-                         f'docs/results/{ga.PRESET}/runs')
-    code = experiments.source_fingerprint(training=True)
     protocol = {'set': ga.SET, 'control': ga.CONTROL_SET, 'deltas': list(DELTAS),
-                'tasks': opts.tasks, 'shots': opts.shots, 'eval': opts.eval,
-                'script': code_of(Path(__file__).read_text())}
-    tasks = []
-    for r in runs:
-        path = experiments.archive_dir(ga.PRESET, r) / 'networks.pt'
-        tasks.append(experiments.CachedTask(
-            experiments.run_dir(ga.PRESET, r) / 'pg_adaptation.json',
-            {'networks': file_sha256(path), 'code': code, **protocol},
-            (str(path), opts.tasks, opts.shots, opts.eval), f'{r.name}: done'))
-    session = experiments.RaySession(None, opts.num_cpus)
-    try:
-        stored = experiments.run_cached(session, study_run, tasks, log='[pg_adaptation]')
-    finally:
-        session.close()
-    got = {r.name: rows for r, rows in zip(runs, stored, strict=True)}
-    per_run = {label: [got[r.name] for r in runs if r.label == label] for label in ga.LABELS}
-    per_run = {label: rows for label, rows in per_run.items() if rows}
-    protocol.pop('script')
-    result = {**protocol, 'runs': [r.name for r in runs], 'table': summarise(per_run),
-              'wall_time_s': round(time.monotonic() - t0, 1)}
-    text = markdown(result)
-    print(text)
-    write_results(experiments.RESULTS / 'pg_adaptation', result, text)
-    return result
+                'tasks': opts.tasks, 'shots': opts.shots, 'eval': opts.eval}
+    return ga.run_study('pg_adaptation', study_run, opts, protocol, summarise, markdown,
+                        key={'script': code_of(Path(__file__).read_text())})
 
 
 if __name__ == '__main__':
-    run(tyro.cli(Options, description=__doc__))
+    run(tyro.cli(ga.Options, description=__doc__))
