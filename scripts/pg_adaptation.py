@@ -24,8 +24,8 @@ scaled to unit std over the support steps, gives the direction
 ``g = grad mean_t A_t log pi_t`` (:func:`pg_direction`). The actor moves along it by a
 step whose size is set in action units: the root-mean-square change of ``mu`` over the
 support states is :data:`DELTAS` (m/s^2; :func:`step_along`). There is no learning rate to
-tune, and a step of 0.4 m/s^2 is a large change for a policy whose actions span
--6 to 3 m/s^2 (the product actors are capped at 2.98).
+tune: the sizes are in the actions' units (the range is -6 to 3 m/s^2, the product actors
+are capped at 2.98).
 
 **What it cannot be in the product.** planner_node drives without exploration noise, so
 bags recorded behind it hold no ``x``: a policy-gradient step has no score to work with
