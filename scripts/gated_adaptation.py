@@ -99,13 +99,9 @@ def study_run(path: str, tasks: int, shots: int, eval_episodes: int) -> list[dic
     from intersection_sim.tasks import make_task
     from tmaml_planner.learning.agents import Exploration
     from tmaml_planner.learning.few_shot import _period, run_task
-    from tmaml_planner.learning.sim_training import training_gate, training_sim_config
     from tmaml_planner.learning.task_adaptation import adapt_policy, task_data
-    from tmaml_planner.metrics import summarize
-    from tmaml_planner.rollout import always_go, run_episodes, task_episodes
     torch.set_num_threads(experiments.EVAL_TASK_CPUS)
     agent, cfg = load_adaptable(path)
-    sim = training_sim_config(cfg, None)
     rows: list[dict[str, Any]] = []
     for i in range(tasks):
         task = make_task(SET, i)
@@ -120,22 +116,41 @@ def study_run(path: str, tasks: int, shots: int, eval_episodes: int) -> list[dic
             for source, eps in support.items():
                 actors[variant(source, fit)] = adapt_policy(
                     agent, task_data(agent, eps, cfg.reward_scale), maml)
-        evals = task.eval_episodes(eval_episodes)
-        results: dict[str, list[Any]] = {name: run_task(actor, cfg, task, evals)
-                                         for name, actor in actors.items()}
-        seeds, scenarios = task_episodes([(task, j) for j in evals],
-                                         None if sim is None else sim.scenario)
-        results[ALWAYS_GO] = run_episodes(seeds, always_go, cfg.frames, config=sim,
-                                          stable_slots=cfg.stable_slots, scenarios=scenarios,
-                                          gate=training_gate(cfg))
         timeouts = sum(not e.terminals[-1] for eps in support.values() for e in eps
                        if len(e.terminals))
-        for name, eps in results.items():
-            s = summarize([e.as_dict() for e in eps], policy=name)
-            rows.append({'task': task.name, 'policy': name, 'scenarios': len(eps),
-                         'support_timeouts': timeouts,
-                         **{k: float(np.mean([e.episode_return for e in eps]))
-                            if k == 'mean_return' else float(s[k]) for k in METRICS}})
+        rows += evaluate_rows(cfg, task, actors, eval_episodes, timeouts)
+    return rows
+
+
+def evaluate_rows(cfg: Any, task: Any, actors: dict[str, Any], eval_episodes: int,
+                  support_timeouts: int, extra: dict[str, dict[str, float]] | None = None
+                  ) -> list[dict[str, Any]]:
+    """Evaluate ``actors`` and always-go behind the run's gate on fresh episodes of ``task``.
+
+    One row per actor (and :data:`ALWAYS_GO`): the summary's :data:`METRICS` over the
+    task's first ``eval_episodes`` evaluation episodes, with ``support_timeouts`` and
+    ``extra[name]`` (default none) added.
+    """
+    from tmaml_planner.learning.few_shot import run_task
+    from tmaml_planner.learning.sim_training import training_gate, training_sim_config
+    from tmaml_planner.metrics import summarize
+    from tmaml_planner.rollout import always_go, run_episodes, task_episodes
+    sim = training_sim_config(cfg, None)
+    evals = task.eval_episodes(eval_episodes)
+    results: dict[str, list[Any]] = {name: run_task(actor, cfg, task, evals)
+                                     for name, actor in actors.items()}
+    seeds, scenarios = task_episodes([(task, j) for j in evals],
+                                     None if sim is None else sim.scenario)
+    results[ALWAYS_GO] = run_episodes(seeds, always_go, cfg.frames, config=sim,
+                                      stable_slots=cfg.stable_slots, scenarios=scenarios,
+                                      gate=training_gate(cfg))
+    rows = []
+    for name, eps in results.items():
+        s = summarize([e.as_dict() for e in eps], policy=name)
+        rows.append({'task': task.name, 'policy': name, 'scenarios': len(eps),
+                     'support_timeouts': support_timeouts, **(extra or {}).get(name, {}),
+                     **{k: float(np.mean([e.episode_return for e in eps]))
+                        if k == 'mean_return' else float(s[k]) for k in METRICS}})
     return rows
 
 

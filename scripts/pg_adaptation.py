@@ -183,12 +183,8 @@ def study_run(path: str, tasks: int, shots: int, eval_episodes: int,
     """Body of one Ray task: one run on the first ``tasks`` layout-C tasks (module doc)."""
     from intersection_sim.tasks import make_task
     from tmaml_planner.learning.few_shot import _period, run_task
-    from tmaml_planner.learning.sim_training import training_gate, training_sim_config
-    from tmaml_planner.metrics import summarize
-    from tmaml_planner.rollout import always_go, run_episodes, task_episodes
     torch.set_num_threads(experiments.EVAL_TASK_CPUS)
     agent, cfg = ga.load_adaptable(path)
-    sim = training_sim_config(cfg, None)
     rows: list[dict[str, Any]] = []
     for i in range(tasks):
         task = make_task(ga.SET, i)
@@ -205,20 +201,9 @@ def study_run(path: str, tasks: int, shots: int, eval_episodes: int,
                                                deltas).items():
                 actors[variant(source, d)] = actor
                 shifts[variant(source, d)] = shift
-        evals = task.eval_episodes(eval_episodes)
-        results: dict[str, list[Any]] = {name: run_task(actor, cfg, task, evals)
-                                         for name, actor in actors.items()}
-        seeds, scenarios = task_episodes([(task, j) for j in evals],
-                                         None if sim is None else sim.scenario)
-        results[ga.ALWAYS_GO] = run_episodes(seeds, always_go, cfg.frames, config=sim,
-                                             stable_slots=cfg.stable_slots,
-                                             scenarios=scenarios, gate=training_gate(cfg))
-        for name, eps in results.items():
-            s = summarize([e.as_dict() for e in eps], policy=name)
-            rows.append({'task': task.name, 'policy': name, 'scenarios': len(eps),
-                         'support_timeouts': timeouts, 'mean_shift': shifts.get(name, 0.0),
-                         **{k: float(np.mean([e.episode_return for e in eps]))
-                            if k == 'mean_return' else float(s[k]) for k in ga.METRICS}})
+        rows += ga.evaluate_rows(cfg, task, actors, eval_episodes, timeouts,
+                                 {name: {'mean_shift': shifts.get(name, 0.0)}
+                                  for name in (*actors, ga.ALWAYS_GO)})
     return rows
 
 
