@@ -1145,7 +1145,8 @@ def cmd_report(preset_name: str, session: RaySession,
     if preset_name == 'learning' and trained:
         results['ablation'] = learning_deltas(
             evals, max(preset.bank_sizes), gated_comparison_evals(preset_name, trained, session))
-        results['targets'] = learning_targets(RUNS / preset_name, trained, session)
+        results['targets'] = learning_targets(RUNS / preset_name, trained, session,
+                                              peers=peer_runs(preset_name, preset.episodes))
     if preset_name in ('full', 'cleanrl'):
         results['claims'] = protocol_claims(table, learning)
     base = RESULTS / RATIO_BASE / 'results.json'
@@ -1554,11 +1555,43 @@ def learning_deltas(evals: dict[str, dict[int, list[dict[str, Any]]]],
     return rows
 
 
+@dataclass(frozen=True)
+class Candidate:
+    """A learned policy the targets' selection ranks: a grid's run or a kept SB3 peer.
+
+    ``folder``: where its evaluations are cached; ``gate``: the gate it trained behind
+    (:attr:`Run.gate`; an SB3 peer trained without one, so the planner node's default).
+    """
+
+    label: str
+    seed: int
+    name: str
+    policy: Path
+    folder: Path
+    gate: tuple[tuple[str, Any], ...] = ()
+
+    @classmethod
+    def of_run(cls, root: Path, run: Run) -> Candidate:
+        """Return a grid's run, its folder under ``root``."""
+        return cls(run.label, run.seed, run.name, root / run.name / 'policy.pt',
+                   root / run.name, run.gate)
+
+    @classmethod
+    def of_peer(cls, root: Path, label: str, policy: Path) -> Candidate:
+        """Return a kept SB3 peer (:func:`peer_runs`), cached where the report's table is."""
+        name = policy.parent.name
+        return cls(label, int(name.rsplit('-s', 1)[1]), f'sb3/{name}', policy,
+                   root / 'sb3' / name)
+
+
 def learning_targets(root: Path, trained: Sequence[Run], session: RaySession,
-                     banks: dict[str, NamedBank] | None = None) -> dict[str, Any]:
+                     banks: dict[str, NamedBank] | None = None,
+                     peers: Sequence[tuple[str, Path]] = ()) -> dict[str, Any]:
     """Select the best learned runs on the validation bank and measure them against the targets.
 
-    Every trained run (its folder under ``root``) is evaluated on the validation bank
+    The candidates are every trained run (its folder under ``root``) and every kept SB3
+    peer of the grid's budget (``peers``: :func:`peer_runs`; added after the first
+    reports, which ranked the grid's runs only). Each is evaluated on the validation bank
     (seeds no test bank shares), ungated and gated (each behind the gate it trained behind,
     :attr:`Run.gate`; the planner node's by default). The run ranked first ungated by
     :func:`selection_key` is the best learned policy; the run ranked first gated by
@@ -1572,13 +1605,16 @@ def learning_targets(root: Path, trained: Sequence[Run], session: RaySession,
     banks = BANKS if banks is None else banks
     val = banks['validation']
 
-    def ranked(gated: bool) -> list[tuple[Run, dict[str, Any]]]:
-        jobs = [EvalJob(r.label, str(root / r.name / 'policy.pt'), tuple(val.seeds()),
-                        gated_cache(root / r.name, 'validation', r.gate) if gated
-                        else root / r.name / 'eval_validation.json', gated=gated,
-                        gate=r.gate if gated else ())
-                for r in trained]
-        return sorted(zip(trained, evaluate_jobs(jobs, session), strict=True),
+    candidates = [Candidate.of_run(root, r) for r in trained] + \
+        [Candidate.of_peer(root, label, policy) for label, policy in peers]
+
+    def ranked(gated: bool) -> list[tuple[Candidate, dict[str, Any]]]:
+        jobs = [EvalJob(c.label, str(c.policy), tuple(val.seeds()),
+                        gated_cache(c.folder, 'validation', c.gate) if gated
+                        else c.folder / 'eval_validation.json', gated=gated,
+                        gate=c.gate if gated else ())
+                for c in candidates]
+        return sorted(zip(candidates, evaluate_jobs(jobs, session), strict=True),
                       key=lambda pair: (gated_selection_key if gated else selection_key)(
                           pair[1]))
     scored, gated_scored = ranked(False), ranked(True)
@@ -1586,10 +1622,9 @@ def learning_targets(root: Path, trained: Sequence[Run], session: RaySession,
     chosen = f'{best.label}, seed {best.seed}'
     gchosen = f'{gbest.label}, seed {gbest.seed}'
     # (label, spec, folder, the gates it is measured behind)
-    policies = [(chosen, str(root / best.name / 'policy.pt'), root / best.name, [best.gate])]
+    policies = [(chosen, str(best.policy), best.folder, [best.gate])]
     if gbest.name != best.name:
-        policies.append((gchosen, str(root / gbest.name / 'policy.pt'), root / gbest.name,
-                         [gbest.gate]))
+        policies.append((gchosen, str(gbest.policy), gbest.folder, [gbest.gate]))
     rule_gates = list(dict.fromkeys(gates[0] for *_, gates in policies))
     policies.append(('Rule-based (tuned)', 'rule_tuned', root / 'rule_tuned', rule_gates))
     jobs, where = [], []
@@ -1648,7 +1683,7 @@ def learning_targets(root: Path, trained: Sequence[Run], session: RaySession,
                 'met': get(label, name, True)['collision_rate'] == 0.0}
                for label, *_ in policies[:-1] for name in STRESS_BANKS]
 
-    def selected(order: list[tuple[Run, dict[str, Any]]],
+    def selected(order: list[tuple[Candidate, dict[str, Any]]],
                  key: Callable[[dict[str, Any]], tuple[float, ...]]) -> dict[str, Any]:
         run, v = order[0]
         return {'run': run.name, 'label': run.label, 'seed': run.seed,
@@ -2350,11 +2385,14 @@ def learning_markdown(results: dict[str, Any]) -> tuple[list[str], list[str]]:
     t = results['targets']
     sel = t['selected']
     v = sel['validation']
+    n_peers = sum(r['run'].startswith('sb3/') for r in sel['ranking'])
+    pool = f'{len(sel["ranking"]) - n_peers} trained runs' + (
+        f' and {n_peers} kept SB3 peers' if n_peers else '')
     lines = [f'The best learned policy, chosen on the validation bank (seeds '
               f'{BANKS["validation"].first_seed}-, no test bank shares them) as the run '
               f'nearest the ungated target (collisions over {100 * TARGET_COLLISIONS:g} % '
               f'first, then pass under {100 * TARGET_PASS:g} %, then time to pass), among '
-              f'{len(sel["ranking"])} trained runs: **{sel["label"]}, seed {sel["seed"]}** '
+              f'{pool}: **{sel["label"]}, seed {sel["seed"]}** '
               f'(validation: {100 * v["pass_rate"]:.1f} % pass, '
               f'{100 * v["collision_rate"]:.1f} % collisions).']
     g = t.get('selected_gated')

@@ -391,6 +391,44 @@ def test_a_run_is_measured_behind_the_gate_it_trained_behind(ex, tmp_path, monke
         replace(GateConfig(), margin_before=0.0, margin_after=0.0))))
 
 
+def test_a_kept_sb3_peer_is_a_candidate_of_the_targets_selection(ex, tmp_path, monkeypatch):
+    """The SB3 peers are ranked with the grid's runs; one can be the chosen policy."""
+    from dataclasses import replace
+    plain = next(r for r in ex.make_preset('learning').runs if r.seed == 0)
+    (tmp_path / plain.name).mkdir()
+    (tmp_path / plain.name / 'policy.pt').write_bytes(b'ours')
+    peer = tmp_path / 'kept' / 'td3-k4-s2' / 'policy.pt'
+    peer.parent.mkdir(parents=True)
+    peer.write_bytes(b'sb3')
+    seen = []
+
+    def fake(jobs, session):
+        seen.extend(jobs)
+        out = []
+        for j in jobs:
+            c = 0.001 if j.policy == str(peer) else 0.02
+            out.append({'pass_rate': 1 - c, 'collision_rate': 0.0 if j.gated else c,
+                        'mean_time_to_pass_s': 10.0, 'mean_episode_time_s': 10.0,
+                        'scenarios': 3, 'timeout_rate': 0.0, 'collision_rate_upper95': 1.0,
+                        'mean_min_ttc_s': 2.0, 'mean_max_abs_jerk': 20.0,
+                        'vetoes_per_episode': 0.0})
+        return out
+    monkeypatch.setattr(ex, 'evaluate_jobs', fake)
+    small = {name: replace(b, size=3) for name, b in BANKS.items()}
+    targets = ex.learning_targets(tmp_path, [plain], None, banks=small,
+                                  peers=[('SB3 TD3, k = 4', peer)])
+    sel = targets['selected']
+    assert (sel['run'], sel['label'], sel['seed']) == ('sb3/td3-k4-s2', 'SB3 TD3, k = 4', 2)
+    assert [r['run'] for r in sel['ranking']] == ['sb3/td3-k4-s2', plain.name]
+    # Its evaluations are cached beside the report's SB3 rows, behind the default gate.
+    peer_jobs = [j for j in seen if j.policy == str(peer)]
+    assert {j.cache.parent for j in peer_jobs} == {tmp_path / 'sb3' / 'td3-k4-s2'}
+    assert all(j.gate == () for j in peer_jobs)
+    assert {c['policy'] for c in targets['checks']} >= {'SB3 TD3, k = 4, seed 2'}
+    text = '\n'.join(ex.learning_markdown({'ablation': [], 'targets': targets})[1])
+    assert 'among 1 trained runs and 1 kept SB3 peers: **SB3 TD3, k = 4, seed 2**' in text
+
+
 def test_finished_runs_are_archived_and_a_fresh_checkout_restores_them(
         ex, tmp_path, monkeypatch, capsys):
     """A finished run outlives runs/: archived in git, restored, skipped by train."""
