@@ -90,8 +90,12 @@ def test_shipping_a_learning_run_takes_the_reports_gated_choice(monkeypatch, tmp
     report = ROOT / 'docs/results/learning/results.json'
     ranking = json.loads(report.read_text())['targets']['selected_gated']['ranking']
     runs = {r.name: r for r in ship.make_preset('learning').runs}
-    last = runs[ranking[-1]['run']]
-    label_runs = [r['run'] for r in ranking if runs[r['run']].label == last.label]
+    # The kept SB3 peers are ranked too (``sb3/<run>``); only the grid's runs are shipped.
+    grid = [r for r in ranking if r['run'] in runs]
+    assert len(grid) < len(ranking) and all(r['run'].startswith('sb3/') for r in ranking
+                                            if r['run'] not in runs)
+    last = runs[grid[-1]['run']]
+    label_runs = [r['run'] for r in grid if runs[r['run']].label == last.label]
     (name, entry), = ship.ship_learning_run('x_gated', last.label).items()
     assert name == 'x_gated' and entry['run'] == label_runs[0] != ranking[0]['run']
     assert entry['label'] == last.label and entry['training_seed'] == runs[entry['run']].seed
