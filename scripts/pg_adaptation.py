@@ -139,7 +139,7 @@ def step_along(agent: Any, params: dict[str, torch.Tensor], direction: Sequence[
             raise ValueError('the policy-gradient direction is zero: no step to take')
         eta = 1e-3 / norm
         for _ in range(corrections + 1):
-            new, rms = moved(eta)
+            rms = moved(eta)[1]
             if rms == 0.0:
                 raise ValueError('the step does not change the actor on the support states')
             eta *= delta / rms
@@ -162,7 +162,7 @@ def pg_actors(agent: Any, cfg: Any, episodes: Sequence[Any], noise: Sequence[np.
     first[torch.as_tensor(np.cumsum([0, *[len(n) for n in noise[:-1]]]))] = True
     with torch.no_grad():
         mu0 = agent.actor(data.state)[:, 0]
-        adv = data.ret[:, 0] - agent.critic(data.state, agent.actor(data.state))[:, 0]
+        adv = data.ret[:, 0] - agent.critic(data.state, mu0[:, None])[:, 0]
     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
     params = {k: p.detach().clone().requires_grad_(True)
               for k, p in agent.actor.named_parameters()}
