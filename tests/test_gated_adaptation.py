@@ -8,27 +8,13 @@ from script_loader import load_script
 
 from intersection_sim.state import Outcome
 from intersection_sim.tasks import make_task
-from tmaml_planner.learning.few_shot import export_networks, run_task
-from tmaml_planner.learning.sim_training import Trainer, config_from_dict
-
-TINY = {'episodes': 4, 'warmup_steps': 200, 'eval_every': 4, 'test_bank_size': 2,
-        'parallel_episodes': 2, 'replay_size': 5_000, 'updates_per_step': 0.05,
-        'algorithm': 't_maml_ddpg', 'ddpg': {'hidden': [16, 16], 'batch_size': 16},
-        'maml': {'task_states': 8}, 'train_gate': True}
+from tmaml_planner.learning.few_shot import run_task
 
 script = load_script('gated_adaptation')
 
 
-@pytest.fixture(scope='module')
-def networks(tmp_path_factory):
-    d = tmp_path_factory.mktemp('gated')
-    tr = Trainer(config_from_dict(TINY), d, tensorboard=False)
-    tr.train(progress=False)
-    return str(export_networks(d / 'train_state.pt', d / 'networks.pt'))
-
-
-def test_networks_load_with_their_targets_set_to_the_online_networks(networks):
-    agent, cfg = script.load_adaptable(networks)
+def test_networks_load_with_their_targets_set_to_the_online_networks(gated_networks):
+    agent, cfg = script.load_adaptable(gated_networks)
     assert cfg.train_gate
     for online in ('actor', 'critic'):
         a, t = getattr(agent, online), getattr(agent, f'{online}_target')
@@ -37,8 +23,8 @@ def test_networks_load_with_their_targets_set_to_the_online_networks(networks):
             assert ka == kt and torch.equal(va, vt)
 
 
-def test_one_run_gives_every_actor_on_the_same_fresh_episodes(networks):
-    rows = script.study_run(networks, tasks=1, shots=1, eval_episodes=3)
+def test_one_run_gives_every_actor_on_the_same_fresh_episodes(gated_networks):
+    rows = script.study_run(gated_networks, tasks=1, shots=1, eval_episodes=3)
     names = {r['policy'] for r in rows}
     assert names == {script.UNADAPTED, script.ALWAYS_GO,
                      *(script.variant(src, f) for src in ('C', 'control')
@@ -46,7 +32,7 @@ def test_one_run_gives_every_actor_on_the_same_fresh_episodes(networks):
     assert all(r['task'] == 'C/0' and r['scenarios'] == 3 for r in rows)
     # The unadapted row is the run's actor on the task's first evaluation episodes, behind
     # the gate it trained behind (run_task applies it).
-    agent, cfg = script.load_adaptable(networks)
+    agent, cfg = script.load_adaptable(gated_networks)
     task = make_task('C', 0)
     eps = run_task(agent.actor, cfg, task, task.eval_episodes(3))
     want = sum(e.outcome == Outcome.PASSED for e in eps) / 3

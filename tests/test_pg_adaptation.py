@@ -10,24 +10,9 @@ from script_loader import load_script
 from intersection_sim.reward import ACTION_MAX, ACTION_MIN
 from intersection_sim.tasks import make_task
 from tmaml_planner.learning.agents import DDPGConfig, Exploration, make_agent
-from tmaml_planner.learning.few_shot import export_networks, run_task
-from tmaml_planner.learning.sim_training import Trainer, config_from_dict
+from tmaml_planner.learning.few_shot import run_task
 
 script = load_script('pg_adaptation')
-
-TINY = {'episodes': 4, 'warmup_steps': 200, 'eval_every': 4, 'test_bank_size': 2,
-        'parallel_episodes': 2, 'replay_size': 5_000, 'updates_per_step': 0.05,
-        'algorithm': 't_maml_ddpg', 'ddpg': {'hidden': [16, 16], 'batch_size': 16,
-                                             'exploration_correlation_s': 1.0},
-        'maml': {'task_states': 8}, 'train_gate': True}
-
-
-@pytest.fixture(scope='module')
-def networks(tmp_path_factory):
-    d = tmp_path_factory.mktemp('pg')
-    tr = Trainer(config_from_dict(TINY), d, tensorboard=False)
-    tr.train(progress=False)
-    return str(export_networks(d / 'train_state.pt', d / 'networks.pt'))
 
 
 def test_the_log_density_is_the_ou_processs_gaussian_up_to_a_constant():
@@ -68,8 +53,8 @@ def test_recorded_noise_draws_what_the_exploration_draws():
     assert rec.history[2] == [float(got[0][2]), float(got[1][2])]
 
 
-def test_recorded_noise_is_the_proposal_minus_the_actor_before_clipping(networks):
-    agent, cfg = script.ga.load_adaptable(networks)
+def test_recorded_noise_is_the_proposal_minus_the_actor_before_clipping(gated_networks):
+    agent, cfg = script.ga.load_adaptable(gated_networks)
     noise = script.RecordedNoise(Exploration.of(cfg.ddpg, 0.1))
     assert noise.c > 0     # the config's 1 s correlation
     eps = run_task(agent.actor, cfg, make_task('C', 0), range(2),
@@ -122,11 +107,11 @@ def test_the_step_moves_the_actions_by_the_asked_rms():
         script.step_along(agent, params, [torch.zeros_like(d) for d in direction], states, 0.1)
 
 
-def test_returns_that_follow_the_noise_make_the_actor_accelerate(networks):
+def test_returns_that_follow_the_noise_make_the_actor_accelerate(gated_networks):
     # Support episodes whose returns grow with the noise they were driven with: the step
     # must raise the actions (the advantage is the return minus the critic's value, so
     # the rewards are made large enough to dominate it).
-    agent, cfg = script.ga.load_adaptable(networks)
+    agent, cfg = script.ga.load_adaptable(gated_networks)
     noise = script.RecordedNoise(Exploration.of(cfg.ddpg, 0.1))
     eps = run_task(agent.actor, cfg, make_task('C', 0), range(4),
                    noise=(noise, np.random.default_rng(1)))
@@ -141,8 +126,8 @@ def test_returns_that_follow_the_noise_make_the_actor_accelerate(networks):
         script.pg_actors(agent, cfg, eps, xs[:-1], noise, (0.1,))
 
 
-def test_one_run_gives_every_actor_with_its_shift(networks):
-    rows = script.study_run(networks, tasks=1, shots=2, eval_episodes=3)
+def test_one_run_gives_every_actor_with_its_shift(gated_networks):
+    rows = script.study_run(gated_networks, tasks=1, shots=2, eval_episodes=3)
     names = {r['policy'] for r in rows}
     assert names == {script.ga.UNADAPTED, script.ga.ALWAYS_GO,
                      *(script.variant(s, d) for s in ('C', 'control') for d in script.DELTAS)}
