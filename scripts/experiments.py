@@ -34,7 +34,7 @@ import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import tyro
@@ -1116,9 +1116,9 @@ def cmd_report(preset_name: str, session: RaySession,
     # validation bank (scripts/tune_rule.py).
     jobs += [EvalJob(label, spec, tuple(seeds), RUNS / preset_name / f'{spec}_{n}.json')
              for label, spec in RULES for n, seeds in banks.items()]
-    jobs += [EvalJob(label, str(policy), tuple(seeds),
-                     RUNS / preset_name / 'sb3' / policy.parent.name / f'eval_{n}.json')
-             for label, policy in peer_runs(preset_name, preset.episodes)
+    jobs += [EvalJob(kept.label, str(kept.policy), tuple(seeds),
+                     RUNS / preset_name / 'sb3' / kept.policy.parent.name / f'eval_{n}.json')
+             for kept in peer_runs(preset_name, preset.episodes)
              for n, seeds in banks.items()]
     # In the grid's order: per label and bank, the seeds' summaries as before.
     for job, s in zip(jobs, evaluate_jobs(jobs, session), strict=True):
@@ -1167,12 +1167,21 @@ def cmd_report(preset_name: str, session: RaySession,
     return results
 
 
-def peer_runs(preset_name: str, episodes: int) -> list[tuple[str, Path]]:
-    """Return (label, policy.pt) of the SB3 runs kept in :data:`PEERS`, for a report.
+class KeptPeer(NamedTuple):
+    """An SB3 run kept in :data:`PEERS`: its row label, seed and ``policy.pt``."""
+
+    label: str
+    seed: int
+    policy: Path
+
+
+def peer_runs(preset_name: str, episodes: int) -> list[KeptPeer]:
+    """Return the SB3 runs kept in :data:`PEERS`, for a report.
 
     For the :data:`PEER_PRESETS` only, and only runs of the preset's episode budget (their
-    checkpoint's metadata), in (algorithm, k, seed) order; the label is the algorithm and
-    k, e.g. ``SB3 TD3, k = 4``, so each algorithm's seeds make one row.
+    checkpoint's metadata, which also gives the seed), in (algorithm, k, seed) order; the
+    label is the algorithm and k, e.g. ``SB3 TD3, k = 4``, so each algorithm's seeds make
+    one row.
     """
     if preset_name not in PEER_PRESETS:
         return []
@@ -1182,10 +1191,9 @@ def peer_runs(preset_name: str, episodes: int) -> list[tuple[str, Path]]:
         meta = ActorPolicy(policy).metadata
         if meta.get('peer') != 'stable-baselines3' or meta.get('episodes') != episodes:
             continue
-        algo = str(meta['name']).removeprefix('sb3_')
-        found.append(((algo, int(meta['k']), int(meta['seed'])),
-                      peer_label(algo, int(meta['k'])), policy))
-    return [(label, policy) for _, label, policy in sorted(found)]
+        algo, k, seed = str(meta['name']).removeprefix('sb3_'), int(meta['k']), int(meta['seed'])
+        found.append(((algo, k, seed), KeptPeer(peer_label(algo, k), seed, policy)))
+    return [kept for _, kept in sorted(found)]
 
 
 def remove_stale_figures(out: Path, figures: Sequence[str]) -> list[str]:
@@ -1577,16 +1585,15 @@ class Candidate:
                    root / run.name, run.gate)
 
     @classmethod
-    def of_peer(cls, root: Path, label: str, policy: Path) -> Candidate:
+    def of_peer(cls, root: Path, kept: KeptPeer) -> Candidate:
         """Return a kept SB3 peer (:func:`peer_runs`), cached where the report's table is."""
-        name = policy.parent.name
-        return cls(label, int(name.rsplit('-s', 1)[1]), f'sb3/{name}', policy,
-                   root / 'sb3' / name)
+        name = kept.policy.parent.name
+        return cls(kept.label, kept.seed, f'sb3/{name}', kept.policy, root / 'sb3' / name)
 
 
 def learning_targets(root: Path, trained: Sequence[Run], session: RaySession,
                      banks: dict[str, NamedBank] | None = None,
-                     peers: Sequence[tuple[str, Path]] = ()) -> dict[str, Any]:
+                     peers: Sequence[KeptPeer] = ()) -> dict[str, Any]:
     """Select the best learned runs on the validation bank and measure them against the targets.
 
     The candidates are every trained run (its folder under ``root``) and every kept SB3
@@ -1606,7 +1613,7 @@ def learning_targets(root: Path, trained: Sequence[Run], session: RaySession,
     val = banks['validation']
 
     candidates = [Candidate.of_run(root, r) for r in trained] + \
-        [Candidate.of_peer(root, label, policy) for label, policy in peers]
+        [Candidate.of_peer(root, kept) for kept in peers]
 
     def ranked(gated: bool) -> list[tuple[Candidate, dict[str, Any]]]:
         jobs = [EvalJob(c.label, str(c.policy), tuple(val.seeds()),

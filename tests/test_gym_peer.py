@@ -100,7 +100,7 @@ def test_sb3_trains_on_it_and_its_actor_is_a_planner_checkpoint(tmp_path, monkey
     peer.score(peer.Eval(policy=path, banks=(), record=True))
     kept = tmp_path / 'results' / out.name / 'policy.pt'
     assert kept.read_bytes() == path.read_bytes()
-    assert ex.peer_runs('learning', 2) == [(f'SB3 {algo.upper()}, k = {k}', kept)]
+    assert ex.peer_runs('learning', 2) == [(f'SB3 {algo.upper()}, k = {k}', 1, kept)]
     assert ex.peer_runs('cleanrl', 2000) == []          # another budget
     assert ex.peer_runs('full', 2) == []                # the paper-era ratio: no peer rows
 
@@ -179,7 +179,7 @@ def test_the_cleanrl_grid_trains_the_sb3_peers_and_keeps_their_policies(tmp_path
     kept = tmp_path / 'results' / 'ddpg-k1-s1' / 'policy.pt'
     assert o.rc == 0 and ex.peer_done(peer)
     assert kept.read_bytes() == (tmp_path / 'runs' / 'ddpg-k1-s1' / 'policy.pt').read_bytes()
-    assert ex.peer_runs('cleanrl', 2) == [('SB3 DDPG, k = 1', kept)]
+    assert ex.peer_runs('cleanrl', 2) == [('SB3 DDPG, k = 1', 1, kept)]
     # Kept: the grid skips it without starting Ray (no session is needed).
     [skipped] = ex.train_grid([], tmp_path / 'experiments', None, peers=[peer])
     assert skipped.skipped and skipped.name == 'ddpg-k1-s1'

@@ -416,7 +416,7 @@ def test_a_kept_sb3_peer_is_a_candidate_of_the_targets_selection(ex, tmp_path, m
     monkeypatch.setattr(ex, 'evaluate_jobs', fake)
     small = {name: replace(b, size=3) for name, b in BANKS.items()}
     targets = ex.learning_targets(tmp_path, [plain], None, banks=small,
-                                  peers=[('SB3 TD3, k = 4', peer)])
+                                  peers=[ex.KeptPeer('SB3 TD3, k = 4', 2, peer)])
     sel = targets['selected']
     assert (sel['run'], sel['label'], sel['seed']) == ('sb3/td3-k4-s2', 'SB3 TD3, k = 4', 2)
     assert [r['run'] for r in sel['ranking']] == ['sb3/td3-k4-s2', plain.name]
