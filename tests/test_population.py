@@ -287,7 +287,7 @@ def test_member_policies_are_planner_checkpoints(tmp_path):
         np.testing.assert_allclose(got, want[i], atol=1e-5)
 
 
-def test_stacked_adam_is_one_adam_per_member_and_skips_masked_members():
+def test_stacked_adam_is_one_adam_per_member_and_skips_the_members_not_named():
     nets = [torch.nn.Linear(4, 3) for _ in range(3)]
     stacked = Stacked(nets, torch.device('cpu'), grad=True)
     opts = [torch.optim.Adam(n.parameters(), lr=1e-2) for n in nets]
@@ -298,7 +298,8 @@ def test_stacked_adam_is_one_adam_per_member_and_skips_masked_members():
         mask = rng.random(3) < 0.7
         grads = [torch.randn(p.shape, generator=g) for p in stacked.params.values()]
         before = [p.detach().clone() for p in stacked.params.values()]
-        adam.step(grads, mask)
+        idx = np.flatnonzero(mask).tolist()
+        adam.step_rows([gr[idx] for gr in grads], idx)
         for i in range(3):
             if mask[i]:
                 for p, gr in zip(nets[i].parameters(), grads, strict=True):

@@ -158,12 +158,13 @@ def mlp_forward(params: Params, x: torch.Tensor, layers: int, activation: str) -
 
 
 class StackedAdam:
-    """Adam over a :class:`Stacked` network with per-member step counts and a member mask.
+    """Adam over a :class:`Stacked` network with per-member step counts.
 
     ``torch.optim.Adam``'s fused kernel (defaults: betas 0.9, 0.999, eps 1e-8, no weight
     decay) on the members' slices, each member's with its own step count: the same
     arithmetic as N ``torch.optim.Adam`` (bit-equal to the default, single-tensor one in
-    the tests here). A member left out of ``mask`` is not passed to the kernel.
+    the tests here). A step names the members it updates; the others are not passed to
+    the kernel.
     """
 
     def __init__(self, net: Stacked, lr: float,
@@ -180,12 +181,6 @@ class StackedAdam:
     def steps(self) -> np.ndarray:
         """Each member's step count."""
         return np.array([int(t.item()) for t in self._steps], dtype=np.int64)
-
-    @torch.no_grad()
-    def step(self, grads: Sequence[torch.Tensor], mask: np.ndarray) -> None:
-        """One Adam step of the members in ``mask`` on the stacked ``(N, ...)`` ``grads``."""
-        idx = np.flatnonzero(mask).tolist()
-        self.step_rows([g[idx] for g in grads] if len(idx) < self.net.n else grads, idx)
 
     @torch.no_grad()
     def step_rows(self, grads: Sequence[torch.Tensor], idx: Sequence[int]) -> None:
@@ -459,10 +454,22 @@ class PopulationAgent:
         ``critics`` (the task-critic step, :func:`task_meta_loss` per member): for each
         task ``t`` the members' support and query critics, stacked ``(N, ...)`` in the
         stacked layout. None: every task uses the shared critic.
+
+        Only the members in ``mask`` are computed (:meth:`rows_of`, as :meth:`update`
+        does): the matched meta-updates of an iteration run as many times as its busiest
+        member needs, most of them for a few members.
         """
-        critic = {k: v.detach() for k, v in self.critic.items()}
-        params = self.actor
-        total = torch.zeros(self.n, device=self.device)
+        idx = np.flatnonzero(mask).tolist()
+        if not idx:
+            return
+        if len(idx) < self.n:
+            at = torch.as_tensor(idx, device=support.device)
+            support, query, weight = support[at], query[at], weight[at]
+            if critics is not None:
+                critics = [(self.rows_of(cs, idx), self.rows_of(cq, idx)) for cs, cq in critics]
+        critic = self.rows_of({k: v.detach() for k, v in self.critic.items()}, idx)
+        params = self.rows_of(self.actor, idx, grad=True)
+        total = torch.zeros(len(idx), device=self.device)
         for t in range(support.shape[1]):
             s, q, w = support[:, t], query[:, t], weight[:, t]
             c_support, c_query = critics[t] if critics is not None else (critic, critic)
@@ -473,7 +480,7 @@ class PopulationAgent:
                 total = total + w * self.maml.unadapted_weight * self.inner_losses(params, q,
                                                                                    c_query)
         grads = torch.autograd.grad(total.sum(), list(params.values()))
-        self.actor_opt.step(grads, mask)
+        self.actor_opt.step_rows(grads, idx)
         self.actor_updates = self.actor_updates + mask
         self.meta_updates = self.meta_updates + mask
 
