@@ -2,9 +2,10 @@
 
 A benchmark, not a test. In one process, one after another, each in a fresh temporary
 folder, all with the same configuration (TrainConfig's defaults, T-DDPG, 1 update per
-environment step, a short warm-up, tests only at the start; ``--task-critic``: the
-``meta`` preset's T-MAML-DDPG instead, the task-critic step on 200 training tasks at its
-0.25 updates per step unless ``--updates-per-step`` says otherwise):
+environment step, a short warm-up, tests only at the start; ``--maml``: the ``cleanrl``
+grid's T-MAML-DDPG instead, second order on the shared critic at 1 update per step;
+``--task-critic``: the ``meta`` preset's T-MAML-DDPG, the task-critic step on 200 training
+tasks at its 0.25 updates per step unless ``--updates-per-step`` says otherwise):
 
 * single: today's :class:`~tmaml_planner.learning.sim_training.Trainer`, seed 0;
 * population 1: :class:`~tmaml_planner.learning.population.PopulationTrainer`, seed 0;
@@ -57,9 +58,11 @@ class BenchOptions:
         skip_single_population: do not run the population of one.
         profile: also profile the population-N run (cProfile) and print where its time
             goes (the functions with the most own time, as shares of the run).
+        maml: benchmark T-MAML-DDPG (the shared-critic inner step, second order) instead
+            of T-DDPG; updates are the critic's TD steps, and each run's meta-updates are
+            printed too.
         task_critic: benchmark T-MAML-DDPG with the task-critic step (maml.adaptation
-            task_critic, train_tasks 200) instead of T-DDPG; updates are the critic's TD
-            steps, and each run's meta-updates are printed too.
+            task_critic, train_tasks 200) instead of T-DDPG, counted as ``maml`` is.
     """
 
     seeds: int = 5
@@ -72,6 +75,7 @@ class BenchOptions:
     device: str = 'cpu'
     skip_single_population: bool = False
     profile: bool = False
+    maml: bool = False
     task_critic: bool = False
 
 
@@ -105,7 +109,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     single_threads = args.single_threads or args.threads
     ups = args.updates_per_step if args.updates_per_step is not None else (
         0.25 if args.task_critic else 1.0)
-    cfg = TrainConfig(algorithm='t_maml_ddpg' if args.task_critic else 't_ddpg',
+    cfg = TrainConfig(algorithm='t_maml_ddpg' if args.maml or args.task_critic else 't_ddpg',
                       episodes=args.episodes,
                       warmup_steps=args.warmup_steps, updates_per_step=ups,
                       eval_every=10 * args.episodes, test_bank_size=2,
