@@ -203,6 +203,29 @@ def test_meta_update_is_each_members_own_second_order_update(first_order, unadap
                  {k: v.detach() for k, v in other.actor.items()}) > 1e-6
 
 
+@pytest.mark.parametrize('first_order', [False, True])
+def test_a_masked_meta_update_reads_and_changes_only_the_members_it_names(first_order):
+    """A member left out of the mask is not stepped, and its data (NaN here) reaches no other."""
+    cfg, maml = DDPGConfig(hidden=(16, 16), activation='silu'), MAMLConfig(
+        task_states=8, first_order=first_order, inner_lr=0.5)
+    singles = [MAMLDDPG(48, cfg, maml, seed=s) for s in (4, 5, 6)]
+    pop = PopulationAgent('t_maml_ddpg', 48, cfg, [4, 5, 6], torch.device('cpu'), maml=maml)
+    g = torch.Generator().manual_seed(2)
+    sup, qry = torch.randn(3, 2, 8, 48, generator=g), torch.randn(3, 2, 8, 48, generator=g)
+    sup[1], qry[1] = float('nan'), float('nan')
+    weight = torch.ones(3, 2)
+    weight[1] = 0.0                       # how _stack_tasks pads a member left out
+    before = {k: v.detach().clone() for k, v in pop.actor.items()}
+    pop.meta_update(sup, qry, weight, np.array([True, False, True]))
+    for i in (0, 2):
+        singles[i].meta_update([(sup[i, t], qry[i, t]) for t in range(2)])
+        for name, p in singles[i].actor.named_parameters():
+            assert torch.allclose(p, pop.nets['actor'].member(i)[name], rtol=0, atol=1e-6), name
+    assert all(torch.equal(v[1], before[k][1]) for k, v in pop.actor.items())
+    assert pop.actor_opt.steps.tolist() == [1, 0, 1]
+    assert pop.meta_updates.tolist() == pop.actor_updates.tolist() == [1, 0, 1]
+
+
 @pytest.mark.parametrize('first_order,unadapted', [(False, 0.0), (True, 0.0), (False, 0.7)])
 def test_task_critic_meta_update_is_each_members_own(first_order, unadapted):
     """With per-task critics: one meta-update of a population is task_meta_loss's step."""
