@@ -204,7 +204,7 @@ def test_meta_update_is_each_members_own_second_order_update(first_order, unadap
 
 
 @pytest.mark.parametrize('first_order', [False, True])
-def test_a_masked_meta_update_reads_and_changes_only_the_members_it_names(first_order):
+def test_a_masked_meta_update_steps_only_the_members_it_names(first_order):
     """A member left out of the mask is not stepped, and its data (NaN here) reaches no other."""
     cfg, maml = DDPGConfig(hidden=(16, 16), activation='silu'), MAMLConfig(
         task_states=8, first_order=first_order, inner_lr=0.5)
