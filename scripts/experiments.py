@@ -63,9 +63,10 @@ RESULTS = ROOT / 'docs' / 'results'
 # A finished run's outputs kept in git under RESULTS/<preset>/runs/<run> (:func:`sync_archive`):
 # what the report, the status and a resumed grid read of it. runs/ is a work folder that does
 # not outlive the machine; these files do. Not kept: train_state.pt (the replay buffers, up to
-# 0.77 GB a member), train.log and the evaluation caches; networks.pt is the actor and critics
-# taken from train_state.pt (few_shot.export_networks, about 0.7 MB), for diagnoses such as
-# scripts/critic_gap.py. policy.pt last: a folder holding one is a finished run.
+# 0.77 GB a member), train.log and the evaluation caches; networks.pt is the actor, the
+# critics and their targets taken from train_state.pt (few_shot.export_networks, about
+# 1.4 MB): enough for diagnoses such as scripts/critic_gap.py and to adapt the run again (the
+# K-shot report, adaptable_state). policy.pt last: a folder holding one is a finished run.
 ARCHIVE_FILES = ('config.json', 'progress.csv', 'tests.csv', 'networks.pt', 'policy.pt')
 # The presets whose finished runs are archived (and may be shared: :func:`same_run_archive`).
 ARCHIVED_PRESETS = ('full', 'cleanrl', 'learning', 'meta')
@@ -569,7 +570,8 @@ def sync_archive(preset: str, runs: Sequence[Run]) -> tuple[list[str], list[str]
 
     A run finished in its run folder whose policy.pt the archive lacks or holds in other
     bytes (trained again) is archived, and so is one whose archive lacks the networks its
-    train_state.pt has (archived before networks.pt was). A run finished only in the
+    train_state.pt has (archived before networks.pt was, or before it kept the target
+    networks). A run finished only in the
     archive is restored into its run folder (over the logs of an unfinished run of the same
     name there), so that a fresh checkout reports it, and train skips it, without training
     it again. A run finished nowhere in this preset but archived by another
@@ -587,7 +589,7 @@ def sync_archive(preset: str, runs: Sequence[Run]) -> tuple[list[str], list[str]
         if (work / 'policy.pt').exists():
             if not (kept / 'policy.pt').exists() or \
                     (kept / 'policy.pt').read_bytes() != (work / 'policy.pt').read_bytes() or \
-                    ((work / 'train_state.pt').exists() and not (kept / 'networks.pt').exists()):
+                    ((work / 'train_state.pt').exists() and not _networks_complete(kept)):
                 _copy_run(work, kept)
                 archived.append(run.name)
         elif (kept / 'policy.pt').exists():
@@ -600,6 +602,23 @@ def sync_archive(preset: str, runs: Sequence[Run]) -> tuple[list[str], list[str]
               f'{_shown(RESULTS / preset / "runs")}, {len(restored)} restored from it into '
               f'{_shown(RUNS / preset)}', flush=True)
     return archived, restored
+
+
+def _networks_complete(folder: Path) -> bool:
+    """Whether ``folder`` has a networks.pt with the target networks (one adaptation needs)."""
+    from tmaml_planner.learning.few_shot import has_targets
+    return (folder / 'networks.pt').exists() and has_targets(folder / 'networks.pt')
+
+
+def adaptable_state(preset: str, run: Run) -> Path:
+    """Return the file to adapt a finished run from: train_state.pt, else its networks.pt.
+
+    The run folder's training state where it is still there; else the archived networks.pt
+    (restored into the run folder by :func:`sync_archive`), which adapts to the same result
+    (``few_shot.load_trained``), so a fresh checkout redoes the K-shot report.
+    """
+    state = run_dir(preset, run) / 'train_state.pt'
+    return state if state.exists() else finished_dir(preset, run) / 'networks.pt'
 
 
 def _shown(path: Path) -> str:
@@ -1957,11 +1976,11 @@ def few_shot_report(preset_name: str, preset: Preset, session: RaySession,
                 'steps': list(FEW_SHOT_STEPS), 'adaptation': repr(FEW_SHOT_ADAPTATION)}
     where, tasks = [], []
     for run in trained:
-        path = run_dir(preset_name, run) / 'train_state.pt'
+        path = adaptable_state(preset_name, run)
         for set_name in FEW_SHOT_SETS:
             where.append((run, set_name))
             tasks.append(CachedTask(
-                path.parent / f'few_shot_{set_name}.json',
+                run_dir(preset_name, run) / f'few_shot_{set_name}.json',
                 {'state': file_sha256(path), 'code': code, 'set': set_name, **protocol},
                 (run.label, str(path), set_name, FEW_SHOT_TASKS, SHOTS, FEW_SHOT_EVAL),
                 f'adapted {run.name} to {set_name}'))

@@ -30,7 +30,8 @@ limit) and pass rate gained. An adaptation that helps because it read the layout
 episodes saves more time than the control's; one that saves as much from layout-A
 episodes has learned nothing of the intersection.
 
-A ``networks.pt`` holds no target networks; they are set to the online ones. Targets are
+The archived ``networks.pt`` it read were exported before they kept the target networks;
+theirs are set to the online ones (a newer ``networks.pt`` brings its own). Targets are
 used only for the value of the state after the last step of a support episode that timed
 out (:func:`task_data`), and the study counts such episodes (``support_timeouts``).
 Results are cached per run (``gated_adaptation.json`` in its run folder, keyed by the file's
@@ -78,9 +79,13 @@ def variant(source: str, fit: int) -> str:
 
 
 def load_adaptable(path: str) -> tuple[Any, Any]:
-    """Load a run's agent from ``networks.pt`` (or ``train_state.pt``) for adaptation."""
-    from tmaml_planner.learning.few_shot import load_networks, load_trained
-    if Path(path).name == 'train_state.pt':
+    """Load a run's agent from ``networks.pt`` (or ``train_state.pt``) for adaptation.
+
+    A ``networks.pt`` exported before it kept the target networks (the archived ones this
+    study read) gets the online networks as its targets.
+    """
+    from tmaml_planner.learning.few_shot import has_targets, load_networks, load_trained
+    if Path(path).name == 'train_state.pt' or has_targets(path):
         return load_trained(path)
     agent, cfg = load_networks(path)
     for online in ('actor', 'critic', 'critic2'):

@@ -82,7 +82,7 @@ def test_bad_input_is_refused_with_the_problem_named(cg, state):
 
 
 def test_the_archived_networks_give_the_figures_of_the_training_state(cg, state, tmp_path):
-    """networks.pt (about 0.7 MB for a real run) stands in for train_state.pt (0.6 GB)."""
+    """networks.pt (about 1.4 MB for a real run) stands in for train_state.pt (0.6 GB)."""
     from tmaml_planner.checkpoint import load_checkpoint
     from tmaml_planner.learning.few_shot import export_networks
     full = str(state / 'train_state.pt')
@@ -90,7 +90,8 @@ def test_the_archived_networks_give_the_figures_of_the_training_state(cg, state,
     kept = load_checkpoint(slim)
     assert kept['metadata']['kind'] == 'networks'
     assert sorted(kept) == ['agent', 'metadata']
-    assert sorted(kept['agent']) == ['actor', 'critic', 'critic2']
+    assert sorted(kept['agent']) == ['actor', 'actor_target', 'critic', 'critic2',
+                                     'critic2_target', 'critic_target']
     a = cg.main(['--states', full, '--scenarios', '2'])['runs'][full]
     b = cg.main(['--states', slim, '--scenarios', '2'])['runs'][slim]
     assert a == b

@@ -48,6 +48,32 @@ def test_load_trained_needs_a_training_state(trained):
 
 
 @pytest.mark.parametrize('algorithm', ['t_maml_ddpg', 't_ddpg'])
+def test_networks_pt_adapts_as_the_training_state_does(trained, algorithm, tmp_path):
+    """The archived networks.pt is enough to redo the K-shot protocol, to the bit."""
+    from tmaml_planner.checkpoint import load_checkpoint, save_checkpoint
+    from tmaml_planner.learning.few_shot import TARGETS, export_networks
+    state = trained[algorithm] / 'train_state.pt'
+    slim = export_networks(state, tmp_path / 'networks.pt')
+    full_agent, full_cfg = load_trained(state)
+    agent, cfg = load_trained(slim)
+    assert cfg == full_cfg
+    for name in ('actor', 'critic', 'actor_target', 'critic_target'):
+        for a, b in zip(getattr(agent, name).parameters(),
+                        getattr(full_agent, name).parameters(), strict=True):
+            assert torch.equal(a, b)
+    meta_cfg = load_trained(trained['t_maml_ddpg'] / 'train_state.pt')[1].maml
+    task = make_task('C', 2)
+    kw = {'shots': (0, 2), 'eval_episodes': 6, 'adaptation': meta_cfg, 'seed': 3}
+    assert few_shot(agent, cfg, task, **kw) == few_shot(full_agent, full_cfg, task, **kw)
+    # A networks.pt exported before it kept the targets is refused with the fix.
+    data = load_checkpoint(slim)
+    old = {k: v for k, v in data['agent'].items() if k not in TARGETS}
+    save_checkpoint(tmp_path / 'old.pt', data['metadata'], {'agent': old})
+    with pytest.raises(ValueError, match='holds no target networks.*Export it again'):
+        load_trained(tmp_path / 'old.pt')
+
+
+@pytest.mark.parametrize('algorithm', ['t_maml_ddpg', 't_ddpg'])
 def test_k_shot_rows_follow_the_protocol(trained, algorithm):
     agent, cfg = load_trained(trained[algorithm] / 'train_state.pt')
     meta_cfg = load_trained(trained['t_maml_ddpg'] / 'train_state.pt')[1].maml

@@ -13,14 +13,29 @@ from tmaml_planner.learning.few_shot import run_task
 script = load_script('gated_adaptation')
 
 
-def test_networks_load_with_their_targets_set_to_the_online_networks(gated_networks):
-    agent, cfg = script.load_adaptable(gated_networks)
+def test_old_networks_load_with_their_targets_set_to_the_online_networks(gated_networks,
+                                                                         tmp_path):
+    """The archived networks.pt this study read predate the targets; a newer one has its own."""
+    from tmaml_planner.checkpoint import load_checkpoint, save_checkpoint
+    from tmaml_planner.learning.few_shot import TARGETS, load_trained
+    data = load_checkpoint(gated_networks)
+    old = tmp_path / 'networks.pt'
+    save_checkpoint(old, data['metadata'],
+                    {'agent': {k: v for k, v in data['agent'].items() if k not in TARGETS}})
+    agent, cfg = script.load_adaptable(str(old))
     assert cfg.train_gate
     for online in ('actor', 'critic'):
         a, t = getattr(agent, online), getattr(agent, f'{online}_target')
         for (ka, va), (kt, vt) in zip(a.state_dict().items(), t.state_dict().items(),
                                       strict=True):
             assert ka == kt and torch.equal(va, vt)
+    agent, _ = script.load_adaptable(gated_networks)
+    want, _ = load_trained(gated_networks)
+    for name in ('actor_target', 'critic_target'):
+        got = getattr(agent, name).state_dict()
+        assert all(torch.equal(v, getattr(want, name).state_dict()[k]) for k, v in got.items())
+    assert any(not torch.equal(v, agent.critic.state_dict()[k])
+               for k, v in agent.critic_target.state_dict().items())
 
 
 def test_one_run_gives_every_actor_on_the_same_fresh_episodes(gated_networks):

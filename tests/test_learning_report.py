@@ -437,8 +437,9 @@ def test_finished_runs_are_archived_and_a_fresh_checkout_restores_them(
     from tmaml_planner.learning import few_shot
 
     def export(state, out):     # the real one is tested on a real state (test_critic_gap)
-        Path(out).write_text(f'networks of {Path(state).read_text()}')
+        Path(out).write_text(f'networks of {Path(state).read_text()}, with targets')
     monkeypatch.setattr(few_shot, 'export_networks', export)
+    monkeypatch.setattr(few_shot, 'has_targets', lambda p: 'targets' in Path(p).read_text())
     runs = ex.make_preset('learning').runs
     done, unfinished = runs[0], runs[1]
     d = ex.run_dir('learning', done)
@@ -455,13 +456,19 @@ def test_finished_runs_are_archived_and_a_fresh_checkout_restores_them(
     kept = ex.archive_dir('learning', done)
     assert sorted(p.name for p in kept.iterdir()) == sorted(ex.ARCHIVE_FILES)
     assert (kept / 'policy.pt').read_text() == 'weights'
-    assert (kept / 'networks.pt').read_text() == 'networks of replay'
+    assert (kept / 'networks.pt').read_text() == 'networks of replay, with targets'
     assert not ex.archive_dir('learning', unfinished).exists()
     assert ex.sync_archive('learning', runs) == ([], [])        # nothing new
     # Archived before networks.pt was: archived again for it, the policy unchanged.
     (kept / 'networks.pt').unlink()
     assert ex.sync_archive('learning', runs) == ([done.name], [])
     assert (kept / 'networks.pt').exists() and (kept / 'policy.pt').read_text() == 'weights'
+    # Archived before networks.pt kept the target networks: exported again.
+    (kept / 'networks.pt').write_text('networks of replay')
+    assert ex.sync_archive('learning', runs) == ([done.name], [])
+    assert (kept / 'networks.pt').read_text() == 'networks of replay, with targets'
+    # The K-shot report adapts from train_state.pt while it is there, else networks.pt.
+    assert ex.adaptable_state('learning', done) == d / 'train_state.pt'
     # Trained again: the new policy replaces the archived one.
     (d / 'policy.pt').write_text('weights 2')
     assert ex.sync_archive('learning', runs) == ([done.name], [])
@@ -479,8 +486,9 @@ def test_finished_runs_are_archived_and_a_fresh_checkout_restores_them(
     assert f'[train] {done.name}: skipped (done)' in out
     assert '1 restored' in out
     assert (d / 'policy.pt').read_text() == 'weights 2'
-    assert (d / 'networks.pt').read_text() == 'networks of replay'
+    assert (d / 'networks.pt').read_text() == 'networks of replay, with targets'
     assert not (d / 'train_state.pt').exists()
+    assert ex.adaptable_state('learning', done) == d / 'networks.pt'
 
 
 def test_a_run_archived_by_another_preset_is_not_trained_again(

@@ -20,6 +20,6 @@
     output: bag_policy.pt     # policy checkpoint written after each round (the planner loads it)
     state_path: ''            # resumable state; '' = <output stem>.state.pt, resumed if present
     init_checkpoint: ''       # start from this policy or state when there is none to resume
-    adapt_from: ''            # adapt this meta-trained train_state.pt to the bags instead of training
+    adapt_from: ''            # adapt this meta-trained train_state.pt (or networks.pt) to the bags
     adapt_steps: 1            # actor steps of each adaptation (adapt_from)
     exit_when_done: true      # exit once the bags are trained (no watch_dir) or total reached

@@ -42,7 +42,8 @@ class BagAdapter:
         """Load the trained agent (its ``train_state.pt``).
 
         Args:
-            state_path: the run's training state (actor, critic, targets, config).
+            state_path: the run's training state, or its ``networks.pt`` (actor,
+                critic, targets, config).
             steps: actor steps per adaptation.
             adaptation: the adaptation settings; default the run's own ``maml`` settings
                 with the task-critic step.

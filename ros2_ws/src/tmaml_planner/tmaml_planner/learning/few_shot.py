@@ -1,7 +1,7 @@
 """The deployment protocol of meta-learning: K episodes of a new task, adapt, evaluate.
 
-For a trained agent (a run's ``train_state.pt``: actor, critic and targets) and a
-held-out task (:mod:`intersection_sim.tasks`):
+For a trained agent (a run's ``train_state.pt`` or ``networks.pt``: actor, critic and
+targets) and a held-out task (:mod:`intersection_sim.tasks`):
 
 1. **Support.** ``max(shots)`` episodes of the task (its episodes ``0, 1, ...``) are
    driven by the agent's actor with its exploration noise (the training noise, seeded
@@ -49,19 +49,37 @@ SHOTS = (0, 1, 2, 5, 10)
 
 
 def load_trained(path: str | Path) -> tuple[DDPG, TrainConfig]:
-    """Load a run's whole agent from its ``train_state.pt`` (not a planner checkpoint).
+    """Load a run's agent for adaptation: its ``train_state.pt`` or its ``networks.pt``.
+
+    A ``networks.pt`` (:func:`export_networks`) holds every network an adaptation reads:
+    the actor, the critics and the target networks (the tail value of a support episode
+    cut by the time limit). Adapting from it gives what adapting from the training state
+    gives; the optimisers, which no adaptation uses, are freshly built.
 
     Raises:
-        ValueError: the file is a planner checkpoint (it has no critic to adapt with),
-            or it has no training config.
+        ValueError: the file is a planner checkpoint (it has no critic to adapt with), a
+            ``networks.pt`` exported without the target networks, or it has no training
+            config.
     """
     data = load_checkpoint(path)
     meta = data['metadata']
+    if meta.get('kind') == 'networks' and 'agent' in data:
+        missing = [n for n in TARGETS if n.replace('_target', '') in data['agent']
+                   and n not in data['agent']]
+        if missing:
+            raise ValueError(
+                f'{path} holds no target networks ({", ".join(missing)} missing): it was '
+                f'exported before networks.pt kept them, and adaptation needs them. Export '
+                f"it again from the run's train_state.pt (few_shot.export_networks), or "
+                f'adapt from that train_state.pt')
+        agent, cfg = _untrained_agent(path, meta)
+        _load_nets(agent, data['agent'], (*NETWORKS, *TARGETS), path)
+        return agent, cfg
     if meta.get('kind') != 'train_state' or 'agent' not in data:
         raise ValueError(f'{path} is not a training state of the online trainer '
-                         f'(train_state.pt, kind {meta.get("kind")!r}): adaptation needs the '
-                         f'critic and the training config, which planner checkpoints do not '
-                         f'hold')
+                         f'(train_state.pt, kind {meta.get("kind")!r}) nor its networks.pt: '
+                         f'adaptation needs the critic and the training config, which '
+                         f'planner checkpoints do not hold')
     agent, cfg = _untrained_agent(path, meta)
     agent.load_state_dict(data['agent'])
     return agent, cfg
@@ -77,18 +95,33 @@ def _untrained_agent(path: str | Path, meta: dict[str, Any]) -> tuple[DDPG, Trai
                       seed=cfg.seed), cfg
 
 
+def _load_nets(agent: DDPG, nets: dict[str, Any], names: Sequence[str],
+               path: str | Path) -> None:
+    """Load the networks ``names`` that ``agent`` has from ``nets`` (each must be there)."""
+    for name in names:
+        net = getattr(agent, name, None)
+        if net is None:
+            continue
+        if name not in nets:
+            raise ValueError(f'{path} has no {name} network, but its config builds one')
+        net.load_state_dict(nets[name])
+
+
 NETWORKS = ('actor', 'critic', 'critic2')
-"""What :func:`export_networks` keeps of an agent: the actor and its (one or two) critics."""
+"""The online networks of an agent: the actor and its (one or two) critics."""
+TARGETS = ('actor_target', 'critic_target', 'critic2_target')
+"""Their target networks, which an adaptation reads too (:func:`task_data`)."""
 
 
 def export_networks(state: str | Path, out: str | Path) -> Path:
-    """Write the actor and critics of a run's ``train_state.pt`` into ``out`` (``networks.pt``).
+    """Write the networks of a run's ``train_state.pt`` into ``out`` (``networks.pt``).
 
-    Kept: the metadata (``kind`` ``networks``, the training config) and the networks of
-    :data:`NETWORKS`; left out: the replay buffer, the optimisers, the target networks and
-    the random generators. About 0.7 MB instead of 0.6 GB, so that a finished run's critic
-    can be kept in git and looked at again (``scripts/critic_gap.py``) without training it
-    again. Not enough to resume training or to adapt (:func:`load_trained`).
+    Kept: the metadata (``kind`` ``networks``, the training config), the networks of
+    :data:`NETWORKS` and their targets (:data:`TARGETS`); left out: the replay buffer, the
+    optimisers and the random generators. About 1.4 MB instead of 0.6 GB, so that a
+    finished run can be kept in git and looked at (``scripts/critic_gap.py``) or adapted
+    (:func:`load_trained`, the few-shot report) again without training it again. Not
+    enough to resume training.
 
     Raises:
         ValueError: ``state`` is not a training state of the online trainer.
@@ -98,15 +131,23 @@ def export_networks(state: str | Path, out: str | Path) -> Path:
     if meta.get('kind') != 'train_state' or 'agent' not in data:
         raise ValueError(f'{state} is not a training state of the online trainer '
                          f'(train_state.pt, kind {meta.get("kind")!r})')
-    agent = {k: v for k, v in data['agent'].items() if k in NETWORKS}
+    agent = {k: v for k, v in data['agent'].items() if k in (*NETWORKS, *TARGETS)}
     return save_checkpoint(out, {**meta, 'kind': 'networks'}, {'agent': agent})
+
+
+def has_targets(path: str | Path) -> bool:
+    """Whether a ``networks.pt`` holds the target networks (those exported since it does)."""
+    data = load_checkpoint(path)
+    return 'actor_target' in data.get('agent', {})
 
 
 def load_networks(path: str | Path) -> tuple[DDPG, TrainConfig]:
     """Load a run's actor and critics from its ``networks.pt`` or its ``train_state.pt``.
 
-    The agent's other parts (target networks, optimisers) are freshly built, so use it to
-    evaluate its actor and critics, not to train or adapt it (:func:`load_trained`).
+    The targets too where the file holds them; the agent's other parts (optimisers, and
+    the targets of a ``networks.pt`` exported before they were kept) are freshly built,
+    so use it to evaluate its actor and critics, not to train it; to adapt it, use
+    :func:`load_trained`.
 
     Raises:
         ValueError: the file holds neither (a planner checkpoint has no critic), or no
@@ -118,13 +159,9 @@ def load_networks(path: str | Path) -> tuple[DDPG, TrainConfig]:
         raise ValueError(f'{path} holds no critic (kind {meta.get("kind")!r}): pass a '
                          f"run's networks.pt or train_state.pt, not a planner checkpoint")
     agent, cfg = _untrained_agent(path, meta)
-    for name in NETWORKS:
-        net = getattr(agent, name, None)
-        if net is None:
-            continue
-        if name not in data['agent']:
-            raise ValueError(f'{path} has no {name} network, but its config builds one')
-        net.load_state_dict(data['agent'][name])
+    _load_nets(agent, data['agent'], NETWORKS, path)
+    if 'actor_target' in data['agent']:
+        _load_nets(agent, data['agent'], TARGETS, path)
     return agent, cfg
 
 

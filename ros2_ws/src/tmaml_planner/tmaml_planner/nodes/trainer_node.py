@@ -7,10 +7,10 @@ resumable state next to it, both atomically. A restarted node with the same ``ou
 resumes from that state. Progress goes to ``~/progress`` (std_msgs/String, one JSON object
 per event) and to the log; a bag that cannot be used is logged with the reason and skipped.
 
-With ``adapt_from`` (a meta-trained run's ``train_state.pt``) the node adapts instead of
-training (:mod:`tmaml_planner.learning.bag_adaptation`): after each bag it adapts the
-trained actor to the episodes of all bags so far, the K support episodes of a new
-intersection, and writes ``output``, which a running planner_node hot-reloads.
+With ``adapt_from`` (a meta-trained run's ``train_state.pt`` or ``networks.pt``) the node
+adapts instead of training (:mod:`tmaml_planner.learning.bag_adaptation`): after each bag
+it adapts the trained actor to the episodes of all bags so far, the K support episodes of
+a new intersection, and writes ``output``, which a running planner_node hot-reloads.
 """
 
 from __future__ import annotations
@@ -85,8 +85,8 @@ class TrainerNode(Node):
             'start from this policy or state checkpoint when there is no state to resume '
             '("" = from scratch)')).value
         adapt_from = p('adapt_from', '', describe(
-            "adapt this meta-trained run's train_state.pt to the bags instead of training "
-            '("" = train)')).value
+            "adapt this meta-trained run's train_state.pt (or its networks.pt) to the bags "
+            'instead of training ("" = train)')).value
         adapt_steps = p('adapt_steps', 1, describe(
             'actor steps of each adaptation (adapt_from)', 1, 1000, True)).value
         self.exit_when_done = p('exit_when_done', True, describe(
