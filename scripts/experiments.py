@@ -192,7 +192,8 @@ class Preset:
 
     ``base``: overrides every run of the preset carries (after ``episodes``);
     ``population``: train the seeds of one configuration together in one task (the
-    population trainer) rather than one task per run; ``peers``: the SB3 runs it trains.
+    population trainer) rather than one task per run; ``population_labels``: the rows
+    trained so where ``population`` is off; ``peers``: the SB3 runs it trains.
     """
 
     episodes: int
@@ -203,6 +204,11 @@ class Preset:
     base: tuple[tuple[str, Any], ...] = ()
     population: bool = True
     peers: tuple[PeerRun, ...] = ()
+    population_labels: tuple[str, ...] = ()
+
+    def trains_population(self, run: Run) -> bool:
+        """Whether ``run`` trains in a population with its row's other seeds."""
+        return self.population or run.label in self.population_labels
 
 
 # CleanRL's DDPG/TD3 (ddpg_continuous_action.py, td3_continuous_action.py): one update per
@@ -437,6 +443,33 @@ FEW_SHOT_TASKS = 4          # held-out tasks per set
 FEW_SHOT_EVAL = 200         # fresh evaluation episodes per task and K
 FEW_SHOT_STEPS = (1, 10)    # actor steps of an adaptation: MAML's one, and more
 
+# Issue 11, item 4 asks for the generalisation tables of "the best variant of the previous
+# issue" too: issue 10's gated stack, trained on the same task families. The row is the
+# learning grid's cap branch (TD3, OU noise, stable slots, product reward x0.01, the tuned
+# rule's warm-up, trained behind the 0 s / 0 s gate, actor cap 2.98 m/s^2), at its own
+# ratio (CleanRL's), adapted and evaluated behind that gate (few_shot.run_task). Not the
+# decisions-held branch, whose seed 1 is the best gated run: the two rows do not differ
+# (-0.04 s [-0.27, +0.19]), and its decisions held 0.3 s with the per-decision discount
+# would meet support episodes that decide every 0.1 s, so its task critic would be fitted
+# on returns of another horizon. Its varied yielding is left out: on the task families each
+# task sets its share (TrainConfig refuses both). Trained as a population of 5; the other
+# rows stay one run per task, as their results were made. Added before any run of it.
+META_GATED_BASE = ('T-DDPG +TD3 +OU +slots +product +yielding +rule warm-up +trained behind '
+                   'the 0 s / 0 s gate +actor cap 2.98 m/s^2')
+META_GATED = 'T-DDPG +the gated stack'
+
+
+def learning_row(label: str) -> tuple[tuple[str, Any], ...]:
+    """Return the overrides of the ``learning`` grid's row ``label`` (its seed-0 run's)."""
+    runs = learning_runs((0,), (('episodes', 2000), *CLEANRL))
+    return next(r.overrides for r in runs if r.label == label)
+
+
+def meta_gated_overrides(ep: tuple[tuple[str, Any], ...]) -> tuple[tuple[str, Any], ...]:
+    """Return :data:`META_GATED`'s overrides: its stack, ``ep``'s budget, the train tasks."""
+    stack = tuple(kv for kv in learning_row(META_GATED_BASE) if kv[0] != 'yield_share')
+    return (*with_changes(stack, ep), ('train_tasks', META_TRAIN_TASKS))
+
 
 def meta_runs(seeds: Sequence[int], ablation_seeds: Sequence[int],
               ep: tuple[tuple[str, Any], ...]) -> list[Run]:
@@ -444,7 +477,8 @@ def meta_runs(seeds: Sequence[int], ablation_seeds: Sequence[int],
 
     T-MAML-DDPG with the task-critic inner step (the model), DDPG and T-DDPG (the
     baselines, fine-tuned by the same adaptation), T-MAML-DDPG with the paper-era
-    shared-critic inner step on the same tasks, and the first-order ablation.
+    shared-critic inner step on the same tasks, the first-order ablation, and issue 10's
+    gated stack (:data:`META_GATED`).
     """
     tasks = (*ep, ('train_tasks', META_TRAIN_TASKS))
     runs = []
@@ -453,6 +487,7 @@ def meta_runs(seeds: Sequence[int], ablation_seeds: Sequence[int],
         runs.append(Run('meta', 'T-DDPG', 't_ddpg', s, tasks))
         runs.append(Run('meta', 'DDPG', 'ddpg', s, tasks))
         runs.append(Run('meta', 'T-MAML-DDPG shared critic', 't_maml_ddpg', s, tasks))
+    runs += [Run('meta', META_GATED, 't_ddpg', s, meta_gated_overrides(ep)) for s in seeds]
     for s in ablation_seeds:
         runs.append(Run('order', 'T-MAML-DDPG first order', 't_maml_ddpg', s,
                         (*tasks, *META_TASK_CRITIC, ('maml.first_order', True))))
@@ -484,14 +519,17 @@ def make_preset(name: str) -> Preset:
         return Preset(2000, (), (0, 1, 2), (100, 1000), base=CLEANRL,
                       runs=learning_runs((0, 1, 2), (('episodes', 2000), *CLEANRL)))
     elif name == 'meta':
-        # One run per task, the single trainer for every model, as the committed results
+        # One run per task, the single trainer for the models, as the committed results
         # were made (the population trainer runs every model here, the task-critic step
-        # included, but equals the single trainer only to rounding).
+        # included, but equals the single trainer only to rounding); the gated stack,
+        # added later, in a population.
         return Preset(2000, (0, 1, 2, 3, 4), (0, 1, 2), (100, 1000), population=False,
-                      runs=meta_runs((0, 1, 2, 3, 4), (0, 1, 2), (('episodes', 2000),)))
+                      runs=meta_runs((0, 1, 2, 3, 4), (0, 1, 2), (('episodes', 2000),)),
+                      population_labels=(META_GATED,))
     elif name == 'meta-quick':
         return Preset(100, (0, 1), (0,), (100,), population=False,
-                      runs=meta_runs((0, 1), (0,), (('episodes', 100), ('warmup_steps', 500))))
+                      runs=meta_runs((0, 1), (0,), (('episodes', 100), ('warmup_steps', 500))),
+                      population_labels=(META_GATED,))
     else:
         raise SystemExit(f'unknown preset {name!r}: full, cleanrl, learning or quick')
     ep = (('episodes', p.episodes), *p.base)
@@ -550,14 +588,14 @@ def same_run_archive(preset: str, run: Run) -> Path | None:
 
     A run's name spells its algorithm, its overrides and its seed, so a finished run of the
     same name archived by another preset that trains the same way (populations, or one run
-    per task: :attr:`Preset.population`) is the same configuration and seed, and a
+    per task: :meth:`Preset.trains_population`) is the same configuration and seed, and a
     population member's result does not depend on the other members
     (tests/test_population.py). The ``cleanrl`` grid's T-DDPG seeds 0-2, for one, are the
     ``learning`` grid's T-DDPG baseline.
     """
-    population = make_preset(preset).population
+    population = make_preset(preset).trains_population(run)
     for other in ARCHIVED_PRESETS:
-        if other == preset or make_preset(other).population != population:
+        if other == preset or make_preset(other).trains_population(run) != population:
             continue
         kept = archive_dir(other, run)
         if (kept / 'policy.pt').exists():
@@ -891,22 +929,25 @@ def peer_task(peer: PeerRun, root: str) -> list[TrainOutcome]:
                          torch_threads=torch.get_num_threads(), node=socket.gethostname())]
 
 
-def plan_tasks(runs: Sequence[Run], population: bool = True) -> list[list[Run]]:
+def plan_tasks(runs: Sequence[Run],
+               population: bool | Callable[[Run], bool] = True) -> list[list[Run]]:
     """Group the runs into Ray tasks, in the grid's order.
 
-    With ``population``, one task per configuration (group, label, algorithm, overrides)
-    with its seeds, trained together by the population trainer; else one run per task.
+    A run for which ``population`` holds (True: every run; a predicate such as
+    :meth:`Preset.trains_population`: those it accepts) trains in one task with the other
+    seeds of its configuration (group, label, algorithm, overrides), the population
+    trainer's; any other run has a task of its own.
     """
-    if not population:
-        return [[run] for run in runs]
     groups: dict[tuple[Any, ...], list[Run]] = {}
     for run in runs:
-        groups.setdefault((run.group, run.label, run.algorithm, run.overrides), []).append(run)
+        together = population(run) if callable(population) else population
+        key = (run.group, run.label, run.algorithm, run.overrides) if together else run
+        groups.setdefault(key, []).append(run)
     return list(groups.values())
 
 
 def train_grid(runs: Sequence[Run], root: Path, session: RaySession,
-               population: bool = True,
+               population: bool | Callable[[Run], bool] = True,
                finished: Callable[[list[Run]], Any] | None = None,
                peers: Sequence[PeerRun] = ()) -> list[TrainOutcome]:
     """Train every run not finished yet under ``root``, as Ray tasks; report as they end.
@@ -985,7 +1026,7 @@ def cmd_train(preset_name: str, session: RaySession,
         peers = [p for p in peers if p.seed in seeds]
     sync_archive(preset_name, runs)     # archived runs are done here too
     t0 = time.monotonic()
-    train_grid(runs, RUNS / preset_name, session, population=preset.population,
+    train_grid(runs, RUNS / preset_name, session, population=preset.trains_population,
                finished=lambda done: sync_archive(preset_name, done), peers=peers)
     print(f'[train] all runs done in {time.monotonic() - t0:.0f} s', flush=True)
 
@@ -1932,7 +1973,12 @@ def few_shot_task(label: str, state_path: str, set_name: str, n_tasks: int,
 
 FEW_SHOT_KEYS = ('task', 'shots', 'support_steps', 'gradient_steps', 'scenarios',
                  'pass_rate', 'collision_rate', 'timeout_rate', 'mean_return',
-                 'mean_time_to_pass_s')
+                 'mean_time_to_pass_s', 'mean_episode_time_s')
+# Per run, set and K, the means over the set's tasks the report keeps (mean episode time:
+# timeouts counted at the limit; behind the gate, where every row passes, it is what
+# differs).
+FEW_SHOT_METRICS = ('pass_rate', 'collision_rate', 'mean_return', 'mean_episode_time_s',
+                    'support_steps')
 
 
 def _few_shot_adaptation() -> Any:
@@ -1952,10 +1998,9 @@ def _per_seed_of(per_seed: dict[str, Any], label: str, seed: int, set_name: str,
     for k in SHOTS:
         mine = [r for r in rows if r['shots'] == k]
         d = per_seed.setdefault(label, {}).setdefault(set_name, {}).setdefault(
-            k, {'seed': [], 'pass_rate': [], 'collision_rate': [], 'mean_return': [],
-                'support_steps': []})
+            k, {'seed': [], **{m: [] for m in FEW_SHOT_METRICS}})
         d['seed'].append(seed)
-        for m in ('pass_rate', 'collision_rate', 'mean_return', 'support_steps'):
+        for m in FEW_SHOT_METRICS:
             d[m].append(float(np.mean([r[m] for r in mine])))
 
 
@@ -1973,7 +2018,8 @@ def few_shot_report(preset_name: str, preset: Preset, session: RaySession,
     assert set(FEW_SHOT_SETS) <= set(HELD_OUT_SETS)
     code = source_fingerprint(training=True)
     protocol = {'tasks': FEW_SHOT_TASKS, 'eval': FEW_SHOT_EVAL, 'shots': list(SHOTS),
-                'steps': list(FEW_SHOT_STEPS), 'adaptation': repr(FEW_SHOT_ADAPTATION)}
+                'steps': list(FEW_SHOT_STEPS), 'adaptation': repr(FEW_SHOT_ADAPTATION),
+                'keys': list(FEW_SHOT_KEYS)}
     where, tasks = [], []
     for run in trained:
         path = adaptable_state(preset_name, run)
@@ -1999,8 +2045,7 @@ def few_shot_report(preset_name: str, preset: Preset, session: RaySession,
                 table.append({'policy': label, 'set': set_name, 'shots': k,
                               'seeds': len(d['seed']),
                               **{m: mean_ci([d[m][i] for i in order])
-                                 for m in ('pass_rate', 'collision_rate', 'mean_return',
-                                           'support_steps')}})
+                                 for m in FEW_SHOT_METRICS}})
     figures = [few_shot_figure(table, out, preset_name)]
     return {'table': table, 'per_seed': per_seed, 'figures': figures,
             'protocol': protocol | {'sets': list(FEW_SHOT_SETS)}}
@@ -2461,22 +2506,34 @@ def learning_markdown(results: dict[str, Any]) -> tuple[list[str], list[str]]:
 
 
 def generalisation_markdown(table: list[dict[str, Any]]) -> list[str]:
-    """Return the generalisation table: pass % per model on each held-out set, K=0 and 10."""
+    """Return the generalisation tables per model on each held-out set, K=0 and 10.
+
+    Pass rate, then mean episode time (a table of rows that have it: results made before
+    the report kept it have not).
+    """
     from tmaml_planner.learning.few_shot import SHOTS
     ks = (0, max(SHOTS))
     cols = [(s, k) for s in FEW_SHOT_SETS for k in ks]
-    lines = ['', 'Generalisation (pass %, seed mean and 95 % t-CI): trained on layout A with '
-             '3-4 vehicles; `B`, `C`: other intersections, `density`: 5 vehicles, '
-             '`population`: new drivers.', '',
-             '| model | ' + ' | '.join(f'{s} K={k}' for s, k in cols) + ' |',
-             '|---|' + '---|' * len(cols)]
-    for label in sorted({r['policy'] for r in table}):
-        cells = []
-        for s, k in cols:
-            row = next((r for r in table if r['policy'] == label and r['set'] == s
-                        and r['shots'] == k), None)
-            cells.append(_fmt_ci(row['pass_rate'], True) if row else '-')
-        lines.append(f'| {label} | ' + ' | '.join(cells) + ' |')
+    lines = []
+    for metric, what, pct in (('pass_rate', 'pass %', True),
+                              ('mean_episode_time_s', 'mean episode time s, timeouts at '
+                               'the limit', False)):
+        labels = sorted({r['policy'] for r in table if r.get(metric) is not None})
+        if not labels:
+            continue
+        lines += ['', f'Generalisation ({what}, seed mean and 95 % t-CI): trained on layout A '
+                  'with 3-4 vehicles; `B`, `C`: other intersections, `density`: 5 vehicles, '
+                  '`population`: new drivers. A run trained behind the gate is adapted and '
+                  'evaluated behind it.', '',
+                  '| model | ' + ' | '.join(f'{s} K={k}' for s, k in cols) + ' |',
+                  '|---|' + '---|' * len(cols)]
+        for label in labels:
+            cells = []
+            for s, k in cols:
+                row = next((r for r in table if r['policy'] == label and r['set'] == s
+                            and r['shots'] == k), None)
+                cells.append(_fmt_ci(row.get(metric), pct) if row else '-')
+            lines.append(f'| {label} | ' + ' | '.join(cells) + ' |')
     return lines
 
 
@@ -2488,11 +2545,13 @@ def few_shot_markdown(results: dict[str, Any]) -> list[str]:
              f'episodes per task and K; per seed the mean over the tasks, then the seed mean '
              f'with its 95 % t-interval.', '',
              '| model | held-out set | K | seeds | pass % | collision % | return | '
-             'support steps |', '|---|---|---|---|---|---|---|---|']
+             'episode time s | support steps |', '|---|---|---|---|---|---|---|---|---|']
     for r in few['table']:
         lines.append(f'| {r["policy"]} | {r["set"]} | {r["shots"]} | {r["seeds"]} | '
                      f'{_fmt_ci(r["pass_rate"], True)} | {_fmt_ci(r["collision_rate"], True)} '
-                     f'| {_fmt_ci(r["mean_return"])} | {r["support_steps"][0]:.0f} |')
+                     f'| {_fmt_ci(r["mean_return"])} | '
+                     f'{_fmt_ci(r.get("mean_episode_time_s"))} | '
+                     f'{r["support_steps"][0]:.0f} |')
     lines += generalisation_markdown(few['table'])
     return lines
 

@@ -153,6 +153,39 @@ def test_meta_preset_trains_every_run_on_the_task_families():
         assert (('maml.adaptation', 'task_critic') in r.overrides) == (
             r.label in ('T-MAML-DDPG', 'T-MAML-DDPG first order'))
     assert ex.FEW_SHOT_ADAPTATION.adaptation == 'task_critic'
+    assert labels.count(ex.META_GATED) == 5
+
+
+def test_the_gated_stack_trains_on_the_task_families_as_one_population(tmp_path):
+    """Issue 10's gated stack on the task families: its overrides, a population, trained."""
+    ex = _experiments()
+    p = ex.make_preset('meta')
+    rows = [r for r in p.runs if r.label == ex.META_GATED]
+    assert [r.seed for r in rows] == [0, 1, 2, 3, 4]
+    # Its five seeds are one task; every other row keeps one run per task.
+    tasks = ex.plan_tasks(p.runs, p.trains_population)
+    assert sorted(len(t) for t in tasks) == [1] * (len(p.runs) - 5) + [5]
+    assert next(t for t in tasks if len(t) == 5) == rows
+    # The learning grid's cap branch, less its varied yielding (the tasks vary it), on the
+    # training tasks.
+    stack = dict(ex.learning_row(ex.META_GATED_BASE))
+    assert stack.pop('yield_share') == (0.0, 1.0)
+    assert dict(rows[0].overrides) == {**stack, 'train_tasks': ex.META_TRAIN_TASKS}
+    assert stack['train_gate'] and stack['updates_per_step'] == 1.0
+    assert ('action_repeat', 3) not in rows[0].overrides
+    # A tiny version of it trains, two seeds in one population, with its flags.
+    tiny = ex.with_changes(rows[0].overrides, (
+        ('episodes', 4), ('warmup_steps', 150), ('eval_every', 4), ('test_bank_size', 2),
+        ('parallel_episodes', 2), ('replay_size', 5000), ('updates_per_step', 0.05),
+        ('ddpg.hidden', (16, 16)), ('ddpg.batch_size', 16)))
+    runs = [ex.Run('meta', ex.META_GATED, 't_ddpg', s, tiny) for s in (0, 1)]
+    outs = [tmp_path / r.name for r in runs]
+    assert [(o.rc, o.members) for o in ex.train_population(runs, outs)] == [(0, 2)] * 2
+    for o in outs:
+        agent, cfg = load_trained(o / 'train_state.pt')
+        assert cfg.train_gate and cfg.train_tasks == ex.META_TRAIN_TASKS
+        assert cfg.yield_share is None and cfg.ddpg.td3 and cfg.warmup_policy == 'rule_tuned'
+        assert (o / 'policy.pt').exists()
 
 
 def test_claims_hold_only_when_the_interval_clears_zero():
@@ -206,6 +239,18 @@ def test_generalisation_table_has_a_cell_per_set_and_k():
     assert header.count('K=0') == header.count('K=10') == len(ex.FEW_SHOT_SETS)
     row = next(x for x in lines if x.startswith('| T-DDPG'))
     assert row.count('50.0 [40.0, 60.0]') == row.count('60.0 [40.0, 60.0]') == 4
+    # No episode times (results made before the report kept them): no table of them.
+    assert not any('mean episode time' in x for x in lines)
+    # A gated row passes everywhere: its episode times are the second table.
+    table += [{'policy': 'gated', 'set': s, 'shots': k, 'pass_rate': (1.0, 1.0, 1.0),
+               'mean_episode_time_s': (10.0 - k / 10, 9.0, 11.0)}
+              for s in ex.FEW_SHOT_SETS for k in (0, 10)]
+    lines = ex.generalisation_markdown(table)
+    times = lines[next(i for i, x in enumerate(lines) if 'mean episode time' in x):]
+    assert [x.split(' |')[0] for x in times if x.startswith('| ') and '---' not in x][1:] \
+        == ['| gated']
+    row = next(x for x in times if x.startswith('| gated'))
+    assert row.count('10.00 [9.00, 11.00]') == row.count('9.00 [9.00, 11.00]') == 4
 
 
 # ==== The deployment study (scripts/deployment_study.py) ===================================

@@ -297,6 +297,9 @@ def test_task_training_config_is_checked():
     with pytest.raises(ValueError, match='evaluation episodes'):
         config_from_dict({'train_tasks': 10, 'seed': 5, 'episodes': 100})
     config_from_dict({'train_tasks': 10, 'seed': 4, 'episodes': 10_000})
+    # The tasks set their own share of yielding drivers: a varied share would do nothing.
+    with pytest.raises(ValueError, match='with train_tasks every episode is a task'):
+        config_from_dict({'train_tasks': 10, 'yield_share': [0.0, 1.0]})
     with pytest.raises(ValueError, match='task_bank >= maml.tasks_per_meta_update'):
         MAMLConfig(adaptation='task_critic', task_bank=1, tasks_per_meta_update=2)
 

@@ -93,7 +93,8 @@ class TrainConfig:
             The test curve's returns are under the same reward.
         yield_share: ``(lo, hi)``: train on traffic whose share of yielding drivers is
             drawn per episode from this range (``ScenarioConfig.yield_share``; the test
-            curve's bank too); None: the simulator's fixed share (70 %).
+            curve's bank too); None: the simulator's fixed share (70 %). Not with
+            ``train_tasks``, whose tasks set their own share.
         train_gate: train behind the safety gate (its parameters ``gate``): the actor's
             proposals go through the gate, the simulator executes the gate's command, and
             the replay keeps the proposal, so the gate is part of the environment the
@@ -185,6 +186,11 @@ class TrainConfig:
             check_margin(f'gate.{name}', getattr(self.gate, name))
         if not 0 <= self.train_tasks <= 10_000:
             raise ValueError(f'train_tasks must be in [0, 10000], got {self.train_tasks}')
+        if self.train_tasks and self.yield_share is not None:
+            raise ValueError("yield_share varies the default generator's yielding, but with "
+                             "train_tasks every episode is a task's, with the share its task "
+                             'sets (the train set spreads it over 0-1): leave yield_share '
+                             'unset')
         if (self.algorithm == 't_maml_ddpg' and self.maml.adaptation == 'task_critic'
                 and not self.train_tasks):
             raise ValueError("maml.adaptation 'task_critic' adapts to tasks of the task "
