@@ -651,12 +651,19 @@ def _networks_complete(folder: Path) -> bool:
 def adaptable_state(preset: str, run: Run) -> Path:
     """Return the file to adapt a finished run from: train_state.pt, else its networks.pt.
 
-    The run folder's training state where it is still there; else the archived networks.pt
-    (restored into the run folder by :func:`sync_archive`), which adapts to the same result
-    (``few_shot.load_trained``), so a fresh checkout redoes the K-shot report.
+    The run folder's training state where it is still there; else the networks.pt kept of
+    it (in the run folder where :func:`sync_archive` restored it, else in the archive), which
+    adapts to the same result (``few_shot.load_trained``), so a fresh checkout redoes the
+    K-shot report. Neither: the missing train_state.pt (loading it names the problem).
     """
     state = run_dir(preset, run) / 'train_state.pt'
-    return state if state.exists() else finished_dir(preset, run) / 'networks.pt'
+    if state.exists():
+        return state
+    for folder in (run_dir(preset, run), archive_dir(preset, run),
+                   same_run_archive(preset, run)):
+        if folder is not None and (folder / 'networks.pt').exists():
+            return folder / 'networks.pt'
+    return state
 
 
 def _shown(path: Path) -> str:

@@ -467,8 +467,13 @@ def test_finished_runs_are_archived_and_a_fresh_checkout_restores_them(
     (kept / 'networks.pt').write_text('networks of replay')
     assert ex.sync_archive('learning', runs) == ([done.name], [])
     assert (kept / 'networks.pt').read_text() == 'networks of replay, with targets'
-    # The K-shot report adapts from train_state.pt while it is there, else networks.pt.
+    # The K-shot report adapts from train_state.pt while it is there, else networks.pt:
+    # the archive's where the run folder has none.
     assert ex.adaptable_state('learning', done) == d / 'train_state.pt'
+    (d / 'train_state.pt').rename(tmp_path / 'state')
+    assert ex.adaptable_state('learning', done) == kept / 'networks.pt'
+    (tmp_path / 'state').rename(d / 'train_state.pt')
+    assert ex.adaptable_state('learning', unfinished) == u / 'train_state.pt'
     # Trained again: the new policy replaces the archived one.
     (d / 'policy.pt').write_text('weights 2')
     assert ex.sync_archive('learning', runs) == ([done.name], [])
