@@ -945,7 +945,7 @@ def plan_tasks(runs: Sequence[Run],
     seeds of its configuration (group, label, algorithm, overrides), the population
     trainer's; any other run has a task of its own.
     """
-    groups: dict[tuple[Any, ...], list[Run]] = {}
+    groups: dict[Any, list[Run]] = {}     # a configuration's key, or a lone run
     for run in runs:
         together = population(run) if callable(population) else population
         key = (run.group, run.label, run.algorithm, run.overrides) if together else run

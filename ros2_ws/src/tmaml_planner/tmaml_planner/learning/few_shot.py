@@ -64,8 +64,8 @@ def load_trained(path: str | Path) -> tuple[DDPG, TrainConfig]:
     data = load_checkpoint(path)
     meta = data['metadata']
     if meta.get('kind') == 'networks' and 'agent' in data:
-        missing = [n for n in TARGETS if n.replace('_target', '') in data['agent']
-                   and n not in data['agent']]
+        missing = [t for n, t in zip(NETWORKS, TARGETS, strict=True)
+                   if n in data['agent'] and t not in data['agent']]
         if missing:
             raise ValueError(
                 f'{path} holds no target networks ({", ".join(missing)} missing): it was '
