@@ -937,31 +937,39 @@ def peer_task(peer: PeerRun, root: str) -> list[TrainOutcome]:
 
 
 def plan_tasks(runs: Sequence[Run],
-               population: bool | Callable[[Run], bool] = True) -> list[list[Run]]:
+               population: bool | Callable[[Run], bool] = True,
+               max_members: int | None = None) -> list[list[Run]]:
     """Group the runs into Ray tasks, in the grid's order.
 
     A run for which ``population`` holds (True: every run; a predicate such as
     :meth:`Preset.trains_population`: those it accepts) trains in one task with the other
     seeds of its configuration (group, label, algorithm, overrides), the population
-    trainer's; any other run has a task of its own.
+    trainer's; any other run has a task of its own. ``max_members`` splits a configuration's
+    seeds into populations of at most that many, in seed order (1: every run alone): fewer
+    member-updates a second in all, but each run finishes sooner, on more cores.
     """
+    if max_members is not None and max_members < 1:
+        raise ValueError(f'max_members must be at least 1, not {max_members}')
     groups: dict[Any, list[Run]] = {}     # a configuration's key, or a lone run
     for run in runs:
         together = population(run) if callable(population) else population
         key = (run.group, run.label, run.algorithm, run.overrides) if together else run
         groups.setdefault(key, []).append(run)
-    return list(groups.values())
+    size = max_members or max(map(len, groups.values()), default=1)
+    return [group[i:i + size] for group in groups.values() for i in range(0, len(group), size)]
 
 
 def train_grid(runs: Sequence[Run], root: Path, session: RaySession,
                population: bool | Callable[[Run], bool] = True,
                finished: Callable[[list[Run]], Any] | None = None,
-               peers: Sequence[PeerRun] = ()) -> list[TrainOutcome]:
+               peers: Sequence[PeerRun] = (),
+               max_members: int | None = None) -> list[TrainOutcome]:
     """Train every run not finished yet under ``root``, as Ray tasks; report as they end.
 
     Finished runs (a ``policy.pt``) are skipped here without starting Ray; the others start
     or resume in a task (:func:`plan_tasks`: with ``population`` the unfinished seeds of a
-    configuration together; :func:`task_cpus`: 1 CPU by default). ``peers`` (SB3 runs)
+    configuration together, in populations of at most ``max_members``; :func:`task_cpus`:
+    1 CPU by default). ``peers`` (SB3 runs)
     follow, one 1-CPU task each (:func:`peer_task`), skipped once kept. Raises SystemExit
     naming the failed runs once every task has ended. ``finished`` is called with the runs
     of each task of ``runs`` that ends without a failure, as it ends (the runner archives
@@ -989,7 +997,7 @@ def train_grid(runs: Sequence[Run], root: Path, session: RaySession,
         task = session.remote(train_task, num_cpus=TRAIN_TASK_CPUS, max_calls=1)
         refs = [task.options(num_cpus=task_cpus(group)).remote(
                     [(r, str(root / r.name)) for r in group], str(ROOT))
-                for group in plan_tasks(todo, population)]
+                for group in plan_tasks(todo, population, max_members)]
         if peers_todo:
             ptask = session.remote(peer_task, num_cpus=TRAIN_TASK_CPUS, max_calls=1)
             refs += [ptask.remote(peer, str(ROOT)) for peer in peers_todo]
@@ -1017,8 +1025,12 @@ def train_grid(runs: Sequence[Run], root: Path, session: RaySession,
 
 def cmd_train(preset_name: str, session: RaySession,
               labels: Sequence[str] | None = None,
-              seeds: Sequence[int] | None = None) -> None:
-    """Train every run of the preset (or those with ``labels`` and ``seeds``) as Ray tasks."""
+              seeds: Sequence[int] | None = None,
+              max_members: int | None = None) -> None:
+    """Train every run of the preset (or those with ``labels`` and ``seeds``) as Ray tasks.
+
+    ``max_members``: populations of at most that many seeds (:func:`plan_tasks`).
+    """
     preset = make_preset(preset_name)
     runs, peers = preset.runs, list(preset.peers)
     if labels:
@@ -1034,7 +1046,8 @@ def cmd_train(preset_name: str, session: RaySession,
     sync_archive(preset_name, runs)     # archived runs are done here too
     t0 = time.monotonic()
     train_grid(runs, RUNS / preset_name, session, population=preset.trains_population,
-               finished=lambda done: sync_archive(preset_name, done), peers=peers)
+               finished=lambda done: sync_archive(preset_name, done), peers=peers,
+               max_members=max_members)
     print(f'[train] all runs done in {time.monotonic() - t0:.0f} s', flush=True)
 
 
@@ -2627,6 +2640,10 @@ class Command:
         labels: train: only the runs with these legend labels (e.g. T-DDPG DDPG), the
             others later with the same command; None: every run.
         seeds: train: only the runs of these seeds (with ``labels``: of those labels).
+        max_members: train: a population has at most this many seeds (1: each run on its
+            own, the single trainer). A member is the same run either way (to rounding);
+            smaller populations make fewer updates a second in all but finish each run
+            sooner on more cores. None: all of a configuration's unfinished seeds in one.
     """
 
     command: tyro.conf.Positional[Literal['train', 'report', 'all', 'status', 'claims',
@@ -2637,6 +2654,7 @@ class Command:
     num_cpus: int | None = None
     labels: tuple[str, ...] | None = None
     seeds: tuple[int, ...] | None = None
+    max_members: int | None = None
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -2651,11 +2669,14 @@ def main(argv: list[str] | None = None) -> None:
     if args.command == 'readme':
         cmd_readme(args.preset)
         return
+    if args.max_members is not None and args.max_members < 1:
+        raise SystemExit(f'--max-members must be at least 1 (1: each run on its own), '
+                         f'not {args.max_members}')
     t0 = time.monotonic()
     session = RaySession(args.address, args.num_cpus)
     try:
         if args.command in ('train', 'all'):
-            cmd_train(args.preset, session, args.labels, args.seeds)
+            cmd_train(args.preset, session, args.labels, args.seeds, args.max_members)
         if args.command in ('report', 'all'):
             cmd_report(args.preset, session, partial=args.partial)
     except KeyboardInterrupt:

@@ -213,6 +213,17 @@ def test_experiment_presets_and_labels() -> None:
     assert ablation_seeds == {0, 1, 2}
     tasks = experiments.plan_tasks(cleanrl.runs, cleanrl.population)
     assert len(tasks) == 8 and [len(t) for t in tasks[:3]] == [5, 5, 5]
+    # --max-members splits a configuration's seeds in seed order, and drops no run.
+    split = experiments.plan_tasks(cleanrl.runs, cleanrl.population, max_members=2)
+    assert [len(t) for t in split[:3]] == [2, 2, 1]
+    assert [r.seed for t in split[:3] for r in t] == [0, 1, 2, 3, 4]
+    assert sorted(r.name for t in split for r in t) == sorted(r.name for r in cleanrl.runs)
+    alone = experiments.plan_tasks(cleanrl.runs, cleanrl.population, max_members=1)
+    assert [len(t) for t in alone] == [1] * len(cleanrl.runs)
+    with pytest.raises(ValueError, match='at least 1'):
+        experiments.plan_tasks(cleanrl.runs, cleanrl.population, max_members=0)
+    with pytest.raises(SystemExit, match='--max-members must be at least 1'):
+        experiments.main(['train', '--preset', 'quick', '--max-members', '0'])
     with pytest.raises(SystemExit, match='unknown labels'):
         experiments.cmd_train('quick', experiments.RaySession(), ['No such label'])
 
