@@ -1156,12 +1156,54 @@ def gated_comparison_evals(preset_name: str, trained: Sequence[Run], session: Ra
     return out
 
 
+def committed_seeds(results: dict[str, Any], preset: Preset) -> dict[str, int]:
+    """Per label of ``preset``'s runs, the seeds a written results.json reported.
+
+    Read from its bank table (a row's ``seeds``), the most a label has on any bank; labels
+    the table lacks (rows added to the preset since) are not in the answer.
+    """
+    labels = {r.label for r in preset.runs}
+    seeds: dict[str, int] = {}
+    table = results.get('table')
+    for row in table if isinstance(table, list) else []:
+        if isinstance(row, dict) and row.get('policy') in labels:
+            seeds[row['policy']] = max(seeds.get(row['policy'], 0), int(row['seeds']))
+    return seeds
+
+
+def check_not_fewer(preset_name: str, preset: Preset, missing: Sequence[str]) -> None:
+    """Refuse a partial report that would replace results holding more seeds of a label.
+
+    Run folders do not outlive a work session on some machines, and a label's archive may
+    hold fewer runs than its committed results were made from (runs lost before the archive
+    kept them): reporting then would overwrite a 5-seed row with a 1-seed one. Raises
+    SystemExit naming each such label and the fix.
+    """
+    written = RESULTS / preset_name / 'results.json'
+    if not written.exists():
+        return
+    before = committed_seeds(json.loads(written.read_text()), preset)
+    now: dict[str, int] = {}
+    for run in preset.runs:
+        if run.name not in missing:
+            now[run.label] = now.get(run.label, 0) + 1
+    fewer = [f'{label}: {n} seeds there, {now.get(label, 0)} trained now'
+             for label, n in before.items() if now.get(label, 0) < n]
+    if fewer:
+        raise SystemExit(f'report --partial would replace {_shown(written)} with fewer seeds '
+                         f'of {len(fewer)} labels ({"; ".join(fewer)}); train them first '
+                         f'(`experiments.py train --preset {preset_name}`), or add '
+                         f'--allow-fewer to replace those results anyway')
+
+
 def cmd_report(preset_name: str, session: RaySession,
-               partial: bool = False) -> dict[str, Any]:
+               partial: bool = False, allow_fewer: bool = False) -> dict[str, Any]:
     """Evaluate every run and the rule-based baseline; write the table, figures, JSON.
 
     With ``partial``, runs not trained yet are left out (and counted in the output)
-    instead of stopping the report.
+    instead of stopping the report; unless ``allow_fewer``, it refuses to start where the
+    written results.json has more seeds of a label than are trained now
+    (:func:`check_not_fewer`).
     """
     import matplotlib
     matplotlib.use('Agg')
@@ -1174,6 +1216,10 @@ def cmd_report(preset_name: str, session: RaySession,
              for n in preset.bank_sizes}
     evals: dict[str, dict[int, list[dict[str, Any]]]] = {}
     curves: dict[str, list[dict[str, np.ndarray]]] = {}
+    untrained = [r.name for r in preset.runs
+                 if not (run_dir(preset_name, r) / 'policy.pt').exists()]
+    if partial and not allow_fewer and len(untrained) < len(preset.runs):
+        check_not_fewer(preset_name, preset, untrained)
     missing = []
     jobs: list[EvalJob] = []
     for run in preset.runs:
@@ -2631,7 +2677,10 @@ class Command:
             ratio, one by one, 3 seeds), meta (issue 11: trained on the task families,
             tested by K-shot adaptation to held-out tasks), meta-quick (its smoke
             version) or quick (a smoke version).
-        partial: report: leave out runs that are not trained yet.
+        partial: report: leave out runs that are not trained yet. Refused where the
+            preset's written results.json has more seeds of a label than are trained now.
+        allow_fewer: report --partial: replace the written results even where they have
+            more seeds of a label than this report will.
         address: Ray cluster to run the tasks on (e.g. 10.0.0.1:6379, or auto: the one
             `ray start` runs on this machine); None: RAY_ADDRESS when set, else a local
             Ray started here. A training task asks for 1 CPU, an evaluation task 1 CPU.
@@ -2650,6 +2699,7 @@ class Command:
                                           'readme']]
     preset: Literal['full', 'cleanrl', 'learning', 'meta', 'meta-quick', 'quick'] = 'full'
     partial: bool = False
+    allow_fewer: bool = False
     address: str | None = None
     num_cpus: int | None = None
     labels: tuple[str, ...] | None = None
@@ -2678,7 +2728,8 @@ def main(argv: list[str] | None = None) -> None:
         if args.command in ('train', 'all'):
             cmd_train(args.preset, session, args.labels, args.seeds, args.max_members)
         if args.command in ('report', 'all'):
-            cmd_report(args.preset, session, partial=args.partial)
+            cmd_report(args.preset, session, partial=args.partial,
+                       allow_fewer=args.allow_fewer)
     except KeyboardInterrupt:
         raise SystemExit('[experiments] interrupted: run the same command again to resume '
                          '(finished runs and evaluations are kept)') from None

@@ -594,6 +594,34 @@ def test_a_partial_report_with_nothing_trained_keeps_the_committed_results(
     assert sorted(p.name for p in committed.parent.iterdir()) == ['results.json']
 
 
+def test_a_partial_report_with_fewer_seeds_than_the_committed_results_is_refused(
+        ex, tmp_path, monkeypatch):
+    """--partial where the written results have more seeds of a label: an error, naming it."""
+    monkeypatch.setattr(ex, 'RUNS', tmp_path / 'runs')
+    monkeypatch.setattr(ex, 'RESULTS', tmp_path / 'results')
+    quick = ex.make_preset('quick')
+    trained = next(r for r in quick.runs if r.label == 'T-DDPG')     # seed 0 of 2
+    (ex.run_dir('quick', trained)).mkdir(parents=True)
+    (ex.run_dir('quick', trained) / 'policy.pt').write_bytes(b'not loaded before the check')
+    committed = tmp_path / 'results' / 'quick' / 'results.json'
+    committed.parent.mkdir(parents=True)
+    text = json.dumps({'table': [{'policy': 'T-DDPG', 'bank': 100, 'seeds': 2},
+                                 {'policy': 'T-DDPG', 'bank': 1000, 'seeds': 2},
+                                 {'policy': 'Rule-based', 'bank': 100, 'seeds': 1}]})
+    committed.write_text(text)
+    with pytest.raises(SystemExit, match='with fewer seeds of 1 labels') as err:
+        ex.cmd_report('quick', None, partial=True)   # refused before any evaluation
+    assert 'T-DDPG: 2 seeds there, 1 trained now' in str(err.value)
+    assert '--allow-fewer' in str(err.value)
+    assert committed.read_text() == text
+    # As many seeds as before (or a label the results lack, a row added since): no refusal.
+    assert ex.committed_seeds(json.loads(text), quick) == {'T-DDPG': 2}
+    missing = [r.name for r in quick.runs if r.label != 'T-DDPG']
+    ex.check_not_fewer('quick', quick, missing)
+    with pytest.raises(SystemExit, match='T-DDPG: 2 seeds there, 0 trained now'):
+        ex.check_not_fewer('quick', quick, [r.name for r in quick.runs])
+
+
 def test_claims_are_read_from_a_committed_results_file(ex, tmp_path, monkeypatch, capsys):
     """experiments.py claims: the verdicts of a results.json, nothing evaluated."""
     monkeypatch.setattr(ex, 'RESULTS', tmp_path / 'results')
