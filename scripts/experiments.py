@@ -1216,28 +1216,26 @@ def cmd_report(preset_name: str, session: RaySession,
              for n in preset.bank_sizes}
     evals: dict[str, dict[int, list[dict[str, Any]]]] = {}
     curves: dict[str, list[dict[str, np.ndarray]]] = {}
-    untrained = [r.name for r in preset.runs
-                 if not (run_dir(preset_name, r) / 'policy.pt').exists()]
-    if partial and not allow_fewer and len(untrained) < len(preset.runs):
-        check_not_fewer(preset_name, preset, untrained)
-    missing = []
-    jobs: list[EvalJob] = []
-    for run in preset.runs:
-        d = run_dir(preset_name, run)
-        if not (d / 'policy.pt').exists():
-            if partial:
-                missing.append(run.name)
-                print(f'[report] {run.name} is not trained: left out', flush=True)
-                continue
-            raise SystemExit(f'{run.name} is not trained; run `experiments.py train '
-                             f'--preset {preset_name}` first (or report with --partial)')
-        curves.setdefault(run.label, []).append(read_tests(d / 'tests.csv'))
-        jobs += [EvalJob(run.label, str(d / 'policy.pt'), tuple(seeds), d / f'eval_{n}.json')
-                 for n, seeds in banks.items()]
+    missing = [r.name for r in preset.runs
+               if not (run_dir(preset_name, r) / 'policy.pt').exists()]
+    if missing and not partial:
+        raise SystemExit(f'{missing[0]} is not trained; run `experiments.py train '
+                         f'--preset {preset_name}` first (or report with --partial)')
     if len(missing) == len(preset.runs):
         raise SystemExit(f'no run of --preset {preset_name} is trained, so there is nothing to '
                          f'report: {_shown(out)} is left as it is (run `experiments.py train '
                          f'--preset {preset_name}` first)')
+    if missing and not allow_fewer:
+        check_not_fewer(preset_name, preset, missing)
+    jobs: list[EvalJob] = []
+    for run in preset.runs:
+        d = run_dir(preset_name, run)
+        if run.name in missing:
+            print(f'[report] {run.name} is not trained: left out', flush=True)
+            continue
+        curves.setdefault(run.label, []).append(read_tests(d / 'tests.csv'))
+        jobs += [EvalJob(run.label, str(d / 'policy.pt'), tuple(seeds), d / f'eval_{n}.json')
+                 for n, seeds in banks.items()]
     # Both rules in every table: Autoware's margins and the parameters tuned on the
     # validation bank (scripts/tune_rule.py).
     jobs += [EvalJob(label, spec, tuple(seeds), RUNS / preset_name / f'{spec}_{n}.json')
