@@ -1250,20 +1250,14 @@ def cmd_report(preset_name: str, session: RaySession,
     print(f'[report] evaluations done in {time.monotonic() - t0:.0f} s', flush=True)
     table = build_table(evals, preset)
     learning = learning_stats(curves)
-    figures = make_figures(curves, out, preset_name)
     trained = [r for r in preset.runs if r.name not in missing]
-    replayed = next((r for r in trained if r.label == 'T-MAML-DDPG'),
-                    next((r for r in trained if r.label == 'T-DDPG'), None))
-    if replayed is not None:
-        figures += make_replays(str(run_dir(preset_name, replayed) / 'policy.pt'),
-                                banks[min(banks)], out)
     results = {'preset': preset_name, 'episodes': preset.episodes, 'table': table,
                'runs_trained': len(preset.runs) - len(missing), 'runs_missing': missing,
                'labels_missing': {label: sum(r.label == label and r.name in missing
                                              for r in preset.runs)
                                   for label in dict.fromkeys(r.label for r in preset.runs
                                                              if r.name in missing)},
-               'learning': learning, 'figures': figures,
+               'learning': learning, 'figures': [],      # drawn last, below
                'early_tests': list(EARLY_TESTS),
                'report_wall_time_s': round(time.monotonic() - t0, 1)}
     if preset_name == 'learning' and trained:
@@ -1280,8 +1274,20 @@ def cmd_report(preset_name: str, session: RaySession,
     if preset_name.startswith('meta'):
         few = few_shot_report(preset_name, preset, session, trained, out)
         results['few_shot'] = few
-        results['figures'] += few['figures']
         results['claims'] = meta_claims(few, learning)
+    # The figures are drawn when everything else is done, so that a report stopped on the
+    # way (the K-shot part, the targets) leaves the committed ones as they are. Their time
+    # counts in report_wall_time_s, as when they were drawn before it was taken.
+    t_figures = time.monotonic()
+    figures = make_figures(curves, out, preset_name)
+    replayed = next((r for r in trained if r.label == 'T-MAML-DDPG'),
+                    next((r for r in trained if r.label == 'T-DDPG'), None))
+    if replayed is not None:
+        figures += make_replays(str(run_dir(preset_name, replayed) / 'policy.pt'),
+                                banks[min(banks)], out)
+    results['figures'] = figures + results.get('few_shot', {}).get('figures', [])
+    results['report_wall_time_s'] = round(results['report_wall_time_s']
+                                          + time.monotonic() - t_figures, 1)
     remove_stale_figures(out, results['figures'])
     (out / 'results.json').write_text(json.dumps(results, indent=2) + '\n')
     (out / 'results.md').write_text(markdown(results))
